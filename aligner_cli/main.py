@@ -1,0 +1,56 @@
+"""Entry point of the `aligner` console script.
+
+Each command group lives in its own module with a ``register(subparsers)`` function. Those
+modules import only the standard library at module level, so ``aligner --help`` and every
+command start fast; heavy imports happen inside the command that needs them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# Exit codes shared by all commands.
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_BAD_INPUT = 2
+EXIT_NEEDS_REVIEW = 3
+EXIT_FAILED = 4
+
+COMMAND_MODULES = (
+    "aligner_cli.engine_commands",
+    "aligner_cli.service_commands",
+    "aligner_cli.gateway_commands",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="aligner",
+        description="CAM service for clear-aligner trimming.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for module_name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name != module_name:
+                raise
+            continue  # a command group that is not built yet
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The shop-floor services around the engine: API, workers, robot gateway, shared code."""

@@ -1,0 +1,63 @@
+"""Fixtures shared by the whole suite: the team's real scans and the real local servers.
+
+When the variable ``CI`` is set, a missing scan folder, PostgreSQL or Redis fails the run;
+elsewhere the tests that need them skip with a message saying what is missing.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+SHARED_DIR = Path(os.environ.get("ALIGNER_SHARED_DIR", REPO_ROOT.parent / "shared"))
+DENTAL_DIR = SHARED_DIR / "data" / "dental"
+
+POSTGRES_URL = os.environ.get(
+    "ALIGNER_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
+REDIS_URL = os.environ.get("ALIGNER_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+
+
+def missing(what: str) -> None:
+    """Fail under CI, skip elsewhere: a silently skipped check would hide a broken set-up."""
+    if os.environ.get("CI"):
+        pytest.fail(f"{what} (required when CI is set)", pytrace=False)
+    pytest.skip(what)
+
+
+def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+def scan_paths() -> list[Path]:
+    """The 8 real scans, sorted by name (empty when ../shared is not there)."""
+    return sorted(DENTAL_DIR.glob("iosseg_*_*.ply"))
+
+
+@pytest.fixture(scope="session")
+def dental_dir() -> Path:
+    if len(scan_paths()) != 8:
+        missing(f"the 8 real scans are not in {DENTAL_DIR}")
+    return DENTAL_DIR
+
+
+@pytest.fixture(scope="session")
+def postgres_url() -> str:
+    if not port_open("127.0.0.1", 5432):
+        missing("PostgreSQL is not reachable on 127.0.0.1:5432")
+    return POSTGRES_URL
+
+
+@pytest.fixture(scope="session")
+def redis_url() -> str:
+    if not port_open("127.0.0.1", 6379):
+        missing("Redis is not reachable on 127.0.0.1:6379")
+    return REDIS_URL
