@@ -20,9 +20,11 @@ EXIT_NEEDS_REVIEW = 3
 EXIT_FAILED = 4
 
 COMMAND_MODULES = (
-    "aligner_cli.engine_commands",
-    "aligner_cli.service_commands",
-    "aligner_cli.gateway_commands",
+    "aligner_cli.cases_commands",  # aligner cases make
+    "aligner_cli.register_command",  # aligner register
+    "aligner_cli.process_command",  # aligner process
+    "aligner_cli.service_commands",  # aligner serve | keys | migrate
+    "aligner_cli.gateway_commands",  # aligner gateway | controllers | mock-controller
 )
 
 

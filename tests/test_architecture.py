@@ -37,6 +37,15 @@ def test_no_shared_folder_at_repo_root() -> None:
 
 
 def test_layout_of_the_design() -> None:
-    for name in ("aligner_engine", "services/api", "services/worker", "services/robot_gateway",
-                 "migrations", "tests", "docker-compose.yml", "pyproject.toml", "README.md"):
+    for name in (
+        "aligner_engine",
+        "services/api",
+        "services/worker",
+        "services/robot_gateway",
+        "migrations",
+        "tests",
+        "docker-compose.yml",
+        "pyproject.toml",
+        "README.md",
+    ):
         assert (REPO_ROOT / name).exists(), name
