@@ -1,0 +1,100 @@
+"""Settings shared by every service process (API, worker, robot gateway).
+
+One pydantic-settings class per service subclasses :class:`BaseServiceSettings`; each entry
+point builds its class once and passes it down. Environment variables use the prefix
+``ALIGNER_`` (``ALIGNER_DATA_DIR``, ``ALIGNER_DATABASE_URL``, ``ALIGNER_BROKER_URL``, ...).
+
+With only ``data_dir`` set the service runs embedded: the database is a SQLite file and the
+Celery broker is kombu's SQLAlchemy transport on another SQLite file, both under ``data_dir``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# Dev-only secret; production mode refuses to start with it (or with none).
+DEV_WEBHOOK_SECRET = "dev-webhook-secret-change-me"
+
+
+class SettingsError(ValueError):
+    """The settings cannot be used (e.g. a default secret in production mode)."""
+
+
+class BaseServiceSettings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="ALIGNER_", extra="ignore")
+
+    mode: Literal["dev", "production"] = "dev"
+    data_dir: Path = Path("./data")
+    # None means "embedded default under data_dir"; filled in by the validator below.
+    database_url: str | None = None
+    broker_url: str | None = None
+    artifact_dir: Path | None = None
+
+    # Signing key for webhook bodies (HMAC-SHA256). No default in production.
+    webhook_secret: SecretStr | None = None
+    webhook_timeout_s: float = Field(default=5.0, gt=0)
+    webhook_max_attempts: int = Field(default=6, ge=1)
+    webhook_backoff_s: float = Field(default=2.0, gt=0)  # delay n = backoff * 4**(n-1)
+
+    # Worker/task limits (shared: the broker's visibility timeout must exceed the hard limit).
+    task_soft_time_limit_s: int = Field(default=600, gt=0)
+    task_hard_time_limit_s: int = Field(default=660, gt=0)
+    job_max_attempts: int = Field(default=3, ge=1)  # deliveries of one stage before `failed`
+    upload_max_attempts: int = Field(default=5, ge=1)
+    # A running stage refreshes its lease every lease/3 s; a stage whose lease expired (its
+    # worker died) may be taken over by a redelivered or re-enqueued task.
+    job_lease_s: float = Field(default=60.0, gt=0)
+    # Jobs still `queued` this long after their last enqueue are enqueued again (the broker may
+    # have lost the message, e.g. a Redis restart without persistence).
+    requeue_after_s: float = Field(default=300.0, gt=0)
+    sweep_interval_s: float = Field(default=2.0, gt=0)
+
+    @model_validator(mode="after")
+    def _fill_embedded_defaults(self) -> BaseServiceSettings:
+        data_dir = self.data_dir.expanduser().resolve()
+        self.data_dir = data_dir
+        if self.database_url is None:
+            self.database_url = f"sqlite:///{data_dir / 'aligner.db'}"
+        if self.broker_url is None:
+            self.broker_url = f"sqla+sqlite:///{data_dir / 'broker.db'}"
+        if self.artifact_dir is None:
+            self.artifact_dir = data_dir / "artifacts"
+        if self.webhook_secret is None and self.mode == "dev":
+            self.webhook_secret = SecretStr(DEV_WEBHOOK_SECRET)
+        if self.task_hard_time_limit_s <= self.task_soft_time_limit_s:
+            raise SettingsError("task_hard_time_limit_s must be greater than the soft limit")
+        if self.mode == "production":
+            secret = self.webhook_secret.get_secret_value() if self.webhook_secret else ""
+            if not secret or secret == DEV_WEBHOOK_SECRET:
+                raise SettingsError(
+                    "ALIGNER_WEBHOOK_SECRET must be set to a non-default value in production mode"
+                )
+        return self
+
+    @property
+    def db_url(self) -> str:
+        assert self.database_url is not None
+        return self.database_url
+
+    @property
+    def broker(self) -> str:
+        assert self.broker_url is not None
+        return self.broker_url
+
+    @property
+    def artifacts_path(self) -> Path:
+        assert self.artifact_dir is not None
+        return self.artifact_dir
+
+    @property
+    def is_embedded_broker(self) -> bool:
+        return self.broker.startswith("sqla+")
+
+    def ensure_dirs(self) -> None:
+        """Create data_dir and artifact_dir (embedded SQLite files live there)."""
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.artifacts_path.mkdir(parents=True, exist_ok=True)
