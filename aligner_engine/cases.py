@@ -1,0 +1,411 @@
+"""Realistic registration cases with ground truth, built on the real labelled scans.
+
+A case is a trim line drawn on a real scan (the gum/tooth boundary offset onto the gum, smoothed,
+on the surface, closed), a dense upsampled surface sample of the scan (the paper's 150k-210k
+points; the scans themselves have about 8k vertices), and the trim line moved into its own frame
+by a random rigid transform, optionally damaged by noise, a missing stretch and outliers.
+Everything is deterministic from ``CaseSpec.seed``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from aligner_engine.errors import AlignerInputError
+from aligner_engine.io import DentalLabels, Model, read_labels, read_model
+from aligner_engine.se3 import apply_T, invert_T, make_T, random_rotation
+
+
+@dataclass(frozen=True)
+class CaseSpec:
+    """What to generate. ``None`` fields are drawn from the seed in the ranges given.
+
+    n_curve_points : trim line points (None: 300..900).
+    n_model_points : points of the dense upsampled model cloud (None: 150_000..210_000).
+    gum_offset_mm : distance of the trim line from the teeth, over the gum (None: 0.5..2.0).
+    noise_sigma_mm : isotropic Gaussian noise on every curve point (0.02-0.05 is realistic).
+    missing_fraction : fraction of the loop removed as one contiguous stretch (up to 0.15).
+    outlier_fraction : fraction of points made outliers: half moved 1-5 mm off the line, half
+        placed at random inside the curve's bounding box grown by 5 mm.
+    max_translation_mm : the random translation is uniform in a ball of this radius.
+    """
+
+    seed: int = 0
+    n_curve_points: int | None = None
+    n_model_points: int | None = None
+    gum_offset_mm: float | None = None
+    noise_sigma_mm: float = 0.0
+    missing_fraction: float = 0.0
+    outlier_fraction: float = 0.0
+    max_translation_mm: float = 100.0
+
+
+@dataclass(frozen=True)
+class TrimLineConfig:
+    """How the trim line is traced on a labelled mesh.
+
+    min_chain_length_mm : iso-line pieces shorter than this are islands (gum showing between
+        teeth) and are dropped.
+    smoothing_sigma_mm : Gaussian smoothing along the line, removing the 1 mm jaggedness of the
+        downsampled labels while keeping the scallops between teeth.
+    smoothing_rounds : smooth-then-project rounds (each projection puts the line back on the
+        surface).
+    """
+
+    min_chain_length_mm: float = 15.0
+    smoothing_sigma_mm: float = 1.5
+    smoothing_rounds: int = 3
+
+
+@dataclass(frozen=True)
+class DentalCase:
+    """A generated case and its ground truth.
+
+    mesh : the scan (machining frame) with outward vertex normals.
+    model_cloud : dense upsampled surface sample, (n_model_points, 3) with normals.
+    curve_on_model : (k, 3) float64 clean trim line in the model frame (before damage).
+    curve : (n, 3) float64 damaged trim line in the CURVE frame (the registration input).
+    T_model_curve_true : (4, 4) maps ``curve`` into the model frame.
+    inlier_mask : (n,) bool, False for injected outliers.
+    gum_offset_mm : the offset actually used.
+    """
+
+    name: str
+    spec: CaseSpec
+    mesh: Model
+    model_cloud: Model
+    curve_on_model: np.ndarray
+    curve: np.ndarray
+    T_model_curve_true: np.ndarray
+    inlier_mask: np.ndarray
+    gum_offset_mm: float = field(default=0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# mesh helpers
+
+
+def _unique_edges(triangles: np.ndarray) -> np.ndarray:
+    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    e.sort(axis=1)
+    return np.unique(e, axis=0)
+
+
+def _border_vertices(triangles: np.ndarray, n_points: int) -> np.ndarray:
+    """(n,) bool: vertices on an edge used by a single face (the open scan's border)."""
+    e = np.sort(
+        np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]), 1
+    )
+    edges, counts = np.unique(e, axis=0, return_counts=True)
+    border = np.zeros(n_points, bool)
+    border[edges[counts == 1].ravel()] = True
+    return border
+
+
+def _edge_graph(points: np.ndarray, edges: np.ndarray) -> csr_matrix:
+    w = np.linalg.norm(points[edges[:, 0]] - points[edges[:, 1]], axis=1)
+    n = len(points)
+    rows = np.r_[edges[:, 0], edges[:, 1]]
+    cols = np.r_[edges[:, 1], edges[:, 0]]
+    return coo_matrix((np.r_[w, w], (rows, cols)), shape=(n, n)).tocsr()
+
+
+class _SurfaceProjector:
+    """Closest points on a triangle mesh (open3d RaycastingScene, exact point-to-triangle)."""
+
+    def __init__(self, mesh: Model) -> None:
+        import open3d as o3d
+
+        assert mesh.triangles is not None
+        self._o3d = o3d
+        self.scene = o3d.t.geometry.RaycastingScene()
+        self.scene.add_triangles(
+            o3d.core.Tensor.from_numpy(mesh.points.astype(np.float32)),
+            o3d.core.Tensor.from_numpy(mesh.triangles.astype(np.uint32)),
+        )
+
+    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points : (n, 3) -> closest surface points (n, 3) float64 and their face ids (n,)."""
+        q = self._o3d.core.Tensor.from_numpy(np.ascontiguousarray(points, np.float32))
+        ans = self.scene.compute_closest_points(q)
+        return ans["points"].numpy().astype(np.float64), ans["primitive_ids"].numpy().astype(
+            np.int64
+        )
+
+
+def _closed_length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(np.vstack([points, points[:1]]), axis=0), axis=1).sum())
+
+
+def _resample_closed(points: np.ndarray, n: int) -> np.ndarray:
+    """n points evenly spaced by arc length along the closed polyline points : (k, 3)."""
+    loop = np.vstack([points, points[:1]])
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(loop, axis=0), axis=1))]
+    targets = np.linspace(0.0, s[-1], n, endpoint=False)
+    return np.column_stack([np.interp(targets, s, loop[:, k]) for k in range(3)])
+
+
+# ---------------------------------------------------------------------------------------------
+# the trim line
+
+
+def _iso_chains(
+    points: np.ndarray, triangles: np.ndarray, values: np.ndarray
+) -> list[tuple[np.ndarray, bool]]:
+    """Zero iso-line of a per-vertex field, as ordered chains of points.
+
+    Returns [(points (k, 3), closed)]; open chains end on the mesh border.
+    """
+    n = len(points)
+    s = values > 0
+    fe = np.stack([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]], axis=1)
+    fe = np.sort(fe, axis=2)  # (m, 3, 2) edges of each face
+    crossing = s[fe[..., 0]] != s[fe[..., 1]]  # (m, 3)
+    faces = np.flatnonzero(crossing.sum(axis=1) == 2)
+    keys = fe[..., 0] * n + fe[..., 1]
+    pairs = keys[faces][crossing[faces]].reshape(-1, 2)
+    nodes, inv = np.unique(pairs, return_inverse=True)
+    inv = inv.reshape(-1, 2)
+    # crossing point on each edge node, by linear interpolation of the field
+    a, b = nodes // n, nodes % n
+    t = values[a] / (values[a] - values[b])
+    node_xyz = points[a] + t[:, None] * (points[b] - points[a])
+    adj: list[list[int]] = [[] for _ in range(len(nodes))]
+    for u, v in inv:
+        adj[u].append(v)
+        adj[v].append(u)
+    seen = np.zeros(len(nodes), bool)
+    chains: list[tuple[np.ndarray, bool]] = []
+    # open chains first (start at degree-1 nodes), then the loops
+    starts = [i for i in range(len(nodes)) if len(adj[i]) == 1]
+    starts += [i for i in range(len(nodes)) if len(adj[i]) != 1]
+    for start in starts:
+        if seen[start]:
+            continue
+        order = [start]
+        seen[start] = True
+        prev, cur = -1, start
+        closed = False
+        while True:
+            nxt = [v for v in adj[cur] if v != prev]
+            if not nxt:
+                break
+            if nxt[0] == start and len(order) > 2:
+                closed = True
+                break
+            if seen[nxt[0]]:
+                break
+            prev, cur = cur, nxt[0]
+            seen[cur] = True
+            order.append(cur)
+        chains.append((node_xyz[order], closed))
+    return chains
+
+
+def _chain_length(pts: np.ndarray, closed: bool) -> float:
+    return (
+        _closed_length(pts) if closed else float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
+    )
+
+
+def _join_path(
+    graph: csr_matrix, allowed: np.ndarray, points: np.ndarray, a: np.ndarray, b: np.ndarray
+) -> np.ndarray:
+    """Shortest path over allowed vertices between the vertices nearest to a and b : (3,).
+
+    It hugs the offset region, so a join behind the last molar wraps round the tooth.
+    """
+    idx = np.flatnonzero(allowed)
+    ia = idx[np.argmin(np.linalg.norm(points[idx] - a, axis=1))]
+    ib = idx[np.argmin(np.linalg.norm(points[idx] - b, axis=1))]
+    sub = graph[idx][:, idx]
+    local = {v: k for k, v in enumerate(idx)}
+    _, pred = dijkstra(sub, indices=local[ia], return_predecessors=True)
+    path = [local[ib]]
+    while path[-1] != local[ia]:
+        p = pred[path[-1]]
+        if p < 0:  # not connected over the allowed region: a straight join
+            return np.empty((0, 3))
+        path.append(p)
+    return points[idx[np.array(path[::-1])]]
+
+
+def trim_line_on_mesh(
+    mesh: Model,
+    labels: DentalLabels,
+    offset_mm: float,
+    spacing_mm: float,
+    config: TrimLineConfig = TrimLineConfig(),
+) -> np.ndarray:
+    """A closed, ordered trim line on the mesh: the boundary of the teeth grown by offset_mm
+    over the gum (geodesic distance on the mesh edge graph), joined round the last molars when
+    the scan border cuts it, smoothed and projected back onto the surface.
+
+    Returns (k, 3) float64, points spaced about spacing_mm apart, first point not repeated.
+    """
+    if mesh.triangles is None:
+        raise AlignerInputError(mesh.name, "a trim line needs a mesh, not a point cloud")
+    points, triangles = mesh.points, mesh.triangles
+    if len(labels.face_labels) != len(triangles):
+        raise AlignerInputError(
+            mesh.name,
+            f"labels have {len(labels.face_labels)} faces, the mesh has {len(triangles)}",
+        )
+    tooth = np.zeros(len(points), bool)
+    tooth[triangles[labels.face_labels > 0].ravel()] = True
+    graph = _edge_graph(points, _unique_edges(triangles))
+    dist = dijkstra(graph, indices=np.flatnonzero(tooth), min_only=True)
+    dist[~np.isfinite(dist)] = 1e9  # islands without teeth
+    field_values = dist - offset_mm
+    field_values[field_values == 0] = 1e-9  # keep the iso-line off the vertices
+    chains = [
+        (pts, closed)
+        for pts, closed in _iso_chains(points, triangles, field_values)
+        if _chain_length(pts, closed) >= config.min_chain_length_mm
+    ]
+    if not chains:
+        raise AlignerInputError(mesh.name, "no gum/tooth boundary found for a trim line")
+    chains.sort(key=lambda c: -_chain_length(*c))
+    longest, closed = chains[0]
+    total_open = sum(_chain_length(p, c) for p, c in chains if not c)
+    if closed and _chain_length(longest, True) >= total_open:
+        loop = longest
+    else:
+        # joins may run over the offset region and along the scan border (where the scan
+        # ends right behind a last molar)
+        allowed = (field_values >= 0) | _border_vertices(triangles, len(points))
+        loop = _join_open_chains([p for p, c in chains if not c], graph, allowed, points)
+    projector = _SurfaceProjector(mesh)
+    n = max(round(_closed_length(loop) / spacing_mm), 3)
+    for _ in range(config.smoothing_rounds):
+        dense = _resample_closed(loop, max(4 * n, 2000))
+        step = _closed_length(dense) / len(dense)
+        dense = gaussian_filter1d(dense, config.smoothing_sigma_mm / step, axis=0, mode="wrap")
+        loop = projector.project(dense)[0]
+    n = max(round(_closed_length(loop) / spacing_mm), 3)
+    return projector.project(_resample_closed(loop, n))[0]
+
+
+def _join_open_chains(
+    chains: list[np.ndarray], graph: csr_matrix, allowed: np.ndarray, points: np.ndarray
+) -> np.ndarray:
+    """Chain the open pieces end to start (nearest next end first) into one closed loop."""
+    remaining = list(chains[1:])
+    loop = [chains[0]]
+    while remaining:
+        end = loop[-1][-1]
+        best = min(
+            ((k, flip) for k in range(len(remaining)) for flip in (False, True)),
+            key=lambda kf: float(
+                np.linalg.norm((remaining[kf[0]][-1] if kf[1] else remaining[kf[0]][0]) - end)
+            ),
+        )
+        nxt = remaining.pop(best[0])
+        nxt = nxt[::-1] if best[1] else nxt
+        loop.append(_join_path(graph, allowed, points, end, nxt[0]))
+        loop.append(nxt)
+    loop.append(_join_path(graph, allowed, points, loop[-1][-1], loop[0][0]))
+    pts = np.vstack([p for p in loop if len(p)])
+    keep = np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9]
+    return pts[keep]
+
+
+# ---------------------------------------------------------------------------------------------
+# the case
+
+
+def _dense_cloud(mesh: Model, count: int, rng: np.random.Generator, name: str) -> Model:
+    """Area-weighted surface sample of the mesh with barycentric-interpolated normals."""
+    import trimesh
+
+    assert mesh.triangles is not None and mesh.normals is not None
+    tm = trimesh.Trimesh(mesh.points, mesh.triangles, process=False, validate=False)
+    pts, face_idx, bary = trimesh.sample.sample_surface(
+        tm, count, return_barycentric=True, seed=rng
+    )
+    normals = np.einsum("ij,ijk->ik", bary, mesh.normals[mesh.triangles[face_idx]])
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return Model(points=np.asarray(pts, np.float64), normals=normals, triangles=None, name=name)
+
+
+def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "") -> DentalCase:
+    """Build a case from a labelled scan. Independent random streams per aspect, so a noisy
+    case and a clean case with the same seed share the trim line and the pose."""
+    if not 0.0 <= spec.missing_fraction <= 0.5:
+        raise AlignerInputError("CaseSpec.missing_fraction", "must be within 0..0.5")
+    if not 0.0 <= spec.outlier_fraction <= 0.5:
+        raise AlignerInputError("CaseSpec.outlier_fraction", "must be within 0..0.5")
+    if spec.noise_sigma_mm < 0:
+        raise AlignerInputError("CaseSpec.noise_sigma_mm", "must not be negative")
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(spec.seed).spawn(6)]
+    r_sizes, r_pose, r_noise, r_missing, r_outliers, r_cloud = streams
+    n_curve = spec.n_curve_points or int(r_sizes.integers(300, 901))
+    n_model = spec.n_model_points or int(r_sizes.integers(150_000, 210_001))
+    offset = (
+        spec.gum_offset_mm if spec.gum_offset_mm is not None else float(r_sizes.uniform(0.5, 2.0))
+    )
+
+    line = trim_line_on_mesh(mesh, labels, offset, spacing_mm=1.0)
+    projector = _SurfaceProjector(mesh)
+    curve_on_model = projector.project(_resample_closed(line, n_curve))[0]
+
+    damaged = curve_on_model.copy()
+    n_missing = round(spec.missing_fraction * n_curve)
+    if n_missing:  # one contiguous stretch removed; the rest stays in order
+        start = int(r_missing.integers(n_curve))
+        damaged = np.roll(damaged, -(start + n_missing), axis=0)[: n_curve - n_missing]
+    if spec.noise_sigma_mm > 0:
+        damaged = damaged + r_noise.normal(0.0, spec.noise_sigma_mm, damaged.shape)
+    inlier = np.ones(len(damaged), bool)
+    n_out = round(spec.outlier_fraction * len(damaged))
+    if n_out:
+        idx = r_outliers.choice(len(damaged), n_out, replace=False)
+        inlier[idx] = False
+        near, far = idx[: n_out // 2 + n_out % 2], idx[n_out // 2 + n_out % 2 :]
+        dirs = r_outliers.normal(size=(len(near), 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        damaged[near] += dirs * r_outliers.uniform(1.0, 5.0, (len(near), 1))
+        lo, hi = curve_on_model.min(axis=0) - 5.0, curve_on_model.max(axis=0) + 5.0
+        damaged[far] = r_outliers.uniform(lo, hi, (len(far), 3))
+
+    direction = r_pose.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    radius = spec.max_translation_mm * float(r_pose.uniform()) ** (1.0 / 3.0)  # uniform in ball
+    T_model_curve = make_T(random_rotation(r_pose), direction * radius)
+    curve = apply_T(invert_T(T_model_curve), damaged)
+
+    case_name = name or f"{mesh.name}-seed{spec.seed}"
+    cloud = _dense_cloud(mesh, n_model, r_cloud, f"{case_name} (upsampled {n_model} points)")
+    return DentalCase(
+        name=case_name,
+        spec=spec,
+        mesh=mesh,
+        model_cloud=cloud,
+        curve_on_model=curve_on_model,
+        curve=curve,
+        T_model_curve_true=T_model_curve,
+        inlier_mask=inlier,
+        gum_offset_mm=offset,
+    )
+
+
+def load_scan(path: str | Path) -> tuple[Model, DentalLabels]:
+    """Read ``<scan>.ply`` and its ``<scan>_labels.json`` sidecar."""
+    p = Path(path)
+    mesh = read_model(p)
+    if mesh.triangles is None:
+        raise AlignerInputError(p.name, "a labelled scan must be a mesh")
+    labels = read_labels(p.with_name(p.stem + "_labels.json"))
+    if len(labels.face_labels) != len(mesh.triangles):
+        raise AlignerInputError(
+            p.name,
+            f"the labels file has {len(labels.face_labels)} face labels, "
+            f"the mesh {len(mesh.triangles)} faces",
+        )
+    return mesh, labels

@@ -1,0 +1,667 @@
+"""All file input and output of the engine.
+
+Readers turn a model file (STL binary/ASCII, PLY mesh or cloud, OBJ, PCD, XYZ) or a curve file
+(CSV/TXT/XYZ, JSON, PLY) into arrays, and check them: every problem with an input raises
+:class:`AlignerInputError` whose message is one line naming the file and the problem. Writers are
+atomic (temporary file, then ``os.replace``) so a crash never leaves a half-written output.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+import struct
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+from aligner_engine.errors import AlignerInputError
+
+MODEL_EXTENSIONS = (".stl", ".ply", ".obj", ".pcd", ".xyz")
+CURVE_EXTENSIONS = (".csv", ".txt", ".xyz", ".json", ".ply")
+
+
+@dataclass(frozen=True)
+class InputLimits:
+    """What an input must satisfy to be used.
+
+    max_file_bytes : files above this size are refused before reading (200 MB: a 210k-point
+        ASCII cloud is about 10 MB, a 1M-triangle binary STL 50 MB).
+    min_curve_points / min_model_points : fewest points accepted (issue 2 section 2).
+    min_extent_mm / max_extent_mm : the largest bounding-box side must lie in this range; a dental
+        arch is 50-90 mm, so values outside it mean the file is not in millimetres.
+    min_axis_variance_ratio : a curve whose second principal variance is below this fraction
+        of the first is collinear (a line has no in-plane orientation).
+    max_axis_variance_ratio : two principal variances closer than this ratio cannot be told
+        apart, so the PCA frame of the curve is undefined (a trim line measures 0.6-0.9).
+    """
+
+    max_file_bytes: int = 200 * 1024 * 1024
+    min_curve_points: int = 20
+    min_model_points: int = 1000
+    min_extent_mm: float = 10.0
+    max_extent_mm: float = 300.0
+    min_axis_variance_ratio: float = 1e-4
+    max_axis_variance_ratio: float = 0.98
+
+
+@dataclass(frozen=True)
+class Model:
+    """A dental model in the machining frame, in millimetres.
+
+    points : (n, 3) float64 mesh vertices or cloud points.
+    normals : (n, 3) float64 unit outward normals, or None.
+    triangles : (m, 3) int64 vertex indices, or None for a point cloud.
+    name : file name (or case name), used in messages.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    triangles: np.ndarray | None
+    name: str
+
+    @property
+    def is_mesh(self) -> bool:
+        return self.triangles is not None
+
+
+@dataclass(frozen=True)
+class DentalLabels:
+    """The ``<scan>_labels.json`` sidecar of a real scan (see shared/data/dental/SOURCES.md).
+
+    face_labels : (m,) int64, 0 = gum, k > 0 = tooth colour id, in the PLY face order.
+    vertex_labels : (n,) int64, majority vote of the incident faces.
+    gum_tooth_boundary_edges : (e, 2) int64 vertex-index pairs shared by a gum and a tooth face.
+    label_colors : tooth id -> (r, g, b).
+    source_file : where the scan came from.
+    """
+
+    face_labels: np.ndarray
+    vertex_labels: np.ndarray
+    gum_tooth_boundary_edges: np.ndarray
+    label_colors: dict[int, tuple[int, int, int]]
+    source_file: str
+
+
+# ---------------------------------------------------------------------------------------------
+# checks shared by the readers
+
+
+def _check_file(
+    path: str | Path, limits: InputLimits, extensions: tuple[str, ...], kind: str
+) -> Path:
+    p = Path(path)
+    ext = p.suffix.lower()
+    if ext not in extensions:
+        raise AlignerInputError(
+            p.name,
+            f"unknown {kind} file extension '{p.suffix or '(none)'}'; "
+            f"expected one of {', '.join(extensions)}",
+        )
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise AlignerInputError(p.name, f"{kind} file not found: {p}") from None
+    except OSError as exc:
+        raise AlignerInputError(p.name, f"cannot read the {kind} file: {exc.strerror}") from None
+    if not p.is_file():
+        raise AlignerInputError(p.name, f"not a regular file: {p}")
+    if st.st_size == 0:
+        raise AlignerInputError(p.name, f"empty {kind} file (0 bytes)")
+    if st.st_size > limits.max_file_bytes:
+        raise AlignerInputError(
+            p.name,
+            f"file is {st.st_size / 1e6:.1f} MB, over the limit of "
+            f"{limits.max_file_bytes / 1e6:.1f} MB",
+        )
+    return p
+
+
+def _read_bytes(p: Path) -> bytes:
+    try:
+        return p.read_bytes()
+    except OSError as exc:
+        raise AlignerInputError(p.name, f"cannot read the file: {exc.strerror}") from None
+
+
+def _check_points(
+    points: np.ndarray, name: str, kind: str, min_points: int, limits: InputLimits
+) -> None:
+    """Count, finiteness, all-identical and units checks shared by models and curves."""
+    n = len(points)
+    if n == 0:
+        raise AlignerInputError(name, f"the file holds no {kind} points")
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        first = int(np.flatnonzero(~finite)[0])
+        raise AlignerInputError(
+            name,
+            f"{int((~finite).sum())} points have NaN or infinite coordinates "
+            f"(first: point {first + 1})",
+        )
+    if n < min_points:
+        raise AlignerInputError(name, f"only {n} points; a {kind} needs at least {min_points}")
+    extent = float((points.max(axis=0) - points.min(axis=0)).max())
+    if extent == 0.0:
+        raise AlignerInputError(name, f"all {n} points are identical")
+    if extent < limits.min_extent_mm or extent > limits.max_extent_mm:
+        raise AlignerInputError(
+            name,
+            f"units look wrong: extent {extent:.3g} mm; expected millimetres "
+            f"(a dental {kind} spans {limits.min_extent_mm:g}-{limits.max_extent_mm:g} mm)",
+        )
+
+
+def _check_curve_shape(points: np.ndarray, name: str, limits: InputLimits) -> None:
+    """Collinear curves and curves whose PCA axes cannot be told apart are refused."""
+    centred = points - points.mean(axis=0)
+    variances = np.linalg.svd(centred, compute_uv=False) ** 2 / len(points)
+    v1, v2, v3 = variances
+    if v2 < limits.min_axis_variance_ratio * v1:
+        raise AlignerInputError(
+            name,
+            f"degenerate curve: the points are collinear (second principal variance is "
+            f"{v2 / v1:.2g} of the first)",
+        )
+    if v2 / v1 > limits.max_axis_variance_ratio:
+        raise AlignerInputError(
+            name,
+            f"degenerate curve: the two largest principal axes have nearly equal variance "
+            f"(ratio {v2 / v1:.2f}), the in-plane orientation is undefined",
+        )
+    if v3 / v2 > limits.max_axis_variance_ratio:
+        raise AlignerInputError(
+            name,
+            f"degenerate curve: the two smallest principal axes have nearly equal variance "
+            f"(ratio {v3 / v2:.2f}), the occlusal direction is undefined",
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# text and structured formats
+
+_SPLIT = re.compile(r"[,;\s]+")
+
+
+def _parse_text_table(text: str, name: str, columns: tuple[int, ...]) -> np.ndarray:
+    """Rows of numbers separated by commas, semicolons, spaces or tabs; '#' comments and one
+    header line (e.g. ``x,y,z``) are skipped. Returns (n, c) float64 with c in ``columns``."""
+    rows: list[list[float]] = []
+    width = 0
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        fields = [f for f in _SPLIT.split(line) if f]
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            if (
+                not rows
+                and any(c.isalpha() for c in line)
+                and not any(_is_number(f) for f in fields)
+            ):
+                continue  # the header line
+            bad = next(f for f in fields if not _is_number(f))
+            raise AlignerInputError(
+                name, f"line {lineno}: cannot read '{bad}' as a number"
+            ) from None
+        if not width:
+            width = len(values)
+            if width not in columns:
+                expected = " or ".join(str(c) for c in columns)
+                raise AlignerInputError(
+                    name, f"line {lineno}: {width} values per line; expected {expected} (x y z)"
+                )
+        elif len(values) != width:
+            raise AlignerInputError(
+                name, f"line {lineno}: {len(values)} values where the lines above have {width}"
+            )
+        rows.append(values)
+    if not rows:
+        return np.zeros((0, 3))
+    return np.asarray(rows, dtype=np.float64)
+
+
+def _is_number(field: str) -> bool:
+    try:
+        float(field)
+    except ValueError:
+        return False
+    return True
+
+
+def _decode_text(data: bytes, name: str) -> str:
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise AlignerInputError(name, "not a text file (not UTF-8)") from None
+
+
+def _read_curve_json(data: bytes, name: str) -> np.ndarray:
+    try:
+        obj = json.loads(_decode_text(data, name))
+    except json.JSONDecodeError as exc:
+        raise AlignerInputError(name, f"invalid JSON: {exc.msg} at line {exc.lineno}") from None
+    if not isinstance(obj, dict) or "points" not in obj:
+        raise AlignerInputError(name, 'expected a JSON object {"points": [[x, y, z], ...]}')
+    try:
+        pts = np.asarray(obj["points"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AlignerInputError(name, '"points" must be a list of [x, y, z] numbers') from None
+    if pts.size == 0:
+        return np.zeros((0, 3))
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise AlignerInputError(
+            name, f'"points" must be a list of [x, y, z]; got shape {pts.shape}'
+        )
+    return pts
+
+
+# ---------------------------------------------------------------------------------------------
+# mesh and cloud formats
+
+T = TypeVar("T")
+
+
+def _parse_error(name: str, what: str, exc: Exception) -> AlignerInputError:
+    detail = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return AlignerInputError(name, f"cannot parse the {what}: {detail}")
+
+
+def _parse_with(name: str, what: str, parse: Callable[[], T]) -> T:
+    """Run a third-party parser; any failure becomes a one-line AlignerInputError."""
+    try:
+        return parse()
+    except AlignerInputError:
+        raise
+    except Exception as exc:  # parsers raise anything from ValueError to IndexError
+        raise _parse_error(name, what, exc) from None
+
+
+def _ply_header(data: bytes, name: str) -> tuple[str, dict[str, int], set[str]]:
+    """Format, element counts and vertex property names of a PLY file."""
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise AlignerInputError(name, "not a PLY file (no 'ply' magic or no end_header)")
+    fmt = ""
+    counts: dict[str, int] = {}
+    vertex_props: set[str] = set()
+    current = ""
+    for line in data[:end].decode("ascii", errors="replace").splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "format" and len(parts) > 1:
+            fmt = parts[1]
+        elif parts[0] == "element" and len(parts) == 3:
+            current = parts[1]
+            try:
+                counts[current] = int(parts[2])
+            except ValueError:
+                raise AlignerInputError(name, f"bad PLY header line '{line}'") from None
+        elif parts[0] == "property" and current == "vertex":
+            vertex_props.add(parts[-1])
+    return fmt, counts, vertex_props
+
+
+def _read_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """PLY mesh or point cloud -> (points, normals or None, triangles or None)."""
+    import trimesh
+
+    fmt, counts, vertex_props = _ply_header(data, name)
+    n_faces = counts.get("face", 0)
+
+    try:
+        loaded = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
+    except Exception as exc:  # trimesh raises ValueError, IndexError, KeyError, ...
+        if "length" in str(exc) and fmt.startswith("binary"):
+            raise AlignerInputError(
+                name,
+                f"truncated or corrupt binary PLY: the data does not match the header "
+                f"({counts.get('vertex', 0)} vertices, {n_faces} faces)",
+            ) from None
+        raise _parse_error(name, "PLY file", exc) from None
+    raw = getattr(loaded, "metadata", {}).get("_ply_raw", {})
+    vdata = raw.get("vertex", {}).get("data") if raw else None
+    if vdata is None or len(vdata) != counts.get("vertex", 0):
+        raise AlignerInputError(
+            name, "truncated or corrupt PLY: fewer vertices than the header declares"
+        )
+    points = np.column_stack([vdata[k] for k in ("x", "y", "z")]).astype(np.float64)
+    normals = None
+    if {"nx", "ny", "nz"} <= vertex_props:
+        normals = np.column_stack([vdata[k] for k in ("nx", "ny", "nz")]).astype(np.float64)
+    triangles = None
+    if n_faces > 0:
+        faces = getattr(loaded, "faces", None)
+        if faces is None or len(faces) != n_faces:
+            raise AlignerInputError(
+                name,
+                f"cannot use the PLY faces: expected {n_faces} triangles "
+                "(only triangles are supported)",
+            )
+        triangles = np.asarray(faces, dtype=np.int64)
+    return points, normals, triangles
+
+
+def _read_stl(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    import trimesh
+
+    binary_size = 84 + 50 * struct.unpack("<I", data[80:84])[0] if len(data) >= 84 else -1
+    is_ascii = data[:5].lower() == b"solid" and b"facet" in data[:1000] and len(data) != binary_size
+    if not is_ascii and len(data) != binary_size:
+        if len(data) < 84:
+            raise AlignerInputError(
+                name, f"truncated binary STL: {len(data)} bytes, shorter than its header"
+            )
+        n = (binary_size - 84) // 50
+        raise AlignerInputError(
+            name,
+            f"truncated or corrupt binary STL: the header declares {n} triangles "
+            f"({binary_size} bytes) but the file has {len(data)} bytes",
+        )
+    loaded = _parse_with(
+        name, "STL file", lambda: trimesh.load(io.BytesIO(data), file_type="stl", process=False)
+    )
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise AlignerInputError(name, "cannot parse the STL file: no triangles read")
+    # STL stores each triangle's corners separately: merge shared corners into vertices.
+    merged = trimesh.Trimesh(loaded.vertices, loaded.faces, process=True, validate=False)
+    return np.asarray(merged.vertices, np.float64), None, np.asarray(merged.faces, np.int64)
+
+
+def _read_obj(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    import trimesh
+
+    loaded = _parse_with(
+        name,
+        "OBJ file",
+        lambda: trimesh.load(io.BytesIO(data), file_type="obj", process=False, force="mesh"),
+    )
+    points = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), np.float64)
+    faces = getattr(loaded, "faces", None)
+    if faces is None or len(faces) == 0:
+        # an OBJ with vertices only is a point cloud
+        return points, None, None
+    normals = None
+    cached = getattr(loaded, "_cache", None)
+    if cached is not None and "vertex_normals" in cached:
+        normals = np.asarray(loaded.vertex_normals, np.float64)  # type: ignore[attr-defined]
+    return points, normals, np.asarray(faces, np.int64)
+
+
+def _read_pcd(data: bytes, name: str, path: Path) -> tuple[np.ndarray, np.ndarray | None, None]:
+    import open3d as o3d
+
+    header_points = None
+    match = re.search(rb"^POINTS\s+(\d+)", data[:4096], re.MULTILINE)
+    if match:
+        header_points = int(match.group(1))
+    if not data.startswith((b"#", b"VERSION", b"FIELDS")) or b"DATA" not in data[:4096]:
+        raise AlignerInputError(name, "not a PCD file (no PCD header)")
+    cloud = _parse_with(name, "PCD file", lambda: o3d.io.read_point_cloud(path, format="pcd"))
+    points = np.asarray(cloud.points, np.float64)
+    if header_points is not None and len(points) != header_points:
+        raise AlignerInputError(
+            name,
+            f"truncated or corrupt PCD: the header declares {header_points} points, "
+            f"{len(points)} read",
+        )
+    normals = np.asarray(cloud.normals, np.float64) if cloud.has_normals() else None
+    return points, normals, None
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)
+
+
+def _winding_vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals from the face winding (counter-clockwise = front)."""
+    a, b, c = (points[triangles[:, k]] for k in range(3))
+    face_n = np.cross(b - a, c - a)  # length = 2 * area: area weighting for free
+    vn = np.zeros_like(points)
+    for k in range(3):
+        np.add.at(vn, triangles[:, k], face_n)
+    return _unit(vn)
+
+
+def _orient_mesh(
+    points: np.ndarray, normals: np.ndarray | None, triangles: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Consistent outward normals and winding.
+
+    File normals are the scanner's (outward) ones; when most of them disagree with the winding,
+    the winding is flipped. Without file normals the winding decides, and a closed mesh with a
+    negative volume is turned inside out.
+    """
+    import trimesh
+
+    wn = _winding_vertex_normals(points, triangles)
+    if normals is not None:
+        normals = _unit(normals)
+        agree = np.einsum("ij,ij->i", normals, wn)
+        if np.mean(agree < 0) > 0.5:
+            triangles = triangles[:, ::-1].copy()
+            wn = -wn
+        # vertices whose file normal is missing (zero) take the winding normal
+        bad = np.linalg.norm(normals, axis=1) < 0.5
+        normals = np.where(bad[:, None], wn, normals)
+        return normals, triangles
+    mesh = trimesh.Trimesh(points, triangles, process=False, validate=False)
+    if mesh.is_watertight and mesh.volume < 0:
+        triangles = triangles[:, ::-1].copy()
+        wn = -wn
+    return wn, triangles
+
+
+def _estimate_normals(points: np.ndarray) -> np.ndarray:
+    """Normals for a cloud without them: open3d PCA normals, propagated to a consistent side,
+    then the side facing away from the centroid is taken as outward."""
+    import open3d as o3d
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
+    cloud.orient_normals_consistent_tangent_plane(10)
+    normals = np.asarray(cloud.normals, np.float64)
+    if np.einsum("ij,ij->", normals, points - points.mean(axis=0)) < 0:
+        normals = -normals
+    return _unit(normals)
+
+
+def read_model(path: str | Path, limits: InputLimits = InputLimits()) -> Model:
+    """Read and check a dental model (mesh or point cloud, millimetres).
+
+    Unreferenced mesh vertices are dropped; STL corners are merged into shared vertices. Normals
+    come from the file when it has them (oriented consistently with the winding), otherwise
+    from the winding (meshes) or from open3d (clouds).
+    """
+    p = _check_file(path, limits, MODEL_EXTENSIONS, "model")
+    name = p.name
+    data = _read_bytes(p)
+    ext = p.suffix.lower()
+    normals: np.ndarray | None
+    triangles: np.ndarray | None
+    if ext == ".stl":
+        points, normals, triangles = _read_stl(data, name)
+    elif ext == ".ply":
+        points, normals, triangles = _read_ply(data, name)
+    elif ext == ".obj":
+        points, normals, triangles = _read_obj(data, name)
+    elif ext == ".pcd":
+        points, normals, triangles = _read_pcd(data, name, p)
+    else:
+        table = _parse_text_table(_decode_text(data, name), name, (3, 6))
+        points, normals, triangles = (
+            table[:, :3],
+            (table[:, 3:6] if table.shape[1] == 6 else None),
+            None,
+        )
+    if triangles is not None:
+        if len(triangles) and (triangles.min() < 0 or triangles.max() >= len(points)):
+            raise AlignerInputError(name, "a face refers to a vertex index that does not exist")
+        used = np.zeros(len(points), bool)
+        used[triangles.ravel()] = True
+        if not used.all():  # drop unreferenced vertices, renumber the faces
+            remap = np.cumsum(used) - 1
+            points = points[used]
+            normals = normals[used] if normals is not None else None
+            triangles = remap[triangles]
+    _check_points(points, name, "model", limits.min_model_points, limits)
+    if normals is not None and not np.isfinite(normals).all():
+        raise AlignerInputError(name, "some normals are NaN or infinite")
+    if triangles is not None:
+        normals, triangles = _orient_mesh(points, normals, triangles)
+    elif normals is None:
+        normals = _estimate_normals(points)
+    else:
+        normals = _unit(normals)
+    return Model(points=points, normals=normals, triangles=triangles, name=name)
+
+
+def read_curve(path: str | Path, limits: InputLimits = InputLimits()) -> np.ndarray:
+    """Read and check a trim line: an ordered closed polyline, (n, 3) float64 in millimetres.
+
+    A repeated first point at the end (explicitly closed polyline) is dropped.
+    """
+    p = _check_file(path, limits, CURVE_EXTENSIONS, "curve")
+    name = p.name
+    data = _read_bytes(p)
+    ext = p.suffix.lower()
+    if ext == ".json":
+        points = _read_curve_json(data, name)
+    elif ext == ".ply":
+        points = _read_ply(data, name)[0]
+    else:
+        points = _parse_text_table(_decode_text(data, name), name, (3,))
+    if len(points) > 1 and np.array_equal(points[0], points[-1]):
+        points = points[:-1]
+    _check_points(points, name, "curve", limits.min_curve_points, limits)
+    _check_curve_shape(points, name, limits)
+    return np.ascontiguousarray(points, dtype=np.float64)
+
+
+def read_labels(path: str | Path) -> DentalLabels:
+    """Read a ``<scan>_labels.json`` sidecar."""
+    p = Path(path)
+    try:
+        obj = json.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise AlignerInputError(p.name, f"labels file not found: {p}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AlignerInputError(p.name, f"cannot read the labels file: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise AlignerInputError(p.name, f"invalid JSON: {exc.msg} at line {exc.lineno}") from None
+    try:
+        edges = np.asarray(obj["gum_tooth_boundary_edges"], dtype=np.int64).reshape(-1, 2)
+        return DentalLabels(
+            face_labels=np.asarray(obj["face_labels"], dtype=np.int64),
+            vertex_labels=np.asarray(obj["vertex_labels"], dtype=np.int64),
+            gum_tooth_boundary_edges=edges,
+            label_colors={
+                int(k): (int(v[0]), int(v[1]), int(v[2])) for k, v in obj["label_colors"].items()
+            },
+            source_file=str(obj.get("source_file", "")),
+        )
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as exc:
+        raise AlignerInputError(p.name, f"not a labels file: missing or bad key {exc}") from None
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# writers (all atomic)
+
+
+def write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` atomically: a temporary file in the same folder, then ``os.replace``."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """JSON with sorted keys, indent 2 and a trailing newline."""
+    write_bytes(path, (json.dumps(obj, sort_keys=True, indent=2) + "\n").encode("utf-8"))
+
+
+def write_curve_csv(path: str | Path, points: np.ndarray) -> None:
+    """points : (n, 3) float64 -> CSV with header ``x,y,z`` and 6 decimals."""
+    buf = io.StringIO()
+    buf.write("x,y,z\n")
+    np.savetxt(buf, np.asarray(points, np.float64).reshape(-1, 3), fmt="%.6f", delimiter=",")
+    write_bytes(path, buf.getvalue().encode("ascii"))
+
+
+def write_curve_json(path: str | Path, points: np.ndarray) -> None:
+    """points : (n, 3) float64 -> ``{"points": [[x, y, z], ...]}``."""
+    write_json(path, {"points": np.asarray(points, np.float64).reshape(-1, 3).tolist()})
+
+
+def _ply_bytes(
+    vertices: np.ndarray, normals: np.ndarray | None, triangles: np.ndarray | None
+) -> bytes:
+    """Binary little-endian PLY: double x y z (and nx ny nz), int vertex_indices."""
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    if normals is not None:
+        fields += [("nx", "<f8"), ("ny", "<f8"), ("nz", "<f8")]
+    vert = np.empty(len(vertices), dtype=fields)
+    for k, axis in enumerate("xyz"):
+        vert[axis] = vertices[:, k]
+        if normals is not None:
+            vert["n" + axis] = normals[:, k]
+    header = ["ply", "format binary_little_endian 1.0", "comment written by aligner_engine"]
+    header.append(f"element vertex {len(vertices)}")
+    header += [f"property double {f}" for f, _ in fields]
+    body = vert.tobytes()
+    if triangles is not None:
+        header += [f"element face {len(triangles)}", "property list uchar int vertex_indices"]
+        face = np.empty(len(triangles), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+        face["n"] = 3
+        face["v"] = triangles
+        body += face.tobytes()
+    header.append("end_header")
+    return ("\n".join(header) + "\n").encode("ascii") + body
+
+
+def write_point_cloud_ply(
+    path: str | Path, points: np.ndarray, normals: np.ndarray | None = None
+) -> None:
+    """points : (n, 3) float64, normals : (n, 3) float64 or None -> binary PLY point cloud."""
+    write_bytes(path, _ply_bytes(np.asarray(points, np.float64), normals, None))
+
+
+def write_mesh_ply(
+    path: str | Path,
+    vertices: np.ndarray,
+    triangles: np.ndarray,
+    vertex_normals: np.ndarray | None = None,
+) -> None:
+    """vertices : (n, 3) float64, triangles : (m, 3) int -> binary PLY mesh."""
+    write_bytes(
+        path, _ply_bytes(np.asarray(vertices, np.float64), vertex_normals, np.asarray(triangles))
+    )
