@@ -1,0 +1,173 @@
+"""The mocked controller's state, shared by its FTP, SFTP and RWS servers.
+
+One ``MockController`` is one robot controller: a HOME directory on disk (what FTP, SFTP and the
+RWS file service see), RAPID tasks with their loaded modules, execution state, mastership, and
+the scriptable faults.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+# RWS error codes. Only MASTERSHIP_REQUIRED has a source (DOC-rwretcode_main_page: setting RAPID
+# data without mastership). The others are UNVERIFIED: mock values, kept apart from real ones by
+# their round numbers, and configurable through ``MockController.codes``.
+DEFAULT_CODES = {
+    "mastership_required": -1073414146,
+    "mastership_held": -1073400001,
+    "file_missing": -1073400002,
+    "module_exists": -1073400003,
+    "syntax_error": -1073400004,
+    "program_running": -1073400005,
+    "disk_full": -1073400006,
+    "bad_request": -1073400007,
+}
+
+_MODULE_HEADER = re.compile(r"^\s*MODULE\s+([A-Za-z][A-Za-z0-9_]*)", re.MULTILINE)
+
+
+class MockRejection(Exception):  # noqa: N818 (a refusal, not a bug)
+    """A refusal the servers turn into their protocol's error answer."""
+
+    def __init__(self, http_status: int, code: int, message: str) -> None:
+        super().__init__(message)
+        self.http_status = http_status
+        self.code = code
+        self.message = message
+
+
+@dataclass
+class Faults:
+    """Scriptable faults. Counters apply to the next N events, then clear themselves."""
+
+    refuse_connections: int = 0  # next N connections closed before the greeting
+    drop_mid_upload: int = 0  # next N uploads: connection dropped after the first bytes
+    corrupt_readback: int = 0  # next N file reads return altered bytes
+    disk_full: bool = False  # every write fails with "no space"
+    auth_failure: bool = False  # every login fails
+    mastership_held_elsewhere: bool = False  # another client holds mastership
+    slow_response_s: float = 0.0  # delay before every answer
+
+
+@dataclass
+class MockController:
+    """One mocked controller. ``home`` is its HOME directory on disk."""
+
+    home: Path
+    username: str = "Default User"
+    password: str = field(default="robotics", repr=False)
+    tasks: tuple[str, ...] = ("T_ROB1",)
+    # UNVERIFIED (no source for the "70 sessions" figure): a parameter, small by default so
+    # tests can reach it.
+    session_limit: int = 8
+    codes: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_CODES))
+
+    def __post_init__(self) -> None:
+        self.home = Path(self.home).resolve()
+        self.home.mkdir(parents=True, exist_ok=True)
+        self.faults = Faults()
+        self.lock = threading.RLock()
+        self.execution_state = "stopped"
+        self.controller_state = "motoron"
+        self.operation_mode = "AUTO"
+        self.mastership_holder: str | None = None
+        self.modules: dict[str, dict[str, str]] = {task: {} for task in self.tasks}
+        self.events: list[tuple[str, ...]] = []  # what clients did, for tests
+
+    # --- faults -----------------------------------------------------------------------------
+    def take(self, counter: str) -> bool:
+        """Consume one occurrence of a counted fault; True if it fires now."""
+        with self.lock:
+            left = getattr(self.faults, counter)
+            if left > 0:
+                setattr(self.faults, counter, left - 1)
+                return True
+            return False
+
+    def record(self, *event: str) -> None:
+        with self.lock:
+            self.events.append(event)
+
+    def check_credentials(self, username: str, password: str) -> bool:
+        if self.faults.auth_failure:
+            return False
+        return username == self.username and password == self.password
+
+    # --- files --------------------------------------------------------------------------------
+    def resolve(self, remote: str) -> Path:
+        """A controller path (``$home/x``, ``/x``, ``x``) -> a path under ``home``."""
+        parts = [p for p in remote.replace("\\", "/").split("/") if p not in ("", ".")]
+        if parts and parts[0].lower() in ("$home", "~home", "home:"):
+            parts = parts[1:]
+        if any(p == ".." for p in parts):
+            raise MockRejection(400, self.codes["bad_request"], f"path {remote!r} escapes HOME")
+        return self.home.joinpath(*parts)
+
+    # --- RAPID --------------------------------------------------------------------------------
+    def request_mastership(self, client: str) -> None:
+        with self.lock:
+            if self.faults.mastership_held_elsewhere or self.mastership_holder not in (
+                None,
+                client,
+            ):
+                raise MockRejection(
+                    403, self.codes["mastership_held"], "mastership is held by another client"
+                )
+            self.mastership_holder = client
+            self.record("mastership_request", client)
+
+    def release_mastership(self, client: str) -> None:
+        with self.lock:
+            if self.mastership_holder == client:
+                self.mastership_holder = None
+            self.record("mastership_release", client)
+
+    def release_client(self, client: str) -> None:
+        """A session ended (logout): it loses mastership."""
+        with self.lock:
+            if self.mastership_holder == client:
+                self.mastership_holder = None
+
+    def load_module(self, client: str, module_path: str, task: str, replace: bool) -> str:
+        """``loadmod``: mastership held, program stopped, file there, RAPID checker passes."""
+        # The project's checker (issue 3); no stand-in: without it loadmod cannot work.
+        from aligner_engine.rapid.checker import RapidSyntaxError, check_module
+
+        with self.lock:
+            if task not in self.modules:
+                raise MockRejection(404, self.codes["bad_request"], f"no task {task}")
+            if self.mastership_holder != client:
+                raise MockRejection(
+                    400, self.codes["mastership_required"], "Rapid Mastership Required"
+                )
+            if self.execution_state == "running":
+                raise MockRejection(
+                    400, self.codes["program_running"], "RAPID execution is running"
+                )
+            path = self.resolve(module_path)
+            if not path.is_file():
+                raise MockRejection(
+                    400, self.codes["file_missing"], f"module file {module_path} not found"
+                )
+            text = path.read_text(encoding="utf-8", errors="replace")
+            try:
+                check_module(text)
+            except RapidSyntaxError as exc:
+                self.record("loadmod_rejected", task, module_path)
+                raise MockRejection(
+                    400, self.codes["syntax_error"], f"syntax error in {module_path}: {exc}"
+                ) from exc
+            match = _MODULE_HEADER.search(text)
+            if match is None:
+                raise MockRejection(400, self.codes["syntax_error"], "no MODULE header")
+            name = match.group(1)
+            if name in self.modules[task] and not replace:
+                raise MockRejection(
+                    400, self.codes["module_exists"], f"module {name} is already loaded"
+                )
+            self.modules[task][name] = text
+            self.record("loadmod", task, module_path, name)
+            return name
