@@ -1,0 +1,1 @@
+"""Routers, one per resource; create_app includes them."""

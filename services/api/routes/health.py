@@ -1,0 +1,38 @@
+"""Health checks (no auth): /healthz = process up, /readyz = database and broker reachable."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+from sqlalchemy import text
+
+from services.api.deps import ApiContext, get_context
+from services.api.problems import ProblemError, problem_responses
+from services.api.schemas import Health, Readiness
+from services.common.celery_app import queue_depths
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", response_model=Health)
+def healthz() -> Health:
+    return Health(status="ok")
+
+
+@router.get("/readyz", response_model=Readiness, responses=problem_responses(503))
+def readyz(ctx: Annotated[ApiContext, Depends(get_context)]) -> Readiness:
+    try:
+        with ctx.engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+    except Exception as exc:
+        raise ProblemError(
+            503, "database-unavailable", f"database unreachable ({type(exc).__name__})"
+        ) from exc
+    try:
+        queue_depths(ctx.celery)
+    except Exception as exc:
+        raise ProblemError(
+            503, "broker-unavailable", f"broker unreachable ({type(exc).__name__})"
+        ) from exc
+    return Readiness(status="ready", database="ok", broker="ok")

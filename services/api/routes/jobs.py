@@ -1,0 +1,310 @@
+"""Jobs: submit (MES), read, events, artifacts, and the operator actions."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, File, Form, Header, Query, Request, Response, UploadFile
+from sqlalchemy.orm import Session
+
+from services.api.auth import Principal, require_role
+from services.api.deps import ApiContext, get_context, get_session
+from services.api.problems import ProblemError, problem_responses
+from services.api.schemas import EventOut, JobOut, JobPage, JobState
+from services.common import jobs as jobs_service
+from services.common.models import Job
+from services.common.repositories import artifacts as artifacts_repo
+from services.common.repositories import events as events_repo
+from services.common.repositories import jobs as jobs_repo
+from services.common.storage import ArtifactNotFoundError
+
+router = APIRouter(prefix="/api/v1/jobs", tags=["jobs"])
+
+any_role = require_role("mes", "operator", "admin")
+operator = require_role("operator", "admin")
+submitter = require_role("mes", "operator", "admin")
+
+CHUNK = 1024 * 1024
+MEDIA_TYPES = {
+    ".ply": "application/octet-stream",
+    ".stl": "model/stl",
+    ".obj": "model/obj",
+    ".pcd": "application/octet-stream",
+    ".xyz": "text/plain",
+    ".csv": "text/csv",
+    ".txt": "text/plain",
+    ".json": "application/json",
+}
+
+
+def _read_limited(upload: UploadFile, field: str, limit: int) -> bytes:
+    chunks = []
+    total = 0
+    while True:
+        chunk = upload.file.read(CHUNK)
+        if not chunk:
+            break
+        total += len(chunk)
+        if total > limit:
+            raise ProblemError(
+                413, "upload-too-large", f"{field} file is larger than the limit of {limit} bytes"
+            )
+        chunks.append(chunk)
+    if total == 0:
+        raise ProblemError(422, "empty-file", f"{field} file is empty")
+    return b"".join(chunks)
+
+
+def _check_extension(upload: UploadFile, field: str, allowed: tuple[str, ...]) -> str:
+    name = (upload.filename or "").strip()
+    suffix = ("." + name.rsplit(".", 1)[-1].lower()) if "." in name else ""
+    if suffix not in allowed:
+        raise ProblemError(
+            415,
+            "unsupported-file-type",
+            f"{field} file {name!r} must be one of {', '.join(allowed)}",
+        )
+    return name
+
+
+def _visible_job(session: Session, job_id: str, principal: Principal) -> Job:
+    job = jobs_repo.get(session, job_id)
+    if job is None or (principal.role == "mes" and job.submitted_by != principal.key_id):
+        raise ProblemError(404, "job-not-found", f"no job {job_id}")
+    return job
+
+
+SUBMIT_RESPONSES = {
+    200: {"description": "A retried submission: the job created before", "model": JobOut},
+    **problem_responses(401, 403, 409, 413, 415, 422, 503),
+}
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=JobOut,
+    responses=SUBMIT_RESPONSES,
+    summary="Submit a job (model + trim line)",
+)
+def submit_job(
+    request: Request,
+    response: Response,
+    model: Annotated[UploadFile, File(description="dental model: .stl .ply .obj .pcd .xyz")],
+    curve: Annotated[UploadFile, File(description="trim line: .csv .txt .xyz .json .ply")],
+    order_id: Annotated[str, Form(min_length=1, max_length=64, pattern=r"^[\w.\-/]+$")],
+    case_id: Annotated[str, Form(min_length=1, max_length=64, pattern=r"^[\w.\-/]+$")],
+    arch: Annotated[Literal["upper", "lower"], Form()],
+    stage: Annotated[int, Form(ge=0, le=999, description="aligner stage number")],
+    principal: Annotated[Principal, Depends(submitter)],
+    session: Annotated[Session, Depends(get_session)],
+    ctx: Annotated[ApiContext, Depends(get_context)],
+    cell: Annotated[str | None, Form(min_length=1, max_length=64)] = None,
+    controller: Annotated[str | None, Form(min_length=1, max_length=64)] = None,
+    priority: Annotated[int, Form(ge=0, le=9)] = 5,
+    callback_url: Annotated[str | None, Form(max_length=2048, pattern=r"^https?://[^\s]+$")] = None,
+    idempotency_key: Annotated[
+        str | None, Header(alias="Idempotency-Key", min_length=1, max_length=128)
+    ] = None,
+) -> JobOut:
+    from aligner_engine.io import CURVE_EXTENSIONS, MODEL_EXTENSIONS
+
+    limit = ctx.settings.max_upload_bytes
+    model_name = _check_extension(model, "model", MODEL_EXTENSIONS)
+    curve_name = _check_extension(curve, "curve", CURVE_EXTENSIONS)
+    submission = jobs_service.Submission(
+        order_id=order_id,
+        case_id=case_id,
+        arch=arch,
+        stage=stage,
+        cell=cell,
+        controller=controller,
+        priority=priority,
+        callback_url=callback_url,
+        model_filename=model_name,
+        model_bytes=_read_limited(model, "model", limit),
+        curve_filename=curve_name,
+        curve_bytes=_read_limited(curve, "curve", limit),
+    )
+    media = (
+        MEDIA_TYPES.get("." + model_name.rsplit(".", 1)[-1].lower(), "application/octet-stream"),
+        MEDIA_TYPES.get("." + curve_name.rsplit(".", 1)[-1].lower(), "text/plain"),
+    )
+    try:
+        job, created = jobs_service.submit_job(
+            session,
+            ctx.store,
+            submission,
+            submitted_by=principal.key_id,
+            actor=principal.actor,
+            idempotency_key=idempotency_key,
+            dispatch=ctx.dispatch,
+            media_types=media,
+        )
+    except jobs_service.IdempotencyConflictError as exc:
+        raise ProblemError(422, "idempotency-key-reused", str(exc)) from exc
+    except jobs_service.UnknownReferenceError as exc:
+        raise ProblemError(422, "unknown-reference", str(exc)) from exc
+    response.headers["Location"] = f"/api/v1/jobs/{job.id}"
+    if not created:
+        response.status_code = 200
+        response.headers["Idempotent-Replayed"] = "true"
+    return JobOut.of(job)
+
+
+@router.get("", response_model=JobPage, responses=problem_responses(401, 403, 422))
+def list_jobs(
+    principal: Annotated[Principal, Depends(any_role)],
+    session: Annotated[Session, Depends(get_session)],
+    ctx: Annotated[ApiContext, Depends(get_context)],
+    state: Annotated[list[JobState] | None, Query(description="repeat for several")] = None,
+    order_id: Annotated[str | None, Query(max_length=64)] = None,
+    case_id: Annotated[str | None, Query(max_length=64)] = None,
+    controller: Annotated[str | None, Query(max_length=64)] = None,
+    created_from: Annotated[dt.datetime | None, Query()] = None,
+    created_to: Annotated[dt.datetime | None, Query()] = None,
+    cursor: Annotated[str | None, Query(max_length=512)] = None,
+    limit: Annotated[int | None, Query(ge=1, le=500)] = None,
+) -> JobPage:
+    flt = jobs_repo.JobFilter(
+        states=tuple(state or ()),
+        order_id=order_id,
+        case_id=case_id,
+        controller=controller,
+        created_from=_utc(created_from),
+        created_to=_utc(created_to),
+        submitted_by=principal.key_id if principal.role == "mes" else None,
+    )
+    try:
+        rows, next_cursor = jobs_repo.list_page(
+            session, flt, limit=limit or ctx.settings.default_page_size, cursor=cursor
+        )
+    except ValueError as exc:
+        raise ProblemError(422, "invalid-cursor", str(exc)) from exc
+    return JobPage(items=[JobOut.of(j, detail=False) for j in rows], next_cursor=next_cursor)
+
+
+def _utc(value: dt.datetime | None) -> dt.datetime | None:
+    if value is None:
+        return None
+    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
+
+
+@router.get("/{job_id}", response_model=JobOut, responses=problem_responses(401, 403, 404))
+def get_job(
+    job_id: str,
+    principal: Annotated[Principal, Depends(any_role)],
+    session: Annotated[Session, Depends(get_session)],
+) -> JobOut:
+    return JobOut.of(_visible_job(session, job_id, principal))
+
+
+@router.get(
+    "/{job_id}/events", response_model=list[EventOut], responses=problem_responses(401, 403, 404)
+)
+def job_events(
+    job_id: str,
+    principal: Annotated[Principal, Depends(any_role)],
+    session: Annotated[Session, Depends(get_session)],
+) -> list[EventOut]:
+    job = _visible_job(session, job_id, principal)
+    return [EventOut.of(e) for e in events_repo.for_job(session, job.id)]
+
+
+@router.get(
+    "/{job_id}/artifacts/{name}",
+    response_class=Response,
+    responses={
+        200: {
+            "description": "The artifact's bytes",
+            "content": {"application/octet-stream": {"schema": {"type": "string"}}},
+        },
+        304: {"description": "Not modified (If-None-Match matched the ETag)"},
+        **problem_responses(401, 403, 404),
+    },
+)
+def get_artifact(
+    job_id: str,
+    name: str,
+    principal: Annotated[Principal, Depends(any_role)],
+    session: Annotated[Session, Depends(get_session)],
+    ctx: Annotated[ApiContext, Depends(get_context)],
+    if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
+) -> Response:
+    job = _visible_job(session, job_id, principal)
+    row = artifacts_repo.get(session, job.id, name)
+    if row is None:
+        raise ProblemError(404, "artifact-not-found", f"job {job_id} has no artifact {name!r}")
+    etag = f'"{row.sha256}"'
+    headers = {"ETag": etag, "Cache-Control": "private, max-age=0, must-revalidate"}
+    if if_none_match is not None and etag in [t.strip() for t in if_none_match.split(",")]:
+        return Response(status_code=304, headers=headers)
+    try:
+        data = ctx.store.get(row.storage_key)
+    except ArtifactNotFoundError as exc:
+        raise ProblemError(
+            404, "artifact-missing", f"the bytes of {name!r} are missing from the store"
+        ) from exc
+    headers["Content-Disposition"] = f'attachment; filename="{job.id}_{name}"'
+    return Response(content=data, media_type=row.media_type, headers=headers)
+
+
+ACTION_RESPONSES = problem_responses(401, 403, 404, 409)
+
+
+def _act(session: Session, job_id: str, action: object) -> Job:
+    try:
+        return action()  # type: ignore[operator,no-any-return]
+    except jobs_service.JobNotFoundError as exc:
+        raise ProblemError(404, "job-not-found", str(exc)) from exc
+    except jobs_service.InvalidTransitionError as exc:
+        raise ProblemError(409, "invalid-state", str(exc)) from exc
+
+
+@router.post("/{job_id}/cancel", response_model=JobOut, responses=ACTION_RESPONSES)
+def cancel_job(
+    job_id: str,
+    principal: Annotated[Principal, Depends(operator)],
+    session: Annotated[Session, Depends(get_session)],
+) -> JobOut:
+    job = _act(
+        session,
+        job_id,
+        lambda: jobs_service.cancel_job(session, job_id, actor=principal.actor),
+    )
+    return JobOut.of(job)
+
+
+@router.post("/{job_id}/retry", response_model=JobOut, responses=ACTION_RESPONSES)
+def retry_job(
+    job_id: str,
+    principal: Annotated[Principal, Depends(operator)],
+    session: Annotated[Session, Depends(get_session)],
+    ctx: Annotated[ApiContext, Depends(get_context)],
+) -> JobOut:
+    job = _act(
+        session,
+        job_id,
+        lambda: jobs_service.retry_job(
+            session, job_id, actor=principal.actor, dispatch=ctx.dispatch
+        ),
+    )
+    return JobOut.of(job)
+
+
+@router.post("/{job_id}/approve", response_model=JobOut, responses=ACTION_RESPONSES)
+def approve_job(
+    job_id: str,
+    principal: Annotated[Principal, Depends(operator)],
+    session: Annotated[Session, Depends(get_session)],
+    ctx: Annotated[ApiContext, Depends(get_context)],
+) -> JobOut:
+    job = _act(
+        session,
+        job_id,
+        lambda: jobs_service.approve_job(
+            session, job_id, actor=principal.actor, dispatch=ctx.dispatch
+        ),
+    )
+    return JobOut.of(job)

@@ -1,0 +1,288 @@
+"""The API's resources: the contract the MES and the dashboard program against."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from services.common.models import (
+    ApiKey,
+    Artifact,
+    Cell,
+    Job,
+    JobEvent,
+    RegistrationRecord,
+    ToolpathRecord,
+)
+
+JobState = Literal[
+    "queued",
+    "registering",
+    "planning",
+    "needs_review",
+    "ready",
+    "uploading",
+    "done",
+    "failed",
+    "cancelled",
+]
+Role = Literal["mes", "operator", "admin"]
+API = "/api/v1"
+
+
+class Progress(BaseModel):
+    stage: str | None = Field(description="register | plan | the end state")
+    percent: float = Field(ge=0, le=100)
+
+
+class JobError(BaseModel):
+    kind: str | None = Field(
+        description="input | registration | path_planning | crashed | time_limit | upload | ..."
+    )
+    message: str
+
+
+class Scores(BaseModel):
+    mean_mm: float | None
+    max_mm: float | None
+    p95_mm: float | None
+    inlier_fraction: float | None
+
+
+class RegistrationOut(BaseModel):
+    status: Literal["ok", "needs_review", "failed"] | str
+    reasons: list[Any]
+    scores: Scores
+    trust: dict[str, Any]
+    T_model_curve: list[Any] = Field(description="4x4 row-major: curve frame -> model frame")
+    chosen_state: dict[str, Any]
+    best_dz_mm: float | None
+    layers: list[Any] = Field(description="per z-layer search scores")
+    timings_s: dict[str, Any]
+
+    @classmethod
+    def of(cls, row: RegistrationRecord) -> RegistrationOut:
+        return cls(
+            status=row.status,
+            reasons=row.reasons,
+            scores=Scores(
+                mean_mm=row.mean_mm,
+                max_mm=row.max_mm,
+                p95_mm=row.p95_mm,
+                inlier_fraction=row.inlier_fraction,
+            ),
+            trust=row.trust,
+            T_model_curve=row.T_model_curve,
+            chosen_state=row.chosen_state,
+            best_dz_mm=row.best_dz_mm,
+            layers=row.layers,
+            timings_s=row.timings_s,
+        )
+
+
+class ToolpathOut(BaseModel):
+    cycle_time_s: float | None
+    n_points: int | None
+    modules: list[Any]
+    summary: dict[str, Any]
+
+    @classmethod
+    def of(cls, row: ToolpathRecord) -> ToolpathOut:
+        return cls(
+            cycle_time_s=row.cycle_time_s,
+            n_points=row.n_points,
+            modules=row.modules,
+            summary=row.summary,
+        )
+
+
+class ArtifactOut(BaseModel):
+    name: str
+    kind: str = Field(description="input | registration | toolpath")
+    media_type: str
+    size: int
+    sha256: str
+    url: str
+
+    @classmethod
+    def of(cls, row: Artifact) -> ArtifactOut:
+        return cls(
+            name=row.name,
+            kind=row.kind,
+            media_type=row.media_type,
+            size=row.size,
+            sha256=row.sha256,
+            url=f"{API}/jobs/{row.job_id}/artifacts/{row.name}",
+        )
+
+
+class JobLinks(BaseModel):
+    self: str
+    events: str
+    uploads: str
+
+
+class JobOut(BaseModel):
+    id: str
+    order_id: str
+    case_id: str
+    arch: Literal["upper", "lower"] | str
+    stage: int
+    cell: str | None
+    controller: str | None
+    priority: int
+    callback_url: str | None
+    state: JobState
+    progress: Progress
+    registration_status: str | None
+    upload_state: str | None
+    error: JobError | None
+    attempts: int
+    upload_attempts: int
+    timings_s: dict[str, Any]
+    model_filename: str
+    curve_filename: str
+    model_sha256: str
+    curve_sha256: str
+    approved_by: str | None
+    approved_at: dt.datetime | None
+    created_at: dt.datetime
+    updated_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    registration: RegistrationOut | None
+    toolpath: ToolpathOut | None
+    artifacts: list[ArtifactOut]
+    links: JobLinks
+
+    @classmethod
+    def of(cls, job: Job, *, detail: bool = True) -> JobOut:
+        return cls(
+            id=job.id,
+            order_id=job.order_id,
+            case_id=job.case_id,
+            arch=job.arch,
+            stage=job.stage,
+            cell=job.cell,
+            controller=job.controller,
+            priority=job.priority,
+            callback_url=job.callback_url,
+            state=job.state,  # type: ignore[arg-type]
+            progress=Progress(stage=job.progress_stage, percent=job.progress_pct or 0.0),
+            registration_status=job.registration_status,
+            upload_state=job.upload_state,
+            error=JobError(kind=job.error_kind, message=job.error) if job.error else None,
+            attempts=job.attempts,
+            upload_attempts=job.upload_attempts,
+            timings_s=job.timings_s or {},
+            model_filename=job.model_filename,
+            curve_filename=job.curve_filename,
+            model_sha256=job.model_sha256,
+            curve_sha256=job.curve_sha256,
+            approved_by=job.approved_by,
+            approved_at=job.approved_at,
+            created_at=job.created_at,
+            updated_at=job.updated_at,
+            started_at=job.started_at,
+            finished_at=job.finished_at,
+            registration=RegistrationOut.of(job.registration)
+            if detail and job.registration is not None
+            else None,
+            toolpath=ToolpathOut.of(job.toolpath) if detail and job.toolpath is not None else None,
+            artifacts=[ArtifactOut.of(a) for a in job.artifacts] if detail else [],
+            links=JobLinks(
+                self=f"{API}/jobs/{job.id}",
+                events=f"{API}/jobs/{job.id}/events",
+                uploads=f"{API}/jobs/{job.id}/uploads",
+            ),
+        )
+
+
+class JobPage(BaseModel):
+    items: list[JobOut]
+    next_cursor: str | None = Field(description="pass as `cursor` for the next page")
+
+
+class EventOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    at: dt.datetime
+    from_state: str | None
+    to_state: str
+    reason: str
+    actor: str
+
+    @classmethod
+    def of(cls, row: JobEvent) -> EventOut:
+        return cls.model_validate(row)
+
+
+class KeyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=128)
+    role: Role
+
+
+class KeyOut(BaseModel):
+    id: str
+    name: str
+    role: str
+    created_at: dt.datetime
+    last_used_at: dt.datetime | None
+    revoked_at: dt.datetime | None
+
+    @classmethod
+    def of(cls, row: ApiKey) -> KeyOut:
+        return cls(
+            id=row.id,
+            name=row.name,
+            role=row.role,
+            created_at=row.created_at,
+            last_used_at=row.last_used_at,
+            revoked_at=row.revoked_at,
+        )
+
+
+class KeyCreated(KeyOut):
+    key: str = Field(description="the full key; shown only in this response")
+
+
+class CellIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    content: str = Field(min_length=1, max_length=1_000_000, description="cell profile TOML")
+    filename: str = Field(default="cell.toml", min_length=1, max_length=255)
+
+
+class CellOut(BaseModel):
+    name: str
+    filename: str
+    sha256: str
+    content: str
+    created_at: dt.datetime
+    updated_at: dt.datetime
+
+    @classmethod
+    def of(cls, row: Cell) -> CellOut:
+        return cls(
+            name=row.name,
+            filename=row.filename,
+            sha256=row.sha256,
+            content=row.content,
+            created_at=row.created_at,
+            updated_at=row.updated_at,
+        )
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    status: Literal["ready"]
+    database: Literal["ok"]
+    broker: Literal["ok"]

@@ -1,0 +1,84 @@
+"""The Celery application shared by the API (sender), the workers and the robot gateway.
+
+Reliability settings: late acks and reject-on-worker-lost (a task whose worker dies is
+redelivered), prefetch 1 (a long registration never holds a second job hostage), soft and hard
+time limits, and a broker visibility timeout longer than the hard limit so Redis does not hand
+a running task to a second worker. Results are not stored: the database is the history.
+"""
+
+from __future__ import annotations
+
+import logging
+
+from celery import Celery
+from kombu import Queue
+
+from services.common.jobs import COMPUTE_QUEUE, UPLOAD_QUEUE, Dispatch
+from services.common.settings import BaseServiceSettings
+
+log = logging.getLogger(__name__)
+
+
+def create_celery(settings: BaseServiceSettings) -> Celery:
+    app = Celery("aligner", broker=settings.broker, set_as_current=False)
+    app.conf.update(
+        task_acks_late=True,
+        task_reject_on_worker_lost=True,
+        worker_prefetch_multiplier=1,
+        task_queues=(Queue(COMPUTE_QUEUE), Queue(UPLOAD_QUEUE)),
+        task_default_queue=COMPUTE_QUEUE,
+        task_routes={
+            "aligner.*": {"queue": COMPUTE_QUEUE},
+            "robot_gateway.*": {"queue": UPLOAD_QUEUE},
+        },
+        task_soft_time_limit=settings.task_soft_time_limit_s,
+        task_time_limit=settings.task_hard_time_limit_s,
+        broker_transport_options={
+            "visibility_timeout": settings.task_hard_time_limit_s + 300,
+            # kombu's SQLAlchemy transport (embedded default) polls its tables.
+            "polling_interval": 0.2,
+        },
+        broker_connection_retry_on_startup=True,
+        broker_connection_timeout=3,
+        task_ignore_result=True,
+        task_serializer="json",
+        accept_content=["json"],
+        # A publish fails within about a second when the broker is down; the job row is
+        # already committed and the sweep enqueues it again later.
+        task_publish_retry_policy={
+            "max_retries": 2,
+            "interval_start": 0.1,
+            "interval_step": 0.3,
+            "interval_max": 0.5,
+        },
+        worker_cancel_long_running_tasks_on_connection_loss=False,
+        worker_hijack_root_logger=False,
+    )
+    return app
+
+
+def make_dispatch(app: Celery) -> Dispatch:
+    """A Dispatch that sends tasks by name; a broker outage is logged, not raised (the job is
+    committed already and :func:`services.common.jobs.requeue_stale` sends it again)."""
+
+    def dispatch(task_name: str, job_id: str, queue: str) -> None:
+        try:
+            app.send_task(task_name, args=[job_id], queue=queue)
+        except Exception:
+            log.exception(
+                "could not enqueue %s for job %s; the sweep will retry", task_name, job_id
+            )
+
+    return dispatch
+
+
+def queue_depths(app: Celery) -> dict[str, int]:
+    """Messages waiting in each queue (raises when the broker is unreachable)."""
+    depths: dict[str, int] = {}
+    with app.connection_for_write() as conn:
+        conn.ensure_connection(max_retries=1, timeout=2)
+        channel = conn.default_channel
+        for name in (COMPUTE_QUEUE, UPLOAD_QUEUE):
+            declared = channel.queue_declare(queue=name, passive=False, durable=True)
+            depths[name] = int(declared.message_count)
+    return depths

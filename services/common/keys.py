@@ -1,0 +1,69 @@
+"""API keys: created once, stored hashed, checked in constant time.
+
+A key reads ``alk_<id>_<secret>``: the id (public) finds the row, the secret (32 random bytes,
+256 bits) is stored as SHA-256 over a per-key random salt and the secret. A slow password hash
+(bcrypt, argon2) protects low-entropy human passwords against guessing; a 256-bit random secret
+cannot be guessed, so one fast salted hash is enough and keeps every request cheap.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import re
+import secrets
+
+from sqlalchemy.orm import Session
+
+from services.common.models import ApiKey, utcnow
+from services.common.repositories import keys as keys_repo
+
+ROLES = ("mes", "operator", "admin")
+_KEY_RE = re.compile(r"^alk_([a-z0-9]{12})_([A-Za-z0-9_-]{43})$")
+
+
+class KeyRequestError(ValueError):
+    """Bad key creation request (unknown role, empty name)."""
+
+
+def _digest(salt: str, secret: str) -> str:
+    return hashlib.sha256((salt + ":" + secret).encode()).hexdigest()
+
+
+def create_key(session: Session, *, name: str, role: str) -> tuple[ApiKey, str]:
+    """Create and commit a key; returns (row, the full key — shown once, never stored)."""
+    if role not in ROLES:
+        raise KeyRequestError(f"role must be one of {', '.join(ROLES)}, not {role!r}")
+    name = name.strip()
+    if not name:
+        raise KeyRequestError("name must not be empty")
+    key_id = secrets.token_hex(6)
+    secret = secrets.token_urlsafe(32)
+    salt = secrets.token_hex(16)
+    row = ApiKey(id=key_id, name=name, role=role, salt=salt, secret_sha256=_digest(salt, secret))
+    session.add(row)
+    session.commit()
+    return row, f"alk_{key_id}_{secret}"
+
+
+def authenticate(session: Session, presented: str) -> ApiKey | None:
+    """The live key row matching ``presented``, or None."""
+    match = _KEY_RE.match(presented.strip())
+    if match is None:
+        return None
+    row = keys_repo.get(session, match.group(1))
+    if row is None or row.revoked_at is not None:
+        return None
+    if not hmac.compare_digest(row.secret_sha256, _digest(row.salt, match.group(2))):
+        return None
+    return row
+
+
+def revoke_key(session: Session, key_id: str) -> ApiKey | None:
+    row = keys_repo.get(session, key_id)
+    if row is None:
+        return None
+    if row.revoked_at is None:
+        row.revoked_at = utcnow()
+        session.commit()
+    return row

@@ -1,0 +1,1 @@
+"""Repositories: queries only, no commits (the service layer commits)."""

@@ -1,0 +1,37 @@
+"""Entry point of the compute worker: ``celery -A services.worker.main worker -Q compute``.
+
+The settings are built once here (environment ``ALIGNER_*``) and passed down.
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+
+from services.common.celery_app import create_celery
+from services.worker.settings import WorkerSettings
+from services.worker.tasks import WorkerContext, register_tasks
+
+
+def create_worker_app(settings: WorkerSettings) -> Celery:
+    app = create_celery(settings)
+    register_tasks(app, WorkerContext(settings=settings, app=app))
+    _include_gateway_tasks(app, settings)
+    return app
+
+
+def _include_gateway_tasks(app: Celery, settings: WorkerSettings) -> None:
+    """The embedded default runs the upload queue in the same worker: register the gateway's
+    task when that package provides one (issue 5)."""
+    if "upload" not in settings.queues.split(","):
+        return
+    try:
+        from services.robot_gateway import tasks as gateway_tasks  # type: ignore[attr-defined]
+    except ImportError:
+        return
+    register = getattr(gateway_tasks, "register_tasks", None)
+    if register is not None:
+        register(app, settings)
+
+
+settings = WorkerSettings()
+app = create_worker_app(settings)

@@ -1,0 +1,355 @@
+"""Celery tasks of the compute worker: thin — id in, claim, engine call, persist, enqueue next.
+
+Each task re-loads the job and claims its stage first, so a redelivered message (worker killed,
+broker restart, sweep) is harmless: a stage that another live worker holds is retried after
+that worker's lease; a finished stage is skipped. Results are written in one transaction by
+the service layer, which enqueues the next step after the commit.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+from celery import Celery, Task
+from celery.exceptions import SoftTimeLimitExceeded
+from sqlalchemy import Engine
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, sessionmaker
+
+from services.common import jobs
+from services.common.celery_app import make_dispatch
+from services.common.db import make_engine, make_session_factory
+from services.common.models import Job
+from services.common.repositories import cells as cells_repo
+from services.common.storage import LocalArtifactStore
+from services.worker.settings import WorkerSettings
+
+log = logging.getLogger(__name__)
+
+# Share of the progress bar per stage (registration includes the z-layer search).
+REGISTER_SHARE = 70.0
+TRANSIENT_RETRY_LIMIT = 5
+
+
+class StageAbandonedError(Exception):
+    """This worker lost the job (cancelled, or its lease was taken over): stop the work."""
+
+
+@dataclass
+class WorkerContext:
+    """What the tasks need, created lazily in each worker process (after the fork)."""
+
+    settings: WorkerSettings
+    app: Celery
+
+    @cached_property
+    def engine(self) -> Engine:
+        return make_engine(self.settings.db_url)
+
+    @cached_property
+    def sessions(self) -> sessionmaker[Session]:
+        return make_session_factory(self.engine)
+
+    @cached_property
+    def store(self) -> LocalArtifactStore:
+        return LocalArtifactStore(self.settings.artifacts_path)
+
+    @cached_property
+    def dispatch(self) -> jobs.Dispatch:
+        return make_dispatch(self.app)
+
+
+@dataclass
+class _Lease:
+    """Refreshes the stage lease every lease/3 s while the engine runs."""
+
+    ctx: WorkerContext
+    claim: jobs.Claim
+    lost: threading.Event = field(default_factory=threading.Event)
+    _stop: threading.Event = field(default_factory=threading.Event)
+
+    def _run(self) -> None:
+        period = self.ctx.settings.job_lease_s / 3
+        while not self._stop.wait(period):
+            try:
+                with self.ctx.sessions() as session:
+                    if not jobs.extend_lease(session, self.claim, self.ctx.settings.job_lease_s):
+                        self.lost.set()
+                        return
+            except OperationalError:
+                log.warning("lease refresh failed for job %s", self.claim.job_id)
+
+    @contextmanager
+    def held(self) -> Iterator[_Lease]:
+        thread = threading.Thread(target=self._run, name="lease", daemon=True)
+        thread.start()
+        try:
+            yield self
+        finally:
+            self._stop.set()
+            thread.join(timeout=5)
+
+
+def _progress_writer(
+    ctx: WorkerContext, claim: jobs.Claim, lease: _Lease, lo: float, hi: float
+) -> Callable[[str, float], None]:
+    last = [0.0]
+
+    def progress(stage: str, fraction: float) -> None:
+        if lease.lost.is_set():
+            raise StageAbandonedError(claim.job_id)
+        now = time.monotonic()
+        if now - last[0] < ctx.settings.progress_interval_s and fraction < 1.0:
+            return
+        last[0] = now
+        pct = lo + (hi - lo) * min(max(float(fraction), 0.0), 1.0)
+        with ctx.sessions() as session:
+            if not jobs.record_progress(session, claim, stage, pct):
+                lease.lost.set()
+                raise StageAbandonedError(claim.job_id)
+
+    return progress
+
+
+_SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def _input_files(ctx: WorkerContext, job: Job, tmp: Path) -> tuple[Path, Path]:
+    """Copy the inputs next to each other under their submitted names (the engine reads files
+    and names them in its messages)."""
+    paths = []
+    for role, filename, digest in (
+        ("model", job.model_filename, job.model_sha256),
+        ("curve", job.curve_filename, job.curve_sha256),
+    ):
+        safe = _SAFE_NAME.sub("_", Path(filename).name) or f"{role}.bin"
+        target = tmp / role / safe
+        target.parent.mkdir()
+        target.write_bytes(ctx.store.get(digest))
+        paths.append(target)
+    return paths[0], paths[1]
+
+
+def _claim(ctx: WorkerContext, task: Task, job_id: str, stage: str) -> jobs.Claim | None:
+    with ctx.sessions() as session:
+        claim = jobs.claim_stage(
+            session,
+            job_id,
+            stage,
+            lease_s=ctx.settings.job_lease_s,
+            max_attempts=ctx.settings.job_max_attempts,
+        )
+    if isinstance(claim, jobs.ClaimRefused):
+        if claim.retry_in_s is not None:
+            log.info("job %s: %s; retry in %.1fs", job_id, claim.reason, claim.retry_in_s)
+            raise task.retry(countdown=claim.retry_in_s, max_retries=None)
+        log.info("job %s: %s", job_id, claim.reason)
+        return None
+    return claim
+
+
+def _fail(ctx: WorkerContext, claim: jobs.Claim, kind: str, message: str) -> None:
+    with ctx.sessions() as session:
+        jobs.fail_stage(session, claim, kind=kind, message=message)
+
+
+def _transient(ctx: WorkerContext, task: Task, claim: jobs.Claim, exc: Exception) -> None:
+    """Give the stage back and retry with backoff (database hiccup), then fail for good."""
+    retries = task.request.retries or 0
+    try:
+        with ctx.sessions() as session:
+            if retries >= TRANSIENT_RETRY_LIMIT:
+                jobs.fail_stage(session, claim, kind="transient", message=f"gave up: {exc}")
+                return
+            jobs.release_claim(session, claim)
+    except OperationalError:
+        log.exception("could not release job %s", claim.job_id)
+    raise task.retry(exc=exc, countdown=min(2**retries, 60), max_retries=None)
+
+
+def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
+    from aligner_engine import pipeline, registration
+    from aligner_engine.config import RegistrationConfig
+    from aligner_engine.errors import AlignerInputError
+    from aligner_engine.io import read_curve, read_model
+
+    claim = _claim(ctx, task, job_id, "register")
+    if claim is None:
+        return "skipped"
+    lease = _Lease(ctx, claim)
+    started = time.monotonic()
+    try:
+        with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
+            with ctx.sessions() as session:
+                job = jobs.require_job(session, job_id)
+                model_path, curve_path = _input_files(ctx, job, Path(tmp))
+            model = read_model(model_path)
+            curve = read_curve(curve_path)
+            result = registration.register(
+                model,
+                curve,
+                RegistrationConfig(),
+                progress=_progress_writer(ctx, claim, lease, 0.0, REGISTER_SHARE),
+            )
+            artifacts = [
+                jobs.ArtifactData(a.name, a.media_type, a.data)
+                for a in pipeline.registration_artifacts(model, result)
+            ]
+        outcome = outcome_of(result)
+        with ctx.sessions() as session:
+            job = jobs.record_registration(
+                session,
+                ctx.store,
+                claim,
+                outcome,
+                artifacts,
+                elapsed_s=time.monotonic() - started,
+                dispatch=ctx.dispatch,
+            )
+        return "recorded" if job is not None else "abandoned"
+    except AlignerInputError as exc:
+        _fail(ctx, claim, "input", str(exc))
+        return "failed"
+    except StageAbandonedError:
+        return "abandoned"
+    except SoftTimeLimitExceeded:
+        _fail(ctx, claim, "time_limit", "registration exceeded the task time limit")
+        return "failed"
+    except OperationalError as exc:
+        _transient(ctx, task, claim, exc)
+        return "retrying"
+
+
+def outcome_of(result: Any) -> jobs.RegistrationOutcome:
+    """The columns of a registration_results row from an engine RegistrationResult."""
+    data = result.to_dict()
+    scores = result.scores
+    trust = data.get("trust") or {}
+    return jobs.RegistrationOutcome(
+        status=str(result.status),
+        reasons=[str(r) for r in (result.reasons or ())],
+        mean_mm=_float(getattr(scores, "mean_mm", None)),
+        max_mm=_float(getattr(scores, "max_mm", None)),
+        p95_mm=_float(getattr(scores, "p95_mm", None)),
+        inlier_fraction=_float(getattr(scores, "inlier_fraction", None)),
+        best_dz_mm=_float(getattr(result, "best_dz_mm", None)),
+        trust=trust if isinstance(trust, dict) else {"value": trust},
+        T_model_curve=[[float(v) for v in row] for row in result.T_model_curve],
+        chosen_state=_as_dict(data.get("chosen_state")),
+        layers=list(data.get("layers") or []),
+        timings_s=_as_dict(data.get("timings_s")),
+        result=data,
+    )
+
+
+def _float(value: Any) -> float | None:
+    return None if value is None else float(value)
+
+
+def _as_dict(value: Any) -> dict[str, Any]:
+    if value is None:
+        return {}
+    return value if isinstance(value, dict) else {"value": value}
+
+
+def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
+    import aligner_engine
+    from aligner_engine import pipeline, registration
+    from aligner_engine.cell import CellProfile, parse_cell_profile
+    from aligner_engine.errors import AlignerInputError, PathPlanningError
+    from aligner_engine.io import read_model
+
+    claim = _claim(ctx, task, job_id, "plan")
+    if claim is None:
+        return "skipped"
+    lease = _Lease(ctx, claim)
+    started = time.monotonic()
+    try:
+        with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
+            with ctx.sessions() as session:
+                job = jobs.require_job(session, job_id)
+                model_path, _ = _input_files(ctx, job, Path(tmp))
+                assert job.registration is not None, "planning without a registration"
+                registered = registration.RegistrationResult.from_dict(job.registration.result)
+                cell_row = cells_repo.get(session, job.cell) if job.cell else None
+                info = pipeline.ProgramInfo(
+                    job_id=job.id,
+                    order_id=job.order_id,
+                    created_at=job.created_at.isoformat(),
+                    input_hashes={"model": job.model_sha256, "curve": job.curve_sha256},
+                    engine_version=aligner_engine.__version__,
+                )
+            cell = (
+                parse_cell_profile(cell_row.content, source=f"cell {cell_row.name}")
+                if cell_row is not None
+                else CellProfile()
+            )
+            model = read_model(model_path)
+            path = pipeline.plan_and_post(
+                model, registered.registered_curve, cell, info, registration=registered
+            )
+        artifacts = [jobs.ArtifactData(a.name, a.media_type, a.data) for a in path.artifacts]
+        with ctx.sessions() as session:
+            job = jobs.record_toolpath(
+                session,
+                ctx.store,
+                claim,
+                _jsonable(path.summary),
+                _module_names(path.modules),
+                artifacts,
+                elapsed_s=time.monotonic() - started,
+                dispatch=ctx.dispatch,
+            )
+        return "recorded" if job is not None else "abandoned"
+    except (AlignerInputError, PathPlanningError) as exc:
+        kind = "path_planning" if isinstance(exc, PathPlanningError) else "input"
+        _fail(ctx, claim, kind, str(exc))
+        return "failed"
+    except StageAbandonedError:
+        return "abandoned"
+    except SoftTimeLimitExceeded:
+        _fail(ctx, claim, "time_limit", "path planning exceeded the task time limit")
+        return "failed"
+    except OperationalError as exc:
+        _transient(ctx, task, claim, exc)
+        return "retrying"
+
+
+def _module_names(modules: Any) -> list[str]:
+    if isinstance(modules, dict):
+        return [str(k) for k in modules]
+    return [str(getattr(m, "name", m)) for m in modules]
+
+
+def _jsonable(value: Any) -> Any:
+    import json
+
+    return json.loads(json.dumps(value, default=_json_default))
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    if hasattr(value, "to_dict"):
+        return value.to_dict()
+    return str(value)
+
+
+def register_tasks(app: Celery, ctx: WorkerContext) -> None:
+    @app.task(name=jobs.REGISTER_TASK, bind=True)
+    def register_job(self: Task, job_id: str) -> str:
+        return run_register(ctx, self, job_id)
+
+    @app.task(name=jobs.PLAN_TASK, bind=True)
+    def plan_job(self: Task, job_id: str) -> str:
+        return run_plan(ctx, self, job_id)
