@@ -1,0 +1,259 @@
+"""ICP: point-to-point (the paper's), robust point-to-plane, and refinement on the surface.
+
+Every function takes a target whose nearest-neighbour structure was built ONCE (a
+:class:`PointTarget` or a :class:`aligner_engine.scoring.Surface`) and the curve points in
+the curve frame with a start ``T_model_curve``; it returns the improved ``T_model_curve``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from aligner_engine.se3 import apply_T, make_T
+
+
+@dataclass(frozen=True)
+class PointTarget:
+    """Model points (and normals) with a KD-tree, built once and queried by every ICP run.
+
+    points : (m, 3) float64; normals : (m, 3) float64 unit, or None.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    tree: cKDTree
+
+    @classmethod
+    def build(cls, points: np.ndarray, normals: np.ndarray | None = None) -> PointTarget:
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        # Unbalanced, non-compact trees build about twice as fast and query as fast here.
+        tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+        return cls(points=points, normals=normals, tree=tree)
+
+    def nearest(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (n,) and indices (n,) of the nearest model point to each query (n, 3)."""
+        distances, indices = self.tree.query(query, k=1)
+        return np.asarray(distances), np.asarray(indices)
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    """T_model_curve : (4, 4); mean_mm / max_mm : nearest distances at the end."""
+
+    T_model_curve: np.ndarray
+    iterations: int
+    mean_mm: float
+    max_mm: float
+    converged: bool
+
+
+def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Rigid T (4, 4) minimising sum w |T source - target|²; source, target : (n, 3)."""
+    w = np.ones(len(source)) if weights is None else weights
+    w_sum = float(w.sum())
+    cs = (w[:, None] * source).sum(axis=0) / w_sum
+    ct = (w[:, None] * target).sum(axis=0) / w_sum
+    H = ((source - cs) * w[:, None]).T @ (target - ct)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return make_T(R, ct - R @ cs)
+
+
+def icp_point_to_point(
+    target: PointTarget,
+    curve: np.ndarray,
+    T_start: np.ndarray,
+    iterations: int,
+    convergence_mm: float,
+    max_correspondence_mm: float | None = None,
+) -> IcpResult:
+    """The paper's ICP: nearest model point re-matched every iteration, closed-form update.
+
+    curve : (n, 3) float64 in the curve frame. With ``max_correspondence_mm`` pairs farther
+    than that are left out (None: every pair counts, as in the paper).
+    """
+    T = T_start.copy()
+    moved = apply_T(T, curve)
+    used = 0
+    converged = False
+    for used in range(1, iterations + 1):  # noqa: B007 - the count is reported
+        distances, indices = target.nearest(moved)
+        weights = None
+        if max_correspondence_mm is not None:
+            weights = (distances <= max_correspondence_mm).astype(np.float64)
+            if weights.sum() < 3:
+                break
+        step = kabsch(moved, target.points[indices], weights)
+        new_moved = apply_T(step, moved)
+        T = step @ T
+        shift = float(np.max(np.linalg.norm(new_moved - moved, axis=1)))
+        moved = new_moved
+        if shift < convergence_mm:
+            converged = True
+            break
+    distances, _ = target.nearest(moved)
+    return IcpResult(T, used, float(distances.mean()), float(distances.max()), converged)
+
+
+def point_to_plane_step(
+    moved: np.ndarray, closest: np.ndarray, normals: np.ndarray, weights: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """One Gauss-Newton step of weighted point-to-plane.
+
+    moved, closest, normals : (n, 3); weights : (n,). Returns the incremental T (4, 4) and
+    the 6x6 normal matrix (rotation about the points' centroid, scaled to mm by their RMS
+    radius, so its eigenvalues compare rotation with translation).
+    """
+    centroid = moved.mean(axis=0)
+    p = moved - centroid
+    radius = float(np.sqrt((p**2).sum(axis=1).mean())) or 1.0
+    J = np.hstack([np.cross(p, normals) * radius, normals])  # rotation part in mm units
+    r = ((moved - closest) * normals).sum(axis=1)
+    JW = J * weights[:, None]
+    A = JW.T @ J
+    b = -JW.T @ r
+    try:
+        x = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(6), b)
+    except np.linalg.LinAlgError:
+        x = np.zeros(6)
+    R = Rotation.from_rotvec(x[:3] * radius).as_matrix()
+    # Rotate about the centroid, then translate.
+    step = make_T(R, centroid - R @ centroid + x[3:])
+    return step, A
+
+
+def huber_weights(residuals: np.ndarray, scale: float) -> np.ndarray:
+    """Huber IRLS weights: 1 inside ``scale``, scale/|r| outside."""
+    a = np.abs(residuals)
+    return np.where(a <= scale, 1.0, scale / np.maximum(a, 1e-300))
+
+
+def icp_trimmed(
+    target: PointTarget,
+    curve: np.ndarray,
+    T_start: np.ndarray,
+    iterations: int,
+    max_correspondence_mm: float,
+    final_correspondence_mm: float,
+    convergence_mm: float,
+) -> IcpResult:
+    """Point-to-point ICP whose correspondence limit shrinks from a coarse start.
+
+    The limit falls geometrically from ``max_correspondence_mm`` to
+    ``final_correspondence_mm`` over the iterations, so a start a few mm off is pulled in
+    while outliers and missing stretches do not drag the pose.
+    """
+    T = T_start.copy()
+    moved = apply_T(T, curve)
+    limits = np.geomspace(max_correspondence_mm, final_correspondence_mm, max(iterations, 1))
+    used = 0
+    converged = False
+    for limit in limits[:iterations]:
+        used += 1
+        distances, indices = target.nearest(moved)
+        weights = (distances <= limit).astype(np.float64)
+        if weights.sum() < 6:
+            break
+        step = kabsch(moved, target.points[indices], weights)
+        new_moved = apply_T(step, moved)
+        T = step @ T
+        shift = float(np.max(np.linalg.norm(new_moved - moved, axis=1)))
+        moved = new_moved
+        if shift < convergence_mm and limit <= final_correspondence_mm * 1.001:
+            converged = True
+            break
+    distances, _ = target.nearest(moved)
+    return IcpResult(T, used, float(distances.mean()), float(distances.max()), converged)
+
+
+def icp_point_to_plane(
+    target: PointTarget,
+    curve: np.ndarray,
+    T_start: np.ndarray,
+    iterations: int,
+    max_correspondence_mm: float,
+    huber_mm: float,
+    convergence_mm: float,
+) -> IcpResult:
+    """Huber-weighted point-to-plane ICP against the target's points and normals."""
+    assert target.normals is not None
+    T = T_start.copy()
+    moved = apply_T(T, curve)
+    used = 0
+    converged = False
+    for used in range(1, iterations + 1):  # noqa: B007 - the count is reported
+        distances, indices = target.nearest(moved)
+        keep = distances <= max_correspondence_mm
+        if keep.sum() < 6:
+            break
+        closest = target.points[indices]
+        normals = target.normals[indices]
+        residuals = ((moved - closest) * normals).sum(axis=1)
+        weights = keep * huber_weights(residuals, huber_mm)
+        step, _ = point_to_plane_step(moved, closest, normals, weights)
+        new_moved = apply_T(step, moved)
+        T = step @ T
+        shift = float(np.max(np.linalg.norm(new_moved - moved, axis=1)))
+        moved = new_moved
+        if shift < convergence_mm:
+            converged = True
+            break
+    distances, _ = target.nearest(moved)
+    return IcpResult(T, used, float(distances.mean()), float(distances.max()), converged)
+
+
+class SurfaceMatchLike(Protocol):
+    """closest, normals : (n, 3); distances : (n,) (e.g. scoring.SurfaceMatch)."""
+
+    @property
+    def closest(self) -> np.ndarray: ...
+    @property
+    def normals(self) -> np.ndarray: ...
+    @property
+    def distances(self) -> np.ndarray: ...
+
+
+class MatchesSurface(Protocol):
+    """Anything that finds the closest surface points of queries (n, 3), e.g. scoring.Surface."""
+
+    def match(self, query: np.ndarray) -> SurfaceMatchLike: ...
+
+
+def refine_on_surface(
+    surface: MatchesSurface,
+    curve: np.ndarray,
+    T_start: np.ndarray,
+    iterations: int,
+    convergence_mm: float,
+    huber_mm: float,
+    reject_mm: float,
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """Huber-weighted point-to-plane (point-to-triangle on a mesh) against the full surface.
+
+    Points farther than ``reject_mm`` from the surface get no weight (outliers). Returns
+    T_model_curve (4, 4), the iterations used and the final 6x6 normal matrix.
+    """
+    T = T_start.copy()
+    moved = apply_T(T, curve)
+    A = np.zeros((6, 6))
+    used = 0
+    for used in range(1, iterations + 1):  # noqa: B007 - the count is reported
+        match = surface.match(moved)
+        residuals = ((moved - match.closest) * match.normals).sum(axis=1)
+        weights = (match.distances <= reject_mm) * huber_weights(residuals, huber_mm)
+        if np.count_nonzero(weights) < 6:
+            break
+        step, A = point_to_plane_step(moved, match.closest, match.normals, weights)
+        new_moved = apply_T(step, moved)
+        T = step @ T
+        shift = float(np.max(np.linalg.norm(new_moved - moved, axis=1)))
+        moved = new_moved
+        if shift < convergence_mm:
+            break
+    return T, used, A

@@ -1,0 +1,185 @@
+"""Distances to the model surface, the result's scores, its trust figures and its status.
+
+The surface is the mesh when triangles are given (exact closest point on a triangle, Open3D
+``RaycastingScene``), otherwise the full-resolution cloud with its normals (distance to the
+tangent plane of the nearest point). Thresholds live in :class:`TrustConfig`; how their
+defaults were measured is in ``docs/registration.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+from scipy.signal import savgol_coeffs, savgol_filter
+
+from aligner_engine.config import TrustConfig
+from aligner_engine.icp import PointTarget
+
+Status = Literal["ok", "needs_review", "failed"]
+
+
+@dataclass(frozen=True)
+class SurfaceMatch:
+    """Closest surface point of each query: closest, normals : (n, 3); distances : (n,)."""
+
+    closest: np.ndarray
+    normals: np.ndarray
+    distances: np.ndarray
+
+
+class Surface:
+    """The model surface: mesh (point-to-triangle) or cloud with normals (point-to-plane)."""
+
+    def __init__(
+        self, points: np.ndarray, normals: np.ndarray | None, triangles: np.ndarray | None
+    ) -> None:
+        self.is_mesh = triangles is not None
+        # Open3D works in float32: centre the coordinates so they keep ~1e-5 mm resolution.
+        self._centre = points.mean(axis=0)
+        if triangles is not None:
+            tri = np.asarray(triangles, dtype=np.int64)
+            p = points[tri]
+            n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+            length = np.linalg.norm(n, axis=1, keepdims=True)
+            self._face_normals = n / np.where(length > 0, length, 1.0)
+            self._scene = o3d.t.geometry.RaycastingScene()
+            self._scene.add_triangles(
+                o3d.core.Tensor.from_numpy((points - self._centre).astype(np.float32)),
+                o3d.core.Tensor.from_numpy(tri.astype(np.uint32)),
+            )
+        else:
+            if normals is None:
+                raise ValueError("a point-cloud surface needs normals")
+            self._cloud = PointTarget.build(points, normals)
+
+    def match(self, query: np.ndarray) -> SurfaceMatch:
+        """Closest surface points of query (n, 3) float64."""
+        if self.is_mesh:
+            local = (query - self._centre).astype(np.float32)
+            answer = self._scene.compute_closest_points(o3d.core.Tensor.from_numpy(local))
+            closest = answer["points"].numpy().astype(np.float64) + self._centre
+            normals = self._face_normals[answer["primitive_ids"].numpy().astype(np.int64)]
+            distances = np.linalg.norm(query - closest, axis=1)
+            return SurfaceMatch(closest, normals, distances)
+        euclid, indices = self._cloud.nearest(query)
+        closest = self._cloud.points[indices]
+        assert self._cloud.normals is not None
+        normals = self._cloud.normals[indices]
+        along = np.abs(((query - closest) * normals).sum(axis=1))
+        # The tangent-plane distance holds while the point is over the sampled patch; past
+        # a few sample spacings sideways the Euclidean distance is the honest figure.
+        sideways = np.sqrt(np.maximum(euclid**2 - along**2, 0.0))
+        distances = np.where(sideways < 0.5, along, euclid)
+        return SurfaceMatch(closest, normals, distances)
+
+
+@dataclass(frozen=True)
+class RegistrationScores:
+    """Distances (mm) from the registered curve points to the model surface."""
+
+    mean_mm: float
+    max_mm: float
+    p95_mm: float
+    rms_mm: float
+    inlier_fraction: float
+    inlier_rms_mm: float
+    n_points: int
+
+
+@dataclass(frozen=True)
+class TrustFigures:
+    """How far the result can be trusted (docs/registration.md explains each figure).
+
+    ambiguity_ratio : best rival score in another basin / best score (None: no rival found).
+    residual_ratio : inlier RMS surface distance / noise_mm.
+    noise_mm : noise the curve itself shows (robust Savitzky-Golay residual), floored.
+    constraint_ratio : min / max eigenvalue of the point-to-plane normal matrix (reported only).
+    gap_fraction : largest gap between consecutive curve points / curve length.
+    """
+
+    ambiguity_ratio: float | None
+    best_score_mm: float
+    rival_score_mm: float | None
+    residual_ratio: float
+    noise_mm: float
+    inlier_fraction: float
+    constraint_ratio: float
+    gap_fraction: float
+    n_solutions: int
+
+
+def inlier_threshold_mm(noise_mm: float, config: TrustConfig) -> float:
+    """Distance under which a curve point counts as on the surface."""
+    return max(config.inlier_mm, config.inlier_noise_factor * noise_mm)
+
+
+def compute_scores(
+    distances: np.ndarray, noise_mm: float, config: TrustConfig
+) -> RegistrationScores:
+    """distances : (n,) surface distances of the registered curve points."""
+    inliers = distances <= inlier_threshold_mm(noise_mm, config)
+    inlier_d = distances[inliers]
+    return RegistrationScores(
+        mean_mm=float(distances.mean()),
+        max_mm=float(distances.max()),
+        p95_mm=float(np.percentile(distances, 95)),
+        rms_mm=float(np.sqrt((distances**2).mean())),
+        inlier_fraction=float(inliers.mean()),
+        inlier_rms_mm=float(np.sqrt((inlier_d**2).mean())) if len(inlier_d) else float("inf"),
+        n_points=len(distances),
+    )
+
+
+def trimmed_score_mm(distances: np.ndarray, keep: float = 0.9) -> float:
+    """Mean of the smallest ``keep`` fraction of distances: outliers do not decide rankings."""
+    k = max(1, round(keep * len(distances)))
+    return float(np.partition(distances, k - 1)[:k].mean())
+
+
+def curve_noise_mm(curve: np.ndarray, config: TrustConfig) -> float:
+    """Per-axis noise sigma the curve shows: robust residual of a local cubic along the loop.
+
+    curve : (n, 3) ordered closed polyline. The residual of a Savitzky-Golay fit has variance
+    sigma² (1 - c0) for white noise (c0 = the filter's centre weight), which is undone here.
+    """
+    window = min(config.noise_window, len(curve) - (1 - len(curve) % 2))
+    if window % 2 == 0:
+        window -= 1
+    order = min(config.noise_polyorder, window - 1)
+    smooth = savgol_filter(curve, window, order, axis=0, mode="wrap")
+    c0 = float(savgol_coeffs(window, order)[window // 2])
+    residual = (curve - smooth).ravel()
+    sigma = 1.4826 * float(np.median(np.abs(residual))) / np.sqrt(max(1.0 - c0, 1e-6))
+    return max(sigma, config.noise_floor_mm)
+
+
+def gap_fraction(curve: np.ndarray) -> float:
+    """Largest step between consecutive points of the closed loop / the loop's length."""
+    steps = np.linalg.norm(np.roll(curve, -1, axis=0) - curve, axis=1)
+    total = float(steps.sum())
+    return float(steps.max()) / total if total > 0 else 0.0
+
+
+def decide_status(
+    scores: RegistrationScores, trust: TrustFigures, config: TrustConfig
+) -> tuple[Status, tuple[str, ...]]:
+    """ok only when every figure is inside its limit; reasons name each limit that is not."""
+    if scores.inlier_fraction < config.fail_inlier_fraction or (
+        scores.inlier_rms_mm > config.fail_mean_mm
+    ):
+        return "failed", ("no_fit",)
+    reasons: list[str] = []
+    if trust.ambiguity_ratio is not None and trust.ambiguity_ratio < config.min_ambiguity_ratio:
+        reasons.append("ambiguous")
+    if trust.residual_ratio > config.max_residual_ratio:
+        reasons.append("residual_high")
+    if trust.gap_fraction > config.max_gap_fraction:
+        reasons.append("partial_curve")
+    if scores.inlier_fraction < config.min_inlier_fraction:
+        reasons.append("low_inlier_fraction")
+    if scores.max_mm > config.max_distance_mm:
+        reasons.append("distance_over_limit")
+    return ("needs_review" if reasons else "ok"), tuple(reasons)
