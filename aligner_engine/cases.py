@@ -56,10 +56,15 @@ class TrimLineConfig:
         downsampled labels while keeping the scallops between teeth.
     smoothing_rounds : smooth-then-project rounds (each projection puts the line back on the
         surface).
+    pinch_radius_mm / max_pinch_cut_mm : where the line comes back within pinch_radius_mm of
+        itself after less than max_pinch_cut_mm (a spur where a chain end overshoots a join, a
+        narrow notch between teeth), that stretch is cut out, so the line never back-tracks.
     """
 
     min_chain_length_mm: float = 15.0
-    smoothing_sigma_mm: float = 1.5
+    pinch_radius_mm: float = 1.2
+    max_pinch_cut_mm: float = 20.0
+    smoothing_sigma_mm: float = 0.75
     smoothing_rounds: int = 3
 
 
@@ -129,6 +134,11 @@ class _SurfaceProjector:
             o3d.core.Tensor.from_numpy(mesh.points.astype(np.float32)),
             o3d.core.Tensor.from_numpy(mesh.triangles.astype(np.uint32)),
         )
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """points : (n, 3) -> (n,) float64 distance to the nearest triangle."""
+        q = self._o3d.core.Tensor.from_numpy(np.ascontiguousarray(points, np.float32))
+        return self.scene.compute_distance(q).numpy().astype(np.float64)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points : (n, 3) -> closest surface points (n, 3) float64 and their face ids (n,)."""
@@ -257,11 +267,14 @@ def trim_line_on_mesh(
             mesh.name,
             f"labels have {len(labels.face_labels)} faces, the mesh has {len(triangles)}",
         )
-    tooth = np.zeros(len(points), bool)
-    tooth[triangles[labels.face_labels > 0].ravel()] = True
+    tooth_faces = labels.face_labels > 0
+    if not tooth_faces.any():
+        raise AlignerInputError(mesh.name, "the labels mark no tooth faces")
+    # Distance of every vertex to the teeth surface (exact point-to-triangle): the iso-line at
+    # offset_mm is the teeth boundary grown by offset_mm over the gum.
+    teeth = Model(points, None, triangles[tooth_faces], mesh.name)
+    dist = _SurfaceProjector(teeth).distance(points)
     graph = _edge_graph(points, _unique_edges(triangles))
-    dist = dijkstra(graph, indices=np.flatnonzero(tooth), min_only=True)
-    dist[~np.isfinite(dist)] = 1e9  # islands without teeth
     field_values = dist - offset_mm
     field_values[field_values == 0] = 1e-9  # keep the iso-line off the vertices
     chains = [
@@ -281,6 +294,7 @@ def trim_line_on_mesh(
         # ends right behind a last molar)
         allowed = (field_values >= 0) | _border_vertices(triangles, len(points))
         loop = _join_open_chains([p for p, c in chains if not c], graph, allowed, points)
+    loop = _cut_pinches(loop, config.pinch_radius_mm, config.max_pinch_cut_mm)
     projector = _SurfaceProjector(mesh)
     n = max(round(_closed_length(loop) / spacing_mm), 3)
     for _ in range(config.smoothing_rounds):
@@ -290,6 +304,32 @@ def trim_line_on_mesh(
         loop = projector.project(dense)[0]
     n = max(round(_closed_length(loop) / spacing_mm), 3)
     return projector.project(_resample_closed(loop, n))[0]
+
+
+def _cut_pinches(loop: np.ndarray, radius_mm: float, max_cut_mm: float) -> np.ndarray:
+    """Remove the short stretches between two points of the closed loop : (k, 3) that are
+    within radius_mm of each other but more than 2.5 radius_mm apart along the loop."""
+    from scipy.spatial import cKDTree
+
+    step = radius_mm / 4.0
+    pts = _resample_closed(loop, max(int(np.ceil(_closed_length(loop) / step)), 8))
+    n = len(pts)
+    pairs = cKDTree(pts).query_pairs(radius_mm, output_type="ndarray")
+    if len(pairs) == 0:
+        return pts
+    i, j = pairs[:, 0], pairs[:, 1]
+    forward = j - i
+    keep = np.ones(n, bool)
+    for a, b, f in zip(i, j, forward, strict=True):
+        cut = min(f, n - f) * step
+        if not 2.5 * radius_mm < cut < max_cut_mm:
+            continue
+        if f <= n - f:
+            keep[a + 1 : b] = False
+        else:
+            keep[b + 1 :] = False
+            keep[:a] = False
+    return pts[keep]
 
 
 def _join_open_chains(
@@ -334,6 +374,20 @@ def _dense_cloud(mesh: Model, count: int, rng: np.random.Generator, name: str) -
     return Model(points=np.asarray(pts, np.float64), normals=normals, triangles=None, name=name)
 
 
+def _random_points_near(curve: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """count points uniform in the curve's bounding box grown by 5 mm, each at least 1 mm from
+    every curve point (so an outlier is never accidentally an inlier)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(curve)
+    lo, hi = curve.min(axis=0) - 5.0, curve.max(axis=0) + 5.0
+    out = np.empty((0, 3))
+    while len(out) < count:
+        cand = rng.uniform(lo, hi, (4 * count, 3))
+        out = np.vstack([out, cand[tree.query(cand)[0] >= 1.0]])
+    return out[:count]
+
+
 def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "") -> DentalCase:
     """Build a case from a labelled scan. Independent random streams per aspect, so a noisy
     case and a clean case with the same seed share the trim line and the pose."""
@@ -371,8 +425,7 @@ def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "")
         dirs = r_outliers.normal(size=(len(near), 3))
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
         damaged[near] += dirs * r_outliers.uniform(1.0, 5.0, (len(near), 1))
-        lo, hi = curve_on_model.min(axis=0) - 5.0, curve_on_model.max(axis=0) + 5.0
-        damaged[far] = r_outliers.uniform(lo, hi, (len(far), 3))
+        damaged[far] = _random_points_near(curve_on_model, len(far), r_outliers)
 
     direction = r_pose.normal(size=3)
     direction /= np.linalg.norm(direction)
