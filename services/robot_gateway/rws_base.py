@@ -155,6 +155,10 @@ class RwsTransport(ControllerTransport):
         try:
             # One authenticated call opens the session (digest/basic, then cookies).
             self._request("GET", "/rw/rapid/execution", "connect")
+        except ConnectionLost as exc:
+            # Closed before any answer: the controller is not taking connections.
+            self.close(logout=False)
+            raise Unreachable(exc.message) from exc
         except TransportError:
             self.close(logout=False)
             raise

@@ -53,14 +53,23 @@ class _FileSystem(AbstractedFS):
 
 class _DataHandler(DTPHandler):
     def handle_read(self) -> None:
-        super().handle_read()
         control = self.cmd_channel
-        if getattr(control, "drop_this_upload", False) and self.tot_bytes_received > 0:
-            # Drop after the first bytes landed: the partial file stays, as on a real disk.
-            control.drop_this_upload = False
-            self.file_obj.flush()
-            self.close()
-            control.close()
+        if not getattr(control, "drop_this_upload", False):
+            super().handle_read()
+            return
+        # Keep half of the first chunk, then drop both connections: the partial file stays,
+        # as it would on a real disk.
+        control.drop_this_upload = False
+        try:
+            chunk = self.recv(self.ac_in_buffer_size)
+        except OSError:
+            chunk = b""
+        self.file_obj.write(chunk[: max(1, len(chunk) // 2)])
+        self.file_obj.flush()
+        self.close()
+        control.close()
+
+    handle_read_event = handle_read
 
 
 class _Handler(FTPHandler):
@@ -68,12 +77,6 @@ class _Handler(FTPHandler):
     dtp_handler = _DataHandler
     use_sendfile = False
     drop_this_upload = False
-
-    def handle(self) -> None:
-        if self.controller.take("refuse_connections"):
-            self.close()
-            return
-        super().handle()
 
     def pre_process_command(self, line: str, cmd: str, arg: str) -> None:
         if self.controller.faults.slow_response_s:
@@ -87,6 +90,16 @@ class _Handler(FTPHandler):
         self.drop_this_upload = self.controller.take("drop_mid_upload")
         self.controller.record("ftp_stor", file)
         return super().ftp_STOR(file, mode)
+
+
+class _Server(ThreadedFTPServer):
+    controller: MockController
+
+    def handle_accepted(self, sock, addr):  # type: ignore[no-untyped-def]
+        if self.controller.take("refuse_connections"):
+            sock.close()  # closed before the greeting
+            return None
+        return super().handle_accepted(sock, addr)
 
 
 class MockFtpServer:
@@ -110,21 +123,26 @@ class MockFtpServer:
             },
         )
         self.controller = controller
-        self._server = ThreadedFTPServer((host, port), handler)
+        self._server = _Server((host, port), handler)
+        self._server.controller = controller
         self.host, self.port = self._server.address[:2]
         self._thread: threading.Thread | None = None
 
     def start(self) -> MockFtpServer:
-        self._thread = threading.Thread(
-            target=self._server.serve_forever,
-            kwargs={"timeout": 0.2, "handle_exit": False},
-            name="mock-ftp",
-            daemon=True,
-        )
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="mock-ftp", daemon=True)
         self._thread.start()
         return self
 
-    def stop(self) -> None:
+    def _serve(self) -> None:
+        # Poll in short non-blocking rounds and close in this same thread: closing the
+        # sockets from another thread under a blocking poll raises EBADF.
+        while not self._stop.is_set():
+            self._server.serve_forever(timeout=0.1, blocking=False, handle_exit=False)
+            self._stop.wait(0.005)
         self._server.close_all()
+
+    def stop(self) -> None:
+        self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5)

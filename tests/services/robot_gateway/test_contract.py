@@ -1,0 +1,336 @@
+"""The transport contract: the same tests against FTP, SFTP, RWS 1.0 and RWS 2.0 + the mock.
+
+After every fault the controller holds either the complete verified module under its final
+name or nothing: never a partial final file, never a leftover temporary file.
+"""
+
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import pytest
+
+from services.robot_gateway.paths import UnsafePathError
+from services.robot_gateway.transport import (
+    AuthFailed,
+    ConnectionLost,
+    NoSpace,
+    Rejected,
+    TimedOut,
+    Unreachable,
+)
+from services.robot_gateway.uploader import UploadOutcome, sha256_hex, upload_module
+from tests.services.robot_gateway.conftest import (
+    BROKEN_MODULE,
+    FAST_RETRY,
+    VALID_MODULE,
+    Rig,
+)
+
+
+def upload(
+    rig: Rig, text: str = VALID_MODULE, load: bool | None = None, **kw
+) -> tuple[UploadOutcome, list[float]]:
+    delays: list[float] = []
+    connect = kw.pop("connect", rig.connect)
+    outcome = upload_module(
+        connect,
+        rig.target(load),
+        "JOB42",
+        text,
+        policy=kw.pop("policy", FAST_RETRY),
+        sleep=delays.append,
+        **kw,
+    )
+    return outcome, delays
+
+
+def assert_clean(rig: Rig, expect_final: bool, text: str = VALID_MODULE) -> None:
+    """Nothing half-written: the final file is the whole module or absent; no temp file."""
+    names = sorted(p.name for p in rig.home_subdir.iterdir()) if rig.home_subdir.exists() else []
+    assert [n for n in names if n.endswith(".tmp")] == []
+    final = rig.home_subdir / "JOB42.mod"
+    if expect_final:
+        assert final.read_bytes() == text.encode()
+    else:
+        assert not final.exists()
+
+
+# --- the happy path ---------------------------------------------------------------------------
+def test_upload_verifies_renames_and_records(rig: Rig) -> None:
+    outcome, delays = upload(rig)
+    assert outcome.ok, outcome.error
+    assert outcome.remote_path == f"{rig.remote_dir}/JOB42.mod"
+    assert outcome.sha256 == sha256_hex(VALID_MODULE.encode())
+    [record] = outcome.attempts
+    assert (record.result, record.error_kind, record.bytes) == ("ok", None, len(VALID_MODULE))
+    assert record.duration_s > 0
+    assert delays == []
+    assert_clean(rig, expect_final=True)
+    with rig.connect() as transport:
+        listed = {e.name: e for e in transport.list_dir(rig.remote_dir)}
+    assert set(listed) == {"JOB42.mod"}
+    assert listed["JOB42.mod"].size in (len(VALID_MODULE), -1)
+
+
+def test_upload_replaces_an_older_module(rig: Rig) -> None:
+    rig.home_subdir.mkdir(parents=True)
+    (rig.home_subdir / "JOB42.mod").write_text("MODULE JOB42\nENDMODULE\n! old\n")
+    outcome, _ = upload(rig)
+    assert outcome.ok, outcome.error
+    assert_clean(rig, expect_final=True)
+
+
+def test_transport_primitives(rig: Rig) -> None:
+    with rig.connect() as transport:
+        transport.make_dir(f"{rig.remote_dir}/sub")
+        transport.make_dir(f"{rig.remote_dir}/sub")  # exists: no error
+        transport.put_file(f"{rig.remote_dir}/sub/a.tmp", b"abc")
+        assert transport.read_file(f"{rig.remote_dir}/sub/a.tmp") == b"abc"
+        transport.rename(f"{rig.remote_dir}/sub/a.tmp", "a.mod")
+        assert [e.name for e in transport.list_dir(f"{rig.remote_dir}/sub")] == ["a.mod"]
+        transport.delete(f"{rig.remote_dir}/sub/a.mod")
+        assert transport.list_dir(f"{rig.remote_dir}/sub") == []
+        with pytest.raises(Rejected):
+            transport.read_file(f"{rig.remote_dir}/sub/missing.mod")
+        assert transport.status().reachable
+
+
+# --- loading (RWS) ----------------------------------------------------------------------------
+def test_rws_loads_module_into_task_and_releases_mastership(rws_rig: Rig) -> None:
+    outcome, _ = upload(rws_rig, load=True)
+    assert outcome.ok, outcome.error
+    assert outcome.loaded
+    assert "T_ROB1" in (outcome.attempts[0].controller_answer or "")
+    assert "JOB42" in rws_rig.controller.modules["T_ROB1"]
+    assert rws_rig.controller.mastership_holder is None
+    with rws_rig.connect() as transport:
+        assert transport.list_modules("T_ROB1") == ["JOB42"]
+    kinds = [event[0] for event in rws_rig.controller.events]
+    assert kinds.index("mastership_request") < kinds.index("loadmod")
+    assert kinds.index("loadmod") < kinds.index("mastership_release")
+
+
+def test_rws_rejects_a_broken_module_with_the_controllers_message(rws_rig: Rig) -> None:
+    outcome, delays = upload(rws_rig, text=BROKEN_MODULE, load=True)
+    assert not outcome.ok
+    assert outcome.error_kind == "rejected"
+    assert "no ENDPROC" in (outcome.error or "")
+    assert str(rws_rig.controller.codes["syntax_error"]) in (outcome.error or "")
+    assert len(outcome.attempts) == 1 and delays == []  # rejected: no retry
+    assert rws_rig.controller.mastership_holder is None  # released on error too
+    assert rws_rig.controller.modules["T_ROB1"] == {}
+
+
+def test_rws_never_loads_over_a_running_program(rws_rig: Rig) -> None:
+    rws_rig.controller.execution_state = "running"
+    outcome, delays = upload(rws_rig, load=True)
+    assert not outcome.ok and outcome.error_kind == "busy"
+    assert [a.result for a in outcome.attempts] == ["retrying"] * 3 + ["failed"]
+    assert len(delays) == 3
+    kinds = [event[0] for event in rws_rig.controller.events]
+    assert "mastership_request" not in kinds and "loadmod" not in kinds
+    assert_clean(rws_rig, expect_final=True)  # the file itself is verified and in place
+
+
+def test_rws_program_stops_then_load_succeeds(rws_rig: Rig) -> None:
+    rws_rig.controller.execution_state = "running"
+
+    def sleep_and_stop(seconds: float) -> None:
+        rws_rig.controller.execution_state = "stopped"  # the operator stops the program
+
+    outcome = upload_module(
+        rws_rig.connect,
+        rws_rig.target(True),
+        "JOB42",
+        VALID_MODULE,
+        policy=FAST_RETRY,
+        sleep=sleep_and_stop,
+    )
+    assert outcome.ok and [a.result for a in outcome.attempts] == ["retrying", "ok"]
+    assert "JOB42" in rws_rig.controller.modules["T_ROB1"]
+
+
+def test_rws_mastership_held_elsewhere_is_busy_and_retried(rws_rig: Rig) -> None:
+    rws_rig.controller.faults.mastership_held_elsewhere = True
+    outcome, _delays = upload(rws_rig, load=True)
+    assert not outcome.ok and outcome.error_kind == "busy"
+    assert "mastership" in (outcome.error or "")
+    assert len(outcome.attempts) == FAST_RETRY.max_attempts
+    assert rws_rig.controller.modules["T_ROB1"] == {}
+
+
+def test_load_on_a_file_only_protocol_fails_clearly(file_rig: Rig) -> None:
+    outcome, _ = upload(file_rig, load=True)
+    assert not outcome.ok and outcome.error_kind == "not_supported"
+
+
+# --- faults -----------------------------------------------------------------------------------
+def test_refused_connections_are_retried_with_backoff(rig: Rig) -> None:
+    rig.controller.faults.refuse_connections = 2
+    outcome, delays = upload(rig)
+    assert outcome.ok, outcome.error
+    assert [a.result for a in outcome.attempts] == ["retrying", "retrying", "ok"]
+    assert {a.error_kind for a in outcome.attempts[:2]} == {"unreachable"}
+    # exponential: attempt 2 waits about twice attempt 1 (jitter <= 50 %)
+    assert 0.25 <= delays[0] <= 0.5 and 0.5 <= delays[1] <= 1.0
+    assert_clean(rig, expect_final=True)
+
+
+def test_nothing_listening_fails_after_all_attempts(rig: Rig, closed_port: int) -> None:
+    outcome, delays = upload(rig, connect=rig.connector(port=closed_port))
+    assert not outcome.ok and outcome.error_kind == "unreachable"
+    assert len(outcome.attempts) == FAST_RETRY.max_attempts
+    assert [a.result for a in outcome.attempts][-1] == "failed"
+    assert len(delays) == FAST_RETRY.max_attempts - 1
+    assert all(later >= earlier * 0.5 for earlier, later in itertools.pairwise(delays))
+    assert_clean(rig, expect_final=False)
+
+
+def test_drop_mid_upload_is_retried_and_leaves_no_partial_file(rig: Rig) -> None:
+    rig.controller.faults.drop_mid_upload = 1
+    outcome, _ = upload(rig)
+    assert outcome.ok, outcome.error
+    assert outcome.attempts[0].error_kind in ("connection_lost", "timeout")
+    assert_clean(rig, expect_final=True)
+
+
+def test_upload_dropping_every_time_leaves_nothing(rig: Rig) -> None:
+    rig.controller.faults.drop_mid_upload = 100
+    outcome, _ = upload(rig)
+    assert not outcome.ok
+    assert {a.error_kind for a in outcome.attempts} <= {"connection_lost", "timeout"}
+    assert_clean(rig, expect_final=False)
+
+
+def test_corrupted_read_back_is_deleted_and_retried(rig: Rig) -> None:
+    rig.controller.faults.corrupt_readback = 1
+    outcome, _ = upload(rig)
+    assert outcome.ok, outcome.error
+    assert [a.error_kind for a in outcome.attempts] == ["corrupted", None]
+    assert_clean(rig, expect_final=True)
+
+
+def test_read_back_always_corrupted_never_leaves_a_final_file(rig: Rig) -> None:
+    rig.controller.faults.corrupt_readback = 100
+    outcome, _ = upload(rig)
+    assert not outcome.ok and outcome.error_kind == "corrupted"
+    assert_clean(rig, expect_final=False)
+
+
+def test_disk_full_fails_at_once(rig: Rig) -> None:
+    rig.controller.faults.disk_full = True
+    outcome, delays = upload(rig)
+    assert not outcome.ok
+    assert outcome.error_kind == "no_space" or (
+        # RWS: the code for a full disk is UNVERIFIED; the controller's message is kept.
+        outcome.error_kind == "rejected" and "space" in (outcome.error or "")
+    )
+    assert len(outcome.attempts) == 1 and delays == []
+    assert_clean(rig, expect_final=False)
+
+
+def test_auth_failure_fails_at_once_and_hides_the_password(rig: Rig) -> None:
+    rig.controller.faults.auth_failure = True
+    outcome, delays = upload(rig)
+    assert not outcome.ok and outcome.error_kind == "auth_failed"
+    assert len(outcome.attempts) == 1 and delays == []
+    assert rig.endpoint.password not in repr(outcome)
+    assert rig.endpoint.password not in repr(rig.endpoint)
+    assert_clean(rig, expect_final=False)
+
+
+def test_slow_controller_times_out_and_is_retried(rig: Rig) -> None:
+    rig.controller.faults.slow_response_s = 0.6
+    connect = rig.connector(io_timeout_s=0.3, connect_timeout_s=0.3)
+    outcome, _ = upload(rig, connect=connect, policy=FAST_RETRY.__class__(max_attempts=2))
+    assert not outcome.ok
+    assert outcome.attempts[0].error_kind in ("timeout", "unreachable", "connection_lost")
+    assert outcome.attempts[0].result == "retrying"
+    rig.controller.faults.slow_response_s = 0.0
+    outcome, _ = upload(rig)
+    assert outcome.ok, outcome.error
+    assert_clean(rig, expect_final=True)
+
+
+def test_unsafe_names_are_refused_before_anything_is_sent(rig: Rig) -> None:
+    for name in ("../JOB42", "JOB 42", "42JOB", "JOB/42", "JOB42;rm", "", "Jöb42", "A" * 40):
+        with pytest.raises(UnsafePathError):
+            upload_module(rig.connect, rig.target(), name, VALID_MODULE, policy=FAST_RETRY)
+    with pytest.raises(UnsafePathError, match="declares MODULE"):
+        upload_module(rig.connect, rig.target(), "JOB43", VALID_MODULE, policy=FAST_RETRY)
+    assert rig.controller.events == []
+    assert not rig.home_subdir.exists()
+
+
+# --- RWS session handling ---------------------------------------------------------------------
+def test_rws_session_limit_answers_busy_and_logout_frees_a_slot(rws_rig: Rig) -> None:
+    limit = rws_rig.controller.session_limit
+    open_transports = [rws_rig.connect() for _ in range(limit)]
+    for transport in open_transports:
+        transport.connect()
+    from services.robot_gateway.transport import Busy
+
+    with pytest.raises(Busy):
+        rws_rig.connect().connect()
+    open_transports.pop().close()  # GET /logout
+    with rws_rig.connect() as transport:
+        assert transport.execution_state() == "stopped"
+    for transport in open_transports:
+        transport.close()
+
+
+def test_rws1_uses_digest_then_session_cookies(tmp_path: Path) -> None:
+    import httpx
+
+    from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, start_rig
+
+    rig = start_rig("rws1", tmp_path / "c")
+    try:
+        base = f"http://{rig.endpoint.host}:{rig.endpoint.port}"
+        first = httpx.get(f"{base}/rw/rapid/execution?json=1")
+        assert first.status_code == 401
+        assert first.headers["WWW-Authenticate"].startswith("Digest ")
+        with httpx.Client(base_url=base, auth=httpx.DigestAuth(USERNAME, PASSWORD)) as client:
+            answer = client.get("/rw/rapid/execution")  # XHTML by default
+            assert answer.status_code == 200 and 'class="ctrlexecstate"' in answer.text
+            assert {"-http-session-", "ABBCX"} <= set(client.cookies.keys())
+            # with the cookie, no new digest exchange: a client without auth gets through
+            cookies = dict(client.cookies)
+        again = httpx.get(f"{base}/rw/rapid/execution?json=1", cookies=cookies)
+        assert again.json()["_embedded"]["_state"][0]["ctrlexecstate"] == "stopped"
+        bad = httpx.get(f"{base}/rw/rapid/execution", auth=httpx.DigestAuth(USERNAME, "wrong"))
+        assert bad.status_code == 401
+    finally:
+        rig.server.stop()  # type: ignore[attr-defined]
+
+
+def test_rws2_pinning_refuses_another_certificate(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from services.robot_gateway.rws2 import Rws2Transport
+    from services.robot_gateway.transport import TlsPolicy
+    from tests.services.robot_gateway.conftest import start_rig
+
+    rig = start_rig("rws2", tmp_path / "c")
+    try:
+        wrong = replace(rig.endpoint, tls=TlsPolicy(fingerprint_sha256="00" * 32))
+        with pytest.raises(Rejected, match="not the pinned one"):
+            Rws2Transport(wrong).connect()
+        verified = replace(rig.endpoint, tls=TlsPolicy(verify=True))
+        with pytest.raises(Unreachable):  # self-signed: not trusted by the system CAs
+            Rws2Transport(verified).connect()
+        insecure = replace(rig.endpoint, tls=TlsPolicy(verify=False))
+        with Rws2Transport(insecure) as transport:
+            assert transport.execution_state() == "stopped"
+        assert rig.controller.events == []  # nothing was sent to the wrong identity
+    finally:
+        rig.server.stop()  # type: ignore[attr-defined]
+
+
+def test_typed_errors_carry_transience() -> None:
+    assert Unreachable("x").transient and ConnectionLost("x").transient
+    assert TimedOut("x").transient
+    assert not AuthFailed("x").transient and not Rejected("1", "x").transient
+    assert not NoSpace("552", "full").transient
