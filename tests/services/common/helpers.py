@@ -1,0 +1,180 @@
+"""Helpers for the job-service tests: fresh databases, a private Redis, real worker processes,
+and a realistic case made from a real scan with the engine's case generator."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import psycopg
+from alembic import command
+from alembic.config import Config
+from sqlalchemy.engine import make_url
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def wait_for(
+    predicate: Callable[[], object], timeout: float, what: str, step: float = 0.1
+) -> object:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(step)
+    raise AssertionError(f"timed out after {timeout}s waiting for {what}")
+
+
+@contextlib.contextmanager
+def fresh_postgres_database(base_url: str) -> Iterator[str]:
+    """A new empty database on the server of ``base_url``; dropped afterwards."""
+    url = make_url(base_url)
+    name = "aligner_t_" + secrets.token_hex(4)
+    admin = url.set(drivername="postgresql").render_as_string(hide_password=False)
+    with psycopg.connect(admin, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield url.set(database=name).render_as_string(hide_password=False)
+    finally:
+        with psycopg.connect(admin, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def alembic_config(url: str) -> Config:
+    cfg = Config(str(REPO_ROOT / "alembic.ini"))
+    cfg.set_main_option("script_location", str(REPO_ROOT / "migrations"))
+    cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    cfg.attributes["configure_logging"] = False
+    return cfg
+
+
+def upgrade_to_head(url: str) -> None:
+    command.upgrade(alembic_config(url), "head")
+
+
+class PrivateRedis:
+    """A redis-server of our own on a free port: restartable without touching the shared one
+    (it keeps nothing on disk, like the shared one)."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.port = free_port()
+        self.workdir = workdir
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"redis://127.0.0.1:{self.port}/0"
+
+    def start(self) -> None:
+        binary = shutil.which("redis-server")
+        assert binary, "redis-server is not installed"
+        self.proc = subprocess.Popen(
+            [binary, "--port", str(self.port), "--bind", "127.0.0.1", "--save", "",
+             "--appendonly", "no", "--dir", str(self.workdir)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        wait_for(lambda: _port_open(self.port), 10, "private redis")
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        self.proc = None
+
+
+def _port_open(port: int) -> bool:
+    try:
+        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+            return True
+    except OSError:
+        return False
+
+
+def service_env(**values: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ALIGNER_")}
+    env.update(values)
+    env["PYTHONPATH"] = str(REPO_ROOT)
+    return env
+
+
+class WorkerProcess:
+    """A real Celery worker (prefork) consuming the compute queue."""
+
+    def __init__(self, env: dict[str, str], log_path: Path, queues: str = "compute") -> None:
+        self.env = env
+        self.log_path = log_path
+        self.queues = queues
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> None:
+        log = self.log_path.open("ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "celery", "-A", "services.worker.main", "worker",
+             "-Q", self.queues, "-c", "1", "--pool", "prefork", "--without-gossip",
+             "--without-mingle", "--without-heartbeat", "-n", f"t{secrets.token_hex(3)}@%h",
+             "--loglevel", "INFO"],
+            cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        log.close()
+        wait_for(lambda: b"ready." in self.log_path.read_bytes(), 60, "celery worker ready")
+
+    def children(self) -> list[int]:
+        assert self.proc is not None
+        path = Path(f"/proc/{self.proc.pid}/task/{self.proc.pid}/children")
+        return [int(p) for p in path.read_text().split()] if path.exists() else []
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self.proc = None
+
+    def kill(self) -> None:
+        """kill -9 the whole worker (main process and pool children)."""
+        if self.proc is None:
+            return
+        for pid in [*self.children(), self.proc.pid]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        self.proc.wait(timeout=10)
+        self.proc = None
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")[-4000:]
+
+
+def write_case(scan: Path, out_dir: Path, seed: int = 7) -> tuple[Path, Path]:
+    """A realistic case from a real scan (the engine's generator): model in the machining frame,
+    trim line in another frame. Returns (model .ply, curve .csv)."""
+    from aligner_engine import cases, io
+
+    mesh, labels = cases.load_scan(scan)
+    case = cases.make_case(mesh, labels, cases.CaseSpec(seed=seed), name=scan.stem)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    model_path = out_dir / "model.ply"
+    curve_path = out_dir / "curve.csv"
+    io.write_mesh_ply(model_path, case.mesh.points, case.mesh.triangles, case.mesh.normals)
+    io.write_curve_csv(curve_path, case.curve)
+    return model_path, curve_path
