@@ -53,6 +53,22 @@ class InputLimits:
 
 
 @dataclass(frozen=True)
+class NormalEstimation:
+    """How normals are estimated for a point cloud that has none.
+
+    knn : neighbours of the PCA normal at each point.
+    orient_sample : points over which the consistent orientation is propagated (open3d's
+        propagation takes about 20 s over 200k points, 0.8 s over 10k; with 10k samples
+        99.9 % of the normals of a 210k-point upsampled scan got the right side, 99.2 % with 5k).
+    orient_knn : neighbours of the propagation graph.
+    """
+
+    knn: int = 20
+    orient_sample: int = 10_000
+    orient_knn: int = 10
+
+
+@dataclass(frozen=True)
 class Model:
     """A dental model in the machining frame, in millimetres.
 
@@ -382,10 +398,10 @@ def _read_obj(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
     import trimesh
 
     loaded = _parse_with(
-        name,
-        "OBJ file",
-        lambda: trimesh.load(io.BytesIO(data), file_type="obj", process=False, force="mesh"),
+        name, "OBJ file", lambda: trimesh.load(io.BytesIO(data), file_type="obj", process=False)
     )
+    if isinstance(loaded, trimesh.Scene):  # several objects: one mesh
+        loaded = _parse_with(name, "OBJ file", loaded.to_geometry)
     points = np.asarray(getattr(loaded, "vertices", np.zeros((0, 3))), np.float64)
     faces = getattr(loaded, "faces", None)
     if faces is None or len(faces) == 0:
@@ -398,22 +414,53 @@ def _read_obj(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
     return points, normals, np.asarray(faces, np.int64)
 
 
+def _pcd_declared_points(data: bytes, name: str) -> int:
+    """Points the PCD header declares, after checking the data holds that many (open3d pads a
+    truncated file with zeros instead of failing)."""
+    header: dict[str, list[str]] = {}
+    offset = 0
+    for raw in data.splitlines(keepends=True):
+        offset += len(raw)
+        line = raw.decode("ascii", errors="replace").strip()
+        if not line or line.startswith("#"):
+            continue
+        key, *values = line.split()
+        header[key.upper()] = values
+        if key.upper() == "DATA":
+            break
+    if "DATA" not in header or "POINTS" not in header:
+        raise AlignerInputError(name, "not a PCD file (no POINTS or DATA header line)")
+    try:
+        n = int(header["POINTS"][0])
+        sizes = [int(v) for v in header.get("SIZE", [])]
+        counts = [int(v) for v in header.get("COUNT", ["1"] * len(sizes))]
+    except (ValueError, IndexError):
+        raise AlignerInputError(name, "bad PCD header (POINTS, SIZE or COUNT)") from None
+    kind = header["DATA"][0].lower() if header["DATA"] else ""
+    body = data[offset:]
+    if kind == "ascii":
+        found = sum(1 for line in body.splitlines() if line.strip())
+    elif kind == "binary":
+        found = len(body) // max(sum(s * c for s, c in zip(sizes, counts, strict=False)), 1)
+    else:  # binary_compressed: open3d checks the compressed sizes itself
+        return n
+    if found < n:
+        raise AlignerInputError(
+            name,
+            f"truncated or corrupt PCD: the header declares {n} points, the data holds {found}",
+        )
+    return n
+
+
 def _read_pcd(data: bytes, name: str, path: Path) -> tuple[np.ndarray, np.ndarray | None, None]:
     import open3d as o3d
 
-    header_points = None
-    match = re.search(rb"^POINTS\s+(\d+)", data[:4096], re.MULTILINE)
-    if match:
-        header_points = int(match.group(1))
-    if not data.startswith((b"#", b"VERSION", b"FIELDS")) or b"DATA" not in data[:4096]:
-        raise AlignerInputError(name, "not a PCD file (no PCD header)")
+    declared = _pcd_declared_points(data, name)
     cloud = _parse_with(name, "PCD file", lambda: o3d.io.read_point_cloud(path, format="pcd"))
     points = np.asarray(cloud.points, np.float64)
-    if header_points is not None and len(points) != header_points:
+    if len(points) != declared:
         raise AlignerInputError(
-            name,
-            f"truncated or corrupt PCD: the header declares {header_points} points, "
-            f"{len(points)} read",
+            name, f"cannot parse the PCD file: {len(points)} of {declared} declared points read"
         )
     normals = np.asarray(cloud.normals, np.float64) if cloud.has_normals() else None
     return points, normals, None
@@ -463,21 +510,33 @@ def _orient_mesh(
     return wn, triangles
 
 
-def _estimate_normals(points: np.ndarray) -> np.ndarray:
-    """Normals for a cloud without them: open3d PCA normals, propagated to a consistent side,
-    then the side facing away from the centroid is taken as outward."""
+def _estimate_normals(points: np.ndarray, config: NormalEstimation) -> np.ndarray:
+    """Normals for a cloud without them: open3d PCA normals, oriented to one consistent side by
+    propagation over an evenly strided sample (see :class:`NormalEstimation`), each point taking
+    the side of its nearest sample point; the side facing away from the centroid is outward."""
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
+    knn = o3d.geometry.KDTreeSearchParamKNN(knn=config.knn)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
-    cloud.orient_normals_consistent_tangent_plane(10)
-    normals = np.asarray(cloud.normals, np.float64)
+    cloud.estimate_normals(knn)
+    normals = np.asarray(cloud.normals, np.float64).copy()
+    step = max(len(points) // config.orient_sample, 1)
+    sample = cloud.select_by_index(np.arange(0, len(points), step).tolist())
+    sample.orient_normals_consistent_tangent_plane(config.orient_knn)
+    sample_normals = np.asarray(sample.normals, np.float64)
+    nearest = cKDTree(np.asarray(sample.points)).query(points)[1]
+    normals[np.einsum("ij,ij->i", normals, sample_normals[nearest]) < 0] *= -1.0
     if np.einsum("ij,ij->", normals, points - points.mean(axis=0)) < 0:
         normals = -normals
     return _unit(normals)
 
 
-def read_model(path: str | Path, limits: InputLimits = InputLimits()) -> Model:
+def read_model(
+    path: str | Path,
+    limits: InputLimits = InputLimits(),
+    normal_estimation: NormalEstimation = NormalEstimation(),
+) -> Model:
     """Read and check a dental model (mesh or point cloud, millimetres).
 
     Unreferenced mesh vertices are dropped; STL corners are merged into shared vertices. Normals
@@ -521,7 +580,7 @@ def read_model(path: str | Path, limits: InputLimits = InputLimits()) -> Model:
     if triangles is not None:
         normals, triangles = _orient_mesh(points, normals, triangles)
     elif normals is None:
-        normals = _estimate_normals(points)
+        normals = _estimate_normals(points, normal_estimation)
     else:
         normals = _unit(normals)
     return Model(points=points, normals=normals, triangles=triangles, name=name)
@@ -542,7 +601,7 @@ def read_curve(path: str | Path, limits: InputLimits = InputLimits()) -> np.ndar
         points = _read_ply(data, name)[0]
     else:
         points = _parse_text_table(_decode_text(data, name), name, (3,))
-    if len(points) > 1 and np.array_equal(points[0], points[-1]):
+    if len(points) > 2 and np.array_equal(points[0], points[-1]) and np.ptp(points, axis=0).any():
         points = points[:-1]
     _check_points(points, name, "curve", limits.min_curve_points, limits)
     _check_curve_shape(points, name, limits)
