@@ -22,9 +22,10 @@ import datetime as dt
 import hashlib
 import random
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
+from typing import Any
 
 from services.robot_gateway import paths
 from services.robot_gateway.transport import (
@@ -103,52 +104,72 @@ def no_lock() -> Iterator[None]:
     yield
 
 
-def prepare(module_name: str, text: str, target: UploadTarget) -> tuple[str, str, bytes]:
-    """Checks done before anything is sent: (final path, temp path, bytes).
+@dataclass(frozen=True)
+class PreparedFile:
+    name: str
+    final_path: str
+    temp_path: str
+    data: bytes
+    sha256: str
+
+
+def prepare(modules: Sequence[tuple[str, str]], target: UploadTarget) -> list[PreparedFile]:
+    """Checks done before anything is sent; ``modules`` = (module name, text), main first.
 
     Raises UnsafePathError for a module name that is not a RAPID identifier, a text whose
-    MODULE header names another module, or a remote directory that could escape.
+    MODULE header names another module, a bad task name or a remote directory that could
+    escape.
     """
-    paths.check_rapid_identifier(module_name)
-    declared = paths.module_name_of(text)
-    if declared != module_name:
-        raise paths.UnsafePathError(
-            f"the module text declares MODULE {declared!r}, not {module_name!r}"
-        )
+    if not modules:
+        raise paths.UnsafePathError("no module to upload")
     paths.check_rapid_identifier(target.rapid_task, what="RAPID task")
-    final_path, temp_path = paths.module_paths(target.remote_dir, module_name)
-    return final_path, temp_path, text.encode("utf-8")
+    prepared = []
+    for name, text in modules:
+        paths.check_rapid_identifier(name)
+        declared = paths.module_name_of(text)
+        if declared != name:
+            raise paths.UnsafePathError(
+                f"the module text declares MODULE {declared!r}, not {name!r}"
+            )
+        final_path, temp_path = paths.module_paths(target.remote_dir, name)
+        data = text.encode("utf-8")
+        prepared.append(PreparedFile(name, final_path, temp_path, data, sha256_hex(data)))
+    return prepared
+
+
+def _put_verified(transport: ControllerTransport, remote_dir: str, file: PreparedFile) -> None:
+    """Steps 2-4 for one file."""
+    final_name = file.final_path.rsplit("/", 1)[-1]
+    try:
+        transport.put_file(file.temp_path, file.data)
+        if sha256_hex(transport.read_file(file.temp_path)) != file.sha256:
+            raise Corrupted(f"read-back of {file.temp_path} differs from the module sent")
+        if any(e.name == final_name for e in transport.list_dir(remote_dir or ".")):
+            transport.delete(file.final_path)
+        transport.rename(file.temp_path, final_name)
+    except TransportError:
+        with contextlib.suppress(TransportError):
+            transport.delete(file.temp_path)
+        raise
+    if sha256_hex(transport.read_file(file.final_path)) != file.sha256:
+        with contextlib.suppress(TransportError):
+            transport.delete(file.final_path)
+        raise Corrupted(f"read-back of {file.final_path} after the rename differs")
 
 
 def _one_attempt(
-    transport: ControllerTransport,
-    target: UploadTarget,
-    final_path: str,
-    temp_path: str,
-    data: bytes,
-    digest: str,
+    transport: ControllerTransport, target: UploadTarget, files: Sequence[PreparedFile]
 ) -> str | None:
-    """Steps 1-5 on an open transport; returns the controller's load answer (or None)."""
+    """Steps 1-5 on an open transport; returns the controller's load answer (or None).
+
+    Part modules go first and the main module last, so the main never names a part that is
+    not there yet; only the main is loaded (it loads its parts itself).
+    """
     remote_dir = paths.check_remote_dir(target.remote_dir)
-    final_name = final_path.rsplit("/", 1)[-1]
     if remote_dir not in ("", "/"):
         transport.make_dir(remote_dir)
-    try:
-        transport.put_file(temp_path, data)
-        if sha256_hex(transport.read_file(temp_path)) != digest:
-            raise Corrupted(f"read-back of {temp_path} differs from the module sent")
-        listing_dir = remote_dir or "."
-        if any(e.name == final_name for e in transport.list_dir(listing_dir)):
-            transport.delete(final_path)
-        transport.rename(temp_path, final_name)
-    except TransportError:
-        with contextlib.suppress(TransportError):
-            transport.delete(temp_path)
-        raise
-    if sha256_hex(transport.read_file(final_path)) != digest:
-        with contextlib.suppress(TransportError):
-            transport.delete(final_path)
-        raise Corrupted(f"read-back of {final_path} after the rename differs")
+    for file in [*files[1:], files[0]]:
+        _put_verified(transport, remote_dir, file)
     if not target.load:
         return None
     if not transport.can_load:
@@ -158,7 +179,7 @@ def _one_attempt(
         raise Busy(f"RAPID execution is {state}; not loading over a running program")
     transport.request_mastership()
     try:
-        return transport.load_module(final_path, target.rapid_task, replace=True)
+        return transport.load_module(files[0].final_path, target.rapid_task, replace=True)
     finally:
         with contextlib.suppress(TransportError):
             transport.release_mastership()
@@ -169,6 +190,16 @@ def upload_module(
     target: UploadTarget,
     module_name: str,
     text: str,
+    **kwargs: Any,
+) -> UploadOutcome:
+    """:func:`upload_modules` for a program of one module."""
+    return upload_modules(connect, target, [(module_name, text)], **kwargs)
+
+
+def upload_modules(
+    connect: Callable[[], ControllerTransport],
+    target: UploadTarget,
+    modules: Sequence[tuple[str, str]],
     *,
     policy: RetryPolicy | None = None,
     lock: Callable[[], AbstractContextManager[object]] = no_lock,
@@ -176,21 +207,22 @@ def upload_module(
     sleep: Callable[[float], None] = time.sleep,
     rng: random.Random | None = None,
 ) -> UploadOutcome:
-    """Upload (and load) one module, retrying transient failures. Never raises a
-    TransportError: the outcome and its attempt records say what happened. Raises
-    UnsafePathError before anything is sent when the names are unsafe."""
+    """Upload (and load) a program: (name, text) pairs, main module first. Retries
+    transient failures. Never raises a TransportError: the outcome and its attempt records
+    say what happened. Raises UnsafePathError before anything is sent for unsafe names."""
     policy = policy or RetryPolicy()
     rng = rng or random.Random()
-    final_path, temp_path, data = prepare(module_name, text, target)
-    digest = sha256_hex(data)
-    outcome = UploadOutcome(ok=False, remote_path=final_path, sha256=digest)
+    files = prepare(modules, target)
+    main = files[0]
+    total = sum(len(f.data) for f in files)
+    outcome = UploadOutcome(ok=False, remote_path=main.final_path, sha256=main.sha256)
     for attempt in range(1, policy.max_attempts + 1):
         record = AttemptRecord(
             attempt=attempt,
             protocol=target.protocol,
-            remote_path=final_path,
-            sha256=digest,
-            bytes=len(data),
+            remote_path=main.final_path,
+            sha256=main.sha256,
+            bytes=total,
             started_at=dt.datetime.now(dt.UTC),
         )
         start = time.perf_counter()
@@ -199,9 +231,7 @@ def upload_module(
             with lock():
                 transport = connect()
                 with transport:
-                    record.controller_answer = _one_attempt(
-                        transport, target, final_path, temp_path, data, digest
-                    )
+                    record.controller_answer = _one_attempt(transport, target, files)
         except TransportError as exc:
             error = exc
         record.duration_s = time.perf_counter() - start
@@ -220,16 +250,18 @@ def upload_module(
         if error is None:
             return outcome
         if record.result == "failed":
-            _remove_temp(connect, temp_path)
+            _remove_temps(connect, [f.temp_path for f in files])
             return outcome
         sleep(policy.delay(attempt, rng))
     return outcome
 
 
-def _remove_temp(connect: Callable[[], ControllerTransport], temp_path: str) -> None:
-    """After the last failed attempt: delete a partial temporary file a dropped connection may
-    have left (best effort; the next upload of this module overwrites it anyway)."""
+def _remove_temps(connect: Callable[[], ControllerTransport], temp_paths: list[str]) -> None:
+    """After the last failed attempt: delete partial temporary files a dropped connection may
+    have left (best effort; the next upload of the module overwrites them anyway)."""
     with contextlib.suppress(TransportError):
         transport = connect()
         with transport:
-            transport.delete(temp_path)
+            for temp_path in temp_paths:
+                with contextlib.suppress(TransportError):
+                    transport.delete(temp_path)

@@ -1,0 +1,392 @@
+"""The gateway's service layer: controller records, connecting to one, sending a job.
+
+Routes, CLI commands and the Celery task call these; repositories query, this module commits.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import re
+from collections.abc import Callable
+from contextlib import AbstractContextManager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from sqlalchemy.orm import Session
+
+from services.common import jobs
+from services.common.models import Controller, Job, Upload
+from services.common.repositories import artifacts as artifacts_repo
+from services.common.repositories import controllers as controllers_repo
+from services.common.repositories import uploads as uploads_repo
+from services.common.storage import ArtifactStore
+from services.robot_gateway import paths
+from services.robot_gateway.credentials import load_credentials
+from services.robot_gateway.locks import file_controller_lock, redis_controller_lock
+from services.robot_gateway.settings import GatewaySettings
+from services.robot_gateway.transport import (
+    ControllerStatus,
+    ControllerTransport,
+    Endpoint,
+    RemoteEntry,
+    TlsPolicy,
+)
+from services.robot_gateway.uploader import (
+    AttemptRecord,
+    RetryPolicy,
+    UploadOutcome,
+    UploadTarget,
+    upload_modules,
+)
+
+log = logging.getLogger(__name__)
+
+PROTOCOLS = ("ftp", "sftp", "rws1", "rws2")
+DEFAULT_REMOTE_DIRS = {
+    "ftp": "/HOME/trim",
+    "sftp": "/HOME/trim",
+    "rws1": "$home/trim",
+    "rws2": "$home/trim",
+}
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}\Z")
+_HOST = re.compile(r"[A-Za-z0-9_.:\[\]-]{1,255}\Z")
+_ENV_VAR = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,127}\Z")
+
+
+class ControllerError(ValueError):
+    """A controller request that cannot be done (unknown name, duplicate, bad record)."""
+
+
+class ControllerSpec(BaseModel):
+    """A controller record as an admin gives it (API body, ``aligner controllers add``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str
+    protocol: Literal["ftp", "sftp", "rws1", "rws2"]
+    host: str
+    port: int = Field(ge=1, le=65535)
+    remote_dir: str | None = None  # default per protocol
+    rapid_task: str = "T_ROB1"
+    load_after_upload: bool | None = None  # default: True for RWS, False for FTP/SFTP
+    tls_verify: Literal["verify", "insecure", "pinned"] = "verify"
+    tls_fingerprint_sha256: str | None = None
+    username_env: str | None = None
+    password_env: str | None = None
+    secrets_file: str | None = None
+    connect_timeout_s: float = Field(default=5.0, gt=0, le=120)
+    io_timeout_s: float = Field(default=30.0, gt=0, le=600)
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        if not _NAME.match(value):
+            raise ValueError("name: letters, digits, '.', '_' or '-', at most 64")
+        return value
+
+    @field_validator("host")
+    @classmethod
+    def _host(cls, value: str) -> str:
+        if not _HOST.match(value):
+            raise ValueError("host: a host name or IP address")
+        return value
+
+    @field_validator("rapid_task")
+    @classmethod
+    def _task(cls, value: str) -> str:
+        try:
+            return paths.check_rapid_identifier(value, what="RAPID task")
+        except paths.UnsafePathError as exc:
+            raise ValueError(str(exc)) from exc
+
+    @field_validator("username_env", "password_env")
+    @classmethod
+    def _env(cls, value: str | None) -> str | None:
+        if value is not None and not _ENV_VAR.match(value):
+            raise ValueError(f"{value!r} is not an environment variable name")
+        return value
+
+    @field_validator("tls_fingerprint_sha256")
+    @classmethod
+    def _fingerprint(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        hex_digits = value.replace(":", "").strip().lower()
+        if not re.fullmatch(r"[0-9a-f]{64}", hex_digits):
+            raise ValueError("tls_fingerprint_sha256: 64 hex digits (SHA-256), ':' allowed")
+        return hex_digits
+
+    @model_validator(mode="after")
+    def _defaults(self) -> ControllerSpec:
+        if self.remote_dir is None:
+            self.remote_dir = DEFAULT_REMOTE_DIRS[self.protocol]
+        try:
+            self.remote_dir = paths.check_remote_dir(self.remote_dir)
+        except paths.UnsafePathError as exc:
+            raise ValueError(str(exc)) from exc
+        if self.load_after_upload is None:
+            self.load_after_upload = self.protocol in ("rws1", "rws2")
+        if self.load_after_upload and self.protocol not in ("rws1", "rws2"):
+            raise ValueError(f"{self.protocol} cannot load modules; use --no-load")
+        if self.tls_verify == "pinned" and not self.tls_fingerprint_sha256:
+            raise ValueError("tls_verify 'pinned' needs tls_fingerprint_sha256")
+        if self.tls_fingerprint_sha256 and self.tls_verify != "pinned":
+            self.tls_verify = "pinned"
+        return self
+
+
+def add_controller(session: Session, spec: ControllerSpec) -> Controller:
+    if controllers_repo.get_by_name(session, spec.name) is not None:
+        raise ControllerError(f"controller {spec.name!r} exists already")
+    row = Controller(**spec.model_dump())
+    session.add(row)
+    session.commit()
+    return row
+
+
+def require_controller(session: Session, name: str) -> Controller:
+    row = controllers_repo.get_by_name(session, name)
+    if row is None:
+        raise ControllerError(f"no controller named {name!r}")
+    return row
+
+
+def endpoint_of(row: Controller) -> Endpoint:
+    """The record + its credentials (env vars or secrets file) -> an Endpoint."""
+    creds = load_credentials(
+        username_env=row.username_env,
+        password_env=row.password_env,
+        secrets_file=row.secrets_file,
+    )
+    tls = TlsPolicy(
+        verify=row.tls_verify == "verify",
+        fingerprint_sha256=row.tls_fingerprint_sha256 if row.tls_verify == "pinned" else None,
+    )
+    return Endpoint(
+        host=row.host,
+        port=row.port,
+        username=creds.username,
+        password=creds.password,
+        connect_timeout_s=row.connect_timeout_s,
+        io_timeout_s=row.io_timeout_s,
+        tls=tls,
+    )
+
+
+def transport_class(protocol: str) -> type[ControllerTransport]:
+    if protocol == "ftp":
+        from services.robot_gateway.ftp import FtpTransport
+
+        return FtpTransport
+    if protocol == "sftp":
+        from services.robot_gateway.sftp import SftpTransport
+
+        return SftpTransport
+    if protocol == "rws1":
+        from services.robot_gateway.rws1 import Rws1Transport
+
+        return Rws1Transport
+    if protocol == "rws2":
+        from services.robot_gateway.rws2 import Rws2Transport
+
+        return Rws2Transport
+    raise ControllerError(f"unknown protocol {protocol!r}")
+
+
+@dataclass(frozen=True)
+class ControllerCheck:
+    """What ``controllers test`` reports."""
+
+    ok: bool
+    status: ControllerStatus | None
+    entries: list[RemoteEntry]
+    error_kind: str | None = None
+    error: str | None = None
+
+
+def check_controller(session: Session, name: str) -> ControllerCheck:
+    """Connect, list the remote directory, read the controller state."""
+    from services.robot_gateway.credentials import CredentialsError
+    from services.robot_gateway.transport import TransportError
+
+    row = require_controller(session, name)
+    try:
+        transport = transport_class(row.protocol)(endpoint_of(row))
+        with transport:
+            status = transport.status()
+            try:
+                entries = transport.list_dir(row.remote_dir)
+            except TransportError:
+                entries = []  # the directory is made on the first upload
+    except CredentialsError as exc:
+        return ControllerCheck(False, None, [], "credentials", str(exc))
+    except TransportError as exc:
+        return ControllerCheck(False, None, [], exc.kind, str(exc))
+    row.last_contact_at = dt.datetime.now(dt.UTC)
+    session.commit()
+    return ControllerCheck(True, status, entries)
+
+
+# --- sending a job --------------------------------------------------------------------------
+
+
+class NotEligibleError(Exception):
+    """The job must not go to a robot (state, registration status, approval)."""
+
+
+def check_eligible(job: Job) -> None:
+    """Only ``ready``/``uploading`` jobs whose registration is ``ok`` or that an operator
+    approved; a failed or unreviewed job never reaches a robot."""
+    if job.state not in ("ready", "uploading"):
+        raise NotEligibleError(f"job {job.id} is {job.state}, not ready")
+    if job.registration_status != "ok" and not job.approved_by:
+        raise NotEligibleError(
+            f"job {job.id} registration is {job.registration_status} and nobody approved it"
+        )
+    if not job.controller:
+        raise NotEligibleError(f"job {job.id} names no controller")
+
+
+def job_modules(session: Session, store: ArtifactStore, job: Job) -> list[tuple[str, str]]:
+    """The job's RAPID modules (name, text), main first, from its toolpath artifacts."""
+    names = list(job.toolpath.modules) if job.toolpath is not None else []
+    if not names:
+        raise NotEligibleError(f"job {job.id} has no RAPID module")
+    modules = []
+    for name in names:
+        artifact = artifacts_repo.get(session, job.id, f"{name}.mod")
+        if artifact is None:
+            raise NotEligibleError(f"job {job.id} has no artifact {name}.mod")
+        modules.append((name, store.get(artifact.storage_key).decode("utf-8")))
+    return modules
+
+
+def controller_lock(
+    settings: GatewaySettings, controller: str
+) -> Callable[[], AbstractContextManager[object]]:
+    url = settings.redis_lock_url
+    if url:
+        return lambda: redis_controller_lock(
+            url, controller, settings.lock_ttl_s, settings.lock_wait_s
+        )
+    directory = Path(settings.data_dir) / "locks"
+    return lambda: file_controller_lock(directory, controller, settings.lock_wait_s)
+
+
+def record_attempt(
+    session: Session, job_id: str, controller_id: int, record: AttemptRecord
+) -> Upload:
+    previous = len(
+        [u for u in uploads_repo.for_job(session, job_id) if u.controller_id == controller_id]
+    )
+    row = Upload(
+        job_id=job_id,
+        controller_id=controller_id,
+        attempt=previous + 1,
+        protocol=record.protocol,
+        remote_path=record.remote_path,
+        sha256=record.sha256,
+        bytes=record.bytes,
+        started_at=record.started_at,
+        finished_at=record.started_at + dt.timedelta(seconds=record.duration_s),
+        duration_s=record.duration_s,
+        result=record.result,
+        error_kind=record.error_kind,
+        error=record.error,
+        controller_answer=record.controller_answer,
+    )
+    session.add(row)
+    session.commit()
+    return row
+
+
+def send_job(
+    sessions: Callable[[], Session],
+    store: ArtifactStore,
+    settings: GatewaySettings,
+    job_id: str,
+    *,
+    sleep: Callable[[float], None] | None = None,
+) -> tuple[str, UploadOutcome | None]:
+    """The whole upload of one job; returns (what happened, outcome).
+
+    ``"refused"``: not eligible, nothing sent (the job is failed if it was uploading);
+    ``"done"``; ``"retry"``: transient failure, job back to ``ready`` (caller re-sends later);
+    ``"failed"``.
+    """
+    import time
+
+    with sessions() as session:
+        job = jobs.require_job(session, job_id)
+        try:
+            check_eligible(job)
+            controller = require_controller(session, job.controller or "")
+            modules = job_modules(session, store, job)
+            target = UploadTarget(
+                controller=controller.name,
+                protocol=controller.protocol,
+                remote_dir=controller.remote_dir,
+                rapid_task=controller.rapid_task,
+                load=controller.load_after_upload,
+            )
+            endpoint = endpoint_of(controller)
+        except (NotEligibleError, ControllerError, ValueError) as exc:
+            log.warning("job %s not sent: %s", job_id, exc)
+            if job.state == "uploading":
+                jobs.mark_upload_finished(session, job_id, False, str(exc), final=True)
+            return "refused", None
+        controller_id = controller.id
+        cls = transport_class(controller.protocol)
+        jobs.mark_upload_started(session, job_id)
+
+    policy = RetryPolicy(
+        max_attempts=settings.upload_retry_attempts,
+        base_delay_s=settings.upload_backoff_base_s,
+        max_delay_s=settings.upload_backoff_max_s,
+        jitter=settings.upload_backoff_jitter,
+    )
+
+    def on_attempt(record: AttemptRecord) -> None:
+        with sessions() as session:
+            record_attempt(session, job_id, controller_id, record)
+
+    try:
+        outcome = upload_modules(
+            lambda: cls(endpoint),
+            target,
+            modules,
+            policy=policy,
+            lock=controller_lock(settings, target.controller),
+            on_attempt=on_attempt,
+            sleep=sleep or time.sleep,
+        )
+    except paths.UnsafePathError as exc:
+        with sessions() as session:
+            jobs.mark_upload_finished(session, job_id, False, str(exc), final=True)
+        return "refused", None
+    with sessions() as session:
+        if outcome.ok:
+            row = controllers_repo.get_by_name(session, target.controller)
+            if row is not None:
+                row.last_contact_at = dt.datetime.now(dt.UTC)
+            jobs.mark_upload_finished(session, job_id, True, None)
+            return "done", outcome
+        last = outcome.attempts[-1] if outcome.attempts else None
+        transient = (
+            last is not None
+            and last.result == "failed"
+            and outcome.error_kind
+            in ("unreachable", "timeout", "connection_lost", "busy", "corrupted")
+        )
+        job = jobs.mark_upload_finished(
+            session,
+            job_id,
+            False,
+            outcome.error,
+            final=not transient,
+            max_attempts=settings.upload_max_attempts,
+        )
+        return ("retry" if job.state == "ready" else "failed"), outcome
