@@ -1,0 +1,117 @@
+"""Tool frames along the loop and the free rotation about the tool axis.
+
+Per point (paper, "Tool path generation"): e1 = tool axis (the outward surface normal, tilted
+where needed), e2 = the curve tangent made orthogonal to e1, e3 = e1 × e2. Because the cutter
+is rotationally symmetric the rotation about e1 is free. Tying e2 to the tangent makes the
+frame turn a full revolution around the arch, i.e. the robot would spin the workpiece once
+around per loop. Instead (``twist_mode="min_rotation"``) e2 is carried along the loop by
+parallel transport (the rotation-minimising frame: no spin about the axis from one point to the
+next), the small mismatch left after one turn of the closed loop (holonomy) is spread evenly so
+the frame is continuous across the seam, and one constant angle about the axis is chosen so the
+frames stay as close as possible to their mean (the workpiece turns least overall).
+
+The RAPID tool frame (TCP frame) follows ABB's convention: z points out of the spindle into the
+work, i.e. z = -e1; x = e2; y = z × x = -e3.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return np.asarray(v / np.linalg.norm(v, axis=-1, keepdims=True), dtype=np.float64)
+
+
+def closed_tangents(points: np.ndarray) -> np.ndarray:
+    """Unit tangents (n, 3) of a closed loop by central differences."""
+    return _unit(np.roll(points, -1, axis=0) - np.roll(points, 1, axis=0))
+
+
+def orthogonalise(vectors: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    """Components of vectors (n, 3) orthogonal to unit axes (n, 3), normalised."""
+    return _unit(vectors - np.einsum("ij,ij->i", vectors, axes)[:, None] * axes)
+
+
+def _rotate_about(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rodrigues rotation of v (n, 3) about unit axis (n, 3) by angle (n,) radians."""
+    c, s = np.cos(angle)[:, None], np.sin(angle)[:, None]
+    k_dot = np.einsum("ij,ij->i", axis, v)[:, None]
+    return np.asarray(v * c + np.cross(axis, v) * s + axis * k_dot * (1 - c))
+
+
+def _transport(x: np.ndarray, a_from: np.ndarray, a_to: np.ndarray) -> np.ndarray:
+    """x (3,) ⟂ a_from carried to be ⟂ a_to by the smallest rotation taking a_from to a_to:
+    R = I + [v]x + [v]x² / (1 + c), v = a_from × a_to, c = a_from · a_to."""
+    v = np.cross(a_from, a_to)
+    c = float(np.dot(a_from, a_to))
+    vx = np.cross(v, x)
+    y = x + vx + np.cross(v, vx) / (1.0 + c)
+    y = y - np.dot(y, a_to) * a_to  # against rounding
+    return np.asarray(y / np.linalg.norm(y))
+
+
+def min_rotation_x_axes(axes: np.ndarray, tangents: np.ndarray, arc_mm: np.ndarray) -> np.ndarray:
+    """Tool x-axes (n, 3) ⟂ axes with no spin about the axis between neighbours, closed.
+
+    Starts from the tangent at point 0, transports around the loop, then spreads the holonomy
+    angle linearly in arc length so the last frame joins the first without a jump.
+    """
+    n = len(axes)
+    x = np.empty_like(axes)
+    x[0] = orthogonalise(tangents[:1], axes[:1])[0]
+    for i in range(1, n):
+        x[i] = _transport(x[i - 1], axes[i - 1], axes[i])
+    back = _transport(x[-1], axes[-1], axes[0])  # x[0] as the loop brings it back
+    holonomy = np.arctan2(np.dot(np.cross(back, x[0]), axes[0]), np.dot(back, x[0]))
+    total = arc_mm[-1]
+    return _rotate_about(x, axes, holonomy * arc_mm[:-1] / total)
+
+
+def best_twist_offset(axes: np.ndarray, x_axes: np.ndarray, steps: int = 72) -> np.ndarray:
+    """x_axes rotated by the one angle about their own axes that keeps the frames closest to
+    their chordal mean (maximises |Σ R_i|_F over ``steps`` angles); returns (n, 3)."""
+    best = x_axes
+    best_score = -np.inf
+    for psi in np.linspace(0.0, 2 * np.pi, steps, endpoint=False):
+        xr = _rotate_about(x_axes, axes, np.full(len(axes), psi))
+        R = np.stack([xr, np.cross(axes, xr), axes], axis=2)
+        score = float(np.linalg.norm(R.sum(axis=0)))
+        if score > best_score + 1e-9:
+            best, best_score = xr, score
+    return best
+
+
+def tcp_rotations(axes: np.ndarray, x_axes: np.ndarray) -> np.ndarray:
+    """RAPID TCP frame rotations (n, 3, 3) in model coordinates: columns x = e2, y = -e3,
+    z = -e1 (into the work)."""
+    z = -axes
+    y = np.cross(z, x_axes)
+    return np.stack([x_axes, y, z], axis=2)
+
+
+def rotations_to_quaternions(R: np.ndarray) -> np.ndarray:
+    """Quaternions (n, 4) [w, x, y, z] of rotations (n, 3, 3), normalised, consecutive ones in
+    the same hemisphere (q and -q are the same rotation; no sign flips along the path)."""
+    xyzw = Rotation.from_matrix(R).as_quat()
+    q = np.column_stack([xyzw[:, 3], xyzw[:, :3]])
+    if q[0, 0] < 0:
+        q[0] = -q[0]
+    for i in range(1, len(q)):
+        if np.dot(q[i], q[i - 1]) < 0:
+            q[i] = -q[i]
+    return np.asarray(q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+def turn_angles_deg(R: np.ndarray) -> np.ndarray:
+    """Angle (deg) of the relative rotation between consecutive frames R (n, 3, 3) -> (n - 1,):
+    how far the robot turns the workpiece (or the tool) from one target to the next."""
+    rel = np.einsum("nji,njk->nik", R[:-1], R[1:])
+    return np.asarray(np.rad2deg(Rotation.from_matrix(rel).magnitude()))
+
+
+def axis_angles_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angles (deg) between unit vectors a (n, 3) and b (n, 3)."""
+    cross = np.linalg.norm(np.cross(a, b), axis=1)
+    return np.asarray(np.rad2deg(np.arctan2(cross, np.einsum("ij,ij->i", a, b))))

@@ -1,0 +1,409 @@
+"""From a trim line on the model to tool poses: ``plan_toolpath``.
+
+Steps (issue 3, paper "Tool path generation"): check the curve lies on the model; resample at
+uniform arc length; smooth it while staying on the surface; surface normals (smoothed) as tool
+axes; TCP p_t = p_h + x·n + y·m; interference of cutter and holder with the model grown by the
+sheet thickness, cleared by the smallest tilt within the cone, spread along the loop and checked
+again; the bounded orientation rate; tool frames with the free rotation about the axis chosen to
+turn the workpiece least; lead-in / lead-out; cycle time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from scipy.ndimage import convolve1d, maximum_filter1d
+from scipy.spatial.transform import Rotation
+
+from aligner_engine.cell import CellProfile
+from aligner_engine.errors import AlignerInputError, PathPlanningError
+from aligner_engine.io import Model
+from aligner_engine.toolpath.cycle_time import CycleTime, estimate_cycle_time
+from aligner_engine.toolpath.frames import (
+    axis_angles_deg,
+    best_twist_offset,
+    closed_tangents,
+    min_rotation_x_axes,
+    orthogonalise,
+    rotations_to_quaternions,
+    tcp_rotations,
+    turn_angles_deg,
+)
+from aligner_engine.toolpath.interference import ToolShape, interfering_points
+from aligner_engine.toolpath.leads import APPROACH, RETRACT, plan_leads
+from aligner_engine.toolpath.smoothing import (
+    closed_arc_length,
+    polyline_deviation,
+    resample_closed,
+    smooth_closed,
+    smooth_directions,
+)
+from aligner_engine.toolpath.surface import Surface
+
+
+@dataclass(frozen=True)
+class ToolpathConfig:
+    """Tunables of the path planner (cell-independent).
+
+    spacing_mm : arc-length step of the resampled loop (issue 3: 0.5 mm).
+    on_surface_tolerance_mm : a curve point farther than this from the model is off the model.
+    max_off_surface_fraction : up to this fraction of off-model points (outliers) are dropped
+        and counted in the summary; more and the curve is rejected as not on the model.
+    max_gap_mm : largest allowed gap between consecutive kept curve points (closing included).
+    curve_smoothing_sigma_mm / curve_smoothing_rounds : Gaussian smoothing along the loop, each
+        round followed by a projection back onto the surface.
+    max_curve_deviation_mm : the smoothed loop may differ from the input by at most this.
+    normal_smoothing_sigma_mm : Gaussian smoothing of the surface normals along the loop.
+    max_axis_rate_deg_per_mm : bound on the tool-axis turn per mm of path (12°/mm is 264°/s at
+        22 mm/s, within the 500°/s v_ori of the speeddata); max_rate_rounds : passes of
+        interference-aware axis smoothing used to meet it.
+    tilt_cone_deg / tilt_step_deg / tilt_directions : tilt search for interfering poses
+        (smallest angle from the normal, in steps, over this many directions around it).
+    tilt_spread_sigma_mm : how far along the loop a tilt is blended into its neighbours.
+    max_tilt_rounds : check → tilt → spread rounds before giving up.
+    kerf_margin_mm / kerf_radius_mm : what the cut removes on purpose (see interference.py):
+        material inside the grown tool that rises at most kerf_margin_mm above the tangent
+        plane at the cut point, or lies within kerf_radius_mm of it (default: cut depth 2 mm +
+        sheet 0.75 mm, the engaged flute height), is the kerf, not interference.
+    interference_sample_spacing_mm : surface sampling of a mesh for the interference check.
+    twist_mode : "min_rotation" (free rotation used to turn the workpiece least) or "tangent"
+        (the paper's e2 = tangent, for comparison).
+    twist_offset_steps : angles tried for the constant twist offset.
+    """
+
+    spacing_mm: float = 0.5
+    on_surface_tolerance_mm: float = 0.5
+    max_off_surface_fraction: float = 0.1
+    max_gap_mm: float = 10.0
+    curve_smoothing_sigma_mm: float = 0.5
+    curve_smoothing_rounds: int = 2
+    max_curve_deviation_mm: float = 0.5
+    normal_smoothing_sigma_mm: float = 3.0
+    max_axis_rate_deg_per_mm: float = 12.0
+    max_rate_rounds: int = 30
+    tilt_cone_deg: float = 30.0
+    tilt_step_deg: float = 1.0
+    tilt_directions: int = 16
+    tilt_spread_sigma_mm: float = 2.0
+    max_tilt_rounds: int = 12
+    kerf_margin_mm: float = 0.5
+    kerf_radius_mm: float = 2.75
+    interference_sample_spacing_mm: float = 0.4
+    twist_mode: Literal["min_rotation", "tangent"] = "min_rotation"
+    twist_offset_steps: int = 72
+
+
+@dataclass(frozen=True)
+class ToolPath:
+    """The planned program targets, in the model (work object) frame, mm.
+
+    positions : (k, 3) TCP positions; quaternions : (k, 4) TCP frame [w, x, y, z] (z = -axis);
+    axes : (k, 3) tool axis e1 (out of the surface); normals : (k, 3) surface normal at the cut
+    point; curve_points : (k, 3) the cut point p_h on the smoothed loop; tilt_deg : (k,) angle
+    between axis and normal; kinds : role of each target (approach, plunge, cut, overlap,
+    retract); speed_mm_s : (k,) speed of the move ending at each target; loop_index : (k,) loop
+    pose of each target. loop_points : (n, 3) the smoothed loop. summary : numbers for reports.
+    """
+
+    positions: np.ndarray
+    quaternions: np.ndarray
+    axes: np.ndarray
+    normals: np.ndarray
+    curve_points: np.ndarray
+    tilt_deg: np.ndarray
+    kinds: tuple[str, ...]
+    speed_mm_s: np.ndarray
+    loop_index: np.ndarray
+    loop_points: np.ndarray
+    cycle_time: CycleTime
+    summary: dict[str, Any]
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+
+def _check_curve(curve: np.ndarray) -> np.ndarray:
+    curve = np.asarray(curve, dtype=np.float64)
+    if curve.ndim != 2 or curve.shape[1] != 3 or len(curve) < 8:
+        raise AlignerInputError("curve", f"must be (n ≥ 8, 3) points, got shape {curve.shape}")
+    if not np.isfinite(curve).all():
+        raise AlignerInputError("curve", "contains NaN or infinite coordinates")
+    return curve
+
+
+def _spread(W: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Blend tilt rotation vectors W (n, 3) into their neighbours along the loop: a peak-1
+    Gaussian window summed, clipped to the largest tilt nearby (so a tilt is kept at its
+    pose and fades out around it, never grows)."""
+    half = max(1, int(np.ceil(3 * sigma_samples)))
+    g = np.exp(-0.5 * (np.arange(-half, half + 1) / max(sigma_samples, 1e-9)) ** 2)
+    S = convolve1d(W, g, axis=0, mode="wrap")
+    mag = np.linalg.norm(W, axis=1)
+    cap = maximum_filter1d(mag, size=2 * half + 1, mode="wrap")
+    smag = np.linalg.norm(S, axis=1)
+    scale = np.where(smag > cap, cap / np.maximum(smag, 1e-12), 1.0)
+    return np.asarray(S * scale[:, None])
+
+
+def _axes_from_tilts(normals: np.ndarray, W: np.ndarray, cone_rad: float) -> np.ndarray:
+    # Only the component of W across the normal tilts the axis; clip to the cone.
+    Wp = W - np.einsum("ij,ij->i", W, normals)[:, None] * normals
+    ang = np.linalg.norm(Wp, axis=1)
+    Wp = Wp * np.where(ang > cone_rad, cone_rad / np.maximum(ang, 1e-12), 1.0)[:, None]
+    return np.asarray(Rotation.from_rotvec(Wp).apply(normals))
+
+
+def plan_toolpath(
+    model: Model | Surface,
+    curve_on_model: np.ndarray,
+    cell: CellProfile,
+    config: ToolpathConfig = ToolpathConfig(),
+) -> ToolPath:
+    """Plan the trimming targets for a trim line on the model.
+
+    model : the model (machining frame) or a Surface already built on it (reuse across calls).
+    curve_on_model : (n, 3) float64 closed trim line in the model frame (the registered curve).
+    Raises AlignerInputError when the curve is not on the model, PathPlanningError (with the
+    loop indices) when interference cannot be cleared within the cone or the orientation rate
+    bound cannot be met. Never returns an unsafe path.
+    """
+    surface = (
+        model
+        if isinstance(model, Surface)
+        else Surface(model, config.interference_sample_spacing_mm)
+    )
+    curve = _check_curve(curve_on_model)
+    proj = surface.project(curve)
+    off = proj.distance > config.on_surface_tolerance_mm
+    if off.mean() > config.max_off_surface_fraction:
+        worst = int(np.argmax(proj.distance))
+        raise AlignerInputError(
+            "curve",
+            f"not on the model: {int(off.sum())} of {len(curve)} points are more than "
+            f"{config.on_surface_tolerance_mm} mm from the surface (point {worst} is "
+            f"{proj.distance[worst]:.2f} mm away)",
+        )
+    kept = curve[~off]
+    seg = np.linalg.norm(np.diff(np.vstack([kept, kept[:1]]), axis=0), axis=1)
+    if seg.max() > config.max_gap_mm:
+        i = int(np.argmax(seg))
+        raise AlignerInputError(
+            "curve",
+            f"gap of {seg[i]:.1f} mm between points {i} and {(i + 1) % len(kept)} "
+            f"(limit {config.max_gap_mm} mm): not a closed trim line",
+        )
+
+    # Resample, smooth, back onto the surface.
+    loop = resample_closed(kept, config.spacing_mm)
+    n = len(loop)
+    spacing = closed_arc_length(loop)[-1] / n
+    sigma = config.curve_smoothing_sigma_mm / spacing
+    p = surface.project(loop)
+    for _ in range(config.curve_smoothing_rounds):
+        p = surface.project(smooth_closed(p.points, sigma))
+    # Re-even the spacing after smoothing (smoothing shortens the loop slightly).
+    p = surface.project(resample_closed(p.points, config.spacing_mm))
+    loop = p.points
+    n = len(loop)
+    arc = closed_arc_length(loop)
+    spacing = arc[-1] / n
+    deviation = polyline_deviation(loop, kept)
+    if deviation > config.max_curve_deviation_mm:
+        raise PathPlanningError(
+            f"smoothing moved the trim line {deviation:.2f} mm "
+            f"(limit {config.max_curve_deviation_mm} mm)"
+        )
+    normals = smooth_directions(p.normals, config.normal_smoothing_sigma_mm / spacing)
+    tangents = orthogonalise(closed_tangents(loop), normals)
+    lateral = np.cross(normals, tangents)
+    proc = cell.process
+    tips = loop + proc.offset_normal_mm * normals + proc.offset_lateral_mm * lateral
+
+    # Interference: check, tilt the smallest angle that clears, spread, check again.
+    shape = ToolShape.from_cutter(
+        cell.cutter.diameter_mm,
+        cell.cutter.flute_length_mm,
+        cell.cutter.holder_diameter_mm,
+        cell.cutter.holder_length_mm,
+        cell.sheet_thickness_mm,
+    )
+    cone = np.deg2rad(config.tilt_cone_deg)
+
+    def check(axes: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        hit, _, side = interfering_points(
+            surface.check_tree,
+            surface.check_points,
+            tips[idx],
+            axes,
+            loop[idx],
+            normals[idx],
+            shape,
+            config.kerf_margin_mm,
+            config.kerf_radius_mm,
+        )
+        return hit, side
+
+    axes = normals.copy()
+    all_idx = np.arange(n)
+    hit, side = check(axes, all_idx)
+    initially_interfering = int(hit.sum())
+    # Required tilts (rotation vectors across the normal) of the poses that needed one; they
+    # are kept from round to round so the set only grows and the loop ends.
+    required = np.zeros((n, 3))
+    has_req = np.zeros(n, dtype=bool)
+    rounds = 0
+    phis = np.linspace(0, 2 * np.pi, config.tilt_directions, endpoint=False)
+    thetas = np.deg2rad(
+        np.arange(config.tilt_step_deg, config.tilt_cone_deg + 1e-9, config.tilt_step_deg)
+    )
+    uncleared: np.ndarray = np.zeros(0, dtype=np.int64)
+    W = np.zeros((n, 3))
+    while hit.any() and rounds < config.max_tilt_rounds:
+        rounds += 1
+        todo = np.flatnonzero(hit)
+        # Preferred tilt: lean away from the material (rotation axis side × normal), then
+        # towards the tilt already blended in at this pose.
+        pref = np.cross(side[todo], normals[todo]) + W[todo] / max(cone, 1e-9)
+        pref /= np.maximum(np.linalg.norm(pref, axis=1, keepdims=True), 1e-9)
+        dirs = (
+            np.cos(phis)[None, :, None] * tangents[todo][:, None, :]
+            + np.sin(phis)[None, :, None] * lateral[todo][:, None, :]
+        )  # (k, d, 3) unit rotation axes across the normal
+        order = np.argsort(-np.einsum("kdj,kj->kd", dirs, pref), axis=1, kind="stable")
+        found = np.zeros(len(todo), dtype=bool)
+        for theta in thetas:
+            pending = np.flatnonzero(~found)
+            if len(pending) == 0:
+                break
+            rv = theta * dirs[pending]  # (k, d, 3)
+            rep = np.repeat(todo[pending], len(phis))
+            cand = Rotation.from_rotvec(rv.reshape(-1, 3)).apply(normals[rep])
+            ok = ~check(cand, rep)[0].reshape(len(pending), len(phis))
+            for j, row in enumerate(ok):
+                if row.any():
+                    best = next(k for k in order[pending[j]] if row[k])
+                    required[todo[pending[j]]] = rv[j, best]
+                    has_req[todo[pending[j]]] = True
+                    found[pending[j]] = True
+        uncleared = todo[~found]
+        if len(uncleared):
+            break
+        W = _spread(
+            np.where(has_req[:, None], required, 0.0), config.tilt_spread_sigma_mm / spacing
+        )
+        W[has_req] = required[has_req]
+        axes = _axes_from_tilts(normals, W, cone)
+        hit, side = check(axes, all_idx)
+    if len(uncleared) == 0 and hit.any():
+        uncleared = np.flatnonzero(hit)
+    if len(uncleared):
+        raise PathPlanningError(
+            f"cutter/holder interference with the model cannot be cleared by a tilt within "
+            f"{config.tilt_cone_deg}° at {len(uncleared)} of {n} loop points",
+            tuple(int(i) for i in uncleared),
+        )
+
+    # Orientation rate bound (tool axis turn per mm, seam included): smooth the axes further
+    # where needed, but never into interference (a smoothed axis that interferes is not taken).
+    seg_len = np.diff(arc)
+
+    def axis_rate_of(a: np.ndarray) -> np.ndarray:
+        return axis_angles_deg(a, np.roll(a, -1, axis=0)) / seg_len
+
+    axis_rate = axis_rate_of(axes)
+    rate_rounds = 0
+    while (
+        axis_rate.max() > config.max_axis_rate_deg_per_mm and rate_rounds < config.max_rate_rounds
+    ):
+        rate_rounds += 1
+        cand = smooth_directions(axes, 1.0)
+        cand_hit = check(cand, all_idx)[0]
+        axes = np.where(cand_hit[:, None], axes, cand)
+        axis_rate = axis_rate_of(axes)
+    if axis_rate.max() > config.max_axis_rate_deg_per_mm:
+        i = int(np.argmax(axis_rate))
+        raise PathPlanningError(
+            f"tool axis turns {axis_rate[i]:.1f}°/mm at loop point {i} "
+            f"(limit {config.max_axis_rate_deg_per_mm}°/mm)",
+            (i,),
+        )
+
+    # Tool frames.
+    if config.twist_mode == "tangent":
+        x_axes = orthogonalise(closed_tangents(loop), axes)
+    else:
+        x_axes = min_rotation_x_axes(axes, tangents, arc)
+        x_axes = best_twist_offset(axes, x_axes, config.twist_offset_steps)
+    R_loop = tcp_rotations(axes, x_axes)
+    tilt = axis_angles_deg(axes, normals)
+
+    # Targets: approach, plunge, loop, overlap, retract.
+    leads = plan_leads(n, spacing, proc.overlap_mm, proc.approach_mm, proc.retract_mm)
+    li = leads.loop_index
+    positions = tips[li] + leads.lift_mm[:, None] * axes[li]
+    R = R_loop[li]
+    quats = rotations_to_quaternions(R)
+    speed = np.full(len(li), proc.feed_mm_s)
+    kinds = leads.kinds
+    speed[[k for k, kind in enumerate(kinds) if kind == APPROACH]] = proc.approach_speed_mm_s
+    speed[1] = proc.plunge_speed_mm_s
+    speed[[k for k, kind in enumerate(kinds) if kind == RETRACT]] = proc.approach_speed_mm_s
+
+    cut_len = float(arc[-1] + proc.overlap_mm)
+    cycle = estimate_cycle_time(
+        cut_len,
+        proc.feed_mm_s,
+        proc.approach_mm,
+        proc.plunge_speed_mm_s,
+        proc.retract_mm,
+        proc.approach_speed_mm_s,
+        proc.spin_up_s,
+    )
+    turns = turn_angles_deg(np.concatenate([R_loop, R_loop[:1]]))
+    summary: dict[str, Any] = {
+        "n_input_points": len(curve),
+        "n_off_surface_dropped": int(off.sum()),
+        "max_input_distance_to_surface_mm": float(proj.distance[~off].max()),
+        "n_loop_points": n,
+        "n_targets": len(li),
+        "spacing_mm": float(spacing),
+        "loop_length_mm": float(arc[-1]),
+        "length_mm": cut_len,
+        "max_smoothing_deviation_mm": deviation,
+        "cycle_time_s": cycle.total_s,
+        "cycle_time_breakdown_s": {
+            "spin_up": cycle.spin_up_s,
+            "plunge": cycle.plunge_s,
+            "cut": cycle.cut_s,
+            "retract": cycle.retract_s,
+        },
+        "max_deg_per_mm": float(axis_rate.max()),
+        "mean_deg_per_mm": float(axis_rate.mean()),
+        "max_frame_turn_deg_per_mm": float((turns / seg_len).max()),
+        "total_frame_turn_deg": float(turns.sum()),
+        "max_tilt_deg": float(tilt.max()),
+        "n_tilted": int((tilt > 0.05).sum()),
+        "n_interfering_before_tilt": initially_interfering,
+        "tilt_rounds": rounds,
+        "rate_smoothing_rounds": rate_rounds,
+        "interference_free": True,
+        "twist_mode": config.twist_mode,
+        "offset_normal_mm": proc.offset_normal_mm,
+        "offset_lateral_mm": proc.offset_lateral_mm,
+    }
+    return ToolPath(
+        positions=positions,
+        quaternions=quats,
+        axes=axes[li],
+        normals=normals[li],
+        curve_points=loop[li],
+        tilt_deg=tilt[li],
+        kinds=kinds,
+        speed_mm_s=speed,
+        loop_index=li,
+        loop_points=loop,
+        cycle_time=cycle,
+        summary=summary,
+    )

@@ -1,0 +1,51 @@
+"""Resampling and smoothing along a closed loop (periodic: no seam)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial import cKDTree
+
+
+def closed_arc_length(points: np.ndarray) -> np.ndarray:
+    """Cumulative arc length at each point of a closed polyline (n, 3) -> (n + 1,), the last
+    entry being the total length (back to the first point)."""
+    seg = np.linalg.norm(np.diff(np.vstack([points, points[:1]]), axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(seg)])
+
+
+def resample_closed(points: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """Points (m, 3) at uniform arc length along the closed polyline points (n, 3).
+
+    m = round(length / spacing_mm), so the real spacing is within half a step of the asked one
+    and exactly uniform around the loop.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    s = closed_arc_length(points)
+    m = max(8, round(s[-1] / spacing_mm))
+    t = np.linspace(0.0, s[-1], m, endpoint=False)
+    closed = np.vstack([points, points[:1]])
+    return np.column_stack([np.interp(t, s, closed[:, k]) for k in range(3)])
+
+
+def smooth_closed(values: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Periodic Gaussian smoothing along axis 0 of values (n, d)."""
+    if sigma_samples <= 0:
+        return np.asarray(values, dtype=np.float64).copy()
+    return np.asarray(gaussian_filter1d(values, sigma_samples, axis=0, mode="wrap"))
+
+
+def smooth_directions(vectors: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Periodic Gaussian smoothing of unit vectors (n, 3), renormalised."""
+    v = smooth_closed(vectors, sigma_samples)
+    return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True))
+
+
+def polyline_deviation(points: np.ndarray, reference: np.ndarray, step_mm: float = 0.02) -> float:
+    """Largest distance (mm) between the closed polylines ``points`` and ``reference``, both
+    ways (symmetric Hausdorff distance, measured on a dense resampling)."""
+    a = resample_closed(points, step_mm)
+    b = resample_closed(reference, step_mm)
+    d_ab = cKDTree(b).query(a)[0].max()
+    d_ba = cKDTree(a).query(b)[0].max()
+    return float(max(d_ab, d_ba))
