@@ -15,6 +15,7 @@ import os
 import re
 import struct
 import tempfile
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,8 @@ class InputLimits:
     min_axis_variance_ratio : a curve whose second principal variance is below this fraction
         of the first is collinear (a line has no in-plane orientation).
     max_axis_variance_ratio : two principal variances closer than this ratio cannot be told
-        apart, so the PCA frame of the curve is undefined (a trim line measures 0.6-0.9).
+        apart, so the PCA frame of the curve is undefined (generated trim lines on the 8 scans,
+        clean and damaged, measure 0.32-0.81 for the two largest, under 0.05 for the smallest).
     """
 
     max_file_bytes: int = 200 * 1024 * 1024
@@ -208,7 +210,14 @@ _SPLIT = re.compile(r"[,;\s]+")
 
 def _parse_text_table(text: str, name: str, columns: tuple[int, ...]) -> np.ndarray:
     """Rows of numbers separated by commas, semicolons, spaces or tabs; '#' comments and one
-    header line (e.g. ``x,y,z``) are skipped. Returns (n, c) float64 with c in ``columns``."""
+    header line (e.g. ``x,y,z``) are skipped. Returns (n, c) float64 with c in ``columns``.
+
+    Regular files go through numpy's fast reader; anything it refuses is read line by line,
+    which also finds the line to name in the error.
+    """
+    fast = _fast_text_table(text, columns)
+    if fast is not None:
+        return fast
     rows: list[list[float]] = []
     width = 0
     for lineno, raw in enumerate(text.splitlines(), start=1):
@@ -244,6 +253,31 @@ def _parse_text_table(text: str, name: str, columns: tuple[int, ...]) -> np.ndar
     if not rows:
         return np.zeros((0, 3))
     return np.asarray(rows, dtype=np.float64)
+
+
+def _fast_text_table(text: str, columns: tuple[int, ...]) -> np.ndarray | None:
+    """np.loadtxt with one separator guessed from the first data line; None when unsure."""
+    lines = text.splitlines()
+    first = next((k for k, line in enumerate(lines) if line.split("#", 1)[0].strip()), None)
+    if first is None:
+        return None
+    head = lines[first].split("#", 1)[0]
+    skip = first + 1 if any(c.isalpha() for c in head) else first
+    sample = next((ln for ln in lines[skip:] if ln.split("#", 1)[0].strip()), "")
+    delimiter = "," if "," in sample else (";" if ";" in sample else None)
+    if delimiter and any(len(f.split()) > 1 for f in sample.split(delimiter)):
+        return None  # mixed separators
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "input contained no data": handled below
+            table = np.loadtxt(
+                io.StringIO(text), delimiter=delimiter, skiprows=skip, comments="#", ndmin=2
+            )
+    except ValueError:
+        return None
+    if table.size == 0 or table.shape[1] not in columns:
+        return None
+    return np.asarray(table, dtype=np.float64)
 
 
 def _is_number(field: str) -> bool:
@@ -344,6 +378,8 @@ def _read_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
                 f"truncated or corrupt binary PLY: the data does not match the header "
                 f"({counts.get('vertex', 0)} vertices, {n_faces} faces)",
             ) from None
+        if fmt == "ascii":
+            raise _parse_error(name, "ASCII PLY (truncated or corrupt?)", exc) from None
         raise _parse_error(name, "PLY file", exc) from None
     raw = getattr(loaded, "metadata", {}).get("_ply_raw", {})
     vdata = raw.get("vertex", {}).get("data") if raw else None
@@ -384,6 +420,8 @@ def _read_stl(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
             f"truncated or corrupt binary STL: the header declares {n} triangles "
             f"({binary_size} bytes) but the file has {len(data)} bytes",
         )
+    if is_ascii and b"endsolid" not in data[-4096:]:
+        raise AlignerInputError(name, "truncated ASCII STL: no 'endsolid' line at the end")
     loaded = _parse_with(
         name, "STL file", lambda: trimesh.load(io.BytesIO(data), file_type="stl", process=False)
     )

@@ -189,12 +189,23 @@ def test_point_cloud_formats(tmp_path: Path, fmt: str) -> None:
     [
         ("curve.csv", lambda p: csv_text(p)),
         ("curve.csv", lambda p: csv_text(p, header=None)),
+        ("curve.csv", lambda p: csv_text(p, sep=", ")),
+        ("curve.csv", lambda p: csv_text(p, sep=";")),
         ("curve.txt", lambda p: csv_text(p, sep=" ", header="X Y Z")),
         ("curve.txt", lambda p: csv_text(p, sep="\t", header=None)),
         ("curve.xyz", lambda p: "# exported\n" + csv_text(p, sep="  ", header=None)),
         ("curve.json", lambda p: json.dumps({"points": p.tolist()})),
     ],
-    ids=["csv-header", "csv", "txt-space-header", "txt-tab", "xyz-comment", "json"],
+    ids=[
+        "csv-header",
+        "csv",
+        "csv-comma-space",
+        "csv-semicolon",
+        "txt-space-header",
+        "txt-tab",
+        "xyz-comment",
+        "json",
+    ],
 )
 def test_curve_text_formats(tmp_path: Path, name: str, make) -> None:  # type: ignore[no-untyped-def]
     pts = arch_curve()
@@ -281,6 +292,21 @@ def test_truncated_binary_stl(tmp_path: Path) -> None:
         with pytest.raises(AlignerInputError) as e:
             read_model(tmp_path / "cut.stl")
         assert what in one_line_error(e, "cut.stl")
+
+
+def test_truncated_ascii_stl_and_ply(tmp_path: Path) -> None:
+    mesh = sphere()
+    text = trimesh.exchange.stl.export_stl_ascii(mesh)
+    write_text(tmp_path / "cut.stl", text[: len(text) // 2])
+    with pytest.raises(AlignerInputError) as e:
+        read_model(tmp_path / "cut.stl")
+    assert "truncated ASCII STL" in one_line_error(e, "cut.stl")
+    data = trimesh.exchange.ply.export_ply(mesh, encoding="ascii")
+    for cut in (3 * len(data) // 4, len(data) // 4):
+        (tmp_path / "cut.ply").write_bytes(data[:cut])
+        with pytest.raises(AlignerInputError) as e:
+            read_model(tmp_path / "cut.ply")
+        assert "truncated or corrupt" in one_line_error(e, "cut.ply")
 
 
 def test_truncated_binary_ply_model_and_curve(tmp_path: Path) -> None:
