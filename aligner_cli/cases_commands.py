@@ -1,8 +1,9 @@
 """`aligner cases make`: a realistic registration case with ground truth from a labelled scan.
 
 Writes ``DIR/model.ply`` (the scan mesh, or with ``--cloud`` the dense upsampled point cloud),
-``DIR/curve.csv`` (the trim line in its own frame: the registration input) and
-``DIR/truth.json`` (``T_model_curve_true``, the spec, the scan, the inlier mask), then prints the
+``DIR/curve.csv`` (the trim line in its own frame: the registration input),
+``DIR/truth.json`` (``T_model_curve_true``, the spec, the scan, the inlier mask) and
+``DIR/curve_on_model.csv`` (the clean trim line on the model, before damage), then prints the
 paths. Only the standard library is imported here; the engine is imported by the handler.
 """
 

@@ -617,8 +617,8 @@ def read_model(
         raise AlignerInputError(name, "some normals are NaN or infinite")
     if triangles is not None:
         normals, triangles = _orient_mesh(points, normals, triangles)
-    elif normals is None:
-        normals = _estimate_normals(points, normal_estimation)
+    elif normals is None or (np.linalg.norm(normals, axis=1) < 0.5).any():
+        normals = _estimate_normals(points, normal_estimation)  # none, or some are zero
     else:
         normals = _unit(normals)
     return Model(points=points, normals=normals, triangles=triangles, name=name)
