@@ -1,0 +1,559 @@
+"""The dashboard's pages and the small JSON/HTML endpoints its scripts poll.
+
+Pages are Jinja2 templates rendered here; scripts only fetch fragments the same templates
+render, so a row looks the same when first served and when updated. Operator actions go through
+``services.common.jobs`` (state machine, events with the actor). Not part of the MES contract:
+excluded from the OpenAPI document.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import secrets
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+from urllib.parse import urlencode
+
+from fastapi import APIRouter, Depends, Form, HTTPException, Query, Request, Response
+from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+from fastapi.templating import Jinja2Templates
+from jinja2 import Environment, FileSystemLoader
+from sqlalchemy.orm import Session
+
+from services.api.dashboard import queries
+from services.api.dashboard.highlight import highlight
+from services.api.dashboard.scene import SceneCache, SceneError
+from services.api.dashboard.session import (
+    CSRF_FIELD,
+    DashboardUser,
+    LoginRefusedError,
+    check_csrf,
+    check_login_csrf,
+    close_session,
+    current_user,
+    login_csrf,
+    open_session,
+    read_user,
+    safe_next,
+    set_login_csrf_cookie,
+)
+from services.api.deps import ApiContext, get_context, get_session
+from services.common import jobs as jobs_service
+from services.common.models import Job
+from services.common.repositories import jobs as jobs_repo
+from services.common.storage import ArtifactNotFoundError
+
+API_DIR = Path(__file__).resolve().parents[1]
+# Autoescaping on: every job field (ids, errors, controller answers) is escaped in the HTML.
+templates = Jinja2Templates(
+    env=Environment(loader=FileSystemLoader(API_DIR / "templates"), autoescape=True)
+)
+_static = StaticFiles(directory=API_DIR / "static", check_dir=False)
+
+router = APIRouter(include_in_schema=False)
+User = Annotated[DashboardUser, Depends(current_user)]
+Db = Annotated[Session, Depends(get_session)]
+Ctx = Annotated[ApiContext, Depends(get_context)]
+
+ACTIONS = ("approve", "retry", "cancel", "reupload")
+ACTION_LABELS = {
+    "approve": "Approve and send to the robot",
+    "retry": "Retry",
+    "cancel": "Cancel",
+    "reupload": "Upload again",
+}
+POLL_INTERVAL_MS = 2000
+
+
+# --- formatting --------------------------------------------------------------------------
+
+
+def _age(when: dt.datetime | None, now: dt.datetime) -> str:
+    if when is None:
+        return "—"
+    s = max(0, int((now - when).total_seconds()))
+    if s < 60:
+        return f"{s} s"
+    if s < 3600:
+        return f"{s // 60} min"
+    if s < 86400:
+        return f"{s // 3600} h {s % 3600 // 60:02d}"
+    return f"{s // 86400} d"
+
+
+def _utc(when: dt.datetime | None) -> str:
+    return when.astimezone(dt.UTC).strftime("%Y-%m-%d %H:%M:%SZ") if when else "—"
+
+
+def _mm(value: float | None, digits: int = 3) -> str:
+    return "—" if value is None else f"{value:.{digits}f}"
+
+
+def _seconds(value: float | None) -> str:
+    if value is None:
+        return "—"
+    if value < 60:
+        return f"{value:.1f} s"
+    return f"{int(value // 60)} min {int(value % 60):02d} s"
+
+
+templates.env.filters.update(utc=_utc, mm=_mm, seconds=_seconds)
+templates.env.globals.update(
+    ACTIVE_STATES=jobs_service.ACTIVE_STATES, STATES=jobs_service.STATES, age=_age
+)
+
+
+def _actions(job: Job) -> list[str]:
+    """The operator actions the state machine allows now."""
+    allowed = jobs_service.TRANSITIONS.get(job.state, frozenset())
+    out = []
+    if job.state == "needs_review":
+        out.append("approve")
+    if "queued" in allowed:
+        out.append("retry")
+    if "cancelled" in allowed:
+        out.append("cancel")
+    if job.state == "done" and job.controller:
+        out.append("reupload")
+    return out
+
+
+def _render(
+    request: Request,
+    name: str,
+    context: dict[str, Any],
+    *,
+    status_code: int = 200,
+    user: DashboardUser | None = None,
+) -> HTMLResponse:
+    nonce = secrets.token_urlsafe(16)
+    base = {
+        "user": user,
+        "csrf": user.csrf if user else "",
+        "csrf_field": CSRF_FIELD,
+        "now": dt.datetime.now(dt.UTC),
+        "nonce": nonce,
+        "poll_ms": POLL_INTERVAL_MS,
+    }
+    response = templates.TemplateResponse(
+        request, name, {**base, **context}, status_code=status_code
+    )
+    # Only our own scripts run (the import map carries the nonce); no framing, no plugins.
+    response.headers["Content-Security-Policy"] = (
+        f"default-src 'self'; script-src 'self' 'nonce-{nonce}'; style-src 'self'; "
+        "img-src 'self' data:; object-src 'none'; base-uri 'none'; frame-ancestors 'none'; "
+        "form-action 'self'"
+    )
+    response.headers["Cache-Control"] = "no-store"
+    response.headers["X-Content-Type-Options"] = "nosniff"
+    return response
+
+
+def _fragment(name: str, **context: Any) -> str:
+    return templates.get_template(name).render(
+        now=dt.datetime.now(dt.UTC), csrf_field=CSRF_FIELD, **context
+    )
+
+
+def _wants_json(request: Request) -> bool:
+    return request.headers.get("accept", "").startswith("application/json")
+
+
+# --- static files, login, logout ----------------------------------------------------------
+
+
+@router.get("/static/{path:path}")
+async def static_file(path: str, request: Request) -> Response:
+    return await _static.get_response(path, request.scope)
+
+
+@router.get("/")
+def home() -> RedirectResponse:
+    return RedirectResponse("/dashboard/jobs", status_code=303)
+
+
+@router.get("/login")
+def login_page(request: Request, session: Db, next: str | None = None) -> Response:
+    if read_user(session, request) is not None:
+        return RedirectResponse(safe_next(next), status_code=303)
+    token, cookie = login_csrf(request)
+    page = _render(request, "login.html", {"next": safe_next(next), "error": None, "token": token})
+    if cookie is not None:
+        set_login_csrf_cookie(request, page, cookie)
+    return page
+
+
+@router.post("/login")
+def login(
+    request: Request,
+    session: Db,
+    api_key: Annotated[str, Form(max_length=200)] = "",
+    csrf_token: Annotated[str, Form(max_length=200)] = "",
+    next: Annotated[str, Form(max_length=2000)] = "/dashboard/jobs",
+) -> Response:
+    check_login_csrf(request, csrf_token)
+    response = RedirectResponse(safe_next(next), status_code=303)
+    try:
+        open_session(session, request, response, api_key.strip())
+    except LoginRefusedError as exc:
+        return _render(
+            request,
+            "login.html",
+            {"next": safe_next(next), "error": str(exc), "token": csrf_token},
+            status_code=403,
+        )
+    return response
+
+
+@router.post("/logout")
+def logout(
+    request: Request, user: User, csrf_token: Annotated[str | None, Form()] = None
+) -> Response:
+    check_csrf(request, user, csrf_token)
+    response = RedirectResponse("/login", status_code=303)
+    close_session(response)
+    return response
+
+
+# --- jobs list ---------------------------------------------------------------------------
+
+
+def _filter_from_query(request: Request) -> queries.JobListFilter:
+    q = request.query_params
+    return queries.make_filter(
+        q.getlist("state"),
+        q.get("order_id"),
+        q.get("case_id"),
+        q.get("controller"),
+        q.get("created_from"),
+        q.get("created_to"),
+        q.get("q"),
+    )
+
+
+def _page_size(value: int | None, ctx: ApiContext) -> int:
+    size = value or ctx.settings.default_page_size
+    return min(max(size, 1), max(queries.PAGE_SIZES))
+
+
+@router.get("/dashboard/jobs")
+def jobs_page(
+    request: Request,
+    user: User,
+    session: Db,
+    ctx: Ctx,
+    cursor: Annotated[str | None, Query(max_length=512)] = None,
+    limit: Annotated[int | None, Query(ge=1, le=500)] = None,
+    notice: Annotated[str | None, Query(max_length=300)] = None,
+) -> Response:
+    size = _page_size(limit, ctx)
+    error = None
+    try:
+        flt = _filter_from_query(request)
+        page = queries.list_jobs(session, flt, limit=size, cursor=cursor)
+    except (queries.FilterError, ValueError) as exc:
+        error = str(exc)
+        flt = queries.JobListFilter()
+        page = queries.JobPage(rows=[], next_cursor=None, total=0)
+    query = flt.query_items()
+    context = {
+        "flt": flt,
+        "page": page,
+        "error": error,
+        "notice": notice,
+        "counters": queries.counters(session),
+        "controllers": queries.controller_names(session),
+        "filter_query": urlencode(query),
+        "next_query": urlencode([*query, ("cursor", page.next_cursor), ("limit", size)])
+        if page.next_cursor
+        else None,
+        "first_query": urlencode([*query, ("limit", size)]) if cursor else None,
+        "failed_count": None if error else queries.count_failed(session, flt),
+        "limit": size,
+    }
+    return _render(request, "jobs.html", context, status_code=400 if error else 200, user=user)
+
+
+@router.get("/dashboard/jobs/live")
+def jobs_live(
+    user: User,
+    session: Db,
+    job_id: Annotated[list[str], Query(alias="id", max_length=32)] = [],  # noqa: B006
+) -> JSONResponse:
+    """Fresh rows (rendered by the list's row template) and counters for the polling list."""
+    rows = queries.job_rows(session, job_id[: max(queries.PAGE_SIZES)])
+    return JSONResponse(
+        {
+            "rows": {
+                r.id: {"html": _fragment("_job_row.html", row=r), "active": r.active} for r in rows
+            },
+            "counters_html": _fragment("_counters.html", counters=queries.counters(session)),
+        },
+        headers={"Cache-Control": "no-store"},
+    )
+
+
+@router.get("/dashboard/jobs/retry-failed")
+def bulk_retry_confirm(request: Request, user: User, session: Db) -> Response:
+    try:
+        flt = _filter_from_query(request)
+    except queries.FilterError as exc:
+        raise HTTPException(400, str(exc)) from exc
+    count = queries.count_failed(session, flt)
+    context = {
+        "flt": flt,
+        "count": count,
+        "limit": queries.BULK_RETRY_LIMIT,
+        "items": [(k, v) for k, v in flt.query_items() if k != "state"],
+        "filter_query": urlencode(flt.query_items()),
+    }
+    return _render(request, "bulk_retry.html", context, user=user)
+
+
+@router.post("/dashboard/jobs/retry-failed")
+async def bulk_retry(request: Request, user: User, session: Db, ctx: Ctx) -> Response:
+    form = await request.form()
+    check_csrf(request, user, str(form.get(CSRF_FIELD) or "") or None)
+    try:
+        flt = queries.make_filter(
+            (),
+            *(str(form.get(k) or "") or None for k in ("order_id", "case_id", "controller")),
+            str(form.get("created_from") or "") or None,
+            str(form.get("created_to") or "") or None,
+            str(form.get("q") or "") or None,
+        )
+    except queries.FilterError as exc:
+        raise HTTPException(400, str(exc)) from exc
+    retried = 0
+    for job_id in queries.failed_ids(session, flt):
+        try:
+            jobs_service.retry_job(session, job_id, actor=user.actor, dispatch=ctx.dispatch)
+            retried += 1
+        except jobs_service.JobServiceError:
+            # Retried or changed by someone else meanwhile: nothing to do for that one.
+            session.rollback()
+    notice = f"{retried} failed job{'s' if retried != 1 else ''} queued again"
+    query = urlencode([*flt.query_items(), ("notice", notice)])
+    return RedirectResponse(f"/dashboard/jobs?{query}", status_code=303)
+
+
+# --- job detail --------------------------------------------------------------------------
+
+
+def _job_or_404(session: Session, job_id: str) -> Job:
+    job = jobs_repo.get(session, job_id)
+    if job is None:
+        raise HTTPException(404, f"no job {job_id}")
+    return job
+
+
+def _layer_plot(layers: list[Any]) -> dict[str, Any] | None:
+    """Polylines of the z-layer scores (mean and max distance against dz), in SVG units."""
+    rows = [x for x in layers if isinstance(x, dict) and {"dz_mm", "mean_mm", "max_mm"} <= x.keys()]
+    if len(rows) < 2:
+        return None
+    rows.sort(key=lambda x: x["dz_mm"])
+    width, height, pad = 560.0, 200.0, 32.0
+    dz = [float(x["dz_mm"]) for x in rows]
+    top = max(max(float(x["max_mm"]) for x in rows), 1e-9)
+    lo, hi = dz[0], dz[-1] if dz[-1] > dz[0] else dz[0] + 1.0
+
+    def xy(d: float, v: float) -> str:
+        x = pad + (d - lo) / (hi - lo) * (width - 2 * pad)
+        y = height - pad - v / top * (height - 2 * pad)
+        return f"{x:.1f},{y:.1f}"
+
+    best = min(rows, key=lambda x: float(x["mean_mm"]))
+    return {
+        "width": width,
+        "height": height,
+        "pad": pad,
+        "mean": " ".join(xy(float(x["dz_mm"]), float(x["mean_mm"])) for x in rows),
+        "max": " ".join(xy(float(x["dz_mm"]), float(x["max_mm"])) for x in rows),
+        "best": xy(float(best["dz_mm"]), float(best["mean_mm"])).split(","),
+        "best_dz": float(best["dz_mm"]),
+        "lo": lo,
+        "hi": hi,
+        "top": top,
+        "n": len(rows),
+    }
+
+
+def _modules(ctx: ApiContext, artifacts: list[Any]) -> list[dict[str, Any]]:
+    out = []
+    for a in artifacts:
+        if not a.name.lower().endswith(".mod"):
+            continue
+        try:
+            text = ctx.store.get(a.storage_key).decode("utf-8", errors="replace")
+        except ArtifactNotFoundError:
+            text = "! the module's bytes are missing from the artifact store"
+        out.append({"name": a.name, "size": a.size, "lines": highlight(text)})
+    return out
+
+
+def _live_context(session: Session, job: Job) -> dict[str, Any]:
+    return {
+        "job": job,
+        "events": queries.job_events(session, job.id),
+        "uploads": queries.job_uploads(session, job.id),
+        "actions": _actions(job),
+        "action_labels": ACTION_LABELS,
+    }
+
+
+@router.get("/dashboard/jobs/{job_id}")
+def job_page(
+    request: Request,
+    job_id: str,
+    user: User,
+    session: Db,
+    ctx: Ctx,
+    notice: Annotated[str | None, Query(max_length=300)] = None,
+) -> Response:
+    job = _job_or_404(session, job_id)
+    artifacts = queries.job_artifacts(session, job.id)
+    reg = job.registration
+    context = {
+        **_live_context(session, job),
+        "reg": reg,
+        "toolpath": job.toolpath,
+        "artifacts": artifacts,
+        "pictures": [a for a in artifacts if a.media_type == "image/png"],
+        "modules": _modules(ctx, artifacts),
+        "plot": _layer_plot(reg.layers) if reg is not None else None,
+        "notice": notice,
+        "queue_wait_s": (job.started_at - job.created_at).total_seconds()
+        if job.started_at
+        else None,
+        "total_s": (job.finished_at - job.created_at).total_seconds() if job.finished_at else None,
+    }
+    return _render(request, "job.html", context, user=user)
+
+
+@router.get("/dashboard/jobs/{job_id}/live")
+def job_live(job_id: str, user: User, session: Db) -> JSONResponse:
+    job = _job_or_404(session, job_id)
+    live = _live_context(session, job)
+    return JSONResponse(
+        {
+            "state": job.state,
+            "active": job.state in jobs_service.ACTIVE_STATES,
+            "progress_pct": job.progress_pct,
+            "progress_stage": job.progress_stage,
+            "updated_at": job.updated_at.isoformat(),
+            "status_html": _fragment("_job_status.html", **live),
+            "events_html": _fragment("_events.html", **live),
+            "uploads_html": _fragment("_uploads.html", **live),
+            "actions_html": _fragment("_actions.html", csrf=user.csrf, **live),
+        },
+        headers={"Cache-Control": "no-store"},
+    )
+
+
+def _scenes(request: Request) -> SceneCache:
+    state = request.app.state
+    if not hasattr(state, "dashboard_scenes"):
+        state.dashboard_scenes = SceneCache()
+    return state.dashboard_scenes  # type: ignore[no-any-return]
+
+
+@router.get("/dashboard/jobs/{job_id}/scene.json")
+def job_scene(request: Request, job_id: str, user: User, session: Db, ctx: Ctx) -> Response:
+    job = _job_or_404(session, job_id)
+    artifacts = queries.job_artifacts(session, job.id)
+    reg = job.registration
+    curve = reg.result.get("registered_curve") if reg is not None else None
+    reg_key = f"{reg.id}:{reg.created_at.isoformat()}" if reg is not None else ""
+    try:
+        data = _scenes(request).get(ctx.store, job, artifacts, curve, reg_key)
+    except SceneError as exc:
+        raise HTTPException(404, str(exc)) from exc
+    return Response(data, media_type="application/json", headers={"Cache-Control": "no-store"})
+
+
+@router.get("/dashboard/jobs/{job_id}/artifacts/{name}")
+def job_artifact(
+    job_id: str, name: str, user: User, session: Db, ctx: Ctx, download: bool = False
+) -> Response:
+    job = _job_or_404(session, job_id)
+    row = next((a for a in queries.job_artifacts(session, job.id) if a.name == name), None)
+    if row is None:
+        raise HTTPException(404, f"job {job_id} has no artifact {name!r}")
+    try:
+        data = ctx.store.get(row.storage_key)
+    except ArtifactNotFoundError as exc:
+        raise HTTPException(404, f"the bytes of {name!r} are missing from the store") from exc
+    disposition = "attachment" if download or row.media_type != "image/png" else "inline"
+    return Response(
+        data,
+        media_type=row.media_type,
+        headers={
+            "Content-Disposition": f'{disposition}; filename="{job.id}_{name}"',
+            "ETag": f'"{row.sha256}"',
+            "X-Content-Type-Options": "nosniff",
+        },
+    )
+
+
+def _service_call(action: str, ctx: ApiContext, user: DashboardUser) -> Callable[..., Job]:
+    def approve(session: Session, job_id: str) -> Job:
+        return jobs_service.approve_job(session, job_id, actor=user.actor, dispatch=ctx.dispatch)
+
+    def retry(session: Session, job_id: str) -> Job:
+        return jobs_service.retry_job(session, job_id, actor=user.actor, dispatch=ctx.dispatch)
+
+    def cancel(session: Session, job_id: str) -> Job:
+        return jobs_service.cancel_job(
+            session, job_id, actor=user.actor, reason="cancelled by operator"
+        )
+
+    def reupload(session: Session, job_id: str) -> Job:
+        return jobs_service.reupload_job(session, job_id, actor=user.actor, dispatch=ctx.dispatch)
+
+    return {"approve": approve, "retry": retry, "cancel": cancel, "reupload": reupload}[action]
+
+
+@router.post("/dashboard/jobs/{job_id}/actions/{action}")
+def job_action(
+    request: Request,
+    job_id: str,
+    action: str,
+    user: User,
+    session: Db,
+    ctx: Ctx,
+    csrf_token: Annotated[str | None, Form()] = None,
+) -> Response:
+    check_csrf(request, user, csrf_token)
+    if action not in ACTIONS:
+        raise HTTPException(404, f"no action {action!r}")
+    try:
+        job = _service_call(action, ctx, user)(session, job_id)
+    except jobs_service.JobNotFoundError as exc:
+        raise HTTPException(404, str(exc)) from exc
+    except jobs_service.InvalidTransitionError as exc:
+        session.rollback()
+        if _wants_json(request):
+            return JSONResponse({"error": str(exc)}, status_code=409)
+        query = urlencode({"notice": f"not done: {exc}"})
+        return RedirectResponse(f"/dashboard/jobs/{job_id}?{query}", status_code=303)
+    if _wants_json(request):
+        return JSONResponse({"state": job.state, "job_id": job.id})
+    query = urlencode({"notice": f"{ACTION_LABELS[action]}: done, the job is now {job.state}"})
+    return RedirectResponse(f"/dashboard/jobs/{job.id}?{query}", status_code=303)
+
+
+# --- controllers -------------------------------------------------------------------------
+
+
+@router.get("/dashboard/controllers")
+def controllers_page(
+    request: Request,
+    user: User,
+    session: Db,
+    notice: Annotated[str | None, Query(max_length=2000)] = None,
+) -> Response:
+    context = {"controllers": queries.controllers_overview(session), "notice": notice}
+    return _render(request, "controllers.html", context, user=user)

@@ -1,0 +1,207 @@
+"""The 3D view's data: the decimated model, the registered trim line and the tool axes.
+
+Built from the job's artifacts on first request (the model file read with the engine's reader,
+decimated with Open3D), then kept in memory keyed by the hashes it came from. Arrays travel as
+base64 little-endian float32 / uint32, about a fifth of the size of JSON numbers.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import tempfile
+import threading
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.common.models import Artifact, Job
+from services.common.storage import ArtifactStore
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """max_triangles : a mesh is decimated (quadric) to at most this many triangles.
+    max_points : a point cloud is voxel-downsampled until it has at most this many points.
+    max_axes : at most this many tool axes are drawn along the path.
+    axis_length_mm : drawn length of a tool axis.
+    cache_entries : scenes kept in memory."""
+
+    max_triangles: int = 40_000
+    max_points: int = 60_000
+    max_axes: int = 240
+    axis_length_mm: float = 4.0
+    cache_entries: int = 32
+
+
+def _b64(array: np.ndarray, dtype: str) -> str:
+    return base64.b64encode(np.ascontiguousarray(array, dtype=dtype).tobytes()).decode()
+
+
+def _decimate(points: np.ndarray, triangles: np.ndarray | None, cfg: SceneConfig) -> dict[str, Any]:
+    import open3d as o3d
+
+    if triangles is not None and len(triangles):
+        mesh = o3d.geometry.TriangleMesh(
+            o3d.utility.Vector3dVector(points), o3d.utility.Vector3iVector(triangles)
+        )
+        if len(triangles) > cfg.max_triangles:
+            mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=cfg.max_triangles)
+            mesh.remove_unreferenced_vertices()
+        v = np.asarray(mesh.vertices)
+        t = np.asarray(mesh.triangles)
+        return {
+            "kind": "mesh",
+            "positions": _b64(v, "<f4"),
+            "indices": _b64(t.reshape(-1), "<u4"),
+            "n_vertices": len(v),
+            "n_triangles": len(t),
+            "source_triangles": len(triangles),
+        }
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    extent = float(np.max(np.ptp(points, axis=0))) if len(points) else 1.0
+    voxel = extent / 400.0
+    while len(cloud.points) > cfg.max_points:
+        cloud = cloud.voxel_down_sample(voxel)
+        voxel *= 1.5
+    v = np.asarray(cloud.points)
+    return {"kind": "points", "positions": _b64(v, "<f4"), "n_vertices": len(v)}
+
+
+def _quat_axes(quats: np.ndarray) -> np.ndarray:
+    """Tool axis e1 = -z of the TCP frame, from scalar-first unit quaternions (k, 4)."""
+    w, x, y, z = quats.T
+    z_axis = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
+    return -z_axis
+
+
+def path_axes(data: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(positions (k, 3), unit axes (k, 3)) from the planner's path JSON, or None.
+
+    Accepts ``{"positions": [...], "axes": [...]}`` (or ``quaternions``), or a list of poses
+    (top level or under ``poses``/``targets``) with ``position`` and ``axis`` or
+    ``quaternion`` (scalar first)."""
+    if isinstance(data, dict) and "positions" in data:
+        pos = np.asarray(data["positions"], dtype=np.float64)
+        if "axes" in data:
+            axes = np.asarray(data["axes"], dtype=np.float64)
+        elif "quaternions" in data:
+            axes = _quat_axes(np.asarray(data["quaternions"], dtype=np.float64).reshape(-1, 4))
+        else:
+            return None
+    else:
+        poses = data.get("poses") or data.get("targets") if isinstance(data, dict) else data
+        if not isinstance(poses, list) or not poses or not isinstance(poses[0], dict):
+            return None
+        pos = np.asarray([p["position"] for p in poses], dtype=np.float64)
+        if "axis" in poses[0]:
+            axes = np.asarray([p["axis"] for p in poses], dtype=np.float64)
+        elif "quaternion" in poses[0]:
+            axes = _quat_axes(np.asarray([p["quaternion"] for p in poses], dtype=np.float64))
+        else:
+            return None
+    pos = pos.reshape(-1, 3)
+    axes = axes.reshape(-1, 3)
+    if len(pos) != len(axes) or not len(pos):
+        return None
+    norms = np.linalg.norm(axes, axis=1, keepdims=True)
+    return pos, axes / np.where(norms > 0, norms, 1.0)
+
+
+def _axis_segments(pos: np.ndarray, axes: np.ndarray, cfg: SceneConfig) -> np.ndarray:
+    step = max(1, int(np.ceil(len(pos) / cfg.max_axes)))
+    p = pos[::step]
+    return np.stack([p, p + axes[::step] * cfg.axis_length_mm], axis=1).reshape(-1, 3)
+
+
+class SceneError(Exception):
+    """The job has no model the view can show (message shown in place of the view)."""
+
+
+def path_artifact(artifacts: Sequence[Artifact]) -> Artifact | None:
+    for a in artifacts:
+        if a.kind == "toolpath" and a.name.lower().endswith(".json") and "path" in a.name.lower():
+            return a
+    return None
+
+
+class SceneCache:
+    """Scenes by (model hash, registration hash, path hash); thread-safe, least recently used
+    dropped first."""
+
+    def __init__(self, cfg: SceneConfig = SceneConfig()) -> None:
+        self.cfg = cfg
+        self._items: OrderedDict[tuple[str, ...], bytes] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(
+        self,
+        store: ArtifactStore,
+        job: Job,
+        artifacts: Sequence[Artifact],
+        registered_curve: list[Any] | None,
+        registration_key: str,
+    ) -> bytes:
+        """The scene JSON (bytes). Raises SceneError."""
+        model = next(
+            (a for a in artifacts if a.kind == "input" and a.name.startswith("input_model")), None
+        )
+        if model is None:
+            raise SceneError("the job has no model artifact")
+        path = path_artifact(artifacts)
+        key = (model.sha256, registration_key, path.sha256 if path else "")
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                return self._items[key]
+        data = self._build(store, job, model, registered_curve, path)
+        with self._lock:
+            self._items[key] = data
+            while len(self._items) > self.cfg.cache_entries:
+                self._items.popitem(last=False)
+        return data
+
+    def _build(
+        self,
+        store: ArtifactStore,
+        job: Job,
+        model_artifact: Artifact,
+        registered_curve: list[Any] | None,
+        path: Artifact | None,
+    ) -> bytes:
+        from aligner_engine.errors import AlignerInputError
+        from aligner_engine.io import read_model
+
+        # The engine's reader picks the format from the file name: give it the submitted one.
+        suffix = Path(job.model_filename).suffix.lower() or ".ply"
+        with tempfile.TemporaryDirectory(prefix="aligner-scene-") as tmp:
+            target = Path(tmp) / f"model{suffix}"
+            target.write_bytes(store.get(model_artifact.storage_key))
+            try:
+                model = read_model(target)
+            except AlignerInputError as exc:
+                raise SceneError(f"the model cannot be read: {exc}") from exc
+        scene: dict[str, Any] = {
+            "job_id": job.id,
+            "model": _decimate(model.points, model.triangles, self.cfg),
+        }
+        lo = model.points.min(axis=0)
+        hi = model.points.max(axis=0)
+        scene["bounds"] = {"min": lo.round(3).tolist(), "max": hi.round(3).tolist()}
+        if registered_curve:
+            curve = np.asarray(registered_curve, dtype=np.float64).reshape(-1, 3)
+            scene["curve"] = {"positions": _b64(curve, "<f4"), "n": len(curve)}
+        if path is not None:
+            try:
+                parsed = path_axes(json.loads(store.get(path.storage_key)))
+            except (ValueError, KeyError, TypeError):
+                parsed = None
+            if parsed is not None:
+                segments = _axis_segments(*parsed, self.cfg)
+                scene["tool_axes"] = {"positions": _b64(segments, "<f4"), "n": len(segments) // 2}
+                scene["path"] = {"positions": _b64(parsed[0], "<f4"), "n": len(parsed[0])}
+        return json.dumps(scene, separators=(",", ":")).encode()
