@@ -16,30 +16,29 @@ def create_gateway_app(settings: GatewaySettings) -> Celery:
     return app
 
 
-def run_worker(settings: GatewaySettings) -> None:
-    """Consume the ``upload`` queue in this process (``concurrency`` threads)."""
+def worker_argv(concurrency: int) -> list[str]:
+    """The Celery worker command line of the gateway (``aligner gateway`` execs it). Threads:
+    uploads wait on the network, and each one holds its controller's lock."""
+    import sys
+
     from services.common.jobs import UPLOAD_QUEUE
 
-    settings.ensure_dirs()
-    app = create_gateway_app(settings)
-    worker = app.Worker(
-        queues=[UPLOAD_QUEUE],
-        concurrency=settings.concurrency,
-        pool="threads",
-        hostname="robot_gateway@%h",
-        loglevel="INFO",
-    )
-    worker.start()
+    return [
+        sys.executable, "-m", "celery", "-A", __name__, "worker", "-Q", UPLOAD_QUEUE,
+        "-c", str(concurrency), "--pool", "threads", "-n", "robot_gateway@%h",
+        "--without-gossip", "--without-mingle", "--loglevel", "INFO",
+    ]  # fmt: skip
 
 
-settings: GatewaySettings | None = None
+_app: Celery | None = None
 
 
 def __getattr__(name: str) -> object:
-    # ``celery -A services.robot_gateway.main`` looks up ``app``; build it only then, so
-    # importing this module for create_gateway_app reads no environment.
+    # ``celery -A services.robot_gateway.main`` looks up ``app``; it is built on that first
+    # look-up (settings from the environment, once), so importing this module reads nothing.
+    global _app
     if name == "app":
-        global settings
-        settings = settings or GatewaySettings()
-        return create_gateway_app(settings)
+        if _app is None:
+            _app = create_gateway_app(GatewaySettings())
+        return _app
     raise AttributeError(name)
