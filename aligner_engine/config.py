@@ -104,6 +104,9 @@ class RefineConfig:
 
     iterations: int = 15
     convergence_mm: float = 1e-6
+    # On a point cloud the surface is the Gaussian-weighted plane of this many nearest
+    # samples: 6 gave the lowest pose errors on clean cases (1: 0.015°, 6: 0.008° worst).
+    cloud_neighbours: int = 6
     # Huber scale = max(huber_noise_factor * noise, huber_min_mm); points beyond
     # reject_mm from the surface get weight zero (outliers).
     huber_noise_factor: float = 2.0
@@ -137,9 +140,9 @@ class TrustConfig:
     # needs_review when the largest gap between consecutive curve points exceeds this
     # fraction of the curve's length (a missing stretch).
     max_gap_fraction: float = 0.03
-    # failed: too few inliers, or an inlier mean distance this large (mm).
+    # failed: too few inliers, or a robust surface-distance sigma this large (mm).
     fail_inlier_fraction: float = 0.5
-    fail_mean_mm: float = 1.0
+    fail_sigma_mm: float = 0.5
 
 
 @dataclass(frozen=True)

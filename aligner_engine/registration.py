@@ -192,7 +192,6 @@ def register(
         layers = ()
 
     noise = curve_noise_mm(curve, config.trust)
-    inlier_mm = inlier_threshold_mm(noise, config.trust)
     T, A = best.T_model_curve, np.zeros((6, 6))
     if config.method == "robust" or config.paper.refine_on_surface:
         T, _, A = _refine(prepared.surface, curve, T, noise, config)
@@ -213,7 +212,7 @@ def register(
         ),
         best_score_mm=best_score,
         rival_score_mm=rival_score,
-        residual_ratio=scores.inlier_rms_mm / noise,
+        residual_ratio=scores.robust_sigma_mm / noise,
         noise_mm=noise,
         inlier_fraction=scores.inlier_fraction,
         constraint_ratio=float(eig[0] / eig[-1]) if eig[-1] > 0 else 0.0,
@@ -223,7 +222,6 @@ def register(
     status, reasons = decide_status(scores, trust, config.trust)
     if best.label == "none":
         status, reasons = "failed", ("no_initial_state", *reasons)
-    del inlier_mm
     watch.lap("score")
     report("score", 1.0)
     timings = dict(watch.timings)
@@ -290,7 +288,7 @@ def _prepare(model: Model, curve: np.ndarray, config: RegistrationConfig) -> _Pr
     check_distinct_axes(curve_frame, "curve", config.checks.min_pca_eigen_gap, all_axes=paper)
     return _Prepared(
         target=PointTarget.build(ds_points, ds_normals),
-        surface=Surface(points, normals, model.triangles),
+        surface=Surface(points, normals, model.triangles, config.refine.cloud_neighbours),
         model_frame=model_frame,
         curve_frame=curve_frame,
     )

@@ -17,6 +17,7 @@ from scipy.signal import savgol_coeffs, savgol_filter
 
 from aligner_engine.config import TrustConfig
 from aligner_engine.icp import PointTarget
+from aligner_engine.se3 import PoseError
 
 Status = Literal["ok", "needs_review", "failed"]
 
@@ -34,9 +35,14 @@ class Surface:
     """The model surface: mesh (point-to-triangle) or cloud with normals (point-to-plane)."""
 
     def __init__(
-        self, points: np.ndarray, normals: np.ndarray | None, triangles: np.ndarray | None
+        self,
+        points: np.ndarray,
+        normals: np.ndarray | None,
+        triangles: np.ndarray | None,
+        neighbours: int = 1,
     ) -> None:
         self.is_mesh = triangles is not None
+        self.neighbours = neighbours
         # Open3D works in float32: centre the coordinates so they keep ~1e-5 mm resolution.
         self._centre = points.mean(axis=0)
         if triangles is not None:
@@ -64,16 +70,31 @@ class Surface:
             normals = self._face_normals[answer["primitive_ids"].numpy().astype(np.int64)]
             distances = np.linalg.norm(query - closest, axis=1)
             return SurfaceMatch(closest, normals, distances)
-        euclid, indices = self._cloud.nearest(query)
-        closest = self._cloud.points[indices]
-        assert self._cloud.normals is not None
-        normals = self._cloud.normals[indices]
+        if self.neighbours <= 1:
+            euclid, indices = self._cloud.nearest(query)
+            closest = self._cloud.points[indices]
+            assert self._cloud.normals is not None
+            normals = self._cloud.normals[indices]
+        else:
+            # A local plane through the k nearest samples (Gaussian-weighted mean point and
+            # normal): smoother than the single nearest sample's tangent plane.
+            d, idx = self._cloud.tree.query(query, k=self.neighbours)
+            h = np.maximum(d[:, :1], 1e-9) * 1.5
+            w = np.exp(-((d / h) ** 2))
+            w /= w.sum(axis=1, keepdims=True)
+            closest = np.einsum("ij,ijk->ik", w, self._cloud.points[idx])
+            assert self._cloud.normals is not None
+            normals = np.einsum("ij,ijk->ik", w, self._cloud.normals[idx])
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+            euclid = d[:, 0]
         along = np.abs(((query - closest) * normals).sum(axis=1))
         # The tangent-plane distance holds while the point is over the sampled patch; past
         # a few sample spacings sideways the Euclidean distance is the honest figure.
         sideways = np.sqrt(np.maximum(euclid**2 - along**2, 0.0))
         distances = np.where(sideways < 0.5, along, euclid)
-        return SurfaceMatch(closest, normals, distances)
+        # Project onto the local plane, so point-to-plane steps see the plane's foot point.
+        foot = query - ((query - closest) * normals).sum(axis=1, keepdims=True) * normals
+        return SurfaceMatch(np.where((sideways < 0.5)[:, None], foot, closest), normals, distances)
 
 
 @dataclass(frozen=True)
@@ -86,6 +107,7 @@ class RegistrationScores:
     rms_mm: float
     inlier_fraction: float
     inlier_rms_mm: float
+    robust_sigma_mm: float
     n_points: int
 
 
@@ -94,7 +116,7 @@ class TrustFigures:
     """How far the result can be trusted (docs/registration.md explains each figure).
 
     ambiguity_ratio : best rival score in another basin / best score (None: no rival found).
-    residual_ratio : inlier RMS surface distance / noise_mm.
+    residual_ratio : robust sigma of the surface distances (1.4826 median) / noise_mm.
     noise_mm : noise the curve itself shows (robust Savitzky-Golay residual), floored.
     constraint_ratio : min / max eigenvalue of the point-to-plane normal matrix (reported only).
     gap_fraction : largest gap between consecutive curve points / curve length.
@@ -128,7 +150,12 @@ def compute_scores(
         p95_mm=float(np.percentile(distances, 95)),
         rms_mm=float(np.sqrt((distances**2).mean())),
         inlier_fraction=float(inliers.mean()),
-        inlier_rms_mm=float(np.sqrt((inlier_d**2).mean())) if len(inlier_d) else float("inf"),
+        inlier_rms_mm=float(np.sqrt((inlier_d**2).mean()))
+        if len(inlier_d)
+        else float(distances.mean()),
+        # 1.4826 x median |d| estimates the noise sigma across the surface when the pose is
+        # right; outliers and a missing stretch barely move it, a wrong pose inflates it.
+        robust_sigma_mm=1.4826 * float(np.median(distances)),
         n_points=len(distances),
     )
 
@@ -168,7 +195,7 @@ def decide_status(
 ) -> tuple[Status, tuple[str, ...]]:
     """ok only when every figure is inside its limit; reasons name each limit that is not."""
     if scores.inlier_fraction < config.fail_inlier_fraction or (
-        scores.inlier_rms_mm > config.fail_mean_mm
+        scores.robust_sigma_mm > config.fail_sigma_mm
     ):
         return "failed", ("no_fit",)
     reasons: list[str] = []
@@ -183,3 +210,9 @@ def decide_status(
     if scores.max_mm > config.max_distance_mm:
         reasons.append("distance_over_limit")
     return ("needs_review" if reasons else "ok"), tuple(reasons)
+
+
+def pose_is_right(error: PoseError, noise_sigma_mm: float) -> bool:
+    """Issue 2's success criterion against ground truth: rotation < 0.5° and max curve-point
+    error < 0.2 mm + 3 sigma (sigma: the noise put on the curve)."""
+    return error.rotation_deg < 0.5 and error.max_point_error_mm < 0.2 + 3.0 * noise_sigma_mm

@@ -1,0 +1,101 @@
+"""ICP variants and the surface refinement, on synthetic surfaces with known poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from aligner_engine.icp import (
+    PointTarget,
+    huber_weights,
+    icp_point_to_plane,
+    icp_point_to_point,
+    icp_trimmed,
+    kabsch,
+    refine_on_surface,
+)
+from aligner_engine.scoring import Surface
+from aligner_engine.se3 import apply_T, make_T, pose_error, rot_x, rot_z
+
+
+def _wavy_grid(step: float = 0.25) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A bumpy height field z = f(x, y) over 40 x 40 mm: points, normals and triangles."""
+    x, y = np.meshgrid(np.arange(-20, 20 + step, step), np.arange(-20, 20 + step, step))
+    z = 3 * np.sin(x / 4) * np.cos(y / 5) + 0.02 * x * y
+    fx = 3 / 4 * np.cos(x / 4) * np.cos(y / 5) + 0.02 * y
+    fy = -3 / 5 * np.sin(x / 4) * np.sin(y / 5) + 0.02 * x
+    points = np.c_[x.ravel(), y.ravel(), z.ravel()]
+    normals = np.c_[-fx.ravel(), -fy.ravel(), np.ones(x.size)]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    n = x.shape[1]
+    i, j = np.meshgrid(np.arange(x.shape[0] - 1), np.arange(n - 1), indexing="ij")
+    a = (i * n + j).ravel()
+    triangles = np.r_[np.c_[a, a + 1, a + n], np.c_[a + 1, a + n + 1, a + n]]
+    return points, normals, triangles
+
+
+def _curve_on(points: np.ndarray) -> np.ndarray:
+    """A closed loop of surface points (every sample within a ring), ordered by angle."""
+    r = np.linalg.norm(points[:, :2], axis=1)
+    ring = points[(r > 12) & (r < 12.3)]
+    return ring[np.argsort(np.arctan2(ring[:, 1], ring[:, 0]))]
+
+
+T_SMALL = make_T(rot_z(2.0) @ rot_x(1.5), [0.6, -0.4, 0.3])
+
+
+def test_kabsch_recovers_a_rigid_transform_exactly() -> None:
+    rng = np.random.default_rng(0)
+    source = rng.normal(size=(50, 3)) * 10
+    T = make_T(rot_z(37.0) @ rot_x(-80.0), [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(kabsch(source, apply_T(T, source)), T, atol=1e-12)
+
+
+def test_point_to_point_and_point_to_plane_pull_a_small_offset_back() -> None:
+    points, normals, _ = _wavy_grid()
+    target = PointTarget.build(points, normals)
+    # Curve points between the samples (a finer grid of the same surface), in their own frame.
+    curve_model = _curve_on(_wavy_grid(0.1)[0])[::2]
+    T_true = T_SMALL
+    curve = apply_T(np.linalg.inv(T_true), curve_model)
+    start_error = pose_error(np.eye(4), T_true, curve).max_point_error_mm
+    p2p = icp_point_to_point(target, curve, np.eye(4), 60, 1e-7)
+    # Point-to-point snaps to samples: better than the start, not exact (issue 2 section 4).
+    assert pose_error(p2p.T_model_curve, T_true, curve).max_point_error_mm < start_error / 2
+    trimmed = icp_trimmed(target, curve, np.eye(4), 20, 3.0, 1.0, 1e-6)
+    plane = icp_point_to_plane(target, curve, trimmed.T_model_curve, 20, 1.0, 0.1, 1e-7)
+    assert plane.converged
+    # Point-to-plane is exact on the sampled points' own tangent planes.
+    assert pose_error(plane.T_model_curve, T_true, curve).max_point_error_mm < 0.02
+
+
+def test_surface_refinement_ignores_outliers() -> None:
+    points, normals, triangles = _wavy_grid(0.5)
+    # Mesh vertices lie on the mesh exactly; the cloud test uses the same points (k = 6 plane).
+    curve_model = _curve_on(points)
+    rng = np.random.default_rng(5)
+    outliers = rng.choice(len(curve_model), len(curve_model) // 50 + 1, replace=False)
+    curve_model[outliers, 2] += 2.0  # off the height field by more than 1 mm everywhere
+    curve = apply_T(np.linalg.inv(T_SMALL), curve_model)
+    start = make_T(np.eye(3), [0.05, -0.05, 0.05]) @ T_SMALL
+    inliers = np.setdiff1d(np.arange(len(curve)), outliers)
+    for surface in (Surface(points, None, triangles), Surface(points, normals, None, 6)):
+        T, used, A = refine_on_surface(surface, curve, start, 30, 1e-8, 0.05, 0.5)
+        error = pose_error(T, T_SMALL, curve[inliers])
+        tolerance = 1e-4 if surface.is_mesh else 0.02
+        assert error.max_point_error_mm < tolerance, (surface.is_mesh, error)
+        assert used < 30 and A.shape == (6, 6)
+
+
+def test_huber_weights_are_one_inside_and_fall_off_outside() -> None:
+    w = huber_weights(np.array([0.0, 0.05, -0.1, 0.4, -1.0]), 0.1)
+    np.testing.assert_allclose(w, [1.0, 1.0, 1.0, 0.25, 0.1])
+
+
+@pytest.mark.parametrize("iterations", [1, 5])
+def test_point_to_point_reports_the_iterations_it_used(iterations: int) -> None:
+    points, normals, _ = _wavy_grid(0.5)
+    target = PointTarget.build(points, normals)
+    curve = apply_T(np.linalg.inv(T_SMALL), _curve_on(points))
+    result = icp_point_to_point(target, curve, np.eye(4), iterations, 0.0)
+    assert result.iterations == iterations and not result.converged
