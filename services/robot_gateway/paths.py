@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import re
 
-# RAPID identifiers: a letter, then letters, digits or underscores [RREF]. The length limit
-# (commonly 32) is UNVERIFIED, so it is a parameter with that conservative default.
-RAPID_IDENTIFIER = re.compile(r"[A-Za-z][A-Za-z0-9_]*\Z")
+from aligner_engine.rapid.names import RESERVED_WORDS, is_identifier
+
+# The length limit (commonly 32) is UNVERIFIED, so it is a parameter with that default.
 DEFAULT_MAX_IDENTIFIER_LENGTH = 32
+# fullmatch, so a trailing newline (which "$" lets through) is refused too.
+_IDENTIFIER = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
 
 MODULE_EXTENSION = ".mod"
 TEMP_EXTENSION = ".tmp"
@@ -31,14 +33,18 @@ class UnsafePathError(ValueError):
 def check_rapid_identifier(
     name: str, what: str = "module name", max_length: int = DEFAULT_MAX_IDENTIFIER_LENGTH
 ) -> str:
-    """Return ``name`` if it is a valid RAPID identifier, else raise UnsafePathError."""
-    if not isinstance(name, str) or not RAPID_IDENTIFIER.match(name):
+    """Return ``name`` if it is a valid RAPID identifier (the engine's rule: letter first, then
+    letters, digits or _, not a reserved word), else raise UnsafePathError."""
+    well_formed = isinstance(name, str) and _IDENTIFIER.fullmatch(name) is not None
+    if well_formed and is_identifier(name, max_length):
+        return name
+    if not well_formed:
         raise UnsafePathError(
             f"{what} {name!r} is not a RAPID identifier (a letter, then letters, digits or _)"
         )
-    if len(name) > max_length:
-        raise UnsafePathError(f"{what} {name!r} is longer than {max_length} characters")
-    return name
+    if name.upper() in RESERVED_WORDS:
+        raise UnsafePathError(f"{what} {name!r} is a RAPID reserved word")
+    raise UnsafePathError(f"{what} {name!r} is longer than {max_length} characters")
 
 
 def module_name_of(text: str) -> str:
