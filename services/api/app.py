@@ -10,14 +10,16 @@ import importlib
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from contextlib import asynccontextmanager
+from typing import Any
 
 from celery import Celery
 from fastapi import APIRouter, FastAPI, Request, Response
+from fastapi.openapi.utils import get_openapi
 from prometheus_client import Counter, Histogram
 
 import aligner_engine
 from services.api.deps import ApiContext
-from services.api.problems import install_problem_handlers, problem_response
+from services.api.problems import install_problem_handlers, problem_openapi, problem_response
 from services.api.routes import metrics as metrics_routes
 from services.api.settings import ApiSettings
 from services.common.celery_app import create_celery, make_dispatch
@@ -100,6 +102,20 @@ def create_app(
     _install_middleware(app, settings)
     for router in _routers(router_modules):
         app.include_router(router)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            app.openapi_schema = problem_openapi(
+                get_openapi(
+                    title=app.title,
+                    version=app.version,
+                    description=app.description,
+                    routes=app.routes,
+                )
+            )
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app
 
 

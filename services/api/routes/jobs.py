@@ -21,6 +21,13 @@ from services.common.storage import ArtifactNotFoundError
 
 router = APIRouter(prefix="/api/v1/jobs", tags=["jobs"])
 
+# RFC 3339 date-time; query values are strings, so pydantic's number-as-timestamp is avoided.
+DateTimeQuery = Query(
+    max_length=40,
+    pattern=r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}(:\d{2}(\.\d{1,6})?)?(Z|[+-]\d{2}:\d{2})?$",
+    description="RFC 3339 date-time, e.g. 2026-12-14T08:00:00Z (no offset: UTC)",
+)
+
 any_role = require_role("mes", "operator", "admin")
 operator = require_role("operator", "admin")
 submitter = require_role("mes", "operator", "admin")
@@ -162,8 +169,8 @@ def list_jobs(
     order_id: Annotated[str | None, Query(max_length=64)] = None,
     case_id: Annotated[str | None, Query(max_length=64)] = None,
     controller: Annotated[str | None, Query(max_length=64)] = None,
-    created_from: Annotated[dt.datetime | None, Query()] = None,
-    created_to: Annotated[dt.datetime | None, Query()] = None,
+    created_from: Annotated[str | None, DateTimeQuery] = None,
+    created_to: Annotated[str | None, DateTimeQuery] = None,
     cursor: Annotated[str | None, Query(max_length=512)] = None,
     limit: Annotated[int | None, Query(ge=1, le=500)] = None,
 ) -> JobPage:
@@ -172,8 +179,8 @@ def list_jobs(
         order_id=order_id,
         case_id=case_id,
         controller=controller,
-        created_from=_utc(created_from),
-        created_to=_utc(created_to),
+        created_from=_utc(created_from, "created_from"),
+        created_to=_utc(created_to, "created_to"),
         submitted_by=principal.key_id if principal.role == "mes" else None,
     )
     try:
@@ -185,10 +192,15 @@ def list_jobs(
     return JobPage(items=[JobOut.of(j, detail=False) for j in rows], next_cursor=next_cursor)
 
 
-def _utc(value: dt.datetime | None) -> dt.datetime | None:
+def _utc(value: str | None, name: str) -> dt.datetime | None:
+    """An RFC 3339 time; no offset means UTC."""
     if value is None:
         return None
-    return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
+    try:
+        when = dt.datetime.fromisoformat(value)
+    except ValueError as exc:
+        raise ProblemError(422, "invalid-request", f"{name}: not a valid date-time") from exc
+    return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when
 
 
 @router.get("/{job_id}", response_model=JobOut, responses=problem_responses(401, 403, 404))

@@ -1,0 +1,225 @@
+"""POST/GET jobs, idempotency, RFC 9457 errors for every bad input, roles, actions."""
+
+from __future__ import annotations
+
+import redis
+from sqlalchemy import func, select
+
+from services.common import jobs
+from services.common.db import make_engine, make_session_factory
+from services.common.models import Controller, Job
+from tests.services.api.conftest import Api
+
+FIELDS = {"order_id": "ORD-7", "case_id": "CASE-7", "arch": "lower", "stage": "2"}
+
+
+def files(model: bytes = b"ply\nfake", curve: bytes = b"0,0,0\n", model_name: str = "m.ply",
+          curve_name: str = "c.csv") -> dict[str, tuple[str, bytes, str]]:  # fmt: skip
+    return {
+        "model": (model_name, model, "application/octet-stream"),
+        "curve": (curve_name, curve, "text/csv"),
+    }
+
+
+def post(api: Api, headers: dict[str, str] | None = None, **fields: str):  # type: ignore[no-untyped-def]
+    data = {**FIELDS, **fields}
+    return api.client.post("/api/v1/jobs", data=data, files=files(), headers=headers or api.mes)
+
+
+def assert_problem(response, status: int, detail_part: str) -> None:  # type: ignore[no-untyped-def]
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"] == "application/problem+json"
+    body = response.json()
+    assert body["status"] == status and detail_part in body["detail"], body
+    assert body["title"] and body["type"]
+
+
+def job_count(api: Api) -> int:
+    engine = make_engine(api.settings.db_url)
+    with make_session_factory(engine)() as session:
+        n = session.scalar(select(func.count()).select_from(Job)) or 0
+    engine.dispose()
+    return n
+
+
+def compute_queue_length(api: Api) -> int:
+    client = redis.Redis.from_url(api.settings.broker)
+    try:
+        return int(client.llen("compute"))
+    finally:
+        client.close()
+
+
+def test_submit_returns_202_location_and_enqueues_on_redis(api: Api) -> None:
+    response = post(api)
+    assert response.status_code == 202, response.text
+    job = response.json()
+    assert response.headers["location"] == f"/api/v1/jobs/{job['id']}"
+    assert job["state"] == "queued" and job["progress"] == {"stage": "queued", "percent": 0.0}
+    assert {a["name"] for a in job["artifacts"]} == {"input_model.ply", "input_curve.csv"}
+    assert compute_queue_length(api) == 1
+    got = api.client.get(job["links"]["self"], headers=api.mes)
+    assert got.status_code == 200 and got.json()["id"] == job["id"]
+
+
+def test_retried_submissions_return_the_same_job(api: Api) -> None:
+    first = post(api, headers={**api.mes, "Idempotency-Key": "k-1"})
+    again = post(api, headers={**api.mes, "Idempotency-Key": "k-1"})
+    same_order_stage = post(api)
+    assert first.status_code == 202
+    assert again.status_code == 200 and again.headers["idempotent-replayed"] == "true"
+    assert again.json()["id"] == first.json()["id"] == same_order_stage.json()["id"]
+    reused = post(api, headers={**api.mes, "Idempotency-Key": "k-1"}, stage="9")
+    assert_problem(reused, 422, "Idempotency-Key was already used")
+    assert job_count(api) == 1 and compute_queue_length(api) == 1
+
+
+def test_missing_fields_are_422_problems_naming_them(api: Api) -> None:
+    response = api.client.post(
+        "/api/v1/jobs", data={"order_id": "O1"}, files={"model": ("m.ply", b"x")}, headers=api.mes
+    )
+    assert_problem(response, 422, "curve: field required")
+    for field in ("case_id", "arch", "stage"):
+        assert field in response.json()["detail"]
+    assert job_count(api) == 0
+
+
+def test_bad_field_values_are_422(api: Api) -> None:
+    assert_problem(post(api, arch="middle"), 422, "arch")
+    assert_problem(post(api, stage="-1"), 422, "stage")
+    assert_problem(post(api, callback_url="ftp://x"), 422, "callback_url")
+    assert job_count(api) == 0
+
+
+def test_wrong_file_types_are_415(api: Api) -> None:
+    response = api.client.post(
+        "/api/v1/jobs", data=FIELDS, files=files(model_name="scan.docx"), headers=api.mes
+    )
+    assert_problem(response, 415, "model file 'scan.docx' must be one of")
+    response = api.client.post(
+        "/api/v1/jobs", data=FIELDS, files=files(curve_name="line.exe"), headers=api.mes
+    )
+    assert_problem(response, 415, "curve file 'line.exe'")
+    assert job_count(api) == 0
+
+
+def test_empty_and_oversize_files_are_refused(api: Api) -> None:
+    response = api.client.post("/api/v1/jobs", data=FIELDS, files=files(model=b""), headers=api.mes)
+    assert_problem(response, 422, "model file is empty")
+    big = b"0" * (api.settings.max_upload_bytes + 1)
+    response = api.client.post("/api/v1/jobs", data=FIELDS, files=files(model=big), headers=api.mes)
+    assert_problem(response, 413, "larger than the limit of 64000 bytes")
+    huge = b"0" * (2 * api.settings.max_upload_bytes + 1024 * 1024 + 1)
+    response = api.client.post(
+        "/api/v1/jobs", data=FIELDS, files=files(model=huge), headers=api.mes
+    )
+    assert_problem(response, 413, "request body is larger than the limit")
+    assert job_count(api) == 0
+
+
+def test_unknown_cell_or_controller_is_422(api: Api) -> None:
+    assert_problem(post(api, cell="nope"), 422, "unknown cell 'nope'")
+    assert_problem(post(api, controller="robot9"), 422, "unknown controller 'robot9'")
+    assert job_count(api) == 0
+
+
+def test_auth_is_required_and_roles_are_enforced(api: Api) -> None:
+    assert_problem(api.client.get("/api/v1/jobs"), 401, "API key is required")
+    assert_problem(
+        api.client.get("/api/v1/jobs", headers={"X-API-Key": "alk_000000000000_" + "x" * 43}),
+        401,
+        "not valid",
+    )
+    job = post(api).json()
+    # X-API-Key works too; a `mes` key may not act on jobs and sees only its own.
+    key = api.mes["Authorization"].split()[1]
+    assert (
+        api.client.get(f"/api/v1/jobs/{job['id']}", headers={"X-API-Key": key}).status_code == 200
+    )
+    assert_problem(
+        api.client.post(f"/api/v1/jobs/{job['id']}/cancel", headers=api.mes), 403, "role 'mes'"
+    )
+    assert_problem(api.client.get(f"/api/v1/jobs/{job['id']}", headers=api.mes2), 404, "no job")
+    assert api.client.get("/api/v1/jobs", headers=api.mes2).json()["items"] == []
+    assert len(api.client.get("/api/v1/jobs", headers=api.operator).json()["items"]) == 1
+
+
+def test_list_filters_and_cursor_pagination(api: Api) -> None:
+    ids = [post(api, order_id=f"ORD-{i}", case_id="C" + str(i % 2)).json()["id"] for i in range(5)]
+    seen: list[str] = []
+    cursor = None
+    while True:
+        params: dict[str, str | int] = {"limit": 2}
+        if cursor:
+            params["cursor"] = cursor
+        page = api.client.get("/api/v1/jobs", params=params, headers=api.operator).json()
+        seen += [j["id"] for j in page["items"]]
+        cursor = page["next_cursor"]
+        if cursor is None:
+            break
+    assert seen == list(reversed(ids))
+    by_case = api.client.get("/api/v1/jobs", params={"case_id": "C1"}, headers=api.operator)
+    assert len(by_case.json()["items"]) == 2
+    states = api.client.get(
+        "/api/v1/jobs", params=[("state", "queued"), ("state", "failed")], headers=api.operator
+    )
+    assert len(states.json()["items"]) == 5
+    none = api.client.get("/api/v1/jobs", params={"state": "done"}, headers=api.operator)
+    assert none.json()["items"] == []
+    future = api.client.get(
+        "/api/v1/jobs", params={"created_from": "2999-01-01T00:00:00Z"}, headers=api.operator
+    )
+    assert future.json()["items"] == []
+    assert_problem(
+        api.client.get("/api/v1/jobs", params={"cursor": "garbage"}, headers=api.operator),
+        422,
+        "cursor",
+    )
+    assert_problem(
+        api.client.get("/api/v1/jobs", params={"state": "bogus"}, headers=api.operator),
+        422,
+        "state",
+    )
+
+
+def test_events_artifacts_with_etag_and_actions(api: Api) -> None:
+    job = post(api).json()
+    events = api.client.get(f"/api/v1/jobs/{job['id']}/events", headers=api.mes).json()
+    assert [(e["from_state"], e["to_state"], e["actor"]) for e in events] == [
+        (None, "queued", "mes:mes")
+    ]
+    url = f"/api/v1/jobs/{job['id']}/artifacts/input_model.ply"
+    first = api.client.get(url, headers=api.mes)
+    assert first.status_code == 200 and first.content == b"ply\nfake"
+    etag = first.headers["etag"]
+    assert api.client.get(url, headers={**api.mes, "If-None-Match": etag}).status_code == 304
+    assert_problem(
+        api.client.get(f"/api/v1/jobs/{job['id']}/artifacts/nope.mod", headers=api.mes),
+        404,
+        "no artifact 'nope.mod'",
+    )
+    assert_problem(
+        api.client.post(f"/api/v1/jobs/{job['id']}/approve", headers=api.operator),
+        409,
+        "cannot go from queued to ready",
+    )
+    assert_problem(api.client.post("/api/v1/jobs/JNOPE/retry", headers=api.operator), 404, "JNOPE")
+    cancelled = api.client.post(f"/api/v1/jobs/{job['id']}/cancel", headers=api.operator)
+    assert cancelled.status_code == 200 and cancelled.json()["state"] == "cancelled"
+    retried = api.client.post(f"/api/v1/jobs/{job['id']}/retry", headers=api.operator)
+    assert retried.json()["state"] == "queued"
+    assert compute_queue_length(api) == 2
+    history = api.client.get(f"/api/v1/jobs/{job['id']}/events", headers=api.operator).json()
+    assert [e["to_state"] for e in history] == ["queued", "cancelled", "queued"]
+    assert history[1]["actor"] == "operator:op"
+
+
+def test_submission_naming_a_registered_controller_is_accepted(api: Api) -> None:
+    engine = make_engine(api.settings.db_url)
+    with make_session_factory(engine)() as session:
+        session.add(Controller(name="cell-a", host="127.0.0.1", port=2121, protocol="ftp"))
+        session.commit()
+    engine.dispose()
+    response = post(api, controller="cell-a")
+    assert response.status_code == 202 and response.json()["controller"] == "cell-a"
+    assert jobs.UPLOAD_QUEUE == "upload"

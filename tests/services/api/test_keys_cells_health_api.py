@@ -1,0 +1,84 @@
+"""Keys and cells (admin), health checks, Prometheus metrics."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from tests.services.api.conftest import Api, make_api
+from tests.services.api.test_jobs_api import assert_problem, post
+
+REPO_ROOT = Path(__file__).resolve().parents[3]
+DEFAULT_CELL = REPO_ROOT / "examples" / "cells" / "default.toml"
+
+
+def test_admin_creates_lists_and_revokes_keys(api: Api) -> None:
+    created = api.client.post(
+        "/api/v1/keys", json={"name": "line 2", "role": "mes"}, headers=api.admin
+    )
+    assert created.status_code == 201
+    key = created.json()["key"]
+    assert api.client.get("/api/v1/jobs", headers={"X-API-Key": key}).status_code == 200
+    listed = api.client.get("/api/v1/keys", headers=api.admin).json()
+    assert "key" not in listed[0] and len(listed) == 5
+    revoked = api.client.delete(f"/api/v1/keys/{created.json()['id']}", headers=api.admin)
+    assert revoked.json()["revoked_at"] is not None
+    assert_problem(api.client.get("/api/v1/jobs", headers={"X-API-Key": key}), 401, "revoked")
+    assert_problem(
+        api.client.post("/api/v1/keys", json={"name": "x", "role": "root"}, headers=api.admin),
+        422,
+        "role",
+    )
+    assert_problem(api.client.get("/api/v1/keys", headers=api.operator), 403, "needs admin")
+
+
+def test_cells_are_validated_by_the_engine(api: Api) -> None:
+    content = DEFAULT_CELL.read_text()
+    put = api.client.put(
+        "/api/v1/cells/cell-1", json={"content": content, "filename": "default.toml"},
+        headers=api.admin,
+    )  # fmt: skip
+    assert put.status_code == 201, put.text
+    again = api.client.put("/api/v1/cells/cell-1", json={"content": content}, headers=api.admin)
+    assert again.status_code == 200
+    assert [c["name"] for c in api.client.get("/api/v1/cells", headers=api.mes).json()] == [
+        "cell-1"
+    ]
+    broken = re.sub(r"(?m)^diameter_mm\s*=\s*[0-9.]+", "diameter_mm = -1.0", content)
+    assert broken != content
+    bad = api.client.put("/api/v1/cells/cell-2", json={"content": broken}, headers=api.admin)
+    assert_problem(bad, 422, "diameter_mm")
+    assert_problem(
+        api.client.put("/api/v1/cells/cell-3", json={"content": "not = [toml"}, headers=api.admin),
+        422,
+        "TOML",
+    )
+    assert_problem(api.client.get("/api/v1/cells/cell-2", headers=api.mes), 404, "no cell")
+    assert post(api, cell="cell-1").status_code == 202
+
+
+def test_health_and_readiness(api: Api) -> None:
+    assert api.client.get("/healthz").json() == {"status": "ok"}
+    ready = api.client.get("/readyz")
+    assert ready.status_code == 200 and ready.json() == {
+        "status": "ready", "database": "ok", "broker": "ok"
+    }  # fmt: skip
+
+
+def test_readiness_is_503_when_the_broker_is_unreachable(
+    migrated_postgres: str, tmp_path: Path
+) -> None:
+    dead_broker = "redis://127.0.0.1:1/0"
+    for api in make_api(migrated_postgres, dead_broker, tmp_path):
+        assert_problem(api.client.get("/readyz"), 503, "broker unreachable")
+
+
+def test_metrics_report_jobs_by_state_stage_durations_and_queue_depth(api: Api) -> None:
+    post(api)
+    assert_problem(api.client.get("/metrics"), 401, "API key")
+    text = api.client.get("/metrics", headers=api.operator).text
+    assert 'aligner_jobs{state="queued"} 1.0' in text
+    assert 'aligner_jobs{state="done"} 0.0' in text
+    assert 'aligner_queue_depth{queue="compute"} 1.0' in text
+    assert 'aligner_stage_duration_seconds_count{stage="registration"}' in text
+    assert "aligner_http_requests_total" in text
