@@ -336,39 +336,131 @@ def _parse_with(name: str, what: str, parse: Callable[[], T]) -> T:
         raise _parse_error(name, what, exc) from None
 
 
-def _ply_header(data: bytes, name: str) -> tuple[str, dict[str, int], set[str]]:
-    """Format, element counts and vertex property names of a PLY file."""
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _PlyElement:
+    name: str
+    count: int
+    # (property name, numpy type) for scalars; (name, count type, item type) for lists
+    properties: tuple[tuple[str, ...], ...]
+
+
+def _ply_header(data: bytes, name: str) -> tuple[str, list[_PlyElement], int]:
+    """Format, elements (in file order) and the byte offset of the body of a PLY file."""
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise AlignerInputError(name, "not a PLY file (no 'ply' magic or no end_header)")
+    body = data.find(b"\n", end) + 1 or len(data)
     fmt = ""
-    counts: dict[str, int] = {}
-    vertex_props: set[str] = set()
-    current = ""
+    elements: list[_PlyElement] = []
     for line in data[:end].decode("ascii", errors="replace").splitlines():
         parts = line.split()
         if not parts:
             continue
-        if parts[0] == "format" and len(parts) > 1:
-            fmt = parts[1]
-        elif parts[0] == "element" and len(parts) == 3:
-            current = parts[1]
+        try:
+            if parts[0] == "format":
+                fmt = parts[1]
+            elif parts[0] == "element":
+                elements.append(_PlyElement(parts[1], int(parts[2]), ()))
+            elif parts[0] == "property" and elements:
+                prop = (
+                    (parts[4], parts[2], parts[3]) if parts[1] == "list" else (parts[2], parts[1])
+                )
+                last = elements[-1]
+                elements[-1] = _PlyElement(last.name, last.count, (*last.properties, prop))
+        except (IndexError, ValueError):
+            raise AlignerInputError(name, f"bad PLY header line '{line.strip()}'") from None
+    return fmt, elements, body
+
+
+def _read_binary_ply(
+    data: bytes, name: str, fmt: str, elements: list[_PlyElement], offset: int
+) -> dict[str, np.ndarray] | None:
+    """Elements of a binary PLY whose lists are all triangles, read with numpy (trimesh's
+    import alone costs about 0.6 s of CLI start-up). None when the layout is not that simple."""
+    order = "<" if fmt == "binary_little_endian" else ">"
+    out: dict[str, np.ndarray] = {}
+    for element in elements:
+        fields: list[tuple[str, str] | tuple[str, str, tuple[int]]] = []
+        for prop in element.properties:
             try:
-                counts[current] = int(parts[2])
-            except ValueError:
-                raise AlignerInputError(name, f"bad PLY header line '{line}'") from None
-        elif parts[0] == "property" and current == "vertex":
-            vertex_props.add(parts[-1])
-    return fmt, counts, vertex_props
+                if len(prop) == 2:
+                    fields.append((prop[0], order + _PLY_TYPES[prop[1]]))
+                else:  # a list: read as a count then 3 items; checked below
+                    fields.append(("_n_" + prop[0], order + _PLY_TYPES[prop[1]]))
+                    fields.append((prop[0], order + _PLY_TYPES[prop[2]], (3,)))
+            except KeyError:
+                return None  # an unknown type: let trimesh try
+        dtype = np.dtype(fields)
+        size = dtype.itemsize * element.count
+        if offset + size > len(data):  # (faces with more corners would need even more)
+            raise AlignerInputError(
+                name,
+                f"truncated or corrupt binary PLY: the header declares {element.count} "
+                f"{element.name} elements ({size} bytes) but only {max(len(data) - offset, 0)} "
+                "bytes follow",
+            )
+        table = np.frombuffer(data, dtype=dtype, count=element.count, offset=offset)
+        for prop in element.properties:
+            if len(prop) == 3 and not (table["_n_" + prop[0]] == 3).all():
+                return None
+        out[element.name] = table
+        offset += size
+    return out
 
 
 def _read_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """PLY mesh or point cloud -> (points, normals or None, triangles or None)."""
+    fmt, elements, body = _ply_header(data, name)
+    counts = {e.name: e.count for e in elements}
+    n_faces = counts.get("face", 0)
+    tables = None
+    if fmt.startswith("binary"):
+        tables = _read_binary_ply(data, name, fmt, elements, body)
+    if tables is None:
+        tables = _read_ply_trimesh(data, name, fmt, counts)
+    vertex = tables.get("vertex")
+    if vertex is None or not {"x", "y", "z"} <= set(vertex.dtype.names or ()):
+        raise AlignerInputError(name, "the PLY file has no vertex x, y, z")
+    if len(vertex) != counts.get("vertex", 0):
+        raise AlignerInputError(
+            name, "truncated or corrupt PLY: fewer vertices than the header declares"
+        )
+    names = set(vertex.dtype.names or ())
+    points = np.column_stack([vertex[k] for k in ("x", "y", "z")]).astype(np.float64)
+    normals = None
+    if {"nx", "ny", "nz"} <= names:
+        normals = np.column_stack([vertex[k] for k in ("nx", "ny", "nz")]).astype(np.float64)
+    triangles = None
+    if n_faces > 0:
+        face = tables.get("face")
+        key = next((k for k in ("vertex_indices", "vertex_index") if face is not None
+                    and k in (face.dtype.names or ())), None)  # fmt: skip
+        if face is None or key is None or len(face) > n_faces:
+            raise AlignerInputError(name, "cannot use the PLY faces: only triangles are supported")
+        if len(face) < n_faces:
+            raise AlignerInputError(
+                name,
+                f"truncated or corrupt PLY: the header declares {n_faces} faces, {len(face)} read",
+            )
+        triangles = np.asarray(face[key], dtype=np.int64).reshape(-1, 3)
+    return points, normals, triangles
+
+
+def _read_ply_trimesh(
+    data: bytes, name: str, fmt: str, counts: dict[str, int]
+) -> dict[str, np.ndarray]:
+    """ASCII PLY and unusual layouts: trimesh's parser."""
     import trimesh
 
-    fmt, counts, vertex_props = _ply_header(data, name)
     n_faces = counts.get("face", 0)
-
     try:
         loaded = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
     except Exception as exc:  # trimesh raises ValueError, IndexError, KeyError, ...
@@ -383,30 +475,26 @@ def _read_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
         raise _parse_error(name, "PLY file", exc) from None
     raw = getattr(loaded, "metadata", {}).get("_ply_raw", {})
     vdata = raw.get("vertex", {}).get("data") if raw else None
-    if vdata is None or len(vdata) != counts.get("vertex", 0):
-        raise AlignerInputError(
-            name, "truncated or corrupt PLY: fewer vertices than the header declares"
+    if isinstance(vdata, dict):  # the ASCII reader keeps columns
+        columns = {k: np.asarray(v) for k, v in vdata.items()}
+        vdata = np.empty(
+            min((len(v) for v in columns.values()), default=0),
+            dtype=[(k, v.dtype, v.shape[1:]) for k, v in columns.items()],
         )
-    points = np.column_stack([vdata[k] for k in ("x", "y", "z")]).astype(np.float64)
-    normals = None
-    if {"nx", "ny", "nz"} <= vertex_props:
-        normals = np.column_stack([vdata[k] for k in ("nx", "ny", "nz")]).astype(np.float64)
-    triangles = None
-    if n_faces > 0:
-        faces = getattr(loaded, "faces", None)
-        if faces is None or len(faces) != n_faces:
-            raise AlignerInputError(
-                name,
-                f"cannot use the PLY faces: expected {n_faces} triangles "
-                "(only triangles are supported)",
-            )
-        triangles = np.asarray(faces, dtype=np.int64)
-    return points, normals, triangles
+        for k, v in columns.items():
+            vdata[k] = v[: len(vdata)]
+    if vdata is None:
+        raise AlignerInputError(name, "truncated or corrupt PLY: no vertices read")
+    tables = {"vertex": vdata}
+    faces = getattr(loaded, "faces", None)
+    if n_faces and faces is not None:
+        tables["face"] = np.rec.fromarrays(
+            [np.asarray(faces, np.int64)], dtype=[("vertex_indices", "i8", (3,))]
+        )
+    return tables
 
 
 def _read_stl(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    import trimesh
-
     binary_size = 84 + 50 * struct.unpack("<I", data[80:84])[0] if len(data) >= 84 else -1
     is_ascii = data[:5].lower() == b"solid" and b"facet" in data[:1000] and len(data) != binary_size
     if not is_ascii and len(data) != binary_size:
@@ -422,14 +510,35 @@ def _read_stl(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
         )
     if is_ascii and b"endsolid" not in data[-4096:]:
         raise AlignerInputError(name, "truncated ASCII STL: no 'endsolid' line at the end")
-    loaded = _parse_with(
-        name, "STL file", lambda: trimesh.load(io.BytesIO(data), file_type="stl", process=False)
+    if is_ascii:
+        import trimesh
+
+        loaded = _parse_with(
+            name,
+            "STL file",
+            lambda: trimesh.load(io.BytesIO(data), file_type="stl", process=False),
+        )
+        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+            raise AlignerInputError(name, "cannot parse the STL file: no triangles read")
+        corners = np.asarray(loaded.vertices, np.float64)[np.asarray(loaded.faces)]
+    else:  # binary: read with numpy (trimesh's import alone is about 0.6 s of start-up)
+        record = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
+        n = (binary_size - 84) // 50
+        corners = np.frombuffer(data, dtype=record, count=n, offset=84)["corners"]
+        if n == 0:
+            raise AlignerInputError(name, "the binary STL holds no triangles")
+    # STL stores each triangle's corners separately: merge equal corners into shared vertices,
+    # and drop the triangles that collapse to a line or a point
+    vertices, inverse = np.unique(
+        np.asarray(corners, np.float64).reshape(-1, 3), axis=0, return_inverse=True
     )
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise AlignerInputError(name, "cannot parse the STL file: no triangles read")
-    # STL stores each triangle's corners separately: merge shared corners into vertices.
-    merged = trimesh.Trimesh(loaded.vertices, loaded.faces, process=True, validate=False)
-    return np.asarray(merged.vertices, np.float64), None, np.asarray(merged.faces, np.int64)
+    triangles = inverse.reshape(-1, 3).astype(np.int64)
+    keep = (
+        (triangles[:, 0] != triangles[:, 1])
+        & (triangles[:, 1] != triangles[:, 2])
+        & (triangles[:, 0] != triangles[:, 2])
+    )
+    return vertices, None, triangles[keep]
 
 
 def _read_obj(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -519,6 +628,23 @@ def _winding_vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.nda
     return _unit(vn)
 
 
+def _is_closed(triangles: np.ndarray) -> bool:
+    """Every edge is used by exactly two faces, once in each direction (a consistently wound
+    closed surface)."""
+    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    undirected = np.sort(directed, axis=1)
+    _, counts = np.unique(undirected, axis=0, return_counts=True)
+    if not (counts == 2).all():
+        return False
+    return len(np.unique(directed, axis=0)) == len(directed)
+
+
+def _signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
+    """Enclosed volume of a closed mesh, positive when the winding faces outward."""
+    a, b, c = (points[triangles[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
 def _orient_mesh(
     points: np.ndarray, normals: np.ndarray | None, triangles: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -528,8 +654,6 @@ def _orient_mesh(
     the winding is flipped. Without file normals the winding decides, and a closed mesh with a
     negative volume is turned inside out.
     """
-    import trimesh
-
     wn = _winding_vertex_normals(points, triangles)
     if normals is not None:
         normals = _unit(normals)
@@ -541,8 +665,7 @@ def _orient_mesh(
         bad = np.linalg.norm(normals, axis=1) < 0.5
         normals = np.where(bad[:, None], wn, normals)
         return normals, triangles
-    mesh = trimesh.Trimesh(points, triangles, process=False, validate=False)
-    if mesh.is_watertight and mesh.volume < 0:
+    if _is_closed(triangles) and _signed_volume(points, triangles) < 0:
         triangles = triangles[:, ::-1].copy()
         wn = -wn
     return wn, triangles

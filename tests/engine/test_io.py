@@ -86,13 +86,15 @@ def test_real_scan_reads_with_outward_normals() -> None:
     assert np.mean(np.sum(face_n * mean_vertex_n, axis=1) > 0) > 0.99
 
 
-@pytest.mark.parametrize("file_type", ["stl", "stl_ascii", "ply", "obj"])
+@pytest.mark.parametrize("file_type", ["stl", "stl_ascii", "ply", "ply_ascii", "obj"])
 def test_mesh_formats_read_to_the_same_mesh(tmp_path: Path, file_type: str) -> None:
     mesh = sphere()
     ext = file_type.split("_")[0]
     path = tmp_path / f"model.{ext}"
     if file_type == "stl_ascii":
         path.write_text(trimesh.exchange.stl.export_stl_ascii(mesh))
+    elif file_type == "ply_ascii":
+        path.write_bytes(trimesh.exchange.ply.export_ply(mesh, encoding="ascii"))
     else:
         data = mesh.export(file_type=ext)
         path.write_bytes(data.encode() if isinstance(data, str) else data)
@@ -136,6 +138,46 @@ def test_file_normals_decide_the_winding(tmp_path: Path) -> None:
     tri = model.points[model.triangles]
     face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     assert np.all(np.sum(face_n * tri.mean(axis=1), axis=1) > 0)
+
+
+def test_big_endian_ply_and_degenerate_stl_triangles(tmp_path: Path) -> None:
+    mesh = sphere()
+    header = (
+        "ply\nformat binary_big_endian 1.0\n"
+        f"element vertex {len(mesh.vertices)}\nproperty float x\nproperty float y\n"
+        "property float z\n"
+        f"element face {len(mesh.faces)}\nproperty list uchar uint vertex_indices\n"
+        "property uchar label\nend_header\n"
+    )
+    face = np.empty(len(mesh.faces), dtype=[("n", "u1"), ("v", ">u4", (3,)), ("label", "u1")])
+    face["n"], face["v"], face["label"] = 3, mesh.faces, 7
+    body = mesh.vertices.astype(">f4").tobytes() + face.tobytes()
+    (tmp_path / "be.ply").write_bytes(header.encode() + body)
+    model = read_model(tmp_path / "be.ply")
+    assert np.allclose(model.points, mesh.vertices, atol=1e-5)
+    assert np.array_equal(model.triangles, mesh.faces)  # type: ignore[arg-type]
+    # an STL with a triangle collapsed to a line: dropped, the rest kept
+    faces = np.vstack([mesh.faces, [[0, 0, 1]]])
+    data = trimesh.Trimesh(mesh.vertices, faces, process=False).export(file_type="stl")
+    (tmp_path / "degenerate.stl").write_bytes(data)
+    assert len(read_model(tmp_path / "degenerate.stl").triangles) == len(mesh.faces)  # type: ignore[arg-type]
+
+
+def test_polygon_ply_is_refused(tmp_path: Path) -> None:
+    box = trimesh.creation.box(extents=(30.0, 30.0, 30.0)).subdivide().subdivide().subdivide()
+    verts = box.vertices
+    quads = "".join(f"4 {a} {b} {c} {c}\n" for a, b, c in box.faces)  # 4 corners per face
+    text = (
+        f"ply\nformat ascii 1.0\nelement vertex {len(verts)}\nproperty float x\n"
+        "property float y\nproperty float z\n"
+        f"element face {len(box.faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+        + "".join(f"{x} {y} {z}\n" for x, y, z in verts)
+        + quads
+    )
+    write_text(tmp_path / "quads.ply", text)
+    with pytest.raises(AlignerInputError) as e:
+        read_model(tmp_path / "quads.ply")
+    assert "only triangles are supported" in one_line_error(e, "quads.ply")
 
 
 def test_unreferenced_vertices_are_dropped(tmp_path: Path) -> None:
