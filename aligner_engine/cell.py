@@ -129,8 +129,8 @@ class ProcessProfile:
     spindle_rpm: float = 35000.0
     spindle_signal: str = "doSpindleOn"
     spin_up_s: float = 2.0
-    approach_mm: float = 20.0
-    retract_mm: float = 20.0
+    approach_mm: float = 10.0
+    retract_mm: float = 10.0
     approach_speed_mm_s: float = 100.0
     plunge_speed_mm_s: float = 10.0
     overlap_mm: float = 3.0

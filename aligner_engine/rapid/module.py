@@ -11,6 +11,7 @@ motion continuous between parts (a ``Load`` between moves would stop the robot o
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -84,15 +85,12 @@ def wrap_statement(statement: str, indent: str, width: int) -> list[str]:
 
 
 def _comment_lines(texts: Sequence[str], indent: str, width: int) -> list[str]:
+    """``! text`` lines, word-wrapped to ``width`` (long words are broken)."""
     out: list[str] = []
     room = width - len(indent) - 2
     for text in texts:
-        text = text.replace("\n", " ")
-        if not text:
-            out.append(indent + "!")
-        while text:
-            out.append(f"{indent}! {text[:room]}")
-            text = text[room:]
+        pieces = textwrap.wrap(text.replace("\n", " "), room, break_on_hyphens=False)
+        out += [f"{indent}! {piece}".rstrip() for piece in pieces] or [indent + "!"]
     return out
 
 

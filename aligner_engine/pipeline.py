@@ -1,0 +1,239 @@
+"""The job steps after registration, shared by the worker and ``aligner process``.
+
+- ``registration_artifacts(model, registration)``: the registered curve as CSV and the two
+  registration pictures.
+- ``plan_and_post(model, curve_on_model, cell, info, registration=None, config)``: tool path,
+  RAPID module(s) (checked by our RAPID checker before they are returned), path CSV/JSON, the
+  tool-frame picture; raises PathPlanningError when no safe path exists (never a silent
+  program) and refuses a failed registration.
+
+Everything is returned as bytes (``Artifact``); writing files is the caller's business.
+Deterministic: the same inputs (including ``ProgramInfo``) give byte-identical artifacts.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from aligner_engine.cell import CellProfile
+from aligner_engine.errors import AlignerError, AlignerInputError
+from aligner_engine.io import Model
+from aligner_engine.plots import registration_png, tool_frames_png, zlayers_png
+from aligner_engine.rapid.checker import RapidSyntaxError, check_module
+from aligner_engine.rapid.module import RapidFile
+from aligner_engine.rapid.program import module_name_for, toolpath_modules
+from aligner_engine.registration import RegistrationResult
+from aligner_engine.toolpath.planner import ToolPath, ToolpathConfig, plan_toolpath
+from aligner_engine.toolpath.surface import Surface
+
+__all__ = [
+    "Artifact",
+    "PathResult",
+    "ProgramInfo",
+    "plan_and_post",
+    "registration_artifacts",
+]
+
+
+@dataclass(frozen=True)
+class ProgramInfo:
+    """What goes into the RAPID header. Time and job id are inputs, so output is reproducible.
+
+    created_at : ISO 8601 text, written as given. input_hashes : e.g. {"model": sha256 hex,
+    "curve": sha256 hex}, written sorted by key.
+    """
+
+    job_id: str
+    order_id: str
+    created_at: str
+    input_hashes: Mapping[str, str] = field(default_factory=dict)
+    engine_version: str = ""
+
+
+@dataclass(frozen=True)
+class Artifact:
+    """One output file: name (e.g. ``TRIM_J42.mod``), media type and content."""
+
+    name: str
+    media_type: str
+    data: bytes
+
+
+@dataclass(frozen=True)
+class PathResult:
+    """Tool path, RAPID modules (main first), summary numbers and the artifacts to store."""
+
+    toolpath: ToolPath
+    modules: tuple[RapidFile, ...]
+    summary: Mapping[str, Any]
+    artifacts: tuple[Artifact, ...]
+
+
+def _ascii(text: str) -> str:
+    # RAPID comments: printable ASCII only, one line.
+    return "".join(ch if 32 <= ord(ch) < 127 else "?" for ch in str(text))
+
+
+def curve_csv_bytes(points: np.ndarray) -> bytes:
+    """points (n, 3) -> CSV ``x,y,z`` with 6 decimals (the format of io.write_curve_csv)."""
+    buf = io.StringIO()
+    buf.write("x,y,z\n")
+    np.savetxt(buf, np.asarray(points, np.float64).reshape(-1, 3), fmt="%.6f", delimiter=",")
+    return buf.getvalue().encode("ascii")
+
+
+def registration_artifacts(model: Model, registration: RegistrationResult) -> tuple[Artifact, ...]:
+    """``registered_curve.csv``, ``registration.png`` (curve on the model), ``zlayers.png``."""
+    s = registration.scores
+    title = f"{model.name}: {registration.status}, mean {s.mean_mm:.3f} mm, max {s.max_mm:.3f} mm"
+    return (
+        Artifact(
+            "registered_curve.csv", "text/csv", curve_csv_bytes(registration.registered_curve)
+        ),
+        Artifact(
+            "registration.png",
+            "image/png",
+            registration_png(model, registration.registered_curve, title),
+        ),
+        Artifact(
+            "zlayers.png",
+            "image/png",
+            zlayers_png(registration.layers, f"z-layer scores ({registration.method} method)"),
+        ),
+    )
+
+
+def _header(
+    info: ProgramInfo,
+    cell: CellProfile,
+    toolpath: ToolPath,
+    registration: RegistrationResult | None,
+) -> list[str]:
+    s = toolpath.summary
+    lines = [
+        f"Aligner trim program, job {_ascii(info.job_id)}, order {_ascii(info.order_id)}",
+        f"created {_ascii(info.created_at)} by aligner-engine {_ascii(info.engine_version)}",
+        f"cell {_ascii(cell.name)} ({cell.mounting}), controller {_ascii(cell.controller.name)},"
+        f" task {cell.controller.task}",
+    ]
+    for key in sorted(info.input_hashes):
+        lines.append(f"input {_ascii(key)} sha256:")
+        lines.append(f"  {_ascii(info.input_hashes[key])}")
+    if registration is not None:
+        r = registration.scores
+        lines.append(
+            f"registration {registration.status} ({registration.method}): mean {r.mean_mm:.4f}"
+            f" max {r.max_mm:.4f} p95 {r.p95_mm:.4f} mm"
+        )
+    lines += [
+        f"path: loop {s['loop_length_mm']:.1f} mm + overlap {cell.process.overlap_mm:.1f} mm,"
+        f" {s['n_targets']} targets, est. cycle {s['cycle_time_s']:.1f} s",
+        f"tool axis: max {s['max_deg_per_mm']:.2f} deg/mm, mean {s['mean_deg_per_mm']:.2f},"
+        f" max tilt {s['max_tilt_deg']:.1f} deg at {s['n_tilted']} points",
+        f"feed {cell.process.feed_mm_s:g} mm/s, spindle {cell.process.spindle_rpm:g} rpm,"
+        f" cutter {cell.cutter.diameter_mm:g} mm, sheet {cell.sheet_thickness_mm:g} mm",
+        "robtargets: TCP pose in the work-object (model) frame, mm, quaternion"
+        " [w,x,y,z]; TCP z axis along the cutter into the work. With a stationary tool"
+        " the robot moves the model to the spindle (robot-held wobjdata).",
+    ]
+    return lines
+
+
+def _path_tables(toolpath: ToolPath) -> tuple[bytes, dict[str, Any]]:
+    cols = (
+        "index,kind,x_mm,y_mm,z_mm,qw,qx,qy,qz,axis_x,axis_y,axis_z,"
+        "normal_x,normal_y,normal_z,tilt_deg,speed_mm_s"
+    )
+    rows = [cols]
+    targets = []
+    for k in range(len(toolpath)):
+        p, q = toolpath.positions[k], toolpath.quaternions[k]
+        a, nrm = toolpath.axes[k], toolpath.normals[k]
+        rows.append(
+            f"{k},{toolpath.kinds[k]},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f},"
+            f"{q[0]:.7f},{q[1]:.7f},{q[2]:.7f},{q[3]:.7f},"
+            f"{a[0]:.6f},{a[1]:.6f},{a[2]:.6f},{nrm[0]:.6f},{nrm[1]:.6f},{nrm[2]:.6f},"
+            f"{toolpath.tilt_deg[k]:.3f},{toolpath.speed_mm_s[k]:.3f}"
+        )
+        targets.append(
+            {
+                "index": k,
+                "kind": toolpath.kinds[k],
+                "position_mm": [round(float(v), 4) for v in p],
+                "quaternion_wxyz": [round(float(v), 7) for v in q],
+                "axis": [round(float(v), 6) for v in a],
+                "normal": [round(float(v), 6) for v in nrm],
+                "curve_point_mm": [round(float(v), 4) for v in toolpath.curve_points[k]],
+                "tilt_deg": round(float(toolpath.tilt_deg[k]), 3),
+                "speed_mm_s": round(float(toolpath.speed_mm_s[k]), 3),
+            }
+        )
+    return ("\n".join(rows) + "\n").encode("ascii"), {"targets": targets}
+
+
+def plan_and_post(
+    model: Model | Surface,
+    curve_on_model: np.ndarray,
+    cell: CellProfile,
+    info: ProgramInfo,
+    registration: RegistrationResult | None = None,
+    config: ToolpathConfig = ToolpathConfig(),  # noqa: B008 (frozen, immutable)
+) -> PathResult:
+    """Plan the path for ``curve_on_model`` (n, 3) float64 (the registered curve) and post it.
+
+    model : the model, or a Surface built on it (lets a caller reuse it). Raises
+    AlignerInputError (curve not on the model), PathPlanningError (no safe path) or
+    AlignerError (a failed registration given, or a module our checker rejects).
+    """
+    if registration is not None and registration.status == "failed":
+        raise AlignerError("registration failed: no program is written for a failed job")
+    if not info.job_id.strip():
+        raise AlignerInputError("job_id", "must not be empty")
+    toolpath = plan_toolpath(model, curve_on_model, cell, config)
+    name = module_name_for(info.job_id, cell)
+    modules = toolpath_modules(toolpath, cell, name, _header(info, cell, toolpath, registration))
+    module_lines = []
+    for module in modules:
+        try:
+            checked = check_module(
+                module.text,
+                max_line_length=cell.controller.max_line_length,
+                max_identifier_length=cell.controller.max_identifier_length,
+            )
+        except RapidSyntaxError as exc:  # a bug in the writer: never hand out such a module
+            raise AlignerError(
+                f"generated module {module.name} fails the RAPID check: {exc}"
+            ) from exc
+        module_lines.append(checked.n_lines)
+    model_obj = model.model if isinstance(model, Surface) else model
+    summary: dict[str, Any] = dict(toolpath.summary)
+    summary.update(
+        {
+            "modules": [m.filename for m in modules],
+            "module_lines": module_lines,
+            "cell": cell.name,
+            "mounting": cell.mounting,
+            "controller": cell.controller.name,
+        }
+    )
+    csv_bytes, table = _path_tables(toolpath)
+    path_json = {"summary": summary, "module": name, **table}
+    artifacts = [Artifact(m.filename, "text/plain", m.text.encode("ascii")) for m in modules]
+    artifacts += [
+        Artifact("path.csv", "text/csv", csv_bytes),
+        Artifact(
+            "path.json",
+            "application/json",
+            (json.dumps(path_json, sort_keys=True, indent=1) + "\n").encode("ascii"),
+        ),
+        Artifact("tool_frames.png", "image/png", tool_frames_png(toolpath, model_obj)),
+    ]
+    if registration is not None:
+        artifacts += registration_artifacts(model_obj, registration)
+    return PathResult(toolpath, modules, summary, tuple(artifacts))

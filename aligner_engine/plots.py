@@ -1,0 +1,131 @@
+"""Pictures a person would rather look at than read, as PNG bytes (matplotlib, Agg).
+
+- ``registration_png``: the registered trim line on the model (top and side views).
+- ``zlayers_png``: the paper's Fig. 12, mean and max distance per z layer of the search.
+- ``tool_frames_png``: the paper's Fig. 21, tool frames along the path (red x, green y, blue z).
+
+Figures are drawn on their own ``Figure`` (no pyplot global state, safe in worker threads);
+PNG metadata carries no date, so the same input gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from aligner_engine.io import Model
+from aligner_engine.search import LayerScore
+from aligner_engine.toolpath.planner import ToolPath
+
+_MAX_MODEL_POINTS = 20_000
+
+
+def _png(fig: Figure) -> bytes:
+    FigureCanvasAgg(fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    return buf.getvalue()
+
+
+def _model_sample(model: Model) -> np.ndarray:
+    step = max(1, len(model.points) // _MAX_MODEL_POINTS)
+    return np.asarray(model.points[::step])
+
+
+def _equal_3d(ax: object, pts: np.ndarray) -> None:
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre, half = (lo + hi) / 2, (hi - lo).max() / 2
+    for setter, c in zip(("set_xlim", "set_ylim", "set_zlim"), centre, strict=True):
+        getattr(ax, setter)(c - half, c + half)
+
+
+def registration_png(model: Model, registered_curve: np.ndarray, title: str = "") -> bytes:
+    """Model points (grey) and the registered curve (red) seen from two sides.
+
+    registered_curve : (n, 3) float64 in the model frame.
+    """
+    pts = _model_sample(model)
+    curve = np.asarray(registered_curve, dtype=np.float64)
+    closed = np.vstack([curve, curve[:1]])
+    fig = Figure(figsize=(11, 5.2))
+    for k, (elev, azim, label) in enumerate(((90, -90, "top"), (15, -60, "oblique"))):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.3, c="0.65", alpha=0.35, linewidths=0)
+        ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="red", lw=1.4)
+        ax.view_init(elev=elev, azim=azim)
+        _equal_3d(ax, pts)
+        ax.set_title(label)
+        ax.set_xlabel("x mm")
+        ax.set_ylabel("y mm")
+        ax.set_zlabel("z mm")
+    fig.suptitle(title or f"registered trim line on {model.name}")
+    return _png(fig)
+
+
+def zlayers_png(layers: Sequence[LayerScore], title: str = "") -> bytes:
+    """Mean and max distance (mm) against the z offset of each layer (paper Fig. 12).
+
+    With no layers (the robust method keeps no layer table) the figure says so.
+    """
+    fig = Figure(figsize=(7, 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    if layers:
+        dz = np.array([x.dz_mm for x in layers])
+        order = np.argsort(dz, kind="stable")
+        mean = np.array([x.mean_mm for x in layers])[order]
+        mx = np.array([x.max_mm for x in layers])[order]
+        ax.plot(dz[order], mean, "o-", label="mean distance")
+        ax.plot(dz[order], mx, "s-", label="max distance")
+        best = int(np.argmin(mean))
+        ax.axvline(dz[order][best], color="0.5", ls="--", lw=0.8)
+        ax.set_yscale("log")
+        ax.legend()
+    else:
+        ax.text(0.5, 0.5, "no z-layer table (robust method)", ha="center", va="center")
+    ax.set_xlabel("z-layer offset dz (mm)")
+    ax.set_ylabel("distance (mm)")
+    ax.set_title(title or "z-layer scores")
+    ax.grid(True, alpha=0.3)
+    return _png(fig)
+
+
+def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: int = 60) -> bytes:
+    """The loop with TCP frames drawn every few points: x red, y green, z blue (paper Fig. 21).
+
+    Arrows are 3 mm long; the tool axis out of the surface is -z.
+    """
+    fig = Figure(figsize=(8, 6.5))
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    loop = toolpath.loop_points
+    if model is not None:
+        pts = _model_sample(model)
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.2, c="0.75", alpha=0.2, linewidths=0)
+    closed = np.vstack([loop, loop[:1]])
+    ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="k", lw=0.8)
+    cut = np.array([k for k, kind in enumerate(toolpath.kinds) if kind == "cut"])
+    pick = cut[:: max(1, len(cut) // n_frames)]
+    q = toolpath.quaternions[pick]
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    # Rotation matrix columns from [w, x, y, z].
+    cols = (
+        np.column_stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)]),
+        np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)]),
+        np.column_stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)]),
+    )
+    p = toolpath.positions[pick]
+    for col, colour in zip(cols, ("red", "green", "blue"), strict=True):
+        ax.quiver(p[:, 0], p[:, 1], p[:, 2], *col.T, length=3.0, color=colour, lw=0.8)
+    _equal_3d(ax, loop)
+    ax.set_xlabel("x mm")
+    ax.set_ylabel("y mm")
+    ax.set_zlabel("z mm")
+    s = toolpath.summary
+    ax.set_title(
+        f"tool frames: {len(toolpath)} targets, max tilt {s['max_tilt_deg']:.1f}°, "
+        f"max {s['max_deg_per_mm']:.1f}°/mm"
+    )
+    return _png(fig)

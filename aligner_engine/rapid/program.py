@@ -1,0 +1,122 @@
+"""A planned tool path as RAPID module(s) for the cell.
+
+What a robtarget means here. ``workpiece_on_robot`` (the paper's cell): the spindle is a
+stationary tool (``tooldata`` robhold FALSE, ``tframe`` in WORLD) and the model a robot-held
+work object (``wobjdata`` robhold TRUE, ``uframe`` = fixture in the wrist frame tool0,
+``oframe`` = model in the fixture). RAPID then reads each robtarget as the pose of the
+stationary TCP expressed in the work-object (object) frame, i.e. in MODEL coordinates, and moves
+the robot so that the model comes to the spindle (RREF p.225: with a stationary tool, programmed
+positions and speed refer to the work object). So the robtargets are exactly the planned TCP
+poses in the model frame: position p_t, orientation of the TCP frame (z = -e1, into the work).
+``tool_on_robot`` mirrors the data (tool robhold TRUE, frame in tool0; work object fixed, uframe
+in WORLD); the robtargets are the same numbers, still the TCP in the object frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from aligner_engine.cell import CellProfile
+from aligner_engine.cell import Pose as CellPose
+from aligner_engine.rapid.module import RapidFile, RapidLimits, write_modules
+from aligner_engine.rapid.names import sanitize_identifier
+from aligner_engine.rapid.types import (
+    ConfL,
+    Declaration,
+    Instruction,
+    LoadData,
+    MoveL,
+    Orient,
+    Pos,
+    Pose,
+    SetDO,
+    SpeedData,
+    ToolData,
+    WaitTime,
+    WObjData,
+    ZoneData,
+    robtarget_from_pose,
+)
+from aligner_engine.toolpath.leads import APPROACH, OVERLAP, PLUNGE, RETRACT
+from aligner_engine.toolpath.planner import ToolPath
+
+SPEED_CUT = "vTrim"
+SPEED_PLUNGE = "vPlunge"
+SPEED_AIR = "vAir"
+ZONE_CUT = "zTrim"
+
+
+def _pose(p: CellPose) -> Pose:
+    return Pose(Pos(*p.xyz_mm), Orient(*p.quat_wxyz))
+
+
+def cell_declarations(cell: CellProfile) -> tuple[Declaration, ...]:
+    """PERS tooldata / wobjdata for the mounting, LOCAL CONST speeds and the loop zone."""
+    on_robot = cell.mounting == "workpiece_on_robot"
+    tool = ToolData(
+        robhold=not on_robot,
+        tframe=_pose(cell.tool.frame),
+        tload=LoadData(cell.tool.load_mass_kg, Pos(*cell.tool.load_cog_mm)),
+    )
+    wobj = WObjData(
+        robhold=on_robot,
+        ufprog=True,
+        ufmec="",
+        uframe=_pose(cell.workobject.uframe),
+        oframe=_pose(cell.workobject.oframe),
+    )
+    p = cell.process
+    return (
+        Declaration("PERS", "tooldata", cell.tool.name, tool),
+        Declaration("PERS", "wobjdata", cell.workobject.name, wobj),
+        Declaration("LOCAL CONST", "speeddata", SPEED_CUT, SpeedData(p.feed_mm_s)),
+        Declaration("LOCAL CONST", "speeddata", SPEED_PLUNGE, SpeedData(p.plunge_speed_mm_s)),
+        Declaration("LOCAL CONST", "speeddata", SPEED_AIR, SpeedData(p.approach_speed_mm_s)),
+        Declaration("LOCAL CONST", "zonedata", ZONE_CUT, ZoneData.of_size(p.loop_zone_mm)),
+    )
+
+
+def module_name_for(job_id: str, cell: CellProfile) -> str:
+    """``TRIM_<job id>`` sanitised, short enough for the part suffix ``_P01``."""
+    return sanitize_identifier(f"TRIM_{job_id}", cell.controller.max_identifier_length - 4)
+
+
+def toolpath_modules(
+    toolpath: ToolPath, cell: CellProfile, module_name: str, header: Sequence[str]
+) -> tuple[RapidFile, ...]:
+    """The program: spindle off at the approach point, spindle on + spin-up wait, plunge
+    (fine), the loop with the small zone, the overlap ending fine, retract (fine), spindle off.
+    Returns the main module first (plus part modules when the program is split)."""
+    tool, wobj = cell.tool.name, cell.workobject.name
+    signal = cell.process.spindle_signal
+
+    def move(k: int, speed: str, zone: str) -> MoveL:
+        target = robtarget_from_pose(toolpath.positions[k], toolpath.quaternions[k])
+        return MoveL(target, speed, zone, tool, wobj)
+
+    kinds = toolpath.kinds
+    last_cut = max(k for k, kind in enumerate(kinds) if kind == OVERLAP)
+    setup: list[Instruction] = [ConfL(on=False)]
+    body: list[Instruction] = []
+    teardown: list[Instruction] = []
+    for k, kind in enumerate(kinds):
+        if kind == APPROACH:
+            setup.append(move(k, SPEED_AIR, "fine"))
+            setup.append(SetDO(signal, 1))
+            setup.append(WaitTime(cell.process.spin_up_s))
+        elif kind == PLUNGE:
+            setup.append(move(k, SPEED_PLUNGE, "fine"))
+        elif kind == RETRACT:
+            teardown.append(move(k, SPEED_AIR, "fine"))
+        else:
+            body.append(move(k, SPEED_CUT, "fine" if k == last_cut else ZONE_CUT))
+    teardown.append(SetDO(signal, 0))
+    limits = RapidLimits(
+        max_lines_per_module=cell.controller.max_lines_per_module,
+        max_line_length=cell.controller.max_line_length,
+        max_identifier_length=cell.controller.max_identifier_length,
+        module_dir=cell.controller.module_dir,
+    )
+    return write_modules(
+        module_name, header, cell_declarations(cell), setup, body, teardown, limits
+    )

@@ -1,0 +1,133 @@
+"""Module text from a planned path: golden files, determinism, limits, splitting, read-back.
+
+Golden files live in golden/; after an intended change of the output, regenerate them with
+``UPDATE_GOLDEN=1 pytest tests/engine/rapid/test_module.py`` and review the diff.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from aligner_engine.cell import CellProfile, ControllerProfile
+from aligner_engine.rapid.checker import check_module
+from aligner_engine.rapid.module import RapidFile, wrap_statement
+from aligner_engine.rapid.program import module_name_for, toolpath_modules
+from aligner_engine.toolpath import ToolPath, plan_toolpath
+from tests.engine.toolpath.synthetic import circle, plane_model
+
+GOLDEN = Path(__file__).parent / "golden"
+HEADER = ["golden test program", "job GOLDEN1, order O-1, created 2026-01-01T00:00:00Z"]
+
+
+@pytest.fixture(scope="module")
+def small_path() -> ToolPath:
+    return plan_toolpath(plane_model(), circle(radius_mm=3.0, n=60), CellProfile())
+
+
+def assert_golden(name: str, text: str) -> None:
+    path = GOLDEN / name
+    if os.environ.get("UPDATE_GOLDEN"):
+        path.write_text(text)
+    assert path.exists(), f"golden file {name} missing (run with UPDATE_GOLDEN=1)"
+    assert text == path.read_text()
+
+
+@pytest.mark.parametrize("mounting", ["workpiece_on_robot", "tool_on_robot"])
+def test_module_matches_golden_file(small_path: ToolPath, mounting: str) -> None:
+    cell = dataclasses.replace(CellProfile(), mounting=mounting)
+    (module,) = toolpath_modules(small_path, cell, module_name_for("GOLDEN1", cell), HEADER)
+    assert_golden(f"small_{mounting}.mod", module.text)
+    checked = check_module(module.text)
+    tool = next(d for d in checked.declarations if d.type_name == "tooldata")
+    assert tool.storage == "PERS"
+    robhold_tool = "FALSE" if mounting == "workpiece_on_robot" else "TRUE"
+    assert f"PERS tooldata tSpindle:=[{robhold_tool}," in module.text
+    robhold_wobj = "TRUE" if mounting == "workpiece_on_robot" else "FALSE"
+    assert f'PERS wobjdata wModel:=[{robhold_wobj},TRUE,"",' in module.text
+
+
+def test_same_input_gives_byte_identical_text(small_path: ToolPath) -> None:
+    cell = CellProfile()
+    again = plan_toolpath(plane_model(), circle(radius_mm=3.0, n=60), cell)
+    a = toolpath_modules(small_path, cell, "TRIM_X", HEADER)
+    b = toolpath_modules(again, cell, "TRIM_X", HEADER)
+    assert a == b
+
+
+def test_program_structure(small_path: ToolPath) -> None:
+    cell = CellProfile()
+    (module,) = toolpath_modules(small_path, cell, "TRIM_X", HEADER)
+    checked = check_module(module.text)
+    lines = module.text.splitlines()
+    assert all(len(line) <= 80 for line in lines)
+    body = [line.strip() for line in lines]
+    i_conf = body.index("ConfL \\Off;")
+    i_on = body.index("SetDO doSpindleOn,1;")
+    i_wait = body.index("WaitTime 2;")
+    i_off = body.index("SetDO doSpindleOn,0;")
+    assert i_conf < i_on < i_wait < i_off
+    moves = checked.moves
+    assert len(moves) == len(small_path)
+    zones = [m.zone for m in moves]
+    speeds = [m.speed for m in moves]
+    # approach fine, plunge fine, loop with the small zone, last overlap fine, retract fine
+    assert zones[:2] == ["fine", "fine"] and zones[-2:] == ["fine", "fine"]
+    assert set(zones[2:-2]) == {"zTrim"}
+    assert speeds[0] == "vAir" and speeds[1] == "vPlunge" and speeds[-1] == "vAir"
+    assert set(speeds[2:-1]) == {"vTrim"}
+    assert all(m.wobj == "wModel" and m.tool == "tSpindle" for m in moves)
+    assert "LOCAL CONST speeddata vTrim:=[22,500,5000,1000];" in module.text
+
+
+def test_robtargets_read_back_match_the_planned_poses(small_path: ToolPath) -> None:
+    (module,) = toolpath_modules(small_path, CellProfile(), "TRIM_X", HEADER)
+    moves = check_module(module.text).moves
+    pos = np.array([m.position_mm for m in moves])
+    quat = np.array([m.quat_wxyz for m in moves])
+    assert np.abs(pos - small_path.positions).max() <= 0.0005 + 1e-9
+    read = Rotation.from_quat(np.column_stack([quat[:, 1:], quat[:, 0]]))
+    plan = Rotation.from_quat(
+        np.column_stack([small_path.quaternions[:, 1:], small_path.quaternions[:, 0]])
+    )
+    assert np.rad2deg((read.inv() * plan).magnitude()).max() < 0.01
+
+
+def test_long_program_is_split_into_parts_loaded_by_main(small_path: ToolPath) -> None:
+    cell = dataclasses.replace(
+        CellProfile(), controller=dataclasses.replace(ControllerProfile(), max_lines_per_module=100)
+    )
+    (single,) = toolpath_modules(small_path, CellProfile(), "TRIM_X", HEADER)
+    files = toolpath_modules(small_path, cell, "TRIM_X", HEADER)
+    assert len(files) >= 3
+    main, parts = files[0], files[1:]
+    assert [p.name for p in parts] == [f"TRIM_X_P{k:02d}" for k in range(1, len(parts) + 1)]
+    checked_main = check_module(main.text)
+    assert checked_main.loads == tuple(f"HOME:/trim/{p.filename}" for p in parts)
+    assert checked_main.late_calls == tuple(f"TRIM_X_R{k:02d}" for k in range(1, len(parts) + 1))
+    all_moves = list(checked_main.moves[:2])
+    for part in parts:
+        assert part.text.count("\n") <= 100
+        checked = check_module(part.text)
+        assert checked.routines == (part.name.replace("_P", "_R"),)
+        all_moves += checked.moves
+    all_moves += checked_main.moves[2:]
+    single_moves = check_module(single.text).moves
+    assert [(m.position_mm, m.quat_wxyz, m.zone) for m in all_moves] == [
+        (m.position_mm, m.quat_wxyz, m.zone) for m in single_moves
+    ]
+    assert_golden("split_main.mod", main.text)
+
+
+def test_wrap_statement_never_breaks_strings() -> None:
+    statement = 'Load \\Dynamic,"HOME:/a,b,c/' + "x" * 40 + '.mod";'
+    lines = wrap_statement(statement, "    ", 70)
+    assert '"HOME:/a,b,c/' in lines[-1]
+    with pytest.raises(ValueError, match="cannot wrap"):
+        wrap_statement('TPWrite "' + "y" * 90 + '";', "  ", 80)
+    assert RapidFile("M", "").filename == "M.mod"
