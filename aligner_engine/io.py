@@ -529,10 +529,14 @@ def _read_stl(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
             raise AlignerInputError(name, "the binary STL holds no triangles")
     # STL stores each triangle's corners separately: merge equal corners into shared vertices,
     # and drop the triangles that collapse to a line or a point
-    vertices, inverse = np.unique(
-        np.asarray(corners, np.float64).reshape(-1, 3), axis=0, return_inverse=True
-    )
-    triangles = inverse.reshape(-1, 3).astype(np.int64)
+    flat = np.asarray(corners, np.float64).reshape(-1, 3)
+    order = np.lexsort(flat.T[::-1])  # np.unique(axis=0) is 5x slower on 256k triangles
+    ordered = flat[order]
+    first = np.r_[True, (np.diff(ordered, axis=0) != 0).any(axis=1)]
+    vertices = ordered[first]
+    inverse = np.empty(len(flat), np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    triangles = inverse.reshape(-1, 3)
     keep = (
         (triangles[:, 0] != triangles[:, 1])
         & (triangles[:, 1] != triangles[:, 2])
@@ -631,12 +635,14 @@ def _winding_vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.nda
 def _is_closed(triangles: np.ndarray) -> bool:
     """Every edge is used by exactly two faces, once in each direction (a consistently wound
     closed surface)."""
-    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    undirected = np.sort(directed, axis=1)
-    _, counts = np.unique(undirected, axis=0, return_counts=True)
+    n = int(triangles.max()) + 1
+    a = np.concatenate([triangles[:, 0], triangles[:, 1], triangles[:, 2]])
+    b = np.concatenate([triangles[:, 1], triangles[:, 2], triangles[:, 0]])
+    # edges as integer keys: 1-D unique is an order of magnitude faster than unique(axis=0)
+    _, counts = np.unique(np.minimum(a, b) * n + np.maximum(a, b), return_counts=True)
     if not (counts == 2).all():
         return False
-    return len(np.unique(directed, axis=0)) == len(directed)
+    return len(np.unique(a * n + b)) == len(a)
 
 
 def _signed_volume(points: np.ndarray, triangles: np.ndarray) -> float:
