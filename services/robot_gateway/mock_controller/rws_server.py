@@ -62,6 +62,9 @@ class _Sessions:
 
 class _Handler(BaseHTTPRequestHandler):
     protocol_version = "HTTP/1.1"
+    # Headers and body go out in separate writes; without TCP_NODELAY every answer waits for
+    # the client's delayed ACK (about 40 ms on Linux).
+    disable_nagle_algorithm = True
     server: _RwsHttpServer
     _set_cookies: list[tuple[str, str]] = []  # noqa: RUF012 (replaced per request)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import socket
 import threading
@@ -13,6 +14,9 @@ from paramiko import SFTPAttributes, SFTPHandle, SFTPServer, SFTPServerInterface
 from paramiko.sftp import SFTP_FAILURE, SFTP_NO_SUCH_FILE, SFTP_OK, SFTP_PERMISSION_DENIED
 
 from services.robot_gateway.mock_controller.state import MockController, MockRejection
+
+# paramiko's server side logs a reset client at ERROR; without a handler Python prints it.
+logging.getLogger("paramiko").addHandler(logging.NullHandler())
 
 _HOST_KEY: paramiko.PKey | None = None
 _HOST_KEY_LOCK = threading.Lock()
