@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -20,6 +21,9 @@ from scipy.sparse.csgraph import dijkstra
 from aligner_engine.errors import AlignerInputError
 from aligner_engine.io import DentalLabels, Model, read_labels, read_model
 from aligner_engine.se3 import apply_T, invert_T, make_T, random_rotation
+
+if TYPE_CHECKING:
+    import open3d as o3d
 
 
 @dataclass(frozen=True)
@@ -122,31 +126,37 @@ def _edge_graph(points: np.ndarray, edges: np.ndarray) -> csr_matrix:
 
 
 class _SurfaceProjector:
-    """Closest points on a triangle mesh (open3d RaycastingScene, exact point-to-triangle)."""
+    """Closest points on a triangle mesh (open3d RaycastingScene, exact point-to-triangle).
+
+    Open3D works in float32: coordinates are centred first so they keep about 1e-6 mm
+    resolution.
+    """
 
     def __init__(self, mesh: Model) -> None:
         import open3d as o3d
 
         assert mesh.triangles is not None
         self._o3d = o3d
+        self._centre = mesh.points.mean(axis=0)
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(
-            o3d.core.Tensor.from_numpy(mesh.points.astype(np.float32)),
+            o3d.core.Tensor.from_numpy((mesh.points - self._centre).astype(np.float32)),
             o3d.core.Tensor.from_numpy(mesh.triangles.astype(np.uint32)),
         )
 
+    def _query(self, points: np.ndarray) -> o3d.core.Tensor:
+        local = np.ascontiguousarray(np.asarray(points) - self._centre, np.float32)
+        return self._o3d.core.Tensor.from_numpy(local)
+
     def distance(self, points: np.ndarray) -> np.ndarray:
         """points : (n, 3) -> (n,) float64 distance to the nearest triangle."""
-        q = self._o3d.core.Tensor.from_numpy(np.ascontiguousarray(points, np.float32))
-        return self.scene.compute_distance(q).numpy().astype(np.float64)
+        return self.scene.compute_distance(self._query(points)).numpy().astype(np.float64)
 
     def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points : (n, 3) -> closest surface points (n, 3) float64 and their face ids (n,)."""
-        q = self._o3d.core.Tensor.from_numpy(np.ascontiguousarray(points, np.float32))
-        ans = self.scene.compute_closest_points(q)
-        return ans["points"].numpy().astype(np.float64), ans["primitive_ids"].numpy().astype(
-            np.int64
-        )
+        ans = self.scene.compute_closest_points(self._query(points))
+        closest = ans["points"].numpy().astype(np.float64) + self._centre
+        return closest, ans["primitive_ids"].numpy().astype(np.int64)
 
 
 def _closed_length(points: np.ndarray) -> float:
