@@ -164,11 +164,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     env = {**os.environ, "ALIGNER_QUEUES": compute_queues}
     workers.append(subprocess.Popen(worker_command(compute_queues, args.concurrency), env=env))
     if _gateway_available():
-        gateway = [
-            sys.executable, "-m", "celery", "-A", GATEWAY_APP, "worker", "-Q", "upload",
-            "-c", "1", "--pool", "prefork", "-n", "gateway@%h",
-            "--without-gossip", "--without-mingle", "--loglevel", "INFO",
-        ]  # fmt: skip
+        from services.robot_gateway.main import worker_argv
+
+        gateway = worker_argv(1)
         workers.append(subprocess.Popen(gateway, env=os.environ.copy()))
     print(
         f"aligner service on http://{settings.host}:{settings.port} "

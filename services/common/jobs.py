@@ -593,7 +593,7 @@ def record_toolpath(
     if job is None:
         return None
     cycle = summary.get("cycle_time_s")
-    n_points = summary.get("n_points")
+    n_points = summary.get("n_targets")
     session.add(
         ToolpathRecord(
             job_id=job.id,

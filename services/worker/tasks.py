@@ -180,7 +180,7 @@ def _transient(ctx: WorkerContext, task: Task, claim: jobs.Claim, exc: Exception
 def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
     from aligner_engine import pipeline, registration
     from aligner_engine.config import RegistrationConfig
-    from aligner_engine.errors import AlignerInputError
+    from aligner_engine.errors import AlignerError, AlignerInputError
     from aligner_engine.io import read_curve, read_model
 
     claim = _claim(ctx, task, job_id, "register")
@@ -217,8 +217,8 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 dispatch=ctx.dispatch,
             )
         return "recorded" if job is not None else "abandoned"
-    except AlignerInputError as exc:
-        _fail(ctx, claim, "input", str(exc))
+    except AlignerError as exc:
+        _fail(ctx, claim, "input" if isinstance(exc, AlignerInputError) else "engine", str(exc))
         return "failed"
     except StageAbandonedError:
         return "abandoned"
@@ -266,7 +266,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
     import aligner_engine
     from aligner_engine import pipeline, registration
     from aligner_engine.cell import CellProfile, parse_cell_profile
-    from aligner_engine.errors import AlignerInputError, PathPlanningError
+    from aligner_engine.errors import AlignerError, AlignerInputError, PathPlanningError
     from aligner_engine.io import read_model
 
     claim = _claim(ctx, task, job_id, "plan")
@@ -311,8 +311,14 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 dispatch=ctx.dispatch,
             )
         return "recorded" if job is not None else "abandoned"
-    except (AlignerInputError, PathPlanningError) as exc:
-        kind = "path_planning" if isinstance(exc, PathPlanningError) else "input"
+    except AlignerError as exc:
+        kind = (
+            "path_planning"
+            if isinstance(exc, PathPlanningError)
+            else "input"
+            if isinstance(exc, AlignerInputError)
+            else "engine"
+        )
         _fail(ctx, claim, kind, str(exc))
         return "failed"
     except StageAbandonedError:

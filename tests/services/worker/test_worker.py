@@ -1,0 +1,140 @@
+"""The compute worker for real: a Celery worker process on Redis and PostgreSQL, the engine on
+a case made from a real scan; redelivery after kill -9; a Redis restart with jobs queued."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from sqlalchemy import func, select
+
+from services.common.models import Artifact, JobEvent, RegistrationRecord, ToolpathRecord
+from tests.services.common.helpers import wait_for
+from tests.services.worker.conftest import Stack
+
+END_STATES = {"done", "failed", "needs_review", "cancelled"}
+
+
+def submit(
+    stack: Stack, order_id: str, model: Path | None = None, curve: Path | None = None
+) -> str:
+    model_path, curve_path = model or stack.case[0], curve or stack.case[1]
+    response = stack.client.post(
+        "/api/v1/jobs",
+        data={"order_id": order_id, "case_id": "iosseg_001", "arch": "upper", "stage": "1"},
+        files={
+            "model": (model_path.name, model_path.read_bytes()),
+            "curve": (curve_path.name, curve_path.read_bytes()),
+        },
+        headers=stack.headers,
+    )
+    assert response.status_code == 202, response.text
+    return str(response.json()["id"])
+
+
+def job(stack: Stack, job_id: str) -> dict:  # type: ignore[type-arg]
+    return stack.client.get(f"/api/v1/jobs/{job_id}", headers=stack.headers).json()  # type: ignore[no-any-return]
+
+
+def wait_end(stack: Stack, job_ids: list[str], timeout: float) -> dict[str, dict]:  # type: ignore[type-arg]
+    def ended() -> dict[str, dict] | None:  # type: ignore[type-arg]
+        states = {j: job(stack, j) for j in job_ids}
+        return states if all(s["state"] in END_STATES for s in states.values()) else None
+
+    try:
+        return wait_for(ended, timeout, "jobs to end", step=0.3)  # type: ignore[return-value]
+    except AssertionError:
+        raise AssertionError(stack.worker.log()) from None
+
+
+def count(stack: Stack, model: type, job_id: str | None = None, **where: str) -> int:
+    with stack.sessions() as session:
+        stmt = select(func.count()).select_from(model)
+        if job_id is not None:
+            stmt = stmt.where(model.job_id == job_id)  # type: ignore[attr-defined]
+        for column, value in where.items():
+            stmt = stmt.where(getattr(model, column) == value)
+        return int(session.scalar(stmt) or 0)
+
+
+def test_a_real_scan_goes_from_post_to_the_rapid_module(stack: Stack) -> None:
+    job_id = submit(stack, "ORD-E2E")
+    final = wait_end(stack, [job_id], timeout=120)[job_id]
+    assert final["state"] == "done", final
+    assert final["registration_status"] == "ok"
+    assert final["registration"]["scores"]["mean_mm"] < 0.1
+    assert final["progress"]["percent"] == 100.0
+    assert final["toolpath"]["cycle_time_s"] > 0
+    assert set(final["timings_s"]) == {"registration", "planning"}
+    mods = [a for a in final["artifacts"] if a["name"].endswith(".mod")]
+    assert len(mods) == 1
+    module = stack.client.get(mods[0]["url"], headers=stack.headers)
+    assert module.status_code == 200 and module.text.lstrip().startswith(("%%%", "MODULE"))
+    assert "ENDMODULE" in module.text
+    names = {a["name"] for a in final["artifacts"]}
+    assert {"path.csv", "path.json", "registered_curve.csv"} <= names
+    events = stack.client.get(f"/api/v1/jobs/{job_id}/events", headers=stack.headers).json()
+    assert [e["to_state"] for e in events] == ["queued", "registering", "planning", "ready", "done"]
+
+
+def test_a_model_the_engine_rejects_ends_failed_with_the_engine_message(
+    stack: Stack, tmp_path: Path
+) -> None:
+    broken = tmp_path / "broken.ply"
+    broken.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n0 0 0\n")
+    job_id = submit(stack, "ORD-BAD", model=broken)
+    final = wait_end(stack, [job_id], timeout=60)[job_id]
+    assert final["state"] == "failed"
+    assert final["error"]["kind"] == "input"
+    assert "broken.ply" in final["error"]["message"]
+    assert count(stack, RegistrationRecord, job_id) == 0
+
+
+def test_kill_9_mid_job_is_redelivered_and_completes_exactly_once(stack: Stack) -> None:
+    job_ids = [submit(stack, f"ORD-K{i}") for i in range(3)]
+
+    def running() -> bool:
+        with stack.sessions() as session:
+            from services.common.models import Job
+
+            return bool(
+                session.scalar(
+                    select(func.count()).select_from(Job).where(Job.claim_token.is_not(None))
+                )
+            )
+
+    wait_for(running, 60, "a job in progress", step=0.02)
+    children = stack.worker.children()
+    assert children, "no pool process to kill"
+    import os
+    import signal
+
+    for pid in children:
+        os.kill(pid, signal.SIGKILL)
+    finals = wait_end(stack, job_ids, timeout=180)
+    assert {s["state"] for s in finals.values()} == {"done"}, finals
+    for job_id in job_ids:
+        assert count(stack, RegistrationRecord, job_id) == 1
+        assert count(stack, ToolpathRecord, job_id) == 1
+        with stack.sessions() as session:
+            mods = session.scalars(
+                select(Artifact.name).where(Artifact.job_id == job_id, Artifact.name.like("%.mod"))
+            ).all()
+        assert len(mods) == 1
+    with stack.sessions() as session:
+        redelivered = session.scalars(
+            select(JobEvent.job_id).where(JobEvent.reason.like("redelivered%"))
+        ).all()
+    assert redelivered, "the killed stage was not run again"
+
+
+def test_restart_of_redis_with_jobs_queued_loses_nothing(stack: Stack) -> None:
+    stack.worker.stop()
+    job_ids = [submit(stack, f"ORD-R{i}") for i in range(3)]
+    # Redis here keeps nothing on disk: the queued messages are gone after the restart.
+    stack.redis.stop()
+    stack.redis.start()
+    stack.worker.start()
+    finals = wait_end(stack, job_ids, timeout=180)
+    assert {s["state"] for s in finals.values()} == {"done"}, finals
+    for job_id in job_ids:
+        assert count(stack, RegistrationRecord, job_id) == 1
