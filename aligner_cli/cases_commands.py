@@ -50,6 +50,18 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     make.set_defaults(handler=cmd_make, cloud=False)
 
+    plot = sub.add_parser(
+        "plot",
+        help="draw the trim line on labelled scans into a PNG, for looking at",
+        description="Trace the trim line of each case (as `cases make` would) and draw it on "
+        "its scan: occlusal and front views; red dots are line points on tooth faces.",
+    )
+    plot.add_argument("scans", type=Path, nargs="+", help="labelled scans (SCAN.ply)")
+    plot.add_argument("--out", type=Path, required=True, help="the PNG to write")
+    plot.add_argument("--seed", type=int, default=0, help="seed of the first scan's case")
+    plot.add_argument("--offset", type=float, default=None, metavar="MM", help="gum offset, mm")
+    plot.set_defaults(handler=cmd_plot)
+
 
 def cmd_make(args: argparse.Namespace) -> int:
     from dataclasses import asdict
@@ -110,4 +122,26 @@ def cmd_make(args: argparse.Namespace) -> int:
     )
     for path in (model_path, curve_path, truth_path, out / "curve_on_model.csv"):
         print(path)
+    return EXIT_OK
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from aligner_engine.cases import CaseSpec, load_scan, make_case, render_trim_lines
+    from aligner_engine.errors import AlignerInputError
+    from aligner_engine.io import write_bytes
+
+    drawn = []
+    try:
+        for k, scan in enumerate(args.scans):
+            mesh, labels = load_scan(scan)
+            # the smallest allowed model sample: only the line is drawn
+            spec = CaseSpec(seed=args.seed + k, gum_offset_mm=args.offset, n_model_points=1000)
+            case = make_case(mesh, labels, spec)
+            title = f"{scan.stem} seed {spec.seed}, offset {case.gum_offset_mm:.2f} mm"
+            drawn.append((title, mesh, labels, case.curve_on_model))
+    except AlignerInputError as exc:
+        print(f"aligner: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    write_bytes(args.out, render_trim_lines(drawn))
+    print(args.out)
     return EXIT_OK

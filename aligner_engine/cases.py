@@ -472,3 +472,46 @@ def load_scan(path: str | Path) -> tuple[Model, DentalLabels]:
             f"the mesh {len(mesh.triangles)} faces",
         )
     return mesh, labels
+
+
+def render_trim_lines(scans: list[tuple[str, Model, DentalLabels, np.ndarray]]) -> bytes:
+    """A PNG (bytes) of trim lines on their scans, for looking at: per scan an occlusal and a
+    front view (the line's principal axes), teeth blue, gum pink, line points whose nearest
+    face is a tooth in red.
+
+    scans : (title, mesh, labels, line (k, 3)) per scan.
+    """
+    import io as _bytes_io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = max(len(scans), 1)
+    fig, axes = plt.subplots(rows, 2, figsize=(12, 4.2 * rows), squeeze=False)
+    for (title, mesh, labels, line), (top, front) in zip(scans, axes, strict=True):
+        centre = line.mean(axis=0)
+        frame = np.linalg.svd(line - centre, full_matrices=False)[2]  # rows: principal axes
+        if mesh.normals is not None and float(mesh.normals.mean(axis=0) @ frame[2]) < 0:
+            frame[2] = -frame[2]  # the outward normals point occlusal on average: teeth up
+        frame[1] = np.cross(frame[2], frame[0])
+        pts = (mesh.points - centre) @ frame.T
+        loop = (np.vstack([line, line[:1]]) - centre) @ frame.T
+        _, faces = _SurfaceProjector(mesh).project(line)
+        off_gum = np.r_[labels.face_labels[faces] != 0, False]
+        tooth = np.zeros(len(mesh.points), bool)
+        if mesh.triangles is not None:
+            tooth[mesh.triangles[labels.face_labels > 0].ravel()] = True
+        for ax, (a, b), view in ((top, (0, 1), "occlusal"), (front, (0, 2), "front")):
+            ax.scatter(pts[~tooth, a], pts[~tooth, b], s=0.2, c="pink")
+            ax.scatter(pts[tooth, a], pts[tooth, b], s=0.2, c="lightblue")
+            ax.plot(loop[:, a], loop[:, b], "k-", lw=0.8)
+            ax.plot(loop[off_gum, a], loop[off_gum, b], "r.", ms=2)
+            ax.set_aspect("equal")
+            ax.set_title(f"{title}: {view}", fontsize=9)
+    fig.tight_layout()
+    buf = _bytes_io.BytesIO()
+    fig.savefig(buf, format="png", dpi=70)
+    plt.close(fig)
+    return buf.getvalue()

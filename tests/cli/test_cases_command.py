@@ -71,3 +71,17 @@ def test_make_is_deterministic_and_takes_the_damage_options(
     curve = read_curve(tmp_path / "a" / "curve.csv")
     assert len(curve) == len(truth["inlier_mask"]) == truth["curve_points"]
     assert truth["inlier_mask"].count(False) == round(0.02 * len(curve))
+
+
+def test_plot_draws_the_trim_lines_into_a_png(
+    tmp_path: Path, dental_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scans = [str(p) for p in scan_paths()[:2]]
+    out = tmp_path / "lines.png"
+    assert main(["cases", "plot", *scans, "--out", str(out), "--offset", "1.0"]) == 0
+    assert capsys.readouterr().out.strip() == str(out)
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+    rc = main(["cases", "plot", str(tmp_path / "nope.ply"), "--out", str(tmp_path / "x.png")])
+    assert rc == 2 and not (tmp_path / "x.png").exists()
+    assert capsys.readouterr().err.startswith("aligner: error: nope.ply: ")
