@@ -36,7 +36,8 @@ class CaseSpec:
     noise_sigma_mm : isotropic Gaussian noise on every curve point (0.02-0.05 is realistic).
     missing_fraction : fraction of the loop removed as one contiguous stretch (up to 0.15).
     outlier_fraction : fraction of points made outliers: half moved 1-5 mm off the line, half
-        placed at random inside the curve's bounding box grown by 5 mm.
+        placed at random inside the curve's bounding box grown by 5 mm; all at least 1 mm from
+        the clean line.
     max_translation_mm : the random translation is uniform in a ball of this radius.
     """
 
@@ -384,18 +385,27 @@ def _dense_cloud(mesh: Model, count: int, rng: np.random.Generator, name: str) -
     return Model(points=np.asarray(pts, np.float64), normals=normals, triangles=None, name=name)
 
 
-def _random_points_near(curve: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
-    """count points uniform in the curve's bounding box grown by 5 mm, each at least 1 mm from
-    every curve point (so an outlier is never accidentally an inlier)."""
+def _outliers(curve: np.ndarray, start: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Outliers for the clean closed curve (k, 3): the first half (rounded up) of start (m, 3)
+    moved 1-5 mm in a random direction, the rest uniform in the curve's bounding box grown by
+    5 mm; every one at least 1 mm from the curve (so none is accidentally an inlier)."""
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(curve)
+    length = _closed_length(curve)
+    tree = cKDTree(_resample_closed(curve, max(int(length / 0.05), len(curve))))  # the polyline
     lo, hi = curve.min(axis=0) - 5.0, curve.max(axis=0) + 5.0
-    out = np.empty((0, 3))
-    while len(out) < count:
-        cand = rng.uniform(lo, hi, (4 * count, 3))
-        out = np.vstack([out, cand[tree.query(cand)[0] >= 1.0]])
-    return out[:count]
+    n_near = (len(start) + 1) // 2
+    out = np.empty_like(start)
+    todo = np.arange(len(start))
+    while len(todo):
+        near = todo[todo < n_near]
+        dirs = rng.normal(size=(len(near), 3))
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+        out[near] = start[near] + dirs * rng.uniform(1.0, 5.0, (len(near), 1))
+        far = todo[todo >= n_near]
+        out[far] = rng.uniform(lo, hi, (len(far), 3))
+        todo = todo[tree.query(out[todo])[0] < 1.0]
+    return out
 
 
 def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "") -> DentalCase:
@@ -431,11 +441,7 @@ def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "")
     if n_out:
         idx = r_outliers.choice(len(damaged), n_out, replace=False)
         inlier[idx] = False
-        near, far = idx[: n_out // 2 + n_out % 2], idx[n_out // 2 + n_out % 2 :]
-        dirs = r_outliers.normal(size=(len(near), 3))
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        damaged[near] += dirs * r_outliers.uniform(1.0, 5.0, (len(near), 1))
-        damaged[far] = _random_points_near(curve_on_model, len(far), r_outliers)
+        damaged[idx] = _outliers(curve_on_model, damaged[idx], r_outliers)
 
     direction = r_pose.normal(size=3)
     direction /= np.linalg.norm(direction)

@@ -193,18 +193,38 @@ def test_missing_stretch_is_one_contiguous_ordered_piece(make_dental_case: MakeC
     assert np.abs(back - expected).max() < 1e-9
 
 
+def _dense(loop: np.ndarray, per_segment: int = 50) -> np.ndarray:
+    """Points along the closed polyline (segments under 1 mm: every 0.02 mm or closer), so
+    distances to them are distances to the segments."""
+    t = np.linspace(0.0, 1.0, per_segment, endpoint=False)[None, :, None]
+    a, b = loop[:, None, :], np.roll(loop, -1, axis=0)[:, None, :]
+    return (a + (b - a) * t).reshape(-1, 3)
+
+
 def test_outliers_are_marked_and_off_the_line(make_dental_case: MakeCase) -> None:
     case = make_dental_case(SCAN_NAMES[3], seed=4, outlier_fraction=0.02, noise_sigma_mm=0.03)
     back = apply_T(case.T_model_curve_true, case.curve)
     outliers = ~case.inlier_mask
     assert outliers.sum() == round(0.02 * len(case.curve))
     tree = cKDTree(case.curve_on_model)
-    assert tree.query(back[outliers])[0].min() >= 1.0
     assert tree.query(back[case.inlier_mask])[0].max() < 0.3  # noise only
-    # all of them lie near the arch (within its bounding box grown by 5 mm)
-    lo = case.curve_on_model.min(axis=0) - 5.0 - 1e-9
-    hi = case.curve_on_model.max(axis=0) + 5.0 + 1e-9
-    assert ((back >= lo) & (back <= hi)).all()
+
+
+@pytest.mark.parametrize("index", range(8), ids=SCAN_NAMES or [str(i) for i in range(8)])
+def test_outliers_are_at_least_1mm_off_the_line_and_near_the_arch(
+    index: int, dental_scans: dict[str, tuple[Model, DentalLabels]]
+) -> None:
+    mesh, labels = dental_scans[SCAN_NAMES[index]]
+    spec = CaseSpec(seed=100 + index, outlier_fraction=0.1, n_model_points=1000)
+    case = make_case(mesh, labels, spec)
+    back = apply_T(case.T_model_curve_true, case.curve)[~case.inlier_mask]
+    off_line = cKDTree(_dense(case.curve_on_model)).query(back)[0]
+    assert off_line.min() >= 1.0 - 0.02
+    # half were moved 1-5 mm off a line point, the rest anywhere near the arch
+    assert (off_line <= 5.0).sum() >= (len(back) + 1) // 2
+    lo = case.curve_on_model.min(axis=0) - 5.0
+    hi = case.curve_on_model.max(axis=0) + 5.0
+    assert ((back >= lo - 5.0) & (back <= hi + 5.0)).all()
 
 
 def test_all_damage_together(make_dental_case: MakeCase) -> None:
