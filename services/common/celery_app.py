@@ -33,11 +33,7 @@ def create_celery(settings: BaseServiceSettings) -> Celery:
         },
         task_soft_time_limit=settings.task_soft_time_limit_s,
         task_time_limit=settings.task_hard_time_limit_s,
-        broker_transport_options={
-            "visibility_timeout": settings.task_hard_time_limit_s + 300,
-            # kombu's SQLAlchemy transport (embedded default) polls its tables.
-            "polling_interval": 0.2,
-        },
+        broker_transport_options=_transport_options(settings),
         broker_connection_retry_on_startup=True,
         broker_connection_timeout=3,
         task_ignore_result=True,
@@ -55,6 +51,14 @@ def create_celery(settings: BaseServiceSettings) -> Celery:
         worker_hijack_root_logger=False,
     )
     return app
+
+
+def _transport_options(settings: BaseServiceSettings) -> dict[str, object]:
+    if settings.is_embedded_broker:
+        # kombu's SQLAlchemy transport hands its options to create_engine: engine options only
+        # (a busy timeout, so the API and the worker processes can share the SQLite file).
+        return {"connect_args": {"timeout": 30}}
+    return {"visibility_timeout": settings.task_hard_time_limit_s + 300}
 
 
 def make_dispatch(app: Celery) -> Dispatch:
