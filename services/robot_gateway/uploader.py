@@ -29,6 +29,7 @@ from typing import Any
 
 from services.robot_gateway import paths
 from services.robot_gateway.transport import (
+    AuthFailed,
     Busy,
     ControllerTransport,
     Corrupted,
@@ -250,7 +251,8 @@ def upload_modules(
         if error is None:
             return outcome
         if record.result == "failed":
-            _remove_temps(connect, [f.temp_path for f in files])
+            if not isinstance(error, AuthFailed):  # with bad credentials nothing was written
+                _remove_temps(connect, [f.temp_path for f in files])
             return outcome
         sleep(policy.delay(attempt, rng))
     return outcome

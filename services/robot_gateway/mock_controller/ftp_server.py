@@ -119,6 +119,8 @@ class MockFtpServer:
                 "authorizer": authorizer,
                 "abstracted_fs": filesystem,
                 "banner": "mocked ABB controller FTP",
+                # pyftpdlib waits 3 s after a failed login; a short pause keeps tests quick.
+                "auth_failed_timeout": 0.1,
                 "passive_ports": None,
             },
         )
