@@ -1,0 +1,138 @@
+# Production-like deployment of the job service: PostgreSQL, Redis, a one-shot migration, the
+# API, compute workers (scale with `docker compose up --scale worker=4`), the robot gateway, and
+# a mocked ABB controller in the `dev` profile. Every setting is an ALIGNER_* variable of the
+# settings classes (services/common/settings.py and one subclass per service).
+#
+#   POSTGRES_PASSWORD=... ALIGNER_WEBHOOK_SECRET=... docker compose up -d
+#   docker compose run --rm api aligner keys create --role admin --name ops
+
+x-aligner-env: &aligner-env
+  ALIGNER_MODE: production
+  ALIGNER_DATABASE_URL: postgresql+psycopg://aligner:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/aligner
+  ALIGNER_BROKER_URL: redis://redis:6379/0
+  ALIGNER_DATA_DIR: /data
+  ALIGNER_ARTIFACT_DIR: /data/artifacts
+  ALIGNER_WEBHOOK_SECRET: ${ALIGNER_WEBHOOK_SECRET:?set ALIGNER_WEBHOOK_SECRET}
+
+x-aligner-image: &aligner-image
+  image: aligner-cam:latest
+  build:
+    context: .
+    dockerfile: Dockerfile
+  volumes:
+    - artifacts:/data   # the content-addressed artifact store, shared by api/worker/gateway
+
+services:
+  postgres:
+    image: postgres:16
+    environment:
+      POSTGRES_USER: aligner
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}
+      POSTGRES_DB: aligner
+    volumes:
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U aligner -d aligner"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  redis:
+    image: redis:7
+    # The database is the history; Redis persistence only saves a re-enqueue sweep.
+    command: ["redis-server", "--appendonly", "yes"]
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  migrate:
+    <<: *aligner-image
+    command: ["aligner", "migrate"]
+    environment:
+      <<: *aligner-env
+    depends_on:
+      postgres:
+        condition: service_healthy
+    restart: "no"
+
+  api:
+    <<: *aligner-image
+    command: ["uvicorn", "--factory", "services.api.main:app_from_env",
+              "--host", "0.0.0.0", "--port", "8000", "--proxy-headers"]
+    environment:
+      <<: *aligner-env
+      ALIGNER_HOST: 0.0.0.0
+      ALIGNER_PORT: "8000"
+      ALIGNER_MAX_UPLOAD_BYTES: "104857600"
+      ALIGNER_RUN_SWEEPER: "true"
+    ports:
+      - "8000:8000"
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+    restart: unless-stopped
+
+  worker:
+    <<: *aligner-image
+    command: ["celery", "-A", "services.worker.main", "worker", "-Q", "compute",
+              "-c", "2", "--pool", "prefork", "--without-gossip", "--without-mingle",
+              "--loglevel", "INFO"]
+    environment:
+      <<: *aligner-env
+      ALIGNER_QUEUES: compute
+      ALIGNER_CONCURRENCY: "2"
+      ALIGNER_TASK_SOFT_TIME_LIMIT_S: "600"
+      ALIGNER_TASK_HARD_TIME_LIMIT_S: "660"
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A services.worker.main inspect ping -d celery@$$HOSTNAME --timeout 5 || exit 1"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+    stop_grace_period: 11m   # let a running registration finish (hard limit 660 s)
+    restart: unless-stopped
+
+  robot_gateway:
+    <<: *aligner-image
+    command: ["aligner", "gateway", "--concurrency", "4"]
+    environment:
+      <<: *aligner-env
+      ALIGNER_CONCURRENCY: "4"
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD-SHELL", "celery -A services.robot_gateway.main inspect ping --timeout 5 || exit 1"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
+    restart: unless-stopped
+
+  mock_controller:
+    <<: *aligner-image
+    profiles: ["dev"]
+    command: ["aligner", "mock-controller", "--protocols", "ftp,rws1,rws2,sftp",
+              "--host", "0.0.0.0", "--base-port", "2121", "--home", "/data/mock-controller"]
+    ports:
+      - "2121-2124:2121-2124"
+
+volumes:
+  pgdata:
+  artifacts:

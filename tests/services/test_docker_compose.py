@@ -1,0 +1,80 @@
+"""docker-compose.yml cannot run here (no Docker engine): check its structure instead —
+services, commands, ports, health checks, and that every ALIGNER_* variable is a field of the
+settings class of the service that reads it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from services.api.app import create_app  # noqa: F401  (the API factory module must import)
+from services.api.main import app_from_env
+from services.api.settings import ApiSettings
+from services.common.settings import BaseServiceSettings
+from services.robot_gateway.settings import GatewaySettings
+from services.worker.settings import WorkerSettings
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+COMPOSE = yaml.safe_load((REPO_ROOT / "docker-compose.yml").read_text())
+SERVICES: dict[str, Any] = COMPOSE["services"]
+SETTINGS = {
+    "migrate": BaseServiceSettings,
+    "api": ApiSettings,
+    "worker": WorkerSettings,
+    "robot_gateway": GatewaySettings,
+}
+
+
+def test_the_services_of_the_design_are_there() -> None:
+    assert set(SERVICES) == {
+        "postgres", "redis", "migrate", "api", "worker", "robot_gateway", "mock_controller"
+    }  # fmt: skip
+    assert SERVICES["mock_controller"]["profiles"] == ["dev"]
+
+
+def test_every_aligner_variable_is_a_settings_field() -> None:
+    for name, cls in SETTINGS.items():
+        env = SERVICES[name]["environment"]
+        assert env["ALIGNER_DATABASE_URL"].startswith("postgresql+psycopg://")
+        assert env["ALIGNER_BROKER_URL"].startswith("redis://redis:6379")
+        assert env["ALIGNER_MODE"] == "production"
+        fields = {f"ALIGNER_{field.upper()}" for field in cls.model_fields}
+        unknown = {k for k in env if k.startswith("ALIGNER_")} - fields
+        assert unknown == set(), f"{name}: {unknown} are not fields of {cls.__name__}"
+        # Secrets come from the environment of the deployment, never from a default.
+        assert env["ALIGNER_WEBHOOK_SECRET"].startswith("${ALIGNER_WEBHOOK_SECRET:?")
+
+
+def test_commands_match_the_entry_points() -> None:
+    assert SERVICES["migrate"]["command"] == ["aligner", "migrate"]
+    assert SERVICES["migrate"]["restart"] == "no"
+    api = SERVICES["api"]["command"]
+    assert api[:3] == ["uvicorn", "--factory", "services.api.main:app_from_env"]
+    assert callable(app_from_env)
+    assert api[api.index("--port") + 1] == SERVICES["api"]["environment"]["ALIGNER_PORT"]
+    assert SERVICES["api"]["ports"] == ["8000:8000"]
+    worker = SERVICES["worker"]["command"]
+    assert worker[:5] == ["celery", "-A", "services.worker.main", "worker", "-Q"]
+    assert worker[worker.index("-Q") + 1] == "compute" and "prefork" in worker
+    assert "container_name" not in SERVICES["worker"]  # scalable
+    assert SERVICES["robot_gateway"]["command"][:2] == ["aligner", "gateway"]
+
+
+def test_health_checks_and_start_order() -> None:
+    for name in ("postgres", "redis", "api", "worker", "robot_gateway"):
+        assert SERVICES[name]["healthcheck"]["test"], name
+    assert "/readyz" in " ".join(SERVICES["api"]["healthcheck"]["test"])
+    for name in ("api", "worker", "robot_gateway"):
+        depends = SERVICES[name]["depends_on"]
+        assert depends["migrate"]["condition"] == "service_completed_successfully"
+        assert depends["redis"]["condition"] == "service_healthy"
+    assert SERVICES["migrate"]["depends_on"]["postgres"]["condition"] == "service_healthy"
+
+
+def test_the_artifact_store_is_shared() -> None:
+    for name in ("api", "worker", "robot_gateway"):
+        assert "artifacts:/data" in SERVICES[name]["volumes"]
+        assert SERVICES[name]["environment"]["ALIGNER_ARTIFACT_DIR"] == "/data/artifacts"
+    assert (REPO_ROOT / "Dockerfile").exists()
