@@ -237,6 +237,7 @@ def test_point_cloud_formats(tmp_path: Path, fmt: str) -> None:
         ("curve.txt", lambda p: csv_text(p, sep="\t", header=None)),
         ("curve.xyz", lambda p: "# exported\n" + csv_text(p, sep="  ", header=None)),
         ("curve.json", lambda p: json.dumps({"points": p.tolist()})),
+        ("curve.csv", lambda p: "\ufeff" + csv_text(p).replace("\n", "\r\n")),
     ],
     ids=[
         "csv-header",
@@ -247,6 +248,7 @@ def test_point_cloud_formats(tmp_path: Path, fmt: str) -> None:
         "txt-tab",
         "xyz-comment",
         "json",
+        "csv-bom-crlf",
     ],
 )
 def test_curve_text_formats(tmp_path: Path, name: str, make) -> None:  # type: ignore[no-untyped-def]
