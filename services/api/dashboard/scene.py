@@ -79,12 +79,20 @@ def _quat_axes(quats: np.ndarray) -> np.ndarray:
     return -z_axis
 
 
-def path_axes(data: Any) -> tuple[np.ndarray, np.ndarray] | None:
-    """(positions (k, 3), unit axes (k, 3)) from the planner's path JSON, or None.
+def _first(entry: dict[str, Any], *names: str) -> Any:
+    for name in names:
+        if name in entry:
+            return entry[name]
+    raise KeyError(names[0])
 
-    Accepts ``{"positions": [...], "axes": [...]}`` (or ``quaternions``), or a list of poses
-    (top level or under ``poses``/``targets``) with ``position`` and ``axis`` or
-    ``quaternion`` (scalar first)."""
+
+def path_axes(data: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """(positions (k, 3), unit axes (k, 3)) from the planner's ``path.json``, or None.
+
+    The pipeline writes ``{"targets": [{"position_mm": [...], "axis": [...],
+    "quaternion_wxyz": [...], ...}]}``; ``position``/``quaternion`` keys, a ``poses`` list or
+    parallel ``positions``/``axes`` arrays are read too. Without an axis, it is -z of the TCP
+    frame given by the scalar-first quaternion."""
     if isinstance(data, dict) and "positions" in data:
         pos = np.asarray(data["positions"], dtype=np.float64)
         if "axes" in data:
@@ -94,16 +102,15 @@ def path_axes(data: Any) -> tuple[np.ndarray, np.ndarray] | None:
         else:
             return None
     else:
-        poses = data.get("poses") or data.get("targets") if isinstance(data, dict) else data
+        poses = (data.get("targets") or data.get("poses")) if isinstance(data, dict) else data
         if not isinstance(poses, list) or not poses or not isinstance(poses[0], dict):
             return None
-        pos = np.asarray([p["position"] for p in poses], dtype=np.float64)
+        pos = np.asarray([_first(p, "position_mm", "position") for p in poses], dtype=np.float64)
         if "axis" in poses[0]:
             axes = np.asarray([p["axis"] for p in poses], dtype=np.float64)
-        elif "quaternion" in poses[0]:
-            axes = _quat_axes(np.asarray([p["quaternion"] for p in poses], dtype=np.float64))
         else:
-            return None
+            quats = [_first(p, "quaternion_wxyz", "quaternion") for p in poses]
+            axes = _quat_axes(np.asarray(quats, dtype=np.float64).reshape(-1, 4))
     pos = pos.reshape(-1, 3)
     axes = axes.reshape(-1, 3)
     if len(pos) != len(axes) or not len(pos):

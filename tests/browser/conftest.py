@@ -1,0 +1,209 @@
+"""The real service for the browser tests: uvicorn (API + dashboard) and a real Celery worker
+on a fresh PostgreSQL database and a private Redis (no other test's worker takes its tasks), with
+real jobs submitted through the REST API and processed by the worker; and headless Chromium
+(Debian's /usr/bin/chromium) driven by Playwright."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from services.common import keys as keys_service
+from services.common.db import make_engine, make_session_factory
+from tests.conftest import REPO_ROOT, missing
+from tests.services.common.helpers import (
+    PrivateRedis,
+    WorkerProcess,
+    free_port,
+    fresh_postgres_database,
+    service_env,
+    upgrade_to_head,
+    wait_for,
+    write_case,
+)
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+ARTIFACTS = REPO_ROOT / "test-artifacts"
+DOCS_IMAGES = REPO_ROOT / "docs" / "images"
+SETTLED = {"done", "needs_review", "failed", "cancelled"}
+
+
+@dataclass
+class LiveService:
+    url: str
+    operator_key: str
+    jobs: dict[str, str]  # role in the test -> job id
+    api: httpx.Client
+
+    def job(self, job_id: str) -> dict[str, object]:
+        response = self.api.get(f"/api/v1/jobs/{job_id}")
+        response.raise_for_status()
+        return dict(response.json())
+
+
+def _submit(api: httpx.Client, order_id: str, model: Path, curve: Path) -> str:
+    with model.open("rb") as m, curve.open("rb") as c:
+        response = api.post(
+            "/api/v1/jobs",
+            files={"model": (model.name, m), "curve": (curve.name, c)},
+            data={"order_id": order_id, "case_id": "CASE-" + order_id, "arch": "upper",
+                  "stage": "3"},
+        )  # fmt: skip
+    assert response.status_code == 202, response.text
+    return str(response.json()["id"])
+
+
+def _curves(case_dir: Path, curve: Path) -> dict[str, Path]:
+    """The real trim line, and two made from it that the engine judges differently: three
+    stray points 1.5 mm off (distance over the limit: needs_review, still plannable) and 1 mm
+    of noise on every point (no fit: failed)."""
+    from aligner_engine import io
+
+    points = io.read_curve(curve)
+    stray = points.copy()
+    stray[np.linspace(0, len(points) - 1, 3).astype(int)] += [0.0, 0.0, 1.5]
+    review = case_dir / "curve_stray.csv"
+    io.write_curve_csv(review, stray)
+    noisy = case_dir / "curve_noisy.csv"
+    io.write_curve_csv(noisy, points + np.random.default_rng(1).normal(0.0, 1.0, points.shape))
+    return {"ok": curve, "review": review, "failed": noisy}
+
+
+@pytest.fixture(scope="session")
+def chromium() -> Path:
+    if not CHROMIUM.exists():
+        missing("Chromium is not installed: run scripts/install_system_deps.sh browser")
+    return CHROMIUM
+
+
+@pytest.fixture(scope="session")
+def vendored_static() -> None:
+    """three.js from the npm registry into services/api/static/vendor (no-op when done)."""
+    if shutil.which("npm") is None and not (REPO_ROOT / "services/api/static/vendor").exists():
+        missing("npm is not installed (needed to vendor three.js)")
+    subprocess.run([str(REPO_ROOT / "scripts" / "vendor_static.sh")], check=True)
+
+
+@pytest.fixture(scope="module")
+def live_service(
+    postgres_url: str, dental_dir: Path, vendored_static: None
+) -> Iterator[LiveService]:
+    with (
+        tempfile.TemporaryDirectory(prefix="aligner-browser-") as tmp,
+        fresh_postgres_database(postgres_url) as db_url,
+    ):
+        tmp_path = Path(tmp)
+        upgrade_to_head(db_url)
+        engine = make_engine(db_url)
+        with make_session_factory(engine)() as session:
+            _, key = keys_service.create_key(session, name="ann", role="operator")
+        engine.dispose()
+        redis = PrivateRedis(tmp_path)
+        redis.start()
+        env = service_env(
+            ALIGNER_DATA_DIR=str(tmp_path / "data"),
+            ALIGNER_DATABASE_URL=db_url,
+            ALIGNER_BROKER_URL=redis.url,
+            ALIGNER_RUN_SWEEPER="false",
+        )
+        port = free_port()
+        log = (tmp_path / "api.log").open("wb")
+        api_proc = subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "--factory", "tests.browser.app:make_app",
+             "--host", "127.0.0.1", "--port", str(port)],
+            cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+        worker = WorkerProcess(env, tmp_path / "worker.log")
+        url = f"http://127.0.0.1:{port}"
+        api = httpx.Client(base_url=url, headers={"X-API-Key": key}, timeout=30)
+        try:
+            wait_for(lambda: _up(url), 60, "the API on " + url)
+            worker.start()
+            model, curve = write_case(dental_dir / "iosseg_001_upper.ply", tmp_path / "case")
+            jobs = {
+                role: _submit(api, f"B{i}", model, path)
+                for i, (role, path) in enumerate(_curves(tmp_path / "case", curve).items())
+            }
+            wait_for(
+                lambda: all(
+                    api.get(f"/api/v1/jobs/{j}").json()["state"] in SETTLED for j in jobs.values()
+                ),
+                240,
+                "the worker to finish the three jobs",
+                step=0.5,
+            )
+            yield LiveService(url=url, operator_key=key, jobs=jobs, api=api)
+        finally:
+            api.close()
+            worker.stop()
+            redis.stop()
+            api_proc.terminate()
+            try:
+                api_proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                api_proc.kill()
+            log.close()
+            for name in ("api.log", "worker.log"):
+                if (tmp_path / name).exists():
+                    ARTIFACTS.mkdir(exist_ok=True)
+                    shutil.copy(tmp_path / name, ARTIFACTS / f"browser_{name}")
+
+
+def _up(url: str) -> bool:
+    try:
+        return httpx.get(url + "/healthz", timeout=1).status_code == 200
+    except httpx.HTTPError:
+        return False
+
+
+@pytest.fixture
+def browser_page(chromium: Path, tmp_path: Path) -> Iterator[object]:
+    """A page of a fresh Chromium profile; dialogs (the action confirmations) are accepted."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        context = pw.chromium.launch_persistent_context(
+            str(tmp_path / "profile"),
+            executable_path=str(chromium),
+            headless=True,
+            args=CHROMIUM_ARGS,
+            viewport={"width": 1400, "height": 1000},
+        )
+        page = context.new_page()
+        page.set_default_timeout(20_000)
+        page.on("dialog", lambda dialog: dialog.accept())
+        try:
+            yield page
+        finally:
+            context.close()
+
+
+def save_screenshot(page: object, name: str) -> Path:
+    """Into test-artifacts/; also into docs/images/ when ALIGNER_UPDATE_DOCS_IMAGES=1."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    path = ARTIFACTS / name
+    page.screenshot(path=str(path), full_page=True)  # type: ignore[attr-defined]
+    if os.environ.get("ALIGNER_UPDATE_DOCS_IMAGES") == "1":
+        DOCS_IMAGES.mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, DOCS_IMAGES / name)
+    return path

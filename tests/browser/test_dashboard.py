@@ -1,0 +1,121 @@
+"""The dashboard in a real browser against the running service with real jobs: sign in, filter,
+open a job and see the 3D view render, approve a needs_review job and retry a failed one
+(state changes without reload), sign out; unauthenticated requests go to the login page."""
+
+from __future__ import annotations
+
+import re
+from typing import Any
+
+from tests.browser.conftest import LiveService, save_screenshot
+
+# Pixels of the 3D canvas that differ from its clear colour (0x1d2330), and pixels of the
+# trim line's red (0xff3b30).
+CANVAS_PIXELS_JS = """() => {
+  const src = document.querySelector('#viewer canvas');
+  const c = document.createElement('canvas');
+  c.width = src.width; c.height = src.height;
+  const g = c.getContext('2d');
+  g.drawImage(src, 0, 0);
+  const d = g.getImageData(0, 0, c.width, c.height).data;
+  let drawn = 0, red = 0;
+  for (let i = 0; i < d.length; i += 4) {
+    if (Math.abs(d[i] - 0x1d) + Math.abs(d[i + 1] - 0x23) + Math.abs(d[i + 2] - 0x30) > 40) drawn++;
+    if (d[i] > 200 && d[i + 1] < 110 && d[i + 2] < 110) red++;
+  }
+  return {drawn, red, total: d.length / 4};
+}"""
+
+
+def sign_in(page: Any, live: LiveService, target: str = "/dashboard/jobs") -> None:
+    page.goto(live.url + target)
+    assert "/login" in page.url
+    page.fill("#api_key", live.operator_key)
+    page.click("#sign-in")
+    page.wait_for_url(re.compile(re.escape(live.url + target)))
+
+
+def test_unauthenticated_request_goes_to_login(
+    browser_page: Any, live_service: LiveService
+) -> None:
+    page = browser_page
+    page.goto(live_service.url + "/dashboard/controllers")
+    assert page.url == live_service.url + "/login?next=/dashboard/controllers"
+    assert page.locator("#api_key").is_visible()
+    # A wrong key is refused on the page itself.
+    page.fill("#api_key", "alk_000000000000_" + "x" * 43)
+    page.click("#sign-in")
+    assert "that API key is not valid or was revoked" in page.locator(".error").inner_text()
+
+
+def test_operator_filters_opens_approves_retries_and_signs_out(
+    browser_page: Any, live_service: LiveService
+) -> None:
+    page = browser_page
+    live = live_service
+    ok, review, failed = live.jobs["ok"], live.jobs["review"], live.jobs["failed"]
+    assert live.job(ok)["state"] == "done"
+    assert live.job(review)["state"] == "needs_review"
+    assert live.job(failed)["state"] == "failed"
+    sign_in(page, live)
+
+    # The list: every job, its state and the failure reason in the row.
+    for job_id in (ok, review, failed):
+        assert page.locator(f"#job-{job_id}").is_visible()
+    assert "registration" in page.locator(f"#job-{failed} .reason").inner_text()
+    save_screenshot(page, "dashboard_list.png")
+
+    # Filter by two states with the form: the URL carries the filter.
+    page.check("input[name=state][value=needs_review]")
+    page.check("input[name=state][value=failed]")
+    page.click("#apply-filters")
+    page.wait_for_url(re.compile(r"state=needs_review&state=failed"))
+    rows = page.locator("#jobs tr[data-job-id]")
+    assert sorted(rows.evaluate_all("rs => rs.map(r => r.dataset.jobId)")) == sorted(
+        [review, failed]
+    )
+    page.reload()
+    assert page.locator("#jobs tr[data-job-id]").count() == 2
+
+    # The finished job: the 3D view renders the model and the red trim line.
+    page.goto(f"{live.url}/dashboard/jobs/{ok}")
+    page.wait_for_selector("#viewer[data-state=rendered]")
+    pixels = page.evaluate(CANVAS_PIXELS_JS)
+    assert pixels["drawn"] > 0.05 * pixels["total"], pixels
+    assert pixels["red"] > 50, pixels
+    assert page.locator(".rapid-code .r-kw").first.inner_text() == "MODULE"
+    save_screenshot(page, "dashboard_job.png")
+
+    # Approve the needs_review job: confirmed, then its state changes on this page (no reload).
+    page.goto(f"{live.url}/dashboard/jobs/{review}")
+    assert "distance_over_limit" in page.locator("#reasons").inner_text()
+    page.evaluate("window.__notReloaded = true")
+    page.click("#action-approve")
+    page.wait_for_selector("#job-state:not([data-state=needs_review])")
+    assert page.evaluate("window.__notReloaded") is True
+    assert page.locator("#job-state").get_attribute("data-state") == "done"
+    assert "approved by operator" in page.locator("#job-events").inner_text()
+    assert "operator:ann" in page.locator("#job-events").inner_text()
+    assert live.job(review)["state"] == "done"
+
+    # Retry the failed job: queued again, and the worker runs it again (live, no reload).
+    page.goto(f"{live.url}/dashboard/jobs/{failed}")
+    page.evaluate("window.__notReloaded = true")
+    page.click("#action-retry")
+    page.wait_for_function(
+        "() => document.querySelector('#job-events').innerText.includes('retry requested')"
+    )
+    page.wait_for_function(
+        "() => document.querySelectorAll('#job-events li').length > 4 && "
+        "document.querySelector('#job-state').dataset.state === 'failed'",
+        timeout=120_000,
+    )
+    assert page.evaluate("window.__notReloaded") is True
+    events = page.locator("#job-events li").all_inner_texts()
+    assert sum("queued → registering" in e for e in events) == 2  # both runs kept
+
+    # Sign out: the session is gone.
+    page.click("#logout")
+    page.wait_for_url(re.compile(r"/login$"))
+    page.goto(live.url + "/dashboard/jobs")
+    assert "/login" in page.url
