@@ -16,6 +16,8 @@ work, i.e. z = -e1; x = e2; y = z × x = -e3.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -41,15 +43,24 @@ def _rotate_about(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndar
     return np.asarray(v * c + np.cross(axis, v) * s + axis * k_dot * (1 - c))
 
 
-def _transport(x: np.ndarray, a_from: np.ndarray, a_to: np.ndarray) -> np.ndarray:
-    """x (3,) ⟂ a_from carried to be ⟂ a_to by the smallest rotation taking a_from to a_to:
-    R = I + [v]x + [v]x² / (1 + c), v = a_from × a_to, c = a_from · a_to."""
-    v = np.cross(a_from, a_to)
-    c = float(np.dot(a_from, a_to))
-    vx = np.cross(v, x)
-    y = x + vx + np.cross(v, vx) / (1.0 + c)
-    y = y - np.dot(y, a_to) * a_to  # against rounding
-    return np.asarray(y / np.linalg.norm(y))
+def _transport(
+    x: tuple[float, float, float],
+    a: tuple[float, float, float],
+    b: tuple[float, float, float],
+) -> tuple[float, float, float]:
+    """x ⟂ a carried to be ⟂ b by the smallest rotation taking a to b:
+    R = I + [v]x + [v]x² / (1 + c), v = a × b, c = a · b. Plain floats: this runs once per
+    point in a loop, where numpy's per-call overhead would dominate."""
+    v0, v1, v2 = a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+    c = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+    w0, w1, w2 = v1 * x[2] - v2 * x[1], v2 * x[0] - v0 * x[2], v0 * x[1] - v1 * x[0]
+    k = 1.0 / (1.0 + c)
+    u0, u1, u2 = v1 * w2 - v2 * w1, v2 * w0 - v0 * w2, v0 * w1 - v1 * w0
+    y0, y1, y2 = x[0] + w0 + k * u0, x[1] + w1 + k * u1, x[2] + w2 + k * u2
+    d = y0 * b[0] + y1 * b[1] + y2 * b[2]  # against rounding: back into the plane ⟂ b
+    y0, y1, y2 = y0 - d * b[0], y1 - d * b[1], y2 - d * b[2]
+    norm = math.sqrt(y0 * y0 + y1 * y1 + y2 * y2)
+    return (y0 / norm, y1 / norm, y2 / norm)
 
 
 def min_rotation_x_axes(axes: np.ndarray, tangents: np.ndarray, arc_mm: np.ndarray) -> np.ndarray:
@@ -58,12 +69,13 @@ def min_rotation_x_axes(axes: np.ndarray, tangents: np.ndarray, arc_mm: np.ndarr
     Starts from the tangent at point 0, transports around the loop, then spreads the holonomy
     angle linearly in arc length so the last frame joins the first without a jump.
     """
-    n = len(axes)
-    x = np.empty_like(axes)
-    x[0] = orthogonalise(tangents[:1], axes[:1])[0]
-    for i in range(1, n):
-        x[i] = _transport(x[i - 1], axes[i - 1], axes[i])
-    back = _transport(x[-1], axes[-1], axes[0])  # x[0] as the loop brings it back
+    a = [tuple(v) for v in axes.tolist()]
+    x0 = orthogonalise(tangents[:1], axes[:1])[0]
+    xs = [(float(x0[0]), float(x0[1]), float(x0[2]))]
+    for i in range(1, len(a)):
+        xs.append(_transport(xs[-1], a[i - 1], a[i]))
+    x = np.array(xs)
+    back = np.array(_transport(xs[-1], a[-1], a[0]))  # x[0] as the loop brings it back
     holonomy = np.arctan2(np.dot(np.cross(back, x[0]), axes[0]), np.dot(back, x[0]))
     total = arc_mm[-1]
     return _rotate_about(x, axes, holonomy * arc_mm[:-1] / total)

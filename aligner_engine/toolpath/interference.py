@@ -54,9 +54,16 @@ class ToolShape:
         )
 
 
+@dataclass(frozen=True)
+class PointSet:
+    """Model sample points (m, 3) and their KD-tree."""
+
+    points: np.ndarray
+    tree: cKDTree
+
+
 def interfering_points(
-    tree: cKDTree,
-    points: np.ndarray,
+    point_sets: tuple[PointSet, ...],
     tips: np.ndarray,
     axes: np.ndarray,
     cut_points: np.ndarray,
@@ -67,59 +74,51 @@ def interfering_points(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Which poses interfere, how deep, and on which side.
 
-    tree / points : the model's check points (m, 3) and their KD-tree; tips (n, 3), axes (n, 3)
-    unit; cut_points (n, 3) and cut_normals (n, 3): p_h and n_h per pose. Returns hit (n,) bool;
-    depth (n,) float64 mm: the largest radial penetration r(h) + t - rho, 0 where clear; side
-    (n, 3): sum of the unit radial directions from the axis to the interfering points (where
-    the material is; tilting away from it is the natural way out).
+    point_sets : one model sampling per cylinder of ``shape`` (a fine one for the thin cutter,
+    a coarser one is enough for the wide holder). tips (n, 3), axes (n, 3) unit; cut_points
+    (n, 3) and cut_normals (n, 3): p_h and n_h per pose. Returns hit (n,) bool; depth (n,)
+    float64 mm: the largest radial penetration r(h) + t - rho, 0 where clear; side (n, 3): sum
+    of the unit radial directions from the axis to the interfering points (where the material
+    is; tilting away from it is the natural way out).
     """
     n = len(tips)
     t = shape.grow_mm
-    centres: list[np.ndarray] = []
-    radii: list[np.ndarray] = []
-    owner: list[np.ndarray] = []
-    for h0, h1, r in shape.cylinders:
-        R = r + t
-        step = max(R, 0.25)
-        lo = np.full(n, h0 - (t if h0 == 0 else 0.0))
-        hi = h1 + (t if h1 == shape.cylinders[-1][1] else 0.0)
-        k = max(1, int(np.ceil((hi - lo.min()) / step)))
-        # Centres every `step` along the segment; a ball of radius sqrt(R² + (step/2)²)
-        # around each covers the cylinder slice between neighbouring centres.
-        hs = lo[:, None] + (np.arange(k) + 0.5)[None, :] * step
-        keep = hs - 0.5 * step < hi
-        c = tips[:, None, :] + hs[..., None] * axes[:, None, :]
-        centres.append(c[keep])
-        radii.append(np.full(int(keep.sum()), np.hypot(R, step / 2)))
-        owner.append(np.broadcast_to(np.arange(n)[:, None], keep.shape)[keep])
-    C = np.vstack(centres)
-    found = tree.query_ball_point(C, np.concatenate(radii), return_sorted=False)
-    lens = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
     hit = np.zeros(n, dtype=bool)
     depth = np.zeros(n, dtype=np.float64)
     side = np.zeros((n, 3), dtype=np.float64)
-    if lens.sum() == 0:
-        return hit, depth, side
-    pose = np.repeat(np.concatenate(owner), lens)
-    pidx = np.concatenate([np.asarray(f, dtype=np.int64) for f in found if len(f)])
-    d = points[pidx] - tips[pose]
-    h = np.einsum("ij,ij->i", d, axes[pose])
-    rho = np.linalg.norm(d - h[:, None] * axes[pose], axis=1)
-    r_of_h = np.full(len(h), -np.inf)
-    for h0, h1, r in shape.cylinders:
-        top = h1 + (t if h1 == shape.cylinders[-1][1] else 0.0)
-        bottom = h0 - (t if h0 == 0 else 0.0)
-        inside = (h >= bottom) & (h <= top)
-        r_of_h = np.where(inside, np.maximum(r_of_h, r + t), r_of_h)
-    pen = r_of_h - rho
-    from_cut = points[pidx] - cut_points[pose]
-    rise = np.einsum("ij,ij->i", from_cut, cut_normals[pose])
-    far = np.einsum("ij,ij->i", from_cut, from_cut) > kerf_radius_mm**2
-    bad = (pen > 0) & (rise > margin_mm) & far
-    if bad.any():
-        np.maximum.at(depth, pose[bad], pen[bad])
-        hit[pose[bad]] = True
-        radial = d[bad] - h[bad, None] * axes[pose[bad]]
-        radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
-        np.add.at(side, pose[bad], radial)
+    last = len(shape.cylinders) - 1
+    for c_i, ((h0, h1, r), pset) in enumerate(zip(shape.cylinders, point_sets, strict=True)):
+        R = r + t
+        bottom = h0 - (t if c_i == 0 else 0.0)
+        top = h1 + (t if c_i == last else 0.0)
+        step = max(R, 0.25)
+        k = max(1, int(np.ceil((top - bottom) / step)))
+        step = (top - bottom) / k
+        # Centres every `step` along the segment; a ball of radius sqrt(R² + (step/2)²)
+        # around each covers the cylinder slice between neighbouring centres.
+        hs = bottom + (np.arange(k) + 0.5) * step
+        centres = (tips[:, None, :] + hs[None, :, None] * axes[:, None, :]).reshape(-1, 3)
+        owner = np.repeat(np.arange(n), k)
+        found = pset.tree.query_ball_point(centres, np.hypot(R, step / 2), return_sorted=False)
+        lens = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
+        if lens.sum() == 0:
+            continue
+        pose = np.repeat(owner, lens)
+        pidx = np.fromiter((i for f in found for i in f), dtype=np.int64, count=int(lens.sum()))
+        q = pset.points[pidx]
+        d = q - tips[pose]
+        a = axes[pose]
+        h = np.einsum("ij,ij->i", d, a)
+        radial = d - h[:, None] * a
+        rho = np.linalg.norm(radial, axis=1)
+        pen = R - rho
+        from_cut = q - cut_points[pose]
+        rise = np.einsum("ij,ij->i", from_cut, cut_normals[pose])
+        far = np.einsum("ij,ij->i", from_cut, from_cut) > kerf_radius_mm**2
+        bad = (h >= bottom) & (h <= top) & (pen > 0) & (rise > margin_mm) & far
+        if bad.any():
+            np.maximum.at(depth, pose[bad], pen[bad])
+            hit[pose[bad]] = True
+            unit = radial[bad] / np.maximum(rho[bad, None], 1e-9)
+            np.add.at(side, pose[bad], unit)
     return hit, depth, side

@@ -67,7 +67,8 @@ class ToolpathConfig:
         material inside the grown tool that rises at most kerf_margin_mm above the tangent
         plane at the cut point, or lies within kerf_radius_mm of it (default: cut depth 2 mm +
         sheet 0.75 mm, the engaged flute height), is the kerf, not interference.
-    interference_sample_spacing_mm : surface sampling of a mesh for the interference check.
+    interference_sample_spacing_mm : surface sampling for the cutter's interference check;
+    holder_sample_spacing_mm : the coarser sampling used for the (wider) holder.
     twist_mode : "min_rotation" (free rotation used to turn the workpiece least) or "tangent"
         (the paper's e2 = tangent, for comparison).
     twist_offset_steps : angles tried for the constant twist offset.
@@ -84,13 +85,14 @@ class ToolpathConfig:
     max_axis_rate_deg_per_mm: float = 12.0
     max_rate_rounds: int = 30
     tilt_cone_deg: float = 30.0
-    tilt_step_deg: float = 1.0
+    tilt_step_deg: float = 2.0
     tilt_directions: int = 16
-    tilt_spread_sigma_mm: float = 2.0
-    max_tilt_rounds: int = 12
+    tilt_spread_sigma_mm: float = 3.0
+    max_tilt_rounds: int = 20
     kerf_margin_mm: float = 0.5
     kerf_radius_mm: float = 2.75
     interference_sample_spacing_mm: float = 0.4
+    holder_sample_spacing_mm: float = 1.0
     twist_mode: Literal["min_rotation", "tangent"] = "min_rotation"
     twist_offset_steps: int = 72
 
@@ -172,7 +174,7 @@ def plan_toolpath(
     surface = (
         model
         if isinstance(model, Surface)
-        else Surface(model, config.interference_sample_spacing_mm)
+        else Surface(model, config.interference_sample_spacing_mm, config.holder_sample_spacing_mm)
     )
     curve = _check_curve(curve_on_model)
     proj = surface.project(curve)
@@ -203,9 +205,11 @@ def plan_toolpath(
     p = surface.project(loop)
     for _ in range(config.curve_smoothing_rounds):
         p = surface.project(smooth_closed(p.points, sigma))
-    # Re-even the spacing after smoothing (smoothing shortens the loop slightly).
-    p = surface.project(resample_closed(p.points, config.spacing_mm))
-    loop = p.points
+    # Re-even the spacing after smoothing: resample the on-surface polyline and keep those
+    # points (projecting again would bunch them where the line crosses a crease); their
+    # distance to the surface is a chord error of micrometres, reported in the summary.
+    loop = resample_closed(p.points, config.spacing_mm)
+    p = surface.project(loop)
     n = len(loop)
     arc = closed_arc_length(loop)
     spacing = arc[-1] / n
@@ -233,8 +237,7 @@ def plan_toolpath(
 
     def check(axes: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         hit, _, side = interfering_points(
-            surface.check_tree,
-            surface.check_points,
+            (surface.fine, surface.coarse),
             tips[idx],
             axes,
             loop[idx],
@@ -260,12 +263,29 @@ def plan_toolpath(
     )
     uncleared: np.ndarray = np.zeros(0, dtype=np.int64)
     W = np.zeros((n, 3))
+    step = np.deg2rad(config.tilt_step_deg)
     while hit.any() and rounds < config.max_tilt_rounds:
         rounds += 1
         todo = np.flatnonzero(hit)
-        # Preferred tilt: lean away from the material (rotation axis side × normal), then
-        # towards the tilt already blended in at this pose.
-        pref = np.cross(side[todo], normals[todo]) + W[todo] / max(cone, 1e-9)
+        # A pose that already has a tilt and still interferes after blending: tilt it further
+        # the same way (bounded by the cone). A new one: search the smallest clearing tilt.
+        grow = todo[has_req[todo]]
+        if len(grow):
+            mag = np.linalg.norm(required[grow], axis=1)
+            new_mag = np.minimum(mag + step, cone)
+            stuck = grow[new_mag <= mag + 1e-12]
+            if len(stuck):
+                uncleared = stuck
+                break
+            required[grow] *= (new_mag / mag)[:, None]
+        todo = todo[~has_req[todo]]
+        # Preferred tilt: lean away from the material (rotation axis = side × normal); the side
+        # field is smoothed along the loop so neighbouring poses lean the same way, then biased
+        # towards the tilt already blended in at the pose.
+        side_s = smooth_closed(side, config.tilt_spread_sigma_mm / spacing)
+        pref = np.cross(side_s[todo], normals[todo])
+        pref /= np.maximum(np.linalg.norm(pref, axis=1, keepdims=True), 1e-9)
+        pref += W[todo] / max(cone, 1e-9)
         pref /= np.maximum(np.linalg.norm(pref, axis=1, keepdims=True), 1e-9)
         dirs = (
             np.cos(phis)[None, :, None] * tangents[todo][:, None, :]
@@ -290,10 +310,10 @@ def plan_toolpath(
         uncleared = todo[~found]
         if len(uncleared):
             break
+        # Blend the tilts into their neighbours: a smooth tilt field, checked again next round.
         W = _spread(
             np.where(has_req[:, None], required, 0.0), config.tilt_spread_sigma_mm / spacing
         )
-        W[has_req] = required[has_req]
         axes = _axes_from_tilts(normals, W, cone)
         hit, side = check(axes, all_idx)
     if len(uncleared) == 0 and hit.any():
@@ -306,7 +326,7 @@ def plan_toolpath(
         )
 
     # Orientation rate bound (tool axis turn per mm, seam included): smooth the axes further
-    # where needed, but never into interference (a smoothed axis that interferes is not taken).
+    # while that stays free of interference.
     seg_len = np.diff(arc)
 
     def axis_rate_of(a: np.ndarray) -> np.ndarray:
@@ -319,8 +339,9 @@ def plan_toolpath(
     ):
         rate_rounds += 1
         cand = smooth_directions(axes, 1.0)
-        cand_hit = check(cand, all_idx)[0]
-        axes = np.where(cand_hit[:, None], axes, cand)
+        if check(cand, all_idx)[0].any():
+            break  # smoothing further would bring the tool into the model
+        axes = cand
         axis_rate = axis_rate_of(axes)
     if axis_rate.max() > config.max_axis_rate_deg_per_mm:
         i = int(np.argmax(axis_rate))
@@ -372,6 +393,7 @@ def plan_toolpath(
         "loop_length_mm": float(arc[-1]),
         "length_mm": cut_len,
         "max_smoothing_deviation_mm": deviation,
+        "max_loop_distance_to_surface_mm": float(p.distance.max()),
         "cycle_time_s": cycle.total_s,
         "cycle_time_breakdown_s": {
             "spin_up": cycle.spin_up_s,

@@ -41,7 +41,7 @@ def smooth_directions(vectors: np.ndarray, sigma_samples: float) -> np.ndarray:
     return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True))
 
 
-def polyline_deviation(points: np.ndarray, reference: np.ndarray, step_mm: float = 0.02) -> float:
+def polyline_deviation(points: np.ndarray, reference: np.ndarray, step_mm: float = 0.05) -> float:
     """Largest distance (mm) between the closed polylines ``points`` and ``reference``, both
     ways (symmetric Hausdorff distance, measured on a dense resampling)."""
     a = resample_closed(points, step_mm)

@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from aligner_engine.errors import AlignerInputError
 from aligner_engine.io import Model
+from aligner_engine.toolpath.interference import PointSet
 
 
 @dataclass(frozen=True)
@@ -27,20 +28,34 @@ class Projection:
     distance: np.ndarray
 
 
+def voxel_downsample(points: np.ndarray, voxel_mm: float) -> np.ndarray:
+    """The first point (in input order) of every occupied voxel, (k, 3); deterministic."""
+    keys = np.floor(points / voxel_mm).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.asarray(points[np.sort(first)])
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return np.asarray(v / np.where(n > 1e-12, n, 1.0), dtype=np.float64)
 
 
 class Surface:
-    """Projection onto a model and the point set used for interference checks.
+    """Projection onto a model and the point sets used for interference checks.
 
     sample_spacing_mm : a mesh is sampled on its triangles at about this spacing (plus its
-        vertices) so the interference check sees the surface between vertices; a cloud is used
-        as it is. The sampling is seeded, so results are deterministic.
+        vertices) so the interference check sees the surface between vertices; a cloud is
+        thinned to it. ``fine`` is that sampling (for the thin cutter), ``coarse`` the same
+        thinned to coarse_spacing_mm (enough for the wide holder). Deterministic (seeded).
     """
 
-    def __init__(self, model: Model, sample_spacing_mm: float = 0.4, cloud_neighbours: int = 8):
+    def __init__(
+        self,
+        model: Model,
+        sample_spacing_mm: float = 0.4,
+        coarse_spacing_mm: float = 1.0,
+        cloud_neighbours: int = 8,
+    ):
         if model.normals is None:
             raise AlignerInputError(model.name, "the model has no normals for the tool axis")
         self.model = model
@@ -52,12 +67,15 @@ class Surface:
                 o3d.core.Tensor.from_numpy(np.ascontiguousarray(model.points, dtype=np.float32)),
                 o3d.core.Tensor.from_numpy(np.ascontiguousarray(model.triangles, dtype=np.uint32)),
             )
-            self.check_points = self._sample_mesh(sample_spacing_mm)
+            dense = self._sample_mesh(sample_spacing_mm)
             self._tree = None
         else:
             self._tree = cKDTree(model.points)
-            self.check_points = np.asarray(model.points, dtype=np.float64)
-        self.check_tree = cKDTree(self.check_points)
+            dense = np.asarray(model.points, dtype=np.float64)
+        fine = voxel_downsample(dense, sample_spacing_mm)
+        coarse = voxel_downsample(fine, coarse_spacing_mm)
+        self.fine = PointSet(fine, cKDTree(fine))
+        self.coarse = PointSet(coarse, cKDTree(coarse))
 
     def _sample_mesh(self, spacing: float) -> np.ndarray:
         tri = self.model.points[self.model.triangles]

@@ -1,0 +1,154 @@
+"""Path planning on synthetic models with known geometry."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from aligner_engine.cell import CellProfile, ProcessProfile
+from aligner_engine.errors import AlignerInputError, PathPlanningError
+from aligner_engine.toolpath import ToolPath, ToolpathConfig, plan_toolpath
+from aligner_engine.toolpath.frames import turn_angles_deg
+from aligner_engine.toolpath.smoothing import closed_arc_length, resample_closed
+from tests.engine.toolpath.synthetic import circle, plane_model
+
+CELL = CellProfile()
+# A 10 mm tall block whose side is 2.5 mm outside the 15 mm circle: the cutter (radius
+# 0.75 + sheet 0.75) clears it, the holder (radius 3 + 0.75) does not, unless tilted away.
+WALL = ((17.5, -3.0, 0.0), (22.0, 3.0, 10.0))
+# A slab 4-5 mm above the line: no tilt within 30° gets the holder past it.
+ROOF = ((10.0, -3.0, 4.0), (20.0, 3.0, 5.0))
+
+
+@pytest.fixture(scope="module")
+def plane_path() -> ToolPath:
+    return plan_toolpath(plane_model(), circle(), CELL)
+
+
+def rotations(q: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(np.column_stack([q[:, 1:], q[:, 0]])).as_matrix()
+
+
+def test_uniform_spacing_and_closed_loop(plane_path: ToolPath) -> None:
+    loop = plane_path.loop_points
+    seg = np.diff(closed_arc_length(loop))
+    assert seg.min() == pytest.approx(0.5, abs=0.02) and seg.max() == pytest.approx(0.5, abs=0.02)
+    assert plane_path.summary["n_loop_points"] == len(loop) == round(2 * np.pi * 15 / 0.5)
+    assert plane_path.summary["max_smoothing_deviation_mm"] < 0.05
+
+
+def test_tcp_at_configured_offset_and_tool_axis_along_normal(plane_path: ToolPath) -> None:
+    cut = [k for k, kind in enumerate(plane_path.kinds) if kind in ("plunge", "cut", "overlap")]
+    expected = plane_path.curve_points[cut] + CELL.process.offset_normal_mm * np.array([0, 0, 1])
+    assert np.abs(plane_path.positions[cut] - expected).max() < 1e-9
+    R = rotations(plane_path.quaternions)
+    assert np.allclose(R[:, :, 2], [0.0, 0.0, -1.0], atol=1e-9)  # TCP z into the work
+    assert np.allclose(plane_path.axes, [0.0, 0.0, 1.0], atol=1e-9)
+    assert plane_path.summary["max_tilt_deg"] == 0.0
+    assert plane_path.summary["interference_free"] is True
+
+
+def test_lateral_offset_moves_across_the_path() -> None:
+    cell = dataclasses.replace(
+        CELL, process=dataclasses.replace(ProcessProfile(), offset_lateral_mm=0.4)
+    )
+    path = plan_toolpath(plane_model(), circle(), cell)
+    k = [i for i, kind in enumerate(path.kinds) if kind == "cut"]
+    radial_tcp = np.linalg.norm(path.positions[k, :2], axis=1)
+    radial_curve = np.linalg.norm(path.curve_points[k, :2], axis=1)
+    # counter-clockwise circle, normal +z: m = n × t points to the centre
+    assert np.allclose(radial_curve - radial_tcp, 0.4, atol=1e-6)
+
+
+def test_free_rotation_keeps_the_workpiece_from_spinning(plane_path: ToolPath) -> None:
+    # On a plane the tangent turns 360° around the loop; the minimum-rotation frame does not.
+    assert plane_path.summary["total_frame_turn_deg"] < 1.0
+    tangent = plan_toolpath(plane_model(), circle(), CELL, ToolpathConfig(twist_mode="tangent"))
+    assert tangent.summary["total_frame_turn_deg"] == pytest.approx(360.0, abs=5.0)
+    # continuous across the seam: last loop frame to the first one is an ordinary step
+    R = rotations(plane_path.quaternions)
+    loop = [k for k, kind in enumerate(plane_path.kinds) if kind in ("plunge", "cut")]
+    seam = turn_angles_deg(np.stack([R[loop[-1]], R[loop[0]]]))[0]
+    assert seam < 0.5
+
+
+def test_leads_overlap_and_cycle_time(plane_path: ToolPath) -> None:
+    kinds = plane_path.kinds
+    assert kinds[0] == "approach" and kinds[1] == "plunge" and kinds[-1] == "retract"
+    p = CELL.process
+    approach = plane_path.positions[0] - plane_path.positions[1]
+    assert np.allclose(approach, p.approach_mm * plane_path.axes[1])
+    retract = plane_path.positions[-1] - plane_path.positions[-2]
+    assert np.allclose(retract, p.retract_mm * plane_path.axes[-2])
+    overlap = [k for k, kind in enumerate(kinds) if kind == "overlap"]
+    assert plane_path.loop_index[overlap[0]] == 0  # back at the start, then past it
+    over_len = np.linalg.norm(np.diff(plane_path.positions[overlap], axis=0), axis=1).sum()
+    assert over_len == pytest.approx(p.overlap_mm, abs=0.5)
+    s = plane_path.summary
+    expected = (
+        p.spin_up_s
+        + p.approach_mm / p.plunge_speed_mm_s
+        + (s["loop_length_mm"] + p.overlap_mm) / p.feed_mm_s
+        + p.retract_mm / p.approach_speed_mm_s
+    )
+    assert s["cycle_time_s"] == pytest.approx(expected)
+    assert plane_path.speed_mm_s[overlap[-1]] == p.feed_mm_s
+
+
+def test_holder_against_a_wall_is_tilted_away_and_cleared() -> None:
+    path = plan_toolpath(plane_model(WALL), circle(), CELL)
+    s = path.summary
+    assert s["n_interfering_before_tilt"] > 0
+    assert s["interference_free"] is True
+    assert 0 < s["max_tilt_deg"] <= 30.0
+    assert s["max_deg_per_mm"] <= ToolpathConfig().max_axis_rate_deg_per_mm
+    k = int(np.argmax(path.tilt_deg))
+    # the axis leans away from the wall (towards -x at the wall, which is at +x)
+    assert path.axes[k, 0] < 0 and path.positions[k, 0] > 10
+
+
+def test_uncleared_interference_fails_with_the_points() -> None:
+    with pytest.raises(PathPlanningError, match="cannot be cleared") as info:
+        plan_toolpath(plane_model(ROOF), circle(), CELL)
+    points = info.value.points
+    assert len(points) > 0
+    loop = resample_closed(circle(), 0.5)
+    # the uncleared points are the ones under the roof (x from 10 to 20, |y| < 3 + holder)
+    assert all(loop[i, 0] > 9 and abs(loop[i, 1]) < 8 for i in points)
+
+
+def test_curve_not_on_the_model_is_rejected() -> None:
+    with pytest.raises(AlignerInputError, match=r"^curve: not on the model: 400 of 400 points"):
+        plan_toolpath(plane_model(), circle(z=3.0), CELL)
+
+
+def test_a_few_outliers_are_dropped_and_counted() -> None:
+    curve = circle()
+    curve[::50, 2] += 4.0  # 8 of 400 points 4 mm off
+    path = plan_toolpath(plane_model(), curve, CELL)
+    assert path.summary["n_off_surface_dropped"] == 8
+
+
+def test_gap_and_bad_shapes_are_rejected() -> None:
+    with pytest.raises(AlignerInputError, match="gap of"):
+        plan_toolpath(plane_model(), circle()[:250], CELL)
+    with pytest.raises(AlignerInputError, match=r"must be \(n ≥ 8, 3\)"):
+        plan_toolpath(plane_model(), np.zeros((5, 3)), CELL)
+    bad = circle()
+    bad[3, 0] = np.nan
+    with pytest.raises(AlignerInputError, match="NaN"):
+        plan_toolpath(plane_model(), bad, CELL)
+
+
+def test_rate_bound_violation_fails() -> None:
+    with pytest.raises(PathPlanningError, match="tool axis turns"):
+        plan_toolpath(
+            plane_model(WALL),
+            circle(),
+            CELL,
+            ToolpathConfig(max_axis_rate_deg_per_mm=0.5, max_rate_rounds=1),
+        )

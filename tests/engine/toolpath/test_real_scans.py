@@ -1,0 +1,106 @@
+"""Acceptance on every real scan (issue 3): the generated trim line of each of the 8 scans
+gives an interference-free path within the orientation-rate limit, modules that pass the
+checker, a 10-20 s cycle with the default cell, and robtargets that read back as planned and
+sit at the configured offset from the trim line."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from aligner_engine.cases import DentalCase
+from aligner_engine.cell import CellProfile
+from aligner_engine.pipeline import PathResult, ProgramInfo, plan_and_post
+from aligner_engine.rapid.checker import check_module
+from aligner_engine.toolpath import ToolpathConfig
+from aligner_engine.toolpath.frames import axis_angles_deg
+from aligner_engine.toolpath.interference import ToolShape, interfering_points
+from aligner_engine.toolpath.smoothing import resample_closed
+from aligner_engine.toolpath.surface import Surface
+from tests.engine.conftest import SCAN_NAMES
+
+CELL = CellProfile()
+CONFIG = ToolpathConfig()
+
+
+@pytest.fixture(scope="module")
+def planned(dental_cases: list[DentalCase]) -> list[tuple[DentalCase, Surface, PathResult]]:
+    out = []
+    for case in dental_cases:
+        surface = Surface(case.mesh)
+        info = ProgramInfo(case.name, "ORDER-1", "2026-01-01T00:00:00Z", {}, "test")
+        out.append((case, surface, plan_and_post(surface, case.curve_on_model, CELL, info)))
+    return out
+
+
+def cut_indices(result: PathResult) -> np.ndarray:
+    kinds = result.toolpath.kinds
+    return np.array([k for k, kind in enumerate(kinds) if kind in ("plunge", "cut", "overlap")])
+
+
+@pytest.mark.parametrize("i", range(len(SCAN_NAMES)), ids=SCAN_NAMES)
+def test_path_on_real_scan(planned: list[tuple[DentalCase, Surface, PathResult]], i: int) -> None:
+    case, surface, result = planned[i]
+    path = result.toolpath
+    k = cut_indices(result)
+
+    # No interference left: an independent check of every cutting pose.
+    shape = ToolShape.from_cutter(
+        CELL.cutter.diameter_mm,
+        CELL.cutter.flute_length_mm,
+        CELL.cutter.holder_diameter_mm,
+        CELL.cutter.holder_length_mm,
+        CELL.sheet_thickness_mm,
+    )
+    hit, _, _ = interfering_points(
+        (surface.fine, surface.coarse),
+        path.positions[k],
+        path.axes[k],
+        path.curve_points[k],
+        path.normals[k],
+        shape,
+        CONFIG.kerf_margin_mm,
+        CONFIG.kerf_radius_mm,
+    )
+    assert not hit.any(), np.flatnonzero(hit)
+    assert result.summary["interference_free"] is True
+    assert path.tilt_deg.max() <= CONFIG.tilt_cone_deg + 1e-6
+
+    # Orientation change within the limit, recomputed from the loop's axes (seam included).
+    loop = [j for j, kind in enumerate(path.kinds) if kind in ("plunge", "cut")]
+    axes = path.axes[loop]
+    step = np.linalg.norm(
+        np.diff(np.vstack([path.curve_points[loop], path.curve_points[loop][:1]]), axis=0), axis=1
+    )
+    rate = axis_angles_deg(axes, np.roll(axes, -1, axis=0)) / step
+    assert rate.max() <= CONFIG.max_axis_rate_deg_per_mm + 1e-6
+    assert result.summary["max_deg_per_mm"] == pytest.approx(rate.max(), rel=1e-6)
+
+    # Cycle time of the default cell.
+    assert 10.0 <= result.summary["cycle_time_s"] <= 20.0
+
+    # Every module passes the checker; robtargets read back as planned.
+    moves = []
+    for module in result.modules:
+        moves += check_module(module.text).moves
+    assert len(moves) == len(path)
+    pos = np.array([m.position_mm for m in moves])
+    assert np.linalg.norm(pos - path.positions, axis=1).max() <= 0.001
+    q = np.array([m.quat_wxyz for m in moves])
+    read = Rotation.from_quat(np.column_stack([q[:, 1:], q[:, 0]]))
+    plan = Rotation.from_quat(np.column_stack([path.quaternions[:, 1:], path.quaternions[:, 0]]))
+    assert np.rad2deg((read.inv() * plan).magnitude()).max() <= 0.01
+
+    # Each cutting robtarget is at the configured offset from its point on the trim line, and
+    # that point is on the input trim line within the reported smoothing deviation.
+    p = CELL.process
+    lateral = np.cross(path.normals[k], np.gradient(path.curve_points[k], axis=0))
+    lateral /= np.linalg.norm(lateral, axis=1, keepdims=True)
+    foot = pos[k] - p.offset_normal_mm * path.normals[k] - p.offset_lateral_mm * lateral
+    assert np.linalg.norm(foot - path.curve_points[k], axis=1).max() <= 0.001
+    dense = cKDTree(resample_closed(case.curve_on_model, 0.05))
+    dist = dense.query(path.curve_points[k])[0]
+    assert dist.max() <= result.summary["max_smoothing_deviation_mm"] + 0.05
+    assert result.summary["max_smoothing_deviation_mm"] <= CONFIG.max_curve_deviation_mm
