@@ -138,3 +138,29 @@ def test_restart_of_redis_with_jobs_queued_loses_nothing(stack: Stack) -> None:
     assert {s["state"] for s in finals.values()} == {"done"}, finals
     for job_id in job_ids:
         assert count(stack, RegistrationRecord, job_id) == 1
+
+
+def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> None:
+    from services.common.settings import DEV_WEBHOOK_SECRET
+    from services.common.webhooks import SIGNATURE_HEADER, verify_signature
+    from tests.services.common.test_webhooks import Receiver
+
+    receiver = Receiver(fail_first=1)  # the first POST fails: the sweep retries it
+    try:
+        model_path, curve_path = stack.case
+        response = stack.client.post(
+            "/api/v1/jobs",
+            data={"order_id": "ORD-W", "case_id": "iosseg_001", "arch": "upper", "stage": "1",
+                  "callback_url": receiver.url},
+            files={"model": (model_path.name, model_path.read_bytes()),
+                   "curve": (curve_path.name, curve_path.read_bytes())},
+            headers=stack.headers,
+        )  # fmt: skip
+        job_id = response.json()["id"]
+        assert wait_end(stack, [job_id], timeout=120)[job_id]["state"] == "done"
+        wait_for(lambda: len(receiver.received) >= 2, 30, "the webhook retry", step=0.2)
+        headers, body = receiver.received[-1]
+        assert verify_signature(body, DEV_WEBHOOK_SECRET, headers[SIGNATURE_HEADER])
+        assert b'"event": "job.done"' in body and job_id.encode() in body
+    finally:
+        receiver.close()
