@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import ftplib
-import io
 import posixpath
 import socket
 import ssl
 from collections.abc import Callable
 from typing import TypeVar
 
-from services.robot_gateway.tls import client_context
+from services.robot_gateway.tls import certificate_fingerprint, client_context
 from services.robot_gateway.transport import (
     AuthFailed,
     ConnectionLost,
@@ -21,8 +21,10 @@ from services.robot_gateway.transport import (
     Rejected,
     RemoteEntry,
     TimedOut,
+    TlsPolicy,
     TransportError,
     Unreachable,
+    normalise_fingerprint,
 )
 
 T = TypeVar("T")
@@ -49,6 +51,8 @@ def map_ftp_error(exc: BaseException, during: str) -> TransportError:
         return TimedOut(f"FTP timed out during {during}")
     if isinstance(exc, EOFError | ConnectionResetError | BrokenPipeError | ftplib.error_reply):
         return ConnectionLost(f"FTP connection lost during {during}: {exc!r}")
+    if isinstance(exc, ssl.SSLEOFError | ssl.SSLZeroReturnError):
+        return ConnectionLost(f"FTPS connection lost during {during}: {exc}")
     if isinstance(exc, ssl.SSLError):
         return Rejected("tls", f"TLS failure during {during}: {exc}")
     if isinstance(exc, OSError):
@@ -77,8 +81,13 @@ class FtpTransport(ControllerTransport):
 
     def connect(self) -> None:
         ep = self.endpoint
+        pinned = ep.tls.fingerprint_sha256 if ep.ftps else None
         if ep.ftps:
-            ftp: ftplib.FTP = ftplib.FTP_TLS(context=client_context(ep.tls, ep.host, ep.port))
+            # A pin is checked by hand after AUTH TLS and before USER/PASS (the certificate
+            # cannot be fetched beforehand: explicit FTPS starts in clear text).
+            policy = TlsPolicy(verify=False) if pinned else ep.tls
+            context = client_context(policy, ep.host, ep.port)
+            ftp: ftplib.FTP = ftplib.FTP_TLS(context=context)
         else:
             ftp = ftplib.FTP()
         try:
@@ -93,6 +102,15 @@ class FtpTransport(ControllerTransport):
         try:
             if ftp.sock is not None:
                 ftp.sock.settimeout(ep.io_timeout_s)
+            if isinstance(ftp, ftplib.FTP_TLS):
+                ftp.auth()
+                if pinned:
+                    der = ftp.sock.getpeercert(binary_form=True) if ftp.sock else None
+                    actual = certificate_fingerprint(der or b"")
+                    if actual != normalise_fingerprint(pinned):
+                        raise Rejected(
+                            "tls", f"FTPS certificate SHA-256 {actual} is not the pinned one"
+                        )
             ftp.login(ep.username, ep.password)
             if isinstance(ftp, ftplib.FTP_TLS):
                 ftp.prot_p()
@@ -100,6 +118,9 @@ class FtpTransport(ControllerTransport):
         except (ftplib.Error, OSError, EOFError) as exc:
             self.close()
             raise map_ftp_error(exc, "login") from exc
+        except TransportError:
+            self.close()
+            raise
 
     def close(self) -> None:
         ftp, self._ftp = self._ftp, None
@@ -110,13 +131,47 @@ class FtpTransport(ControllerTransport):
         except Exception:
             ftp.close()
 
+    @staticmethod
+    def _end_data(conn: socket.socket) -> None:
+        # A TLS data channel should end with a TLS close; servers (pyftpdlib among them) often
+        # just close the socket. Harmless here: every upload is verified by its SHA-256.
+        if isinstance(conn, ssl.SSLSocket):
+            with contextlib.suppress(ssl.SSLError, OSError):
+                conn.unwrap()
+        conn.close()
+
     def put_file(self, path: str, data: bytes) -> None:
-        self._call("upload", lambda: self.ftp.storbinary(f"STOR {path}", io.BytesIO(data)))
+        def store() -> None:
+            self.ftp.voidcmd("TYPE I")
+            conn = self.ftp.transfercmd(f"STOR {path}")
+            try:
+                conn.sendall(data)
+            finally:
+                self._end_data(conn)
+            self.ftp.voidresp()
+
+        self._call("upload", store)
 
     def read_file(self, path: str) -> bytes:
-        buffer = io.BytesIO()
-        self._call("read back", lambda: self.ftp.retrbinary(f"RETR {path}", buffer.write))
-        return buffer.getvalue()
+        def retrieve() -> bytes:
+            self.ftp.voidcmd("TYPE I")
+            conn = self.ftp.transfercmd(f"RETR {path}")
+            chunks = []
+            try:
+                while True:
+                    try:
+                        chunk = conn.recv(65536)
+                    except ssl.SSLEOFError:
+                        break  # closed without a TLS close; the 226 below says it was whole
+                    if not chunk:
+                        break
+                    chunks.append(chunk)
+            finally:
+                self._end_data(conn)
+            self.ftp.voidresp()
+            return b"".join(chunks)
+
+        return self._call("read back", retrieve)
 
     def rename(self, path: str, new_name: str) -> None:
         target = posixpath.join(posixpath.dirname(path), new_name)

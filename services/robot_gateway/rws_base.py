@@ -122,6 +122,9 @@ class RwsTransport(ControllerTransport):
         except httpx.ConnectTimeout as exc:
             raise Unreachable(f"RWS connect timed out during {during}") from exc
         except httpx.ConnectError as exc:
+            if "CERTIFICATE_VERIFY_FAILED" in str(exc):
+                # Not transient: retrying will not make the certificate trusted.
+                raise Rejected("tls", f"certificate not trusted during {during}: {exc}") from exc
             raise Unreachable(f"RWS connection failed during {during}: {exc}") from exc
         except httpx.TimeoutException as exc:
             raise TimedOut(f"RWS timed out during {during}") from exc

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import io
 import logging
+import tempfile
 import threading
 import time
+from pathlib import Path
 
 from pyftpdlib.authorizers import AuthenticationFailed, DummyAuthorizer
 from pyftpdlib.filesystems import AbstractedFS
@@ -26,6 +28,7 @@ class _Authorizer(DummyAuthorizer):
     controller: MockController
 
     def validate_authentication(self, username: str, password: str, handler: object) -> None:
+        self.controller.record("ftp_login", username)
         if not self.controller.check_credentials(username, password):
             raise AuthenticationFailed("Authentication failed.")
 
@@ -103,18 +106,49 @@ class _Server(ThreadedFTPServer):
 
 
 class MockFtpServer:
-    """``start()`` binds 127.0.0.1 on a free port (or ``port``) and serves in a thread."""
+    """``start()`` binds 127.0.0.1 on a free port (or ``port``) and serves in a thread.
 
-    def __init__(self, controller: MockController, host: str = "127.0.0.1", port: int = 0):
+    ``tls=True``: explicit FTPS (AUTH TLS required, protected data channel) with a self-signed
+    certificate made in ``cert_dir``; ``fingerprint`` is its SHA-256. Needs pyOpenSSL
+    (pyftpdlib's TLS handler).
+    """
+
+    def __init__(
+        self,
+        controller: MockController,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        tls: bool = False,
+        cert_dir: Path | None = None,
+    ):
         authorizer = type("Authorizer", (_Authorizer,), {"controller": controller})()
         authorizer.add_user(
             controller.username, controller.password, str(controller.home), perm="elradfmwMT"
         )
         filesystem = type("FileSystem", (_FileSystem,), {"controller": controller})
+        bases: tuple[type, ...] = (_Handler,)
+        extra: dict[str, object] = {}
+        self.fingerprint: str | None = None
+        if tls:
+            from pyftpdlib.handlers import TLS_DTPHandler, TLS_FTPHandler
+
+            from services.robot_gateway.mock_controller.certs import make_self_signed
+
+            cert_dir = cert_dir or Path(tempfile.mkdtemp(prefix="mock-ftps-"))
+            cert, key, self.fingerprint = make_self_signed(cert_dir, "mock-ftps")
+            bases = (_Handler, TLS_FTPHandler)
+            extra = {
+                "certfile": str(cert),
+                "keyfile": str(key),
+                "tls_control_required": True,
+                "tls_data_required": True,
+                "dtp_handler": type("DataHandler", (_DataHandler, TLS_DTPHandler), {}),
+            }
         handler = type(
             "Handler",
-            (_Handler,),
+            bases,
             {
+                **extra,
                 "controller": controller,
                 "authorizer": authorizer,
                 "abstracted_fs": filesystem,

@@ -25,6 +25,8 @@ from services.robot_gateway.transport import ControllerTransport, Endpoint, TlsP
 from services.robot_gateway.uploader import RetryPolicy, UploadTarget
 
 PROTOCOLS = ("ftp", "sftp", "rws1", "rws2")
+# The contract suite also runs over explicit FTPS (the FTP transport with ``Endpoint.ftps``).
+CONTRACT_PROTOCOLS = (*PROTOCOLS, "ftps")
 USERNAME, PASSWORD = "Default User", "s3cret-robotics"
 
 VALID_MODULE = """MODULE JOB42
@@ -76,8 +78,12 @@ def start_rig(protocol: str, home: Path) -> Rig:
     controller = MockController(home, username=USERNAME, password=PASSWORD)
     tls = TlsPolicy()
     server: MockFtpServer | MockSftpServer | MockRwsServer
+    ftps = protocol == "ftps"
     if protocol == "ftp":
         server, cls, remote_dir = MockFtpServer(controller), FtpTransport, "/trim"
+    elif ftps:
+        server, cls, remote_dir = MockFtpServer(controller, tls=True), FtpTransport, "/trim"
+        tls = TlsPolicy(fingerprint_sha256=server.fingerprint)
     elif protocol == "sftp":
         server, cls, remote_dir = MockSftpServer(controller), SftpTransport, "/trim"
         tls = TlsPolicy(fingerprint_sha256=host_key_fingerprint(server.host_key))
@@ -95,11 +101,12 @@ def start_rig(protocol: str, home: Path) -> Rig:
         connect_timeout_s=3.0,
         io_timeout_s=5.0,
         tls=tls,
+        ftps=ftps,
     )
     return Rig(protocol, controller, endpoint, cls, remote_dir, controller.home / "trim", server)
 
 
-@pytest.fixture(params=PROTOCOLS)
+@pytest.fixture(params=CONTRACT_PROTOCOLS)
 def rig(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
     started = start_rig(request.param, tmp_path / "controller")
     try:
@@ -117,7 +124,7 @@ def rws_rig(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
         started.server.stop()  # type: ignore[attr-defined]
 
 
-@pytest.fixture(params=("ftp", "sftp"))
+@pytest.fixture(params=("ftp", "sftp", "ftps"))
 def file_rig(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
     """Protocols that move files but cannot load modules."""
     started = start_rig(request.param, tmp_path / "controller")

@@ -319,12 +319,34 @@ def test_rws2_pinning_refuses_another_certificate(tmp_path: Path) -> None:
         with pytest.raises(Rejected, match="not the pinned one"):
             Rws2Transport(wrong).connect()
         verified = replace(rig.endpoint, tls=TlsPolicy(verify=True))
-        with pytest.raises(Unreachable):  # self-signed: not trusted by the system CAs
+        with pytest.raises(Rejected, match="certificate"):  # self-signed: not a known CA
             Rws2Transport(verified).connect()
         insecure = replace(rig.endpoint, tls=TlsPolicy(verify=False))
         with Rws2Transport(insecure) as transport:
             assert transport.execution_state() == "stopped"
         assert rig.controller.events == []  # nothing was sent to the wrong identity
+    finally:
+        rig.server.stop()  # type: ignore[attr-defined]
+
+
+def test_ftps_pin_is_checked_before_the_password_is_sent(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from services.robot_gateway.ftp import FtpTransport
+    from services.robot_gateway.transport import TlsPolicy
+    from tests.services.robot_gateway.conftest import start_rig
+
+    rig = start_rig("ftps", tmp_path / "c")
+    try:
+        wrong = replace(rig.endpoint, tls=TlsPolicy(fingerprint_sha256="11" * 32))
+        with pytest.raises(Rejected, match="not the pinned one"):
+            FtpTransport(wrong).connect()
+        assert rig.controller.events == []  # no USER/PASS went out
+        with pytest.raises(Rejected, match="certificate verify failed"):  # self-signed
+            FtpTransport(replace(rig.endpoint, tls=TlsPolicy(verify=True))).connect()
+        with FtpTransport(rig.endpoint) as transport:
+            assert transport.status().reachable
+        assert [e[0] for e in rig.controller.events] == ["ftp_login"]
     finally:
         rig.server.stop()  # type: ignore[attr-defined]
 
