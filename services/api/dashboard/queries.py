@@ -202,6 +202,7 @@ class JobPage:
     rows: list[JobRow]
     next_cursor: str | None
     total: int
+    failed: int  # failed jobs within the filter (what "retry all failed" would retry)
 
 
 def list_jobs(
@@ -215,8 +216,14 @@ def list_jobs(
     result = session.execute(stmt.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1))
     rows = [JobRow(*r) for r in result]
     next_cursor = jobs_repo.encode_cursor(rows[limit - 1]) if len(rows) > limit else None  # type: ignore[arg-type]
-    total = session.scalar(_where(select(func.count()).select_from(Job), flt)) or 0
-    return JobPage(rows=rows[:limit], next_cursor=next_cursor, total=int(total))
+    total, failed = session.execute(
+        _where(
+            select(func.count(), func.count().filter(Job.state == "failed")).select_from(Job), flt
+        )
+    ).one()
+    return JobPage(
+        rows=rows[:limit], next_cursor=next_cursor, total=int(total), failed=int(failed or 0)
+    )
 
 
 def job_rows(session: Session, job_ids: Sequence[str]) -> list[JobRow]:
@@ -227,15 +234,14 @@ def job_rows(session: Session, job_ids: Sequence[str]) -> list[JobRow]:
 
 
 def failed_ids(session: Session, flt: JobListFilter, limit: int = BULK_RETRY_LIMIT) -> list[str]:
-    """Failed jobs matching the filter, oldest first (whatever state filter it had)."""
-    narrowed = JobListFilter(**{**vars(flt), "states": ("failed",)})
-    stmt = _where(select(Job.id), narrowed).order_by(Job.created_at, Job.id).limit(limit)
-    return list(session.scalars(stmt))
+    """Failed jobs within the filter, oldest first."""
+    stmt = _where(select(Job.id), flt).where(Job.state == "failed")
+    return list(session.scalars(stmt.order_by(Job.created_at, Job.id).limit(limit)))
 
 
 def count_failed(session: Session, flt: JobListFilter) -> int:
-    narrowed = JobListFilter(**{**vars(flt), "states": ("failed",)})
-    return int(session.scalar(_where(select(func.count()).select_from(Job), narrowed)) or 0)
+    stmt = _where(select(func.count()).select_from(Job), flt).where(Job.state == "failed")
+    return int(session.scalar(stmt) or 0)
 
 
 @dataclass(frozen=True)

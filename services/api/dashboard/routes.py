@@ -256,7 +256,7 @@ def jobs_page(
     except (queries.FilterError, ValueError) as exc:
         error = str(exc)
         flt = queries.JobListFilter()
-        page = queries.JobPage(rows=[], next_cursor=None, total=0)
+        page = queries.JobPage(rows=[], next_cursor=None, total=0, failed=0)
     query = flt.query_items()
     context = {
         "flt": flt,
@@ -270,7 +270,7 @@ def jobs_page(
         if page.next_cursor
         else None,
         "first_query": urlencode([*query, ("limit", size)]) if cursor else None,
-        "failed_count": None if error else queries.count_failed(session, flt),
+        "failed_count": page.failed,
         "limit": size,
     }
     return _render(request, "jobs.html", context, status_code=400 if error else 200, user=user)
@@ -280,10 +280,10 @@ def jobs_page(
 def jobs_live(
     user: User,
     session: Db,
-    job_id: Annotated[list[str], Query(alias="id", max_length=32)] = [],  # noqa: B006
+    job_id: Annotated[list[str], Query(alias="id", max_length=max(queries.PAGE_SIZES))] = [],  # noqa: B006
 ) -> JSONResponse:
     """Fresh rows (rendered by the list's row template) and counters for the polling list."""
-    rows = queries.job_rows(session, job_id[: max(queries.PAGE_SIZES)])
+    rows = queries.job_rows(session, job_id)
     return JSONResponse(
         {
             "rows": {
@@ -306,7 +306,7 @@ def bulk_retry_confirm(request: Request, user: User, session: Db) -> Response:
         "flt": flt,
         "count": count,
         "limit": queries.BULK_RETRY_LIMIT,
-        "items": [(k, v) for k, v in flt.query_items() if k != "state"],
+        "items": flt.query_items(),
         "filter_query": urlencode(flt.query_items()),
     }
     return _render(request, "bulk_retry.html", context, user=user)
@@ -318,7 +318,7 @@ async def bulk_retry(request: Request, user: User, session: Db, ctx: Ctx) -> Res
     check_csrf(request, user, str(form.get(CSRF_FIELD) or "") or None)
     try:
         flt = queries.make_filter(
-            (),
+            [str(v) for v in form.getlist("state")],
             *(str(form.get(k) or "") or None for k in ("order_id", "case_id", "controller")),
             str(form.get("created_from") or "") or None,
             str(form.get("created_to") or "") or None,
