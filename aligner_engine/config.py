@@ -104,9 +104,12 @@ class RefineConfig:
 
     iterations: int = 15
     convergence_mm: float = 1e-6
-    # On a point cloud the surface is the Gaussian-weighted plane of this many nearest
-    # samples: 6 gave the lowest pose errors on clean cases (1: 0.015°, 6: 0.008° worst).
-    cloud_neighbours: int = 6
+    # On a point cloud the surface near a query is fitted to this many nearest samples:
+    # "normals" (mean point and normal), "plane" (weighted PCA plane) or "quadric" (quadratic
+    # height field over that plane). Worst clean-case errors measured (docs/registration.md):
+    # nearest sample's tangent plane 0.012 mm, plane of 8 0.012 mm, quadric of 12 0.007 mm.
+    cloud_neighbours: int = 12
+    cloud_fit: str = "quadric"
     # Huber scale = max(huber_noise_factor * noise, huber_min_mm); points beyond
     # reject_mm from the surface get weight zero (outliers).
     huber_noise_factor: float = 2.0
@@ -165,6 +168,11 @@ class RegistrationConfig:
         if self.method not in ("robust", "paper"):
             raise AlignerInputError(
                 "config.method", f"must be robust or paper, not {self.method!r}"
+            )
+        if self.refine.cloud_fit not in ("normals", "plane", "quadric"):
+            raise AlignerInputError(
+                "config.refine.cloud_fit",
+                f"must be normals, plane or quadric, not {self.refine.cloud_fit!r}",
             )
         _check_positive(self, "config")
 

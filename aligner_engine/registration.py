@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-import open3d as o3d
 
 from aligner_engine import __version__
 from aligner_engine.config import RegistrationConfig
@@ -274,13 +273,7 @@ def _prepare(model: Model, curve: np.ndarray, config: RegistrationConfig) -> _Pr
     if normals is None:  # a mesh without normals: area-weighted vertex normals from the faces
         assert model.triangles is not None
         normals = _vertex_normals(points, np.asarray(model.triangles))
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
-    down = cloud.voxel_down_sample(config.voxel_mm)
-    ds_points = np.asarray(down.points)
-    ds_normals = np.asarray(down.normals)
-    length = np.linalg.norm(ds_normals, axis=1, keepdims=True)
-    ds_normals = ds_normals / np.where(length > 0, length, 1.0)
+    ds_points, ds_normals = voxel_downsample(points, np.asarray(normals), config.voxel_mm)
     paper = config.method == "paper"
     model_frame = pca_frame(ds_points)
     check_distinct_axes(model_frame, name, config.checks.min_pca_eigen_gap, all_axes=paper)
@@ -288,10 +281,39 @@ def _prepare(model: Model, curve: np.ndarray, config: RegistrationConfig) -> _Pr
     check_distinct_axes(curve_frame, "curve", config.checks.min_pca_eigen_gap, all_axes=paper)
     return _Prepared(
         target=PointTarget.build(ds_points, ds_normals),
-        surface=Surface(points, normals, model.triangles, config.refine.cloud_neighbours),
+        surface=Surface(
+            points,
+            normals,
+            model.triangles,
+            config.refine.cloud_neighbours,
+            config.refine.cloud_fit,
+        ),
         model_frame=model_frame,
         curve_frame=curve_frame,
     )
+
+
+def voxel_downsample(
+    points: np.ndarray, normals: np.ndarray, voxel_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean point and mean (unit) normal of each occupied voxel, like Open3D's
+    ``voxel_down_sample``. points, normals : (n, 3) -> (m, 3), (m, 3)."""
+    ijk = np.floor((points - points.min(axis=0)) / voxel_mm).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    m = len(counts)
+    mean_points = (
+        np.stack(
+            [np.bincount(inverse, weights=points[:, k], minlength=m) for k in range(3)], axis=1
+        )
+        / counts[:, None]
+    )
+    sum_normals = np.stack(
+        [np.bincount(inverse, weights=normals[:, k], minlength=m) for k in range(3)], axis=1
+    )
+    length = np.linalg.norm(sum_normals, axis=1, keepdims=True)
+    return mean_points, sum_normals / np.where(length > 0, length, 1.0)
 
 
 def _vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:

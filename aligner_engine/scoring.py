@@ -12,14 +12,13 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-import open3d as o3d
-from scipy.signal import savgol_coeffs, savgol_filter
 
 from aligner_engine.config import TrustConfig
 from aligner_engine.icp import PointTarget
 from aligner_engine.se3 import PoseError
 
 Status = Literal["ok", "needs_review", "failed"]
+CLOUD_FITS = ("normals", "plane", "quadric")
 
 
 @dataclass(frozen=True)
@@ -32,7 +31,11 @@ class SurfaceMatch:
 
 
 class Surface:
-    """The model surface: mesh (point-to-triangle) or cloud with normals (point-to-plane)."""
+    """The model surface: mesh (point-to-triangle) or cloud with normals (point-to-plane).
+
+    On a cloud with ``neighbours`` = 1 the surface is the nearest sample's tangent plane; with
+    more, the local surface fitted as ``fit`` says (see :meth:`match`).
+    """
 
     def __init__(
         self,
@@ -40,12 +43,18 @@ class Surface:
         normals: np.ndarray | None,
         triangles: np.ndarray | None,
         neighbours: int = 1,
+        fit: str = "normals",
     ) -> None:
+        if fit not in CLOUD_FITS:
+            raise ValueError(f"cloud surface fit must be one of {CLOUD_FITS}, not {fit!r}")
         self.is_mesh = triangles is not None
         self.neighbours = neighbours
+        self.fit = fit
         # Open3D works in float32: centre the coordinates so they keep ~1e-5 mm resolution.
         self._centre = points.mean(axis=0)
         if triangles is not None:
+            import open3d as o3d  # only meshes need it; a cloud's registration starts faster
+
             tri = np.asarray(triangles, dtype=np.int64)
             p = points[tri]
             n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
@@ -64,6 +73,8 @@ class Surface:
     def match(self, query: np.ndarray) -> SurfaceMatch:
         """Closest surface points of query (n, 3) float64."""
         if self.is_mesh:
+            import open3d as o3d
+
             local = (query - self._centre).astype(np.float32)
             answer = self._scene.compute_closest_points(o3d.core.Tensor.from_numpy(local))
             closest = answer["points"].numpy().astype(np.float64) + self._centre
@@ -76,16 +87,27 @@ class Surface:
             assert self._cloud.normals is not None
             normals = self._cloud.normals[indices]
         else:
-            # A local plane through the k nearest samples (Gaussian-weighted mean point and
-            # normal): smoother than the single nearest sample's tangent plane.
+            # The surface near the query from its k nearest samples (Gaussian weights):
+            # "normals": their mean point and mean normal; "plane": their weighted PCA plane
+            # (oriented like their normals); "quadric": a quadratic height field over it.
             d, idx = self._cloud.tree.query(query, k=self.neighbours)
             h = np.maximum(d[:, :1], 1e-9) * 1.5
             w = np.exp(-((d / h) ** 2))
             w /= w.sum(axis=1, keepdims=True)
-            closest = np.einsum("ij,ijk->ik", w, self._cloud.points[idx])
+            nb = self._cloud.points[idx]
+            closest = np.einsum("ij,ijk->ik", w, nb)
             assert self._cloud.normals is not None
             normals = np.einsum("ij,ijk->ik", w, self._cloud.normals[idx])
             normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+            if self.fit in ("plane", "quadric"):
+                centred = nb - closest[:, None, :]
+                cov = np.einsum("ij,ijk,ijl->ikl", w, centred, centred)
+                _, vecs = np.linalg.eigh(cov)
+                fitted = vecs[:, :, 0]
+                sign = np.sign((fitted * normals).sum(axis=1, keepdims=True))
+                normals = fitted * np.where(sign == 0, 1.0, sign)
+                if self.fit == "quadric":
+                    closest, normals = _quadric_foot(query, nb, w, closest, vecs, normals)
             euclid = d[:, 0]
         along = np.abs(((query - closest) * normals).sum(axis=1))
         # The tangent-plane distance holds while the point is over the sampled patch; past
@@ -95,6 +117,42 @@ class Surface:
         # Project onto the local plane, so point-to-plane steps see the plane's foot point.
         foot = query - ((query - closest) * normals).sum(axis=1, keepdims=True) * normals
         return SurfaceMatch(np.where((sideways < 0.5)[:, None], foot, closest), normals, distances)
+
+
+def _quadric_foot(
+    query: np.ndarray,
+    nb: np.ndarray,
+    w: np.ndarray,
+    centre: np.ndarray,
+    frames: np.ndarray,
+    normals: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares height field h(u, v) (quadratic) over the fitted plane."""
+    e1, e2 = frames[:, :, 2], frames[:, :, 1]
+    rel = nb - centre[:, None, :]
+    u = np.einsum("ijk,ik->ij", rel, e1)
+    v = np.einsum("ijk,ik->ij", rel, e2)
+    h = np.einsum("ijk,ik->ij", rel, normals)
+    basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)  # (n, k, 6)
+    A = np.einsum("ij,ijk,ijl->ikl", w, basis, basis) + 1e-9 * np.eye(6)
+    b = np.einsum("ij,ijk,ij->ik", w, basis, h)
+    c = np.linalg.solve(A, b[:, :, None])[:, :, 0]
+    q = query - centre
+    uq = np.einsum("ij,ij->i", q, e1)
+    vq = np.einsum("ij,ij->i", q, e2)
+    hq = (
+        c[:, 0] * uq**2
+        + c[:, 1] * uq * vq
+        + c[:, 2] * vq**2
+        + c[:, 3] * uq
+        + c[:, 4] * vq
+        + c[:, 5]
+    )
+    hu = 2 * c[:, 0] * uq + c[:, 1] * vq + c[:, 3]
+    hv = c[:, 1] * uq + 2 * c[:, 2] * vq + c[:, 4]
+    foot = centre + uq[:, None] * e1 + vq[:, None] * e2 + hq[:, None] * normals
+    n = normals - hu[:, None] * e1 - hv[:, None] * e2
+    return foot, n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 @dataclass(frozen=True)
@@ -172,15 +230,27 @@ def curve_noise_mm(curve: np.ndarray, config: TrustConfig) -> float:
     curve : (n, 3) ordered closed polyline. The residual of a Savitzky-Golay fit has variance
     sigma² (1 - c0) for white noise (c0 = the filter's centre weight), which is undone here.
     """
-    window = min(config.noise_window, len(curve) - (1 - len(curve) % 2))
-    if window % 2 == 0:
-        window -= 1
-    order = min(config.noise_polyorder, window - 1)
-    smooth = savgol_filter(curve, window, order, axis=0, mode="wrap")
-    c0 = float(savgol_coeffs(window, order)[window // 2])
+    half = max(1, min(config.noise_window, len(curve) - 1) // 2)
+    order = min(config.noise_polyorder, 2 * half - 1)
+    weights = savitzky_golay_weights(half, order)
+    offsets = np.arange(-half, half + 1)
+    neighbours = curve[(np.arange(len(curve))[:, None] + offsets[None, :]) % len(curve)]
+    smooth = np.einsum("k,nkd->nd", weights, neighbours)
+    c0 = float(weights[half])
     residual = (curve - smooth).ravel()
     sigma = 1.4826 * float(np.median(np.abs(residual))) / np.sqrt(max(1.0 - c0, 1e-6))
     return max(sigma, config.noise_floor_mm)
+
+
+def savitzky_golay_weights(half: int, order: int) -> np.ndarray:
+    """Centre-point weights (2 half + 1,) of a least-squares polynomial of ``order``.
+
+    The same numbers as scipy.signal.savgol_coeffs(2 half + 1, order) (a test checks it);
+    written out because importing scipy.signal alone costs about a second of CLI start-up.
+    """
+    x = np.arange(-half, half + 1, dtype=np.float64)
+    vandermonde = x[:, None] ** np.arange(order + 1)[None, :]
+    return np.linalg.pinv(vandermonde)[0]
 
 
 def gap_fraction(curve: np.ndarray) -> float:

@@ -79,7 +79,10 @@ def test_surface_refinement_ignores_outliers() -> None:
     curve = apply_T(np.linalg.inv(T_SMALL), curve_model)
     start = make_T(np.eye(3), [0.05, -0.05, 0.05]) @ T_SMALL
     inliers = np.setdiff1d(np.arange(len(curve)), outliers)
-    for surface in (Surface(points, None, triangles), Surface(points, normals, None, 6)):
+    for surface in (
+        Surface(points, None, triangles),
+        Surface(points, normals, None, 12, "quadric"),
+    ):
         T, used, A = refine_on_surface(surface, curve, start, 30, 1e-8, 0.05, 0.5)
         error = pose_error(T, T_SMALL, curve[inliers])
         tolerance = 1e-4 if surface.is_mesh else 0.02

@@ -209,6 +209,8 @@ def test_config_round_trips_and_rejects_bad_fields() -> None:
         RegistrationConfig.from_dict({"paper": {"z_step_mm": 0}})
     with pytest.raises(AlignerInputError, match=r"config.icp.max_points: must be an integer"):
         RegistrationConfig.from_dict({"icp": {"max_points": 2.5}})
+    with pytest.raises(AlignerInputError, match=r"config\.refine\.cloud_fit: must be"):
+        RegistrationConfig.from_dict({"refine": {"cloud_fit": "spline"}})
     with pytest.raises(AlignerInputError, match=r"config\.method"):
         RegistrationConfig.from_dict({"method": "magic"})
     with pytest.raises(dataclasses.FrozenInstanceError):

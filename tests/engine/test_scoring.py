@@ -17,6 +17,7 @@ from aligner_engine.scoring import (
     decide_status,
     gap_fraction,
     pose_is_right,
+    savitzky_golay_weights,
     trimmed_score_mm,
 )
 from aligner_engine.se3 import PoseError
@@ -50,8 +51,8 @@ def test_cloud_distance_is_along_the_normal_over_the_samples() -> None:
     rng = np.random.default_rng(0)
     points = np.c_[rng.uniform(0, 10, (20000, 2)), np.zeros(20000)]
     normals = np.tile([0.0, 0.0, 1.0], (20000, 1))
-    for k in (1, 6):
-        surface = Surface(points, normals, None, neighbours=k)
+    for k, fit in ((1, "normals"), (6, "normals"), (8, "plane"), (12, "quadric")):
+        surface = Surface(points, normals, None, neighbours=k, fit=fit)
         match = surface.match(np.array([[5.0, 5.0, 0.3], [5.0, 5.0, -0.01]]))
         np.testing.assert_allclose(match.distances, [0.3, 0.01], atol=1e-9)
     # Far past the edge of the samples the Euclidean distance is reported.
@@ -59,9 +60,27 @@ def test_cloud_distance_is_along_the_normal_over_the_samples() -> None:
     assert far == pytest.approx(4.0, abs=0.1)
 
 
-def test_a_point_cloud_surface_needs_normals() -> None:
+def test_a_point_cloud_surface_needs_normals_and_a_known_fit() -> None:
     with pytest.raises(ValueError, match="normals"):
         Surface(np.zeros((10, 3)), None, None)
+    with pytest.raises(ValueError, match="fit must be one of"):
+        Surface(np.zeros((10, 3)), np.zeros((10, 3)), None, 4, "spline")
+
+
+def test_quadric_fit_follows_a_curved_surface() -> None:
+    # Samples of a sphere of radius 10: the quadric's distance is nearly exact, the nearest
+    # sample's tangent plane is off by the sag between samples.
+    rng = np.random.default_rng(4)
+    v = rng.normal(size=(40000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    points, normals = 10 * v, v
+    q = rng.normal(size=(200, 3))
+    q = (10 + rng.uniform(-0.3, 0.3, (200, 1))) * q / np.linalg.norm(q, axis=1, keepdims=True)
+    exact = np.abs(np.linalg.norm(q, axis=1) - 10)
+    quadric = Surface(points, normals, None, 12, "quadric").match(q).distances
+    nearest = Surface(points, normals, None).match(q).distances
+    assert np.median(np.abs(quadric - exact)) < 0.1 * np.median(np.abs(nearest - exact))
+    assert np.abs(quadric - exact).max() < 1e-3
 
 
 @pytest.mark.parametrize("sigma", [0.02, 0.05])
@@ -149,3 +168,11 @@ def test_success_criterion_of_issue_2() -> None:
     assert pose_is_right(PoseError(0.4, 0.25, 0.1), 0.02)
     assert not pose_is_right(PoseError(0.6, 0.05, 0.01), 0.0)
     assert not pose_is_right(PoseError(0.1, 0.21, 0.1), 0.0)
+
+
+@pytest.mark.parametrize(("half", "order"), [(5, 3), (3, 2), (7, 3)])
+def test_savitzky_golay_weights_equal_scipys(half: int, order: int) -> None:
+    from scipy.signal import savgol_coeffs
+
+    expected = savgol_coeffs(2 * half + 1, order)
+    np.testing.assert_allclose(savitzky_golay_weights(half, order), expected, atol=1e-12)
