@@ -36,6 +36,20 @@ def _model_sample(model: Model) -> np.ndarray:
     return np.asarray(model.points[::step])
 
 
+def _view_frame(curve: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and rotation (3, 3) (rows u, v, w) of the curve's principal axes, w the normal of
+    the arch plane with the model's +y (occlusal in the scans) side up, so "top" looks down
+    on the arch whatever the machining frame."""
+    centre = curve.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((curve - centre).T))
+    R = vecs[:, ::-1].T.copy()
+    if R[2] @ np.array([0.0, 1.0, 0.0]) < 0:
+        R[2] = -R[2]
+    if np.linalg.det(R) < 0:
+        R[1] = -R[1]
+    return centre, R
+
+
 def _equal_3d(ax: object, pts: np.ndarray) -> None:
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2
@@ -46,22 +60,25 @@ def _equal_3d(ax: object, pts: np.ndarray) -> None:
 def registration_png(model: Model, registered_curve: np.ndarray, title: str = "") -> bytes:
     """Model points (grey) and the registered curve (red) seen from two sides.
 
-    registered_curve : (n, 3) float64 in the model frame.
+    registered_curve : (n, 3) float64 in the model frame. The axes u, v, w are the curve's
+    principal axes (w across the arch plane).
     """
-    pts = _model_sample(model)
     curve = np.asarray(registered_curve, dtype=np.float64)
+    centre, R = _view_frame(curve)
+    pts = (_model_sample(model) - centre) @ R.T
+    curve = (curve - centre) @ R.T
     closed = np.vstack([curve, curve[:1]])
     fig = Figure(figsize=(11, 5.2))
     for k, (elev, azim, label) in enumerate(((90, -90, "top"), (15, -60, "oblique"))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.3, c="0.65", alpha=0.35, linewidths=0)
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.5, c="0.45", alpha=0.3, linewidths=0)
         ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="red", lw=1.4)
         ax.view_init(elev=elev, azim=azim)
         _equal_3d(ax, pts)
         ax.set_title(label)
-        ax.set_xlabel("x mm")
-        ax.set_ylabel("y mm")
-        ax.set_zlabel("z mm")
+        ax.set_xlabel("u mm")
+        ax.set_ylabel("v mm")
+        ax.set_zlabel("w mm")
     fig.suptitle(title or f"registered trim line on {model.name}")
     return _png(fig)
 
@@ -96,14 +113,16 @@ def zlayers_png(layers: Sequence[LayerScore], title: str = "") -> bytes:
 def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: int = 60) -> bytes:
     """The loop with TCP frames drawn every few points: x red, y green, z blue (paper Fig. 21).
 
-    Arrows are 3 mm long; the tool axis out of the surface is -z.
+    Arrows are 3 mm long; the tool axis out of the surface is -z. Drawn in the loop's
+    principal axes u, v, w (w across the arch plane).
     """
     fig = Figure(figsize=(8, 6.5))
     ax = fig.add_subplot(1, 1, 1, projection="3d")
-    loop = toolpath.loop_points
+    centre, Rv = _view_frame(toolpath.loop_points)
+    loop = (toolpath.loop_points - centre) @ Rv.T
     if model is not None:
-        pts = _model_sample(model)
-        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.2, c="0.75", alpha=0.2, linewidths=0)
+        pts = (_model_sample(model) - centre) @ Rv.T
+        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.6, c="0.6", alpha=0.3, linewidths=0)
     closed = np.vstack([loop, loop[:1]])
     ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="k", lw=0.8)
     cut = np.array([k for k, kind in enumerate(toolpath.kinds) if kind == "cut"])
@@ -116,13 +135,15 @@ def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: in
         np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)]),
         np.column_stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)]),
     )
-    p = toolpath.positions[pick]
+    p = (toolpath.positions[pick] - centre) @ Rv.T
     for col, colour in zip(cols, ("red", "green", "blue"), strict=True):
-        ax.quiver(p[:, 0], p[:, 1], p[:, 2], *col.T, length=3.0, color=colour, lw=0.8)
+        d = col @ Rv.T
+        ax.quiver(p[:, 0], p[:, 1], p[:, 2], *d.T, length=3.0, color=colour, lw=0.8)
     _equal_3d(ax, loop)
-    ax.set_xlabel("x mm")
-    ax.set_ylabel("y mm")
-    ax.set_zlabel("z mm")
+    ax.view_init(elev=35, azim=-60)
+    ax.set_xlabel("u mm")
+    ax.set_ylabel("v mm")
+    ax.set_zlabel("w mm")
     s = toolpath.summary
     ax.set_title(
         f"tool frames: {len(toolpath)} targets, max tilt {s['max_tilt_deg']:.1f}°, "

@@ -1,0 +1,139 @@
+"""`aligner process MODEL CURVE --out DIR`: registration, cutting path and RAPID post in one run.
+
+Writes into DIR: the RAPID module(s) ``*.mod``, ``path.csv``, ``path.json``, the pictures
+(``registration.png``, ``zlayers.png``, ``tool_frames.png``), ``registered_curve.csv`` and,
+last, ``result.json`` (the registration result plus a ``path`` summary). Prints the summary
+JSON on stdout.
+
+Exit codes (as ``aligner register``): 0 ok; 3 needs_review (the path and module are still
+written, for the operator to review); 4 failed — registration failed (no module is written)
+or no safe path exists (``result.json`` carries ``path.error`` and the uncleared points);
+2 bad input (model, curve or cell file; one line on stderr, nothing written); 1 the outputs
+cannot be written. Only the standard library is imported at module level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from aligner_cli.main import (
+    EXIT_BAD_INPUT,
+    EXIT_ERROR,
+    EXIT_FAILED,
+    EXIT_NEEDS_REVIEW,
+    EXIT_OK,
+)
+
+EXIT_BY_STATUS = {"ok": EXIT_OK, "needs_review": EXIT_NEEDS_REVIEW, "failed": EXIT_FAILED}
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = subparsers.add_parser(
+        "process",
+        help="register a trim line, plan the cutting path and write the ABB RAPID module",
+        description="Registration, tool path and RAPID post in one run. Exit 0 ok, "
+        "3 needs_review, 4 failed (registration or path), 2 bad input.",
+    )
+    parser.add_argument("model", type=Path, help="model: STL, PLY, OBJ, PCD or XYZ (mm)")
+    parser.add_argument("curve", type=Path, help="trim line: CSV/TXT/XYZ, JSON or PLY (mm)")
+    parser.add_argument(
+        "--cell",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="cell profile TOML (default: the paper's cell, examples/cells/default.toml)",
+    )
+    parser.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    parser.add_argument(
+        "--job-id", default=None, help="job id (default: J + 12 hex of the curve's SHA-256)"
+    )
+    parser.add_argument("--order-id", default="", help="MES order id for the program header")
+    parser.add_argument(
+        "--created-at",
+        default=None,
+        help="ISO 8601 time for the program header (default: now, UTC); fixes the output",
+    )
+    parser.add_argument(
+        "--method", choices=("robust", "paper"), default=None, help="registration method"
+    )
+    parser.set_defaults(handler=cmd_process)
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    from aligner_engine import __version__
+    from aligner_engine.cell import CellProfile, load_cell_profile
+    from aligner_engine.config import RegistrationConfig
+    from aligner_engine.errors import AlignerError, AlignerInputError, PathPlanningError
+    from aligner_engine.io import read_curve, read_model, sha256_file, write_bytes, write_json
+    from aligner_engine.pipeline import ProgramInfo, plan_and_post, registration_artifacts
+    from aligner_engine.registration import register
+
+    try:
+        cell = load_cell_profile(args.cell) if args.cell is not None else CellProfile()
+        model = read_model(args.model)
+        curve = read_curve(args.curve)
+        config = RegistrationConfig.from_dict({"method": args.method} if args.method else {})
+    except AlignerInputError as exc:
+        print(f"aligner: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    hashes = {"model": sha256_file(args.model), "curve": sha256_file(args.curve)}
+    if args.cell is not None:
+        hashes["cell"] = sha256_file(args.cell)
+    job_id = args.job_id or f"J{hashes['curve'][:12]}"
+    created_at = args.created_at or datetime.now(UTC).replace(microsecond=0).isoformat()
+    info = ProgramInfo(job_id, args.order_id, created_at, hashes, __version__)
+
+    try:
+        result = register(model, curve, config)
+    except AlignerInputError as exc:
+        print(f"aligner: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out: dict[str, Any] = result.to_dict()
+    out["job_id"] = job_id
+    code = EXIT_BY_STATUS[result.status]
+    artifacts = []
+    if result.status == "failed":
+        out["path"] = {"error": "registration failed: no program written"}
+    else:
+        try:
+            path = plan_and_post(model, result.registered_curve, cell, info, registration=result)
+        except AlignerInputError as exc:
+            print(f"aligner: error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        except PathPlanningError as exc:
+            print(f"aligner: path planning failed: {exc}", file=sys.stderr)
+            out["path"] = {"error": str(exc), "uncleared_points": list(exc.points)}
+            code = EXIT_FAILED
+        except AlignerError as exc:
+            print(f"aligner: error: {exc}", file=sys.stderr)
+            out["path"] = {"error": str(exc)}
+            code = EXIT_FAILED
+        else:
+            out["path"] = dict(path.summary)
+            artifacts = list(path.artifacts)
+    if not artifacts:  # no path: still the registration's own outputs
+        artifacts = list(registration_artifacts(model, result))
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        for artifact in artifacts:
+            write_bytes(args.out / artifact.name, artifact.data)
+        write_json(args.out / "result.json", out)  # last: its presence means complete
+    except OSError as exc:
+        print(f"aligner: error: {args.out}: cannot write the results ({exc})", file=sys.stderr)
+        return EXIT_ERROR
+    summary = {
+        "job_id": job_id,
+        "status": result.status,
+        "reasons": list(result.reasons),
+        "scores": out["scores"],
+        "path": out["path"],
+        "outputs": sorted([a.name for a in artifacts] + ["result.json"]),
+        "out_dir": str(args.out),
+    }
+    print(json.dumps(summary, indent=2, sort_keys=True, allow_nan=False))
+    return code

@@ -1,0 +1,58 @@
+"""The pictures: valid PNGs, deterministic, showing what they should."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+from matplotlib.image import imread
+
+from aligner_engine.cell import CellProfile
+from aligner_engine.plots import registration_png, tool_frames_png, zlayers_png
+from aligner_engine.search import LayerScore
+from aligner_engine.toolpath import plan_toolpath
+from tests.engine.toolpath.synthetic import circle, plane_model
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def decode(data: bytes) -> np.ndarray:
+    assert data.startswith(PNG_MAGIC)
+    return np.asarray(imread(io.BytesIO(data), format="png"))
+
+
+def red_pixels(img: np.ndarray) -> int:
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return int(((r > 0.8) & (g < 0.3) & (b < 0.3)).sum())
+
+
+def test_registration_picture_shows_the_curve_and_is_deterministic() -> None:
+    model = plane_model()
+    data = registration_png(model, circle())
+    img = decode(data)
+    assert img.shape[0] > 400 and img.shape[1] > 800
+    assert red_pixels(img) > 200  # the curve is drawn in red
+    assert registration_png(model, circle()) == data
+    assert registration_png(model, circle(radius_mm=8.0)) != data
+
+
+def test_zlayer_plot_with_and_without_layers() -> None:
+    layers = [
+        LayerScore(dz, 0.01 + abs(dz) * 0.1, 0.05 + abs(dz) * 0.2, 12)
+        for dz in np.linspace(-3, 3, 13)
+    ]
+    with_layers = decode(zlayers_png(layers))
+    empty = decode(zlayers_png([]))
+    assert with_layers.shape == empty.shape
+    assert not np.array_equal(with_layers, empty)
+    assert zlayers_png(layers) == zlayers_png(layers)
+
+
+def test_tool_frames_picture_has_the_three_axis_colours() -> None:
+    model = plane_model()
+    path = plan_toolpath(model, circle(), CellProfile())
+    img = decode(tool_frames_png(path, model))
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    assert red_pixels(img) > 50
+    assert int(((g > 0.4) & (r < 0.3) & (b < 0.3)).sum()) > 50  # green y axes
+    assert int(((b > 0.8) & (r < 0.3) & (g < 0.3)).sum()) > 50  # blue z axes
