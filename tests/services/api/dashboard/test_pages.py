@@ -317,3 +317,17 @@ def test_controllers_page(dash: Dash) -> None:
 def test_static_files_are_served_locally(dash: Dash, path: str) -> None:
     response = dash.client.get(path)
     assert response.status_code == 200 and response.headers.get("etag")
+
+
+def test_bulk_retry_respects_a_state_filter_without_failed(dash: Dash) -> None:
+    csrf = dash.login()
+    job_id = seed.submit(dash.sessions, dash.store, order_id="BS-1")
+    seed.fail(dash.sessions, job_id, "engine input error")
+    assert "Retry all" not in dash.client.get("/dashboard/jobs?state=queued").text
+    assert (
+        "No failed job matches" in dash.client.get("/dashboard/jobs/retry-failed?state=queued").text
+    )
+    done = dash.client.post(
+        "/dashboard/jobs/retry-failed", data={"state": "queued", "csrf_token": csrf}
+    )
+    assert "0 failed jobs queued again" in done.text and dash.sent == []
