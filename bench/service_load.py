@@ -1,0 +1,282 @@
+"""Service load: N jobs from C concurrent clients with real 5-10 MB models, W worker processes.
+
+Starts the real stack on this machine — the API under uvicorn, a Celery worker with W prefork
+processes, a fresh PostgreSQL database on the local server, a private Redis — submits N jobs
+(models: dense clouds upsampled from the real scans by the engine's case generator, binary PLY
+of 5-10 MB) from C client threads, waits for every job to end, then checks each completed
+exactly once (one registration row, one tool-path row, one .mod). Baseline, measured in the
+same run: the engine alone (read, register, plan and post) in a loop in W processes.
+
+    .venv/bin/python bench/service_load.py [--jobs 200] [--clients 20] [--workers 2]
+
+Targets (issue 4): POST p99 < 300 ms; service throughput within 20 % of the engine alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import os
+import secrets
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from multiprocessing import get_context
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))
+
+import httpx  # noqa: E402
+import psycopg  # noqa: E402
+from sqlalchemy import func, select  # noqa: E402
+from sqlalchemy.engine import make_url  # noqa: E402
+
+from services.common import keys  # noqa: E402
+from services.common.db import make_engine, make_session_factory  # noqa: E402
+from services.common.models import Artifact, Job, RegistrationRecord, ToolpathRecord  # noqa: E402
+
+DENTAL = REPO_ROOT.parent / "shared" / "data" / "dental"
+SCANS = ("iosseg_001_upper", "iosseg_010_lower", "iosseg_042_lower", "iosseg_064_upper")
+PG = os.environ.get(
+    "ALIGNER_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def wait_port(port: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise SystemExit(f"nothing listens on {port} after {timeout}s")
+
+
+def make_cases(out: Path) -> list[tuple[Path, Path, str]]:
+    from aligner_engine import cases, io
+
+    made = []
+    for i, scan in enumerate(SCANS):
+        mesh, labels = cases.load_scan(DENTAL / f"{scan}.ply")
+        case = cases.make_case(mesh, labels, cases.CaseSpec(seed=11 + i), name=scan)
+        model = out / f"{scan}_cloud.ply"
+        curve = out / f"{scan}_curve.csv"
+        io.write_point_cloud_ply(model, case.model_cloud.points, case.model_cloud.normals)
+        io.write_curve_csv(curve, case.curve)
+        made.append((model, curve, "upper" if "upper" in scan else "lower"))
+    return made
+
+
+def engine_job(args: tuple[str, str, int]) -> float:
+    """One job through the engine alone, as the worker runs it (read, register, plan, post)."""
+    from aligner_engine import pipeline, registration
+    from aligner_engine.cell import CellProfile
+    from aligner_engine.io import read_curve, read_model
+
+    model_path, curve_path, n = args
+    started = time.perf_counter()
+    model = read_model(model_path)
+    result = registration.register(model, read_curve(curve_path))
+    artifacts = pipeline.registration_artifacts(model, result)
+    info = pipeline.ProgramInfo(job_id=f"JBASE{n:04d}", order_id="BASE", created_at="2026")
+    model = read_model(model_path)  # the plan stage re-reads the model, as the worker does
+    pipeline.plan_and_post(model, result.registered_curve, CellProfile(), info, registration=result)
+    assert artifacts
+    return time.perf_counter() - started
+
+
+def percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--jobs", type=int, default=200)
+    parser.add_argument("--clients", type=int, default=20)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--baseline-jobs", type=int, default=12)
+    parser.add_argument("--timeout", type=float, default=3600)
+    args = parser.parse_args()
+    if not DENTAL.is_dir():
+        raise SystemExit(f"the real scans are not in {DENTAL}")
+
+    tmp = Path(tempfile.mkdtemp(prefix="aligner-load-"))
+    procs: list[subprocess.Popen[bytes]] = []
+    url = make_url(PG)
+    admin = url.set(drivername="postgresql").render_as_string(hide_password=False)
+    db_name = "aligner_load_" + secrets.token_hex(4)
+    with psycopg.connect(admin, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{db_name}"')
+    db_url = url.set(database=db_name).render_as_string(hide_password=False)
+    try:
+        print("making cases from the real scans ...", flush=True)
+        cases = make_cases(tmp)
+        sizes = [c[0].stat().st_size / 1e6 for c in cases]
+        print(f"models: {', '.join(f'{s:.1f} MB' for s in sizes)}", flush=True)
+
+        # Baseline first, on a quiet machine: the engine alone in W processes.
+        work = [(str(cases[i % len(cases)][0]), str(cases[i % len(cases)][1]), i)
+                for i in range(args.baseline_jobs)]  # fmt: skip
+        started = time.perf_counter()
+        with get_context("spawn").Pool(args.workers) as pool:
+            engine_times = pool.map(engine_job, work)
+        engine_wall = time.perf_counter() - started
+        engine_rate = len(work) / engine_wall * 60
+
+        redis_port = free_port()
+        procs.append(subprocess.Popen(
+            ["redis-server", "--port", str(redis_port), "--bind", "127.0.0.1", "--save", "",
+             "--appendonly", "no", "--dir", str(tmp)], stdout=subprocess.DEVNULL,
+        ))  # fmt: skip
+        wait_port(redis_port, 10)
+        env = {
+            **{k: v for k, v in os.environ.items() if not k.startswith("ALIGNER_")},
+            "ALIGNER_DATABASE_URL": db_url,
+            "ALIGNER_BROKER_URL": f"redis://127.0.0.1:{redis_port}/0",
+            "ALIGNER_DATA_DIR": str(tmp / "data"),
+            "ALIGNER_REQUEUE_AFTER_S": "3600",  # no re-enqueue under a deliberately deep queue
+            "PYTHONPATH": str(REPO_ROOT),
+        }
+        subprocess.run([sys.executable, "-m", "aligner_cli", "migrate"], env=env, check=True,
+                       cwd=REPO_ROOT, capture_output=True)  # fmt: skip
+        engine = make_engine(db_url)
+        sessions = make_session_factory(engine)
+        with sessions() as session:
+            _, key = keys.create_key(session, name="load", role="mes")
+        api_port = free_port()
+        log = (tmp / "stack.log").open("wb")
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "--factory", "services.api.main:app_from_env",
+             "--host", "127.0.0.1", "--port", str(api_port), "--log-level", "warning"],
+            env=env, cwd=REPO_ROOT, stdout=log, stderr=subprocess.STDOUT,
+        ))  # fmt: skip
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "celery", "-A", "services.worker.main", "worker", "-Q",
+             "compute", "-c", str(args.workers), "--pool", "prefork", "--without-gossip",
+             "--without-mingle", "--loglevel", "WARNING"],
+            env=env, cwd=REPO_ROOT, stdout=log, stderr=subprocess.STDOUT,
+        ))  # fmt: skip
+        wait_port(api_port, 60)
+        payloads = [(c[0].read_bytes(), c[1].read_bytes(), c[2]) for c in cases]
+        base = f"http://127.0.0.1:{api_port}"
+
+        def client_run(client_no: int) -> list[tuple[float, str]]:
+            out = []
+            with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=60) as http:
+                for n in range(client_no, args.jobs, args.clients):
+                    model, curve, arch = payloads[n % len(payloads)]
+                    t0 = time.perf_counter()
+                    response = http.post(
+                        "/api/v1/jobs",
+                        data={"order_id": f"LOAD-{n:04d}", "case_id": f"C{n % 4}",
+                              "arch": arch, "stage": "1"},
+                        files={"model": ("model.ply", model), "curve": ("curve.csv", curve)},
+                    )  # fmt: skip
+                    latency = time.perf_counter() - t0
+                    assert response.status_code == 202, response.text
+                    out.append((latency, response.json()["id"]))
+            return out
+
+        print(f"submitting {args.jobs} jobs from {args.clients} clients ...", flush=True)
+        submit_start = time.perf_counter()
+        with cf.ThreadPoolExecutor(args.clients) as pool:
+            results = [r for chunk in pool.map(client_run, range(args.clients)) for r in chunk]
+        submit_wall = time.perf_counter() - submit_start
+        latencies = [r[0] * 1000 for r in results]
+        job_ids = [r[1] for r in results]
+
+        deadline = time.monotonic() + args.timeout
+        while True:
+            with sessions() as session:
+                open_jobs = session.scalar(
+                    select(func.count())
+                    .select_from(Job)
+                    .where(Job.state.not_in(["done", "failed", "needs_review", "cancelled"]))
+                )
+            if not open_jobs:
+                break
+            if time.monotonic() > deadline:
+                raise SystemExit(f"{open_jobs} jobs still open after {args.timeout}s")
+            time.sleep(1)
+        total_wall = time.perf_counter() - submit_start
+        with sessions() as session:
+            states = dict(
+                session.execute(select(Job.state, func.count()).group_by(Job.state)).all()
+            )  # type: ignore[arg-type]
+            regs = dict(
+                session.execute(
+                    select(RegistrationRecord.job_id, func.count()).group_by(
+                        RegistrationRecord.job_id
+                    )
+                ).all()
+            )  # type: ignore[arg-type]
+            paths = dict(
+                session.execute(
+                    select(ToolpathRecord.job_id, func.count()).group_by(ToolpathRecord.job_id)
+                ).all()
+            )  # type: ignore[arg-type]
+            mods = dict(
+                session.execute(
+                    select(Artifact.job_id, func.count())
+                    .where(Artifact.name.like("%.mod"))
+                    .group_by(Artifact.job_id)
+                ).all()
+            )  # type: ignore[arg-type]
+            timings = session.scalars(select(Job.timings_s)).all()
+        engine.dispose()
+        once = all(regs.get(j) == 1 and paths.get(j) == 1 and mods.get(j) == 1 for j in job_ids)
+        service_rate = len(job_ids) / total_wall * 60
+        stage_s = [sum(float(v) for v in t.values()) for t in timings if t]
+
+        print()
+        print("| measure | value |")
+        print("|---|---|")
+        print(
+            f"| jobs / clients / worker processes | {args.jobs} / {args.clients} / {args.workers} |"
+        )
+        print(f"| model size | {min(sizes):.1f}-{max(sizes):.1f} MB |")
+        print(f"| POST latency p50 / p95 / p99 | {percentile(latencies, 50):.0f} / "
+              f"{percentile(latencies, 95):.0f} / {percentile(latencies, 99):.0f} ms |")  # fmt: skip
+        print(
+            f"| submission phase | {submit_wall:.1f} s ({len(job_ids) / submit_wall:.1f} POST/s) |"
+        )
+        print(f"| end states | {states} |")
+        print(f"| every job completed exactly once | {once} |")
+        print(f"| service throughput | {service_rate:.1f} jobs/min ({total_wall:.0f} s wall) |")
+        print(f"| engine alone, {args.workers} processes | {engine_rate:.1f} jobs/min "
+              f"(mean {statistics.mean(engine_times):.2f} s/job, {len(work)} jobs) |")  # fmt: skip
+        print(f"| worker stage time, mean | {statistics.mean(stage_s):.2f} s/job |")
+        print(f"| ratio service / engine alone | {service_rate / engine_rate:.2f} |")
+        ok = percentile(latencies, 99) < 300 and once and service_rate >= 0.8 * engine_rate
+        print(f"| targets met (p99 < 300 ms, once, >= 80 % of engine) | {ok} |")
+        return 0 if once else 1
+    finally:
+        for proc in reversed(procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+        with psycopg.connect(admin, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{db_name}" WITH (FORCE)')
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
