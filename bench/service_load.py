@@ -249,8 +249,8 @@ def main() -> int:
             f"| jobs / clients / worker processes | {args.jobs} / {args.clients} / {args.workers} |"
         )
         print(f"| model size | {min(sizes):.1f}-{max(sizes):.1f} MB |")
-        print(f"| POST latency p50 / p95 / p99 | {percentile(latencies, 50):.0f} / "
-              f"{percentile(latencies, 95):.0f} / {percentile(latencies, 99):.0f} ms |")  # fmt: skip
+        p50, p95, p99 = (percentile(latencies, q) for q in (50, 95, 99))
+        print(f"| POST latency p50 / p95 / p99 | {p50:.0f} / {p95:.0f} / {p99:.0f} ms |")
         print(
             f"| submission phase | {submit_wall:.1f} s ({len(job_ids) / submit_wall:.1f} POST/s) |"
         )
