@@ -555,5 +555,44 @@ def controllers_page(
     session: Db,
     notice: Annotated[str | None, Query(max_length=2000)] = None,
 ) -> Response:
-    context = {"controllers": queries.controllers_overview(session), "notice": notice}
+    context = {
+        "controllers": queries.controllers_overview(session),
+        "notice": notice,
+    }
     return _render(request, "controllers.html", context, user=user)
+
+
+def _check_summary(name: str, check: Any) -> str:
+    if not check.ok:
+        return f"{name}: not reachable ({check.error_kind}): {check.error}"
+    status = check.status
+    parts = [f"{name}: connected"]
+    if status is not None and status.controller_state:
+        parts.append(f"controller {status.controller_state}")
+    if status is not None and status.execution_state:
+        parts.append(f"RAPID {status.execution_state}")
+    if status is not None and status.operation_mode:
+        parts.append(f"mode {status.operation_mode}")
+    parts.append(f"{len(check.entries)} entries in the remote directory")
+    return ", ".join(parts)
+
+
+@router.post("/dashboard/controllers/{name}/test")
+def controller_test(
+    request: Request,
+    name: str,
+    user: User,
+    session: Db,
+    csrf_token: Annotated[str | None, Form()] = None,
+) -> Response:
+    """Connect, list the remote directory and read the controller state (the gateway's
+    check, which also records the contact time)."""
+    from services.robot_gateway import service as gateway
+
+    check_csrf(request, user, csrf_token)
+    try:
+        check = gateway.check_controller(session, name)
+    except gateway.ControllerError as exc:
+        raise HTTPException(404, str(exc)) from exc
+    query = urlencode({"notice": _check_summary(name, check)})
+    return RedirectResponse(f"/dashboard/controllers?{query}", status_code=303)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import datetime as dt
 import html
 import re
+from pathlib import Path
 from urllib.parse import parse_qsl, urlsplit
 
 import pytest
@@ -16,6 +17,7 @@ from services.common.jobs import REGISTER_TASK, UPLOAD_QUEUE, UPLOAD_TASK
 from services.common.models import Job, JobEvent
 from tests.services.api.dashboard import seed
 from tests.services.api.dashboard.conftest import Dash
+from tests.services.common.helpers import free_port
 
 
 def row_ids(page_html: str) -> list[str]:
@@ -331,3 +333,40 @@ def test_bulk_retry_respects_a_state_filter_without_failed(dash: Dash) -> None:
         "/dashboard/jobs/retry-failed", data={"state": "queued", "csrf_token": csrf}
     )
     assert "0 failed jobs queued again" in done.text and dash.sent == []
+
+
+def test_test_connection_against_the_mocked_ftp_controller(
+    dash: Dash, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from services.common.models import Controller
+    from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
+    from services.robot_gateway.mock_controller.state import MockController
+
+    csrf = dash.login()
+    mock = MockController(tmp_path / "controller", username="robot", password="s3cret")
+    (mock.home / "trim").mkdir()
+    (mock.home / "trim" / "OLD.mod").write_text("MODULE OLD\nENDMODULE\n")
+    server = MockFtpServer(mock)
+    server.start()
+    monkeypatch.setenv("DASH_FTP_USER", "robot")
+    monkeypatch.setenv("DASH_FTP_PASS", "s3cret")
+    try:
+        with dash.sessions() as s:
+            for name, port in (("mock-ftp", server.port), ("dead-ftp", free_port())):
+                s.add(Controller(name=name, host="127.0.0.1", port=port, protocol="ftp",
+                                 remote_dir="/trim", username_env="DASH_FTP_USER",
+                                 password_env="DASH_FTP_PASS", connect_timeout_s=2.0))  # fmt: skip
+            s.commit()
+        assert dash.client.post("/dashboard/controllers/mock-ftp/test").status_code == 403
+        ok = dash.client.post("/dashboard/controllers/mock-ftp/test", data={"csrf_token": csrf})
+        assert "mock-ftp: connected" in ok.text and "1 entries in the remote directory" in ok.text
+        assert "s3cret" not in ok.text
+        with dash.sessions() as s:
+            row = s.scalars(select(Controller).where(Controller.name == "mock-ftp")).one()
+            assert row.last_contact_at is not None
+        dead = dash.client.post("/dashboard/controllers/dead-ftp/test", data={"csrf_token": csrf})
+        assert "dead-ftp: not reachable (unreachable)" in dead.text
+        missing = dash.client.post("/dashboard/controllers/nope/test", data={"csrf_token": csrf})
+        assert missing.status_code == 404
+    finally:
+        server.stop()
