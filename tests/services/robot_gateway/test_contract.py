@@ -97,6 +97,24 @@ def test_transport_primitives(rig: Rig) -> None:
         assert transport.status().reachable
 
 
+def test_a_split_program_lands_parts_first_and_loads_only_the_main(rig: Rig) -> None:
+    from services.robot_gateway.uploader import upload_modules
+
+    part = VALID_MODULE.replace("JOB42", "JOB42_P01").replace("PROC main()", "PROC JOB42_R01()")
+    outcome = upload_modules(
+        rig.connect, rig.target(), [("JOB42", VALID_MODULE), ("JOB42_P01", part)],
+        policy=FAST_RETRY, sleep=lambda s: None,
+    )  # fmt: skip
+    assert outcome.ok, outcome.error
+    assert outcome.attempts[0].bytes == len(VALID_MODULE) + len(part)
+    assert (rig.home_subdir / "JOB42_P01.mod").read_text() == part
+    assert_clean(rig, expect_final=True)
+    writes = [e[1] for e in rig.controller.events if e[0] in ("ftp_stor", "sftp_write", "fs_put")]
+    assert [w.rsplit("/", 1)[-1] for w in writes] == ["JOB42_P01.tmp", "JOB42.tmp"]
+    if rig.transport_class.can_load:
+        assert set(rig.controller.modules["T_ROB1"]) == {"JOB42"}
+
+
 # --- loading (RWS) ----------------------------------------------------------------------------
 def test_rws_loads_module_into_task_and_releases_mastership(rws_rig: Rig) -> None:
     outcome, _ = upload(rws_rig, load=True)
