@@ -1,0 +1,56 @@
+"""`aligner migrate | keys create | cells add` on one --data-dir, as a cell is set up by script."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from sqlalchemy import select
+
+from services.common.db import make_engine, make_session_factory
+from services.common.models import ApiKey, Cell
+from tests.services.common.helpers import REPO_ROOT, service_env
+
+DEFAULT_CELL = REPO_ROOT / "examples" / "cells" / "default.toml"
+
+
+def aligner(*argv: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "aligner_cli", *argv],
+        cwd=REPO_ROOT, env=service_env(), capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+
+
+def test_commands_share_one_embedded_database(tmp_path: Path) -> None:
+    data = str(tmp_path / "d")
+    migrated = aligner("migrate", "--data-dir", data)
+    assert migrated.returncode == 0, migrated.stderr
+    assert "database at head" in migrated.stdout
+    created = aligner("keys", "create", "--role", "operator", "--name", "ann", "--data-dir", data)
+    assert created.returncode == 0, created.stderr
+    key = created.stdout.strip()
+    assert key.startswith("alk_") and "shown only once" in created.stderr
+    added = aligner("cells", "add", "cell-a", str(DEFAULT_CELL), "--data-dir", data)
+    assert added.returncode == 0 and "added cell cell-a" in added.stdout, added.stderr
+    engine = make_engine(f"sqlite:///{tmp_path / 'd' / 'aligner.db'}")
+    with make_session_factory(engine)() as session:
+        row = session.scalars(select(ApiKey)).one()
+        assert (row.name, row.role) == ("ann", "operator")
+        assert key.rsplit("_", 1)[1] not in row.secret_sha256
+        assert session.scalars(select(Cell.name)).all() == ["cell-a"]
+    engine.dispose()
+
+
+def test_bad_input_is_one_clear_line_and_exit_2(tmp_path: Path) -> None:
+    data = str(tmp_path / "d")
+    bad_role = aligner("keys", "create", "--role", "root", "--name", "x", "--data-dir", data)
+    assert bad_role.returncode == 2 and "invalid choice: 'root'" in bad_role.stderr
+    missing = aligner("cells", "add", "cell-a", str(tmp_path / "nope.toml"), "--data-dir", data)
+    assert missing.returncode == 2
+    assert missing.stderr.startswith("aligner: error: cannot read cell profile")
+    broken = tmp_path / "broken.toml"
+    broken.write_text(DEFAULT_CELL.read_text().replace('name = "default"', 'name = ""', 1))
+    invalid = aligner("cells", "add", "cell-b", str(broken), "--data-dir", data)
+    assert invalid.returncode == 2 and invalid.stderr.startswith("aligner: error:")
+    assert len(invalid.stderr.strip().splitlines()) == 1
