@@ -102,7 +102,12 @@ class IcpConfig:
 class RefineConfig:
     """Final refinement against the model surface (triangles, or cloud points + normals)."""
 
+    # Iterations of each phase: first on the nearest samples' tangent planes until no point
+    # moves more than coarse_convergence_mm, then on the fitted cloud surface (a mesh needs
+    # only the first: it is exact).
     iterations: int = 15
+    coarse_convergence_mm: float = 1e-4
+    fine_iterations: int = 4
     convergence_mm: float = 1e-6
     # On a point cloud the surface near a query is fitted to this many nearest samples:
     # "normals" (mean point and normal), "plane" (weighted PCA plane) or "quadric" (quadratic
@@ -110,6 +115,9 @@ class RefineConfig:
     # nearest sample's tangent plane 0.012 mm, plane of 8 0.012 mm, quadric of 12 0.007 mm.
     cloud_neighbours: int = 12
     cloud_fit: str = "quadric"
+    # A cloud's full-resolution points within this of the ICP result are the refinement's
+    # surface (the refinement moves the curve by well under 1 mm).
+    local_radius_mm: float = 2.0
     # Huber scale = max(huber_noise_factor * noise, huber_min_mm); points beyond
     # reject_mm from the surface get weight zero (outliers).
     huber_noise_factor: float = 2.0

@@ -51,9 +51,11 @@ class DistanceField:
         grid are clamped to its border, where the distance is at least the build margin.
         """
         nx, ny, nz = self.values.shape
-        ix = np.clip(base[None, :, 0] + shifts_x[:, None], 0, nx - 1) * (ny * nz)
-        iy = np.clip(base[None, :, 1] + shifts_y[:, None], 0, ny - 1) * nz
-        iz = np.clip(base[None, :, 2] + shifts_z[:, None], 0, nz - 1)
+        # int32 indices: half the memory traffic of int64 (a field has far fewer than 2^31 cells)
+        b = base.astype(np.int32)
+        ix = np.clip(b[None, :, 0] + shifts_x[:, None].astype(np.int32), 0, nx - 1) * (ny * nz)
+        iy = np.clip(b[None, :, 1] + shifts_y[:, None].astype(np.int32), 0, ny - 1) * nz
+        iz = np.clip(b[None, :, 2] + shifts_z[:, None].astype(np.int32), 0, nz - 1)
         flat = ix[:, None, None, :] + iy[None, :, None, :] + iz[None, None, :, :]
         return self.values.ravel()[flat]
 

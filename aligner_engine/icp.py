@@ -35,10 +35,20 @@ class PointTarget:
         tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
         return cls(points=points, normals=normals, tree=tree)
 
-    def nearest(self, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Distances (n,) and indices (n,) of the nearest model point to each query (n, 3)."""
-        distances, indices = self.tree.query(query, k=1)
-        return np.asarray(distances), np.asarray(indices)
+    def nearest(
+        self, query: np.ndarray, within_mm: float = np.inf
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Distances (n,) and indices (n,) of the nearest model point to each query (n, 3).
+
+        With ``within_mm`` the search stops at that radius (much faster for far points): those
+        get distance inf and index 0.
+        """
+        distances, indices = self.tree.query(query, k=1, distance_upper_bound=within_mm)
+        distances = np.asarray(distances)
+        indices = np.asarray(indices)
+        if np.isfinite(within_mm):
+            indices = np.where(np.isfinite(distances), indices, 0)
+        return distances, indices
 
 
 @dataclass(frozen=True)
@@ -156,7 +166,7 @@ def icp_trimmed(
     converged = False
     for limit in limits[:iterations]:
         used += 1
-        distances, indices = target.nearest(moved)
+        distances, indices = target.nearest(moved, within_mm=limit)
         weights = (distances <= limit).astype(np.float64)
         if weights.sum() < 6:
             break
@@ -168,8 +178,9 @@ def icp_trimmed(
         if shift < convergence_mm and limit <= final_correspondence_mm * 1.001:
             converged = True
             break
-    distances, _ = target.nearest(moved)
-    return IcpResult(T, used, float(distances.mean()), float(distances.max()), converged)
+    # Scores of the last correspondences (within the last limit; the caller ranks results).
+    used_d = distances[np.isfinite(distances)] if used else np.zeros(1)
+    return IcpResult(T, used, float(used_d.mean()), float(used_d.max()), converged)
 
 
 def icp_point_to_plane(
@@ -188,7 +199,7 @@ def icp_point_to_plane(
     used = 0
     converged = False
     for used in range(1, iterations + 1):  # noqa: B007 - the count is reported
-        distances, indices = target.nearest(moved)
+        distances, indices = target.nearest(moved, within_mm=max_correspondence_mm)
         keep = distances <= max_correspondence_mm
         if keep.sum() < 6:
             break
@@ -204,8 +215,9 @@ def icp_point_to_plane(
         if shift < convergence_mm:
             converged = True
             break
-    distances, _ = target.nearest(moved)
-    return IcpResult(T, used, float(distances.mean()), float(distances.max()), converged)
+    # Scores of the last correspondences (within the limit; the caller ranks results).
+    used_d = distances[np.isfinite(distances)] if used else np.zeros(1)
+    return IcpResult(T, used, float(used_d.mean()), float(used_d.max()), converged)
 
 
 class SurfaceMatchLike(Protocol):

@@ -140,9 +140,29 @@ class _Prepared:
     """Model structures built once per registration."""
 
     target: PointTarget  # voxel-downsampled points + normals, KD-tree
-    surface: Surface  # full mesh or cloud
+    coarse_surface: Surface  # the same points as a surface (tangent planes): ranks rivals
+    mesh_surface: Surface | None  # the whole mesh, when triangles are given
+    points: np.ndarray  # (n, 3) full-resolution model points
+    normals: np.ndarray  # (n, 3)
+    voxel_of_point: np.ndarray  # (n,) index of each model point's voxel in target.points
     model_frame: PcaFrame
     curve_frame: PcaFrame
+
+    def surface_near(self, curve_in_model: np.ndarray, config: RegistrationConfig) -> Surface:
+        """The model surface for the final refinement and scores: the mesh, or the
+        full-resolution cloud within ``refine.local_radius_mm`` of the curve (a KD-tree over
+        those points only is several times cheaper to build than over the whole cloud)."""
+        if self.mesh_surface is not None:
+            return self.mesh_surface
+        near = self.target.tree.query_ball_point(curve_in_model, config.refine.local_radius_mm)
+        voxels = np.zeros(len(self.target.points), dtype=bool)
+        for hits in near:
+            voxels[hits] = True
+        keep = voxels[self.voxel_of_point]
+        if keep.sum() < config.refine.cloud_neighbours:
+            keep[:] = True  # nothing near the curve: the scores will say so
+        r = config.refine
+        return Surface(self.points[keep], self.normals[keep], None, r.cloud_neighbours, r.cloud_fit)
 
 
 @dataclass
@@ -192,15 +212,19 @@ def register(
 
     noise = curve_noise_mm(curve, config.trust)
     T, A = best.T_model_curve, np.zeros((6, 6))
+    surface = prepared.surface_near(apply_T(T, curve), config)
     if config.method == "robust" or config.paper.refine_on_surface:
-        T, _, A = _refine(prepared.surface, curve, T, noise, config)
+        T, _, A = _refine(surface, curve, T, noise, config)
     watch.lap("refine")
     report("refine", 1.0)
 
     registered = apply_T(T, curve)
-    distances = prepared.surface.match(registered).distances
+    distances = surface.match(registered).distances
     scores = compute_scores(distances, noise, config.trust)
-    best_score = trimmed_score_mm(distances)
+    # Best and rivals are compared on the same surface (the downsampled model's tangent
+    # planes, which covers every basin); the noise floor keeps the ratio honest when the
+    # best's score is down at that surface's own approximation error.
+    best_score = trimmed_score_mm(prepared.coarse_surface.match(registered).distances)
     rival_score, n_solutions = _rival_score(prepared, curve, T, candidates, noise, config)
     eig = np.linalg.eigvalsh(A) if A.any() else np.zeros(6)
     trust = TrustFigures(
@@ -273,21 +297,22 @@ def _prepare(model: Model, curve: np.ndarray, config: RegistrationConfig) -> _Pr
     if normals is None:  # a mesh without normals: area-weighted vertex normals from the faces
         assert model.triangles is not None
         normals = _vertex_normals(points, np.asarray(model.triangles))
-    ds_points, ds_normals = voxel_downsample(points, np.asarray(normals), config.voxel_mm)
+    ds_points, ds_normals, voxel_of_point = voxel_downsample(
+        points, np.asarray(normals), config.voxel_mm
+    )
     paper = config.method == "paper"
     model_frame = pca_frame(ds_points)
     check_distinct_axes(model_frame, name, config.checks.min_pca_eigen_gap, all_axes=paper)
     curve_frame = pca_frame(curve)
     check_distinct_axes(curve_frame, "curve", config.checks.min_pca_eigen_gap, all_axes=paper)
+    target = PointTarget.build(ds_points, ds_normals)
     return _Prepared(
-        target=PointTarget.build(ds_points, ds_normals),
-        surface=Surface(
-            points,
-            normals,
-            model.triangles,
-            config.refine.cloud_neighbours,
-            config.refine.cloud_fit,
-        ),
+        target=target,
+        coarse_surface=Surface.from_target(target),
+        mesh_surface=None if model.triangles is None else Surface(points, normals, model.triangles),
+        points=points,
+        normals=np.asarray(normals, dtype=np.float64),
+        voxel_of_point=voxel_of_point,
         model_frame=model_frame,
         curve_frame=curve_frame,
     )
@@ -295,13 +320,22 @@ def _prepare(model: Model, curve: np.ndarray, config: RegistrationConfig) -> _Pr
 
 def voxel_downsample(
     points: np.ndarray, normals: np.ndarray, voxel_mm: float
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean point and mean (unit) normal of each occupied voxel, like Open3D's
-    ``voxel_down_sample``. points, normals : (n, 3) -> (m, 3), (m, 3)."""
+    ``voxel_down_sample``. points, normals : (n, 3) -> (m, 3), (m, 3), and (n,) the voxel
+    (row of the result) of each input point."""
     ijk = np.floor((points - points.min(axis=0)) / voxel_mm).astype(np.int64)
     dims = ijk.max(axis=0) + 1
     keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    cells = int(np.prod(dims))
+    if cells <= 16 * len(points):  # a dense count array is cheaper than sorting the keys
+        per_cell = np.bincount(keys, minlength=cells)
+        occupied = np.flatnonzero(per_cell)
+        remap = np.zeros(cells, dtype=np.int64)
+        remap[occupied] = np.arange(len(occupied))
+        inverse, counts = remap[keys], per_cell[occupied]
+    else:
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
     m = len(counts)
     mean_points = (
         np.stack(
@@ -313,7 +347,7 @@ def voxel_downsample(
         [np.bincount(inverse, weights=normals[:, k], minlength=m) for k in range(3)], axis=1
     )
     length = np.linalg.norm(sum_normals, axis=1, keepdims=True)
-    return mean_points, sum_normals / np.where(length > 0, length, 1.0)
+    return mean_points, sum_normals / np.where(length > 0, length, 1.0), inverse
 
 
 def _vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -396,12 +430,13 @@ def _subsample(curve: np.ndarray, count: int) -> np.ndarray:
 
 
 def _target_score(target: PointTarget, curve: np.ndarray, T: np.ndarray) -> float:
-    """Trimmed mean tangent-plane distance to the downsampled model (ranks ICP results)."""
+    """Trimmed mean tangent-plane distance to the downsampled model, each point's term capped
+    at 3 mm (ranks ICP results)."""
     moved = apply_T(T, curve)
-    distances, indices = target.nearest(moved)
+    distances, indices = target.nearest(moved, within_mm=3.0)
     assert target.normals is not None
     along = np.abs(((moved - target.points[indices]) * target.normals[indices]).sum(axis=1))
-    return trimmed_score_mm(np.where(distances < 1.0, along, distances))
+    return trimmed_score_mm(np.where(distances < 1.0, along, np.minimum(distances, 3.0)))
 
 
 def _paper(
@@ -450,18 +485,28 @@ def _paper(
 
 
 def _refine(
-    surface: Surface, curve: np.ndarray, T: np.ndarray, noise: float, config: RegistrationConfig
+    surface: Surface,
+    curve: np.ndarray,
+    T: np.ndarray,
+    noise: float,
+    config: RegistrationConfig,
+    fine: bool = True,
 ) -> tuple[np.ndarray, int, np.ndarray]:
+    """Converge on the cheap surface first, then (``fine``) finish on the fitted one."""
     r = config.refine
-    return refine_on_surface(
-        surface,
-        curve,
-        T,
-        r.iterations,
-        r.convergence_mm,
-        huber_mm=max(r.huber_noise_factor * noise, r.huber_min_mm),
-        reject_mm=max(r.reject_mm, inlier_threshold_mm(noise, config.trust)),
+    huber_mm = max(r.huber_noise_factor * noise, r.huber_min_mm)
+    reject_mm = max(r.reject_mm, inlier_threshold_mm(noise, config.trust))
+    coarse = surface.coarse()
+    first_tolerance = r.convergence_mm if coarse is surface else r.coarse_convergence_mm
+    T, used, A = refine_on_surface(
+        coarse, curve, T, r.iterations, first_tolerance, huber_mm, reject_mm
     )
+    if fine and coarse is not surface:
+        T, more, A = refine_on_surface(
+            surface, curve, T, r.fine_iterations, r.convergence_mm, huber_mm, reject_mm
+        )
+        used += more
+    return T, used, A
 
 
 def _rival_score(
@@ -487,10 +532,10 @@ def _rival_score(
     sub = _subsample(curve, config.icp.max_points)
     for T in basins[1 : 1 + n_refined]:
         # Refined on the ICP subsample (cheap), scored on every point like the best.
-        T_refined, _, _ = _refine(prepared.surface, sub, T, noise, config)
+        T_refined, _, _ = _refine(prepared.coarse_surface, sub, T, noise, config, fine=False)
         if not _other_basin(T_refined, T_best, curve, t.basin_mm, t.basin_deg):
             continue  # refinement pulled it into the best basin: not a rival
-        d = prepared.surface.match(apply_T(T_refined, curve)).distances
+        d = prepared.coarse_surface.match(apply_T(T_refined, curve)).distances
         scores.append(trimmed_score_mm(d))
     return (min(scores) if scores else None), len(basins)
 

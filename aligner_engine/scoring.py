@@ -70,6 +70,25 @@ class Surface:
                 raise ValueError("a point-cloud surface needs normals")
             self._cloud = PointTarget.build(points, normals)
 
+    @classmethod
+    def from_target(cls, target: PointTarget) -> Surface:
+        """A cloud surface over an existing KD-tree (nearest samples' tangent planes)."""
+        surface = object.__new__(cls)
+        surface.is_mesh, surface.neighbours, surface.fit = False, 1, "normals"
+        surface._centre = target.points.mean(axis=0)
+        surface._cloud = target
+        return surface
+
+    def coarse(self) -> Surface:
+        """The same surface answered cheaply: a cloud by its nearest sample's tangent plane
+        (a mesh is exact and cheap already). Used to converge before the fine fit."""
+        if self.is_mesh or self.neighbours <= 1:
+            return self
+        view = object.__new__(Surface)
+        view.__dict__.update(self.__dict__)
+        view.neighbours, view.fit = 1, "normals"
+        return view
+
     def match(self, query: np.ndarray) -> SurfaceMatch:
         """Closest surface points of query (n, 3) float64."""
         if self.is_mesh:
