@@ -21,7 +21,7 @@ import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from aligner_engine.rapid.names import RESERVED_WORDS
 
@@ -78,8 +78,7 @@ class CheckedModule:
 # Tokens
 
 
-@dataclass(frozen=True)
-class _Tok:
+class _Tok(NamedTuple):
     kind: str  # "id" | "num" | "str" | "op" | "eof"
     text: str
     line: int
@@ -87,58 +86,60 @@ class _Tok:
 
 
 _TOKEN_RE = re.compile(
-    r"""
-    (?P<ws>[ \t\r]+)
-  | (?P<nl>\n)
+    r"""[ \t\r]*(?:
+    (?P<nl>\n)
   | (?P<comment>![^\n]*)
-  | (?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)
+  | (?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)(?P<numtail>[A-Za-z_]?)
   | (?P<id>[A-Za-z_][A-Za-z0-9_]*)
   | (?P<str>"[^"\n]*")
   | (?P<op>:=|[\[\](),;\\%+\-])
-    """,
+  | (?P<bad>.)
+  | (?P<end>$)
+    )""",
     re.VERBOSE,
 )
 
 
 def _tokenize(text: str, max_identifier_length: int) -> list[_Tok]:
     toks: list[_Tok] = []
-    pos = 0
     line = 1
     line_start = 0
-    while pos < len(text):
-        m = _TOKEN_RE.match(text, pos)
-        col = pos - line_start + 1
-        if m is None:
-            ch = text[pos]
-            if ch == '"':
-                raise RapidSyntaxError(line, col, "string not closed on its line")
-            raise RapidSyntaxError(line, col, f"unexpected character {ch!r}")
-        kind = m.lastgroup or ""
-        value = m.group()
+    append = toks.append
+    for m in _TOKEN_RE.finditer(text):
+        kind = m.lastgroup
+        if kind == "numtail":
+            kind = "num" if not m.group("numtail") else "badnum"
+        start = m.start(kind) if kind not in (None, "badnum") else m.start("num")
+        col = start - line_start + 1
         if kind == "nl":
             line += 1
             line_start = m.end()
-        elif kind == "num":
-            end = m.end()
-            if end < len(text) and (text[end].isalpha() or text[end] == "_"):
-                raise RapidSyntaxError(line, col, "bad identifier: must start with a letter")
-            toks.append(_Tok("num", value, line, col))
+        elif kind in ("num", "op"):
+            append(_Tok(kind, m.group(kind), line, col))
         elif kind == "id":
+            value = m.group("id")
             if value[0] == "_":
                 raise RapidSyntaxError(line, col, f"bad identifier {value!r}: starts with _")
             if len(value) > max_identifier_length:
                 raise RapidSyntaxError(
                     line, col, f"identifier {value!r} longer than {max_identifier_length} chars"
                 )
-            toks.append(_Tok("id", value, line, col))
+            append(_Tok("id", value, line, col))
         elif kind == "str":
+            value = m.group("str")
             if len(value) - 2 > 80:
                 raise RapidSyntaxError(line, col, "string longer than 80 characters")
-            toks.append(_Tok("str", value[1:-1], line, col))
-        elif kind == "op":
-            toks.append(_Tok("op", value, line, col))
-        pos = m.end()
-    toks.append(_Tok("eof", "", line, pos - line_start + 1))
+            append(_Tok("str", value[1:-1], line, col))
+        elif kind == "badnum":
+            raise RapidSyntaxError(line, col, "bad identifier: must start with a letter")
+        elif kind == "bad":
+            ch = m.group("bad")
+            if ch == '"':
+                raise RapidSyntaxError(line, col, "string not closed on its line")
+            raise RapidSyntaxError(line, col, f"unexpected character {ch!r}")
+        elif kind == "end" or kind is None:
+            break
+    toks.append(_Tok("eof", "", line, len(text) - line_start + 1))
     return toks
 
 
@@ -146,36 +147,31 @@ def _tokenize(text: str, max_identifier_length: int) -> list[_Tok]:
 # Values
 
 
-@dataclass(frozen=True)
-class _Ident:
+class _Ident(NamedTuple):
     name: str
     line: int
     col: int
 
 
-@dataclass(frozen=True)
-class _Agg:
+class _Agg(NamedTuple):
     items: tuple[Any, ...]
     line: int
     col: int
 
 
-@dataclass(frozen=True)
-class _Num:
+class _Num(NamedTuple):
     value: float
     line: int
     col: int
 
 
-@dataclass(frozen=True)
-class _Str:
+class _Str(NamedTuple):
     value: str
     line: int
     col: int
 
 
-@dataclass(frozen=True)
-class _Bool:
+class _Bool(NamedTuple):
     value: bool
     line: int
     col: int

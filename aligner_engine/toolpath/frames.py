@@ -82,17 +82,23 @@ def min_rotation_x_axes(axes: np.ndarray, tangents: np.ndarray, arc_mm: np.ndarr
 
 
 def best_twist_offset(axes: np.ndarray, x_axes: np.ndarray, steps: int = 72) -> np.ndarray:
-    """x_axes rotated by the one angle about their own axes that keeps the frames closest to
-    their chordal mean (maximises |Σ R_i|_F over ``steps`` angles); returns (n, 3)."""
-    best = x_axes
-    best_score = -np.inf
-    for psi in np.linspace(0.0, 2 * np.pi, steps, endpoint=False):
-        xr = _rotate_about(x_axes, axes, np.full(len(axes), psi))
-        R = np.stack([xr, np.cross(axes, xr), axes], axis=2)
-        score = float(np.linalg.norm(R.sum(axis=0)))
-        if score > best_score + 1e-9:
-            best, best_score = xr, score
-    return best
+    """x_axes rotated by the one angle ψ about their own axes that keeps the frames closest to
+    their chordal mean (maximises |Σ R_i(ψ)|_F over ``steps`` angles); returns (n, 3).
+
+    With y = a × x, rotating by ψ gives x' = x cosψ + y sinψ and y' = y cosψ - x sinψ, so
+    Σ R_i(ψ) = cosψ·A + sinψ·B + C with A, B, C sums computed once.
+    """
+    y_axes = np.cross(axes, x_axes)
+    zeros = np.zeros_like(axes)
+    A = np.stack([x_axes, y_axes, zeros], axis=2).sum(axis=0)
+    B = np.stack([y_axes, -x_axes, zeros], axis=2).sum(axis=0)
+    C = np.stack([zeros, zeros, axes], axis=2).sum(axis=0)
+    psi = np.linspace(0.0, 2 * np.pi, steps, endpoint=False)
+    total = (
+        np.cos(psi)[:, None, None] * A + np.sin(psi)[:, None, None] * B + C[None, :, :]
+    )  # (steps, 3, 3)
+    best = psi[int(np.argmax(np.linalg.norm(total, axis=(1, 2))))]
+    return np.asarray(x_axes * np.cos(best) + y_axes * np.sin(best))
 
 
 def tcp_rotations(axes: np.ndarray, x_axes: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ the holder) is interference: it would be gouged or hit.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -104,7 +105,7 @@ def interfering_points(
         if lens.sum() == 0:
             continue
         pose = np.repeat(owner, lens)
-        pidx = np.fromiter((i for f in found for i in f), dtype=np.int64, count=int(lens.sum()))
+        pidx = np.fromiter(chain.from_iterable(found), dtype=np.int64, count=int(lens.sum()))
         q = pset.points[pidx]
         d = q - tips[pose]
         a = axes[pose]

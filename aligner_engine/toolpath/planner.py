@@ -293,20 +293,25 @@ def plan_toolpath(
         )  # (k, d, 3) unit rotation axes across the normal
         order = np.argsort(-np.einsum("kdj,kj->kd", dirs, pref), axis=1, kind="stable")
         found = np.zeros(len(todo), dtype=bool)
-        for theta in thetas:
-            pending = np.flatnonzero(~found)
-            if len(pending) == 0:
-                break
-            rv = theta * dirs[pending]  # (k, d, 3)
-            rep = np.repeat(todo[pending], len(phis))
-            cand = Rotation.from_rotvec(rv.reshape(-1, 3)).apply(normals[rep])
-            ok = ~check(cand, rep)[0].reshape(len(pending), len(phis))
-            for j, row in enumerate(ok):
-                if row.any():
-                    best = next(k for k in order[pending[j]] if row[k])
-                    required[todo[pending[j]]] = rv[j, best]
-                    has_req[todo[pending[j]]] = True
-                    found[pending[j]] = True
+        # First the three directions closest to the preferred one over the whole cone, then,
+        # for the poses still not cleared, every direction: the same smallest-tilt search,
+        # but most poses are settled by the cheap first pass.
+        for n_dirs in (min(3, len(phis)), len(phis)):
+            for theta in thetas:
+                pending = np.flatnonzero(~found)
+                if len(pending) == 0:
+                    break
+                cols = order[pending, :n_dirs]  # (k, m) direction indices, best first
+                rv = theta * np.take_along_axis(dirs[pending], cols[:, :, None], axis=1)
+                rep = np.repeat(todo[pending], n_dirs)
+                cand = Rotation.from_rotvec(rv.reshape(-1, 3)).apply(normals[rep])
+                ok = ~check(cand, rep)[0].reshape(len(pending), n_dirs)
+                first_ok = np.argmax(ok, axis=1)
+                cleared = ok.any(axis=1)
+                sel = pending[cleared]
+                required[todo[sel]] = rv[cleared, first_ok[cleared]]
+                has_req[todo[sel]] = True
+                found[sel] = True
         uncleared = todo[~found]
         if len(uncleared):
             break
