@@ -340,7 +340,11 @@ def send_job(
             return "refused", None
         controller_id = controller.id
         cls = transport_class(controller.protocol)
-        jobs.mark_upload_started(session, job_id)
+        try:
+            jobs.mark_upload_started(session, job_id)
+        except jobs.InvalidTransitionError as exc:  # changed under us (cancelled, approved...)
+            log.warning("job %s not sent: %s", job_id, exc)
+            return "refused", None
 
     policy = RetryPolicy(
         max_attempts=settings.upload_retry_attempts,
@@ -367,6 +371,16 @@ def send_job(
         with sessions() as session:
             jobs.mark_upload_finished(session, job_id, False, str(exc), final=True)
         return "refused", None
+    except Exception as exc:
+        # A bug or an unmapped library error: never leave the job `uploading`. It goes back to
+        # `ready` (or `failed` at the delivery cap) and the traceback is in the log.
+        log.exception("upload of job %s crashed", job_id)
+        with sessions() as session:
+            job = jobs.mark_upload_finished(
+                session, job_id, False, f"gateway error: {type(exc).__name__}: {exc}",
+                max_attempts=settings.upload_max_attempts,
+            )  # fmt: skip
+        return ("retry" if job.state == "ready" else "failed"), None
     with sessions() as session:
         if outcome.ok:
             row = controllers_repo.get_by_name(session, target.controller)

@@ -88,6 +88,12 @@ class NotSupported(TransportError):  # noqa: N818 (names of the shared contract)
     kind = "not_supported"
 
 
+#: ``kind`` of every transient error: worth another attempt (or a later delivery).
+TRANSIENT_KINDS = frozenset(
+    cls.kind for cls in (Unreachable, TimedOut, ConnectionLost, Busy, Corrupted)
+)
+
+
 @dataclass(frozen=True)
 class TlsPolicy:
     """How a transport checks the controller's certificate (RWS 2.0, FTPS) or host key (SFTP).

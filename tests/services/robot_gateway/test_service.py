@@ -173,6 +173,27 @@ def test_busy_controller_sends_the_job_back_to_ready(
         rig.server.stop()  # type: ignore[attr-defined]
 
 
+def test_a_crashing_transport_never_leaves_the_job_uploading(
+    sessions: sessionmaker[Session],  # noqa: F811
+    store: LocalArtifactStore,  # noqa: F811
+    gateway_settings: GatewaySettings,
+    cell: Rig,
+    creds: None,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    class Broken(cell.transport_class):  # type: ignore[name-defined,misc]
+        def connect(self) -> None:
+            raise RuntimeError("bug in a transport")
+
+    register(sessions, cell)
+    job = make_job(sessions, store, controller="cell-a", modules=MODULES)
+    monkeypatch.setattr(service, "transport_class", lambda protocol: Broken)
+    assert send(sessions, store, gateway_settings, job.id) == ("retry", None)
+    with sessions() as session:
+        again = jobs.require_job(session, job.id)
+        assert again.state == "ready" and again.upload_state == "retrying"
+
+
 def test_credentials_stay_out_of_records_and_logs(
     sessions: sessionmaker[Session],  # noqa: F811
     store: LocalArtifactStore,  # noqa: F811
