@@ -74,6 +74,7 @@ class MockController:
         self.controller_state = "motoron"
         self.operation_mode = "AUTO"
         self.mastership_holder: str | None = None
+        self.rmmp_granted: set[str] = set()  # sessions the pendant user granted RMMP
         self.modules: dict[str, dict[str, str]] = {task: {} for task in self.tasks}
         self.events: list[tuple[str, ...]] = []  # what clients did, for tests
 
@@ -116,6 +117,13 @@ class MockController:
                 raise MockRejection(
                     403, self.codes["mastership_held"], "mastership is held by another client"
                 )
+            if self.operation_mode != "AUTO" and client not in self.rmmp_granted:
+                # "In manual mode, mastership can be gained after getting RMMP" [DOC]; the
+                # code for this refusal is UNVERIFIED (DOC lists 400/403).
+                raise MockRejection(
+                    403, self.codes["mastership_held"],
+                    f"controller in {self.operation_mode}: RMMP needed for mastership",
+                )  # fmt: skip
             self.mastership_holder = client
             self.record("mastership_request", client)
 

@@ -179,6 +179,47 @@ def test_rws_mastership_held_elsewhere_is_busy_and_retried(rws_rig: Rig) -> None
     assert rws_rig.controller.modules["T_ROB1"] == {}
 
 
+def test_rws_manual_mode_without_rmmp_is_busy_not_loaded(rws_rig: Rig) -> None:
+    # The gateway never asks for RMMP (a person must grant it at the pendant): in manual mode
+    # it waits and retries until the cell is back in AUTO.
+    rws_rig.controller.operation_mode = "MANR"
+    outcome, _ = upload(rws_rig, load=True)
+    assert not outcome.ok and outcome.error_kind == "busy" and "RMMP" in (outcome.error or "")
+    assert rws_rig.controller.modules["T_ROB1"] == {}
+    rws_rig.controller.operation_mode = "AUTO"
+    assert upload(rws_rig, load=True)[0].ok
+
+
+def test_rws_answers_xhtml_by_default_and_json_on_request(rws_rig: Rig) -> None:
+    import httpx
+
+    from services.robot_gateway.rws_base import controller_error
+
+    with rws_rig.connect() as transport:
+        client = transport.client  # type: ignore[attr-defined]
+        plain = client.get("/rw/rapid/execution", headers={"Accept": "*/*"})
+        assert "xhtml" in plain.headers["content-type"]
+        assert '<span class="ctrlexecstate">stopped</span>' in plain.text
+        error = client.post(
+            "/rw/rapid/tasks/T_ROB1" + ("?action=loadmod" if rws_rig.protocol == "rws1" else
+                                        "/loadmod"),
+            content=b"modulepath=%24home%2Fnone.mod", headers={"Accept": "*/*"},
+        )  # fmt: skip
+        assert error.status_code == 400
+        code, message = controller_error(error)  # parsed from the XHTML status document
+        assert code == str(rws_rig.controller.codes["mastership_required"])
+        assert message == "Rapid Mastership Required"
+        wanted = (
+            {"params": {"json": "1"}}
+            if rws_rig.protocol == "rws1"
+            else {"headers": {"Accept": "application/hal+json;v=2.0"}}
+        )
+        doc = client.get("/rw/rapid/execution", **wanted).json()
+        items = doc["_embedded"]["_state"] if rws_rig.protocol == "rws1" else doc["state"]
+        assert items[0]["ctrlexecstate"] == "stopped"
+    assert isinstance(plain, httpx.Response)
+
+
 def test_load_on_a_file_only_protocol_fails_clearly(file_rig: Rig) -> None:
     outcome, _ = upload(file_rig, load=True)
     assert not outcome.ok and outcome.error_kind == "not_supported"
