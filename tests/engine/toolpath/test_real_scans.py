@@ -5,6 +5,8 @@ sit at the configured offset from the trim line."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -14,7 +16,7 @@ from aligner_engine.cases import DentalCase
 from aligner_engine.cell import CellProfile
 from aligner_engine.pipeline import PathResult, ProgramInfo, plan_and_post
 from aligner_engine.rapid.checker import check_module
-from aligner_engine.toolpath import ToolpathConfig
+from aligner_engine.toolpath import ToolpathConfig, plan_toolpath
 from aligner_engine.toolpath.frames import axis_angles_deg
 from aligner_engine.toolpath.interference import ToolShape, interfering_points
 from aligner_engine.toolpath.smoothing import resample_closed
@@ -104,3 +106,17 @@ def test_path_on_real_scan(planned: list[tuple[DentalCase, Surface, PathResult]]
     dist = dense.query(path.curve_points[k])[0]
     assert dist.max() <= result.summary["max_smoothing_deviation_mm"] + 0.05
     assert result.summary["max_smoothing_deviation_mm"] <= CONFIG.max_curve_deviation_mm
+
+
+@pytest.mark.parametrize("scan", ["iosseg_010_lower", "iosseg_064_upper"])
+def test_path_on_the_upsampled_point_cloud(
+    make_dental_case: Callable[..., DentalCase], scan: str
+) -> None:
+    # The MES may send a point cloud instead of a mesh: same trim line, same guarantees.
+    case = make_dental_case(scan, seed=2)
+    path = plan_toolpath(case.model_cloud, case.curve_on_model, CELL)
+    s = path.summary
+    assert s["interference_free"] is True
+    assert s["max_deg_per_mm"] <= CONFIG.max_axis_rate_deg_per_mm
+    assert 10.0 <= s["cycle_time_s"] <= 20.0
+    assert s["max_input_distance_to_surface_mm"] < 0.2
