@@ -30,6 +30,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 from sqlalchemy import insert  # noqa: E402
 
 from services.api.app import create_app  # noqa: E402
+from services.api.dashboard.routes import DashboardConfig  # noqa: E402
 from services.api.settings import ApiSettings  # noqa: E402
 from services.common import keys as keys_service  # noqa: E402
 from services.common.db import make_engine, make_session_factory  # noqa: E402
@@ -173,7 +174,9 @@ def database(backend: str) -> Iterator[str]:
             yield url
 
 
-def run(backend: str, n_jobs: int, repeat: int) -> list[tuple[str, str, float, float]]:
+def run(
+    backend: str, n_jobs: int, repeat: int, counters_ttl_s: float
+) -> list[tuple[str, str, float, float]]:
     rng = random.Random(7)
     with database(backend) as url, tempfile.TemporaryDirectory() as data:
         started = time.perf_counter()
@@ -181,6 +184,7 @@ def run(backend: str, n_jobs: int, repeat: int) -> list[tuple[str, str, float, f
         print(f"[{backend}] seeded {n_jobs} jobs in {time.perf_counter() - started:.1f} s")
         settings = ApiSettings(data_dir=Path(data), database_url=url, run_sweeper=False)
         app = create_app(settings, router_modules=router_modules())
+        app.state.dashboard_config = DashboardConfig(counters_ttl_s=counters_ttl_s)
         with make_session_factory(make_engine(url))() as session:
             _, key = keys_service.create_key(session, name="bench", role="operator")
         with TestClient(app) as client:
@@ -222,11 +226,20 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=10_000)
     parser.add_argument("--repeat", type=int, default=30)
     parser.add_argument("--sqlite", action="store_true", help="also time the embedded SQLite")
+    parser.add_argument(
+        "--counters-ttl",
+        type=float,
+        default=0.0,
+        help="seconds the header counters are shared (service default 5; 0: every request)",
+    )
     args = parser.parse_args()
     results = []
     for backend in ("postgresql", *(("sqlite",) if args.sqlite else ())):
-        results += run(backend, args.jobs, args.repeat)
-    print(f"\n{args.jobs} jobs, {args.repeat} requests per view, in-process ASGI (server time)")
+        results += run(backend, args.jobs, args.repeat, args.counters_ttl)
+    print(
+        f"\n{args.jobs} jobs, {args.repeat} requests per view, in-process ASGI (server time), "
+        f"counters shared for {args.counters_ttl:g} s"
+    )
     print(f"{'backend':<11} {'view':<32} {'p50 ms':>8} {'p95 ms':>8} {'x API':>7} {'< 200':>6}")
     baseline = {b: p50 for b, name, p50, _ in results if name.startswith("API list")}
     worst = 0.0

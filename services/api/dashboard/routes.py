@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import datetime as dt
 import secrets
+import threading
+import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 from urllib.parse import urlencode
@@ -64,7 +67,37 @@ ACTION_LABELS = {
     "cancel": "Cancel",
     "reupload": "Upload again",
 }
-POLL_INTERVAL_MS = 2000
+
+
+@dataclass(frozen=True)
+class DashboardConfig:
+    """poll_interval_ms : how often a page with active jobs asks for fresh rows.
+    counters_ttl_s : the header counters are computed at most this often per API process
+        (every open list polls them; 0 computes them on every request)."""
+
+    poll_interval_ms: int = 2000
+    counters_ttl_s: float = 5.0
+
+
+def _config(request: Request) -> DashboardConfig:
+    return getattr(request.app.state, "dashboard_config", None) or DashboardConfig()
+
+
+_counters_lock = threading.Lock()
+
+
+def _counters(request: Request, session: Session) -> queries.Counters:
+    ttl = _config(request).counters_ttl_s
+    state = request.app.state
+    now = time.monotonic()
+    with _counters_lock:
+        cached = getattr(state, "dashboard_counters", None)
+        if ttl > 0 and cached is not None and now - cached[0] < ttl:
+            return cached[1]  # type: ignore[no-any-return]
+    fresh = queries.counters(session)
+    with _counters_lock:
+        state.dashboard_counters = (now, fresh)
+    return fresh
 
 
 # --- formatting --------------------------------------------------------------------------
@@ -135,7 +168,7 @@ def _render(
         "csrf_field": CSRF_FIELD,
         "now": dt.datetime.now(dt.UTC),
         "nonce": nonce,
-        "poll_ms": POLL_INTERVAL_MS,
+        "poll_ms": _config(request).poll_interval_ms,
     }
     response = templates.TemplateResponse(
         request, name, {**base, **context}, status_code=status_code
@@ -263,7 +296,7 @@ def jobs_page(
         "page": page,
         "error": error,
         "notice": notice,
-        "counters": queries.counters(session),
+        "counters": _counters(request, session),
         "controllers": queries.controller_names(session),
         "filter_query": urlencode(query),
         "next_query": urlencode([*query, ("cursor", page.next_cursor), ("limit", size)])
@@ -278,6 +311,7 @@ def jobs_page(
 
 @router.get("/dashboard/jobs/live")
 def jobs_live(
+    request: Request,
     user: User,
     session: Db,
     job_id: Annotated[list[str], Query(alias="id", max_length=max(queries.PAGE_SIZES))] = [],  # noqa: B006
@@ -289,7 +323,7 @@ def jobs_live(
             "rows": {
                 r.id: {"html": _fragment("_job_row.html", row=r), "active": r.active} for r in rows
             },
-            "counters_html": _fragment("_counters.html", counters=queries.counters(session)),
+            "counters_html": _fragment("_counters.html", counters=_counters(request, session)),
         },
         headers={"Cache-Control": "no-store"},
     )

@@ -15,6 +15,7 @@ from sqlalchemy import delete
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.api.app import ROUTER_MODULES, create_app
+from services.api.dashboard.routes import DashboardConfig
 from services.api.settings import ApiSettings
 from services.common import keys as keys_service
 from services.common.db import make_engine
@@ -97,5 +98,7 @@ def dash(db_url: str, tmp_path: Path) -> Iterator[Dash]:
     sent = Sent()
     # Server-side tests consume nothing from the broker: record what the actions enqueue.
     app.state.context.dispatch = sent
+    # Counters fresh on every request: the tests change the data between two pages.
+    app.state.dashboard_config = DashboardConfig(counters_ttl_s=0)
     with TestClient(app) as client:
         yield Dash(app, client, app.state.context.sessions, app.state.context.store, sent)

@@ -266,7 +266,7 @@ def test_bulk_retry_shows_the_count_first(dash: Dash) -> None:
     seed.fail(dash.sessions, other, "engine input error")
     seed.submit(dash.sessions, dash.store, order_id="B-Q", case_id="CASE-X")  # queued
     page = dash.client.get("/dashboard/jobs?case_id=CASE-X").text
-    assert "Retry all 3 failed in this filter" in page
+    assert "Retry the 3 failed jobs in this filter" in page
     confirm = dash.client.get("/dashboard/jobs/retry-failed?case_id=CASE-X")
     assert "<strong>3</strong> failed jobs match this filter" in confirm.text
     assert dash.sent == []  # showing the count changes nothing
@@ -325,7 +325,7 @@ def test_bulk_retry_respects_a_state_filter_without_failed(dash: Dash) -> None:
     csrf = dash.login()
     job_id = seed.submit(dash.sessions, dash.store, order_id="BS-1")
     seed.fail(dash.sessions, job_id, "engine input error")
-    assert "Retry all" not in dash.client.get("/dashboard/jobs?state=queued").text
+    assert "Retry the" not in dash.client.get("/dashboard/jobs?state=queued").text
     assert (
         "No failed job matches" in dash.client.get("/dashboard/jobs/retry-failed?state=queued").text
     )
@@ -370,3 +370,15 @@ def test_test_connection_against_the_mocked_ftp_controller(
         assert missing.status_code == 404
     finally:
         server.stop()
+
+
+def test_counters_are_shared_for_their_ttl_but_rows_never_are(dash: Dash) -> None:
+    from services.api.dashboard.routes import DashboardConfig
+
+    dash.app.state.dashboard_config = DashboardConfig(counters_ttl_s=60)
+    dash.login()
+    assert 'data-counter="queued">0<' in dash.client.get("/dashboard/jobs").text
+    job_id = seed.submit(dash.sessions, dash.store, order_id="TTL-1")
+    page = dash.client.get("/dashboard/jobs").text
+    assert 'data-counter="queued">0<' in page  # computed at most once a minute here
+    assert f'id="job-{job_id}"' in page
