@@ -198,11 +198,11 @@ def browser_page(chromium: Path, tmp_path: Path) -> Iterator[object]:
             context.close()
 
 
-def save_screenshot(page: object, name: str) -> Path:
+def save_screenshot(page: object, name: str, *, full_page: bool = True) -> Path:
     """Into test-artifacts/; also into docs/images/ when ALIGNER_UPDATE_DOCS_IMAGES=1."""
     ARTIFACTS.mkdir(exist_ok=True)
     path = ARTIFACTS / name
-    page.screenshot(path=str(path), full_page=True)  # type: ignore[attr-defined]
+    page.screenshot(path=str(path), full_page=full_page)  # type: ignore[attr-defined]
     if os.environ.get("ALIGNER_UPDATE_DOCS_IMAGES") == "1":
         DOCS_IMAGES.mkdir(parents=True, exist_ok=True)
         shutil.copy(path, DOCS_IMAGES / name)

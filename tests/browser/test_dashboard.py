@@ -84,7 +84,8 @@ def test_operator_filters_opens_approves_retries_and_signs_out(
     assert pixels["drawn"] > 0.05 * pixels["total"], pixels
     assert pixels["red"] > 50, pixels
     assert page.locator(".rapid-code .r-kw").first.inner_text() == "MODULE"
-    save_screenshot(page, "dashboard_job.png")
+    save_screenshot(page, "dashboard_job.png", full_page=False)  # status, 3D view, scores
+    save_screenshot(page, "dashboard_job_full.png")
 
     # Approve the needs_review job: confirmed, then its state changes on this page (no reload).
     page.goto(f"{live.url}/dashboard/jobs/{review}")
