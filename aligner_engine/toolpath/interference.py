@@ -100,7 +100,11 @@ def interfering_points(
         hs = bottom + (np.arange(k) + 0.5) * step
         centres = (tips[:, None, :] + hs[None, :, None] * axes[:, None, :]).reshape(-1, 3)
         owner = np.repeat(np.arange(n), k)
-        found = pset.tree.query_ball_point(centres, np.hypot(R, step / 2), return_sorted=False)
+        ball = float(np.hypot(R, step / 2))
+        # A ball inside the kerf sphere around the cut point holds only kerf: skip it.
+        outside = np.linalg.norm(centres - cut_points[owner], axis=1) + ball > kerf_radius_mm
+        centres, owner = centres[outside], owner[outside]
+        found = pset.tree.query_ball_point(centres, ball, return_sorted=False)
         lens = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
         if lens.sum() == 0:
             continue
