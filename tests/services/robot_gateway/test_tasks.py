@@ -81,3 +81,21 @@ def test_transient_failure_resends_the_task_later_and_success_does_not(
     finally:
         queue.close()
         rig.server.stop()  # type: ignore[attr-defined]
+
+
+def test_the_embedded_worker_registers_the_upload_task_with_its_own_settings(
+    tmp_path: Path,
+) -> None:
+    from services.robot_gateway.settings import gateway_settings_from
+    from services.worker.settings import WorkerSettings
+
+    worker_settings = WorkerSettings(data_dir=tmp_path / "data", queues="compute,upload")
+    app = create_celery(worker_settings)
+    register_tasks(app, worker_settings)
+    assert jobs.UPLOAD_TASK in app.tasks
+    shared = gateway_settings_from(worker_settings)
+    assert isinstance(shared, GatewaySettings)
+    assert (shared.db_url, shared.broker, shared.data_dir) == (
+        worker_settings.db_url, worker_settings.broker, worker_settings.data_dir,
+    )  # fmt: skip
+    assert shared.redis_lock_url is None  # embedded: SQLite broker, so the file lock
