@@ -248,7 +248,8 @@ def _identifier(value: str, name: str, limit: int) -> None:
 
 def _check_pose(pose: Pose, name: str) -> None:
     norm = math.sqrt(sum(q * q for q in pose.quat_wxyz))
-    if abs(norm - 1.0) > 1e-6:
+    # RAPID wants normalised orientations; allow rounding in the file (written normalised).
+    if abs(norm - 1.0) > 1e-4:
         raise AlignerInputError(f"{name}.quat_wxyz", f"must be a unit quaternion (norm {norm:g})")
 
 

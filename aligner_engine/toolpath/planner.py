@@ -369,6 +369,24 @@ def plan_toolpath(
     leads = plan_leads(n, spacing, proc.overlap_mm, proc.approach_mm, proc.retract_mm)
     li = leads.loop_index
     positions = tips[li] + leads.lift_mm[:, None] * axes[li]
+    # The tool moves in and out along its own axis, so the swept volume is the cutting pose's
+    # tool (checked above) plus the lifted pose's: check the lifted approach and retract poses.
+    lifted = np.flatnonzero(leads.lift_mm > 0)
+    lift_hit, _, _ = interfering_points(
+        (surface.fine, surface.coarse),
+        positions[lifted],
+        axes[li[lifted]],
+        loop[li[lifted]],
+        normals[li[lifted]],
+        shape,
+        config.kerf_margin_mm,
+        config.kerf_radius_mm,
+    )
+    if lift_hit.any():
+        raise PathPlanningError(
+            "the approach or retract move along the tool axis runs into the model",
+            tuple(int(li[lifted][k]) for k in np.flatnonzero(lift_hit)),
+        )
     R = R_loop[li]
     quats = rotations_to_quaternions(R)
     speed = np.full(len(li), proc.feed_mm_s)

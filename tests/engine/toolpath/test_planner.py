@@ -152,3 +152,12 @@ def test_rate_bound_violation_fails() -> None:
             CELL,
             ToolpathConfig(max_axis_rate_deg_per_mm=0.5, max_rate_rounds=1),
         )
+
+
+def test_approach_along_the_axis_into_an_overhang_fails() -> None:
+    # 40 mm above the start: the cutting poses' tool (up to ~36 mm) passes under it, the tool
+    # lifted 10 mm for the approach and retract does not.
+    overhang = ((12.0, -4.0, 40.0), (18.0, 4.0, 41.0))
+    with pytest.raises(PathPlanningError, match="approach or retract") as info:
+        plan_toolpath(plane_model(overhang), circle(), CELL)
+    assert 0 in info.value.points
