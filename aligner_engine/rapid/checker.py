@@ -77,6 +77,10 @@ class CheckedModule:
 # ----------------------------------------------------------------------------------------------
 # Tokens
 
+# Building NamedTuples through tuple.__new__ skips their Python-level __new__ wrapper, which
+# dominated the checker's time on 1,000-move modules.
+_new = tuple.__new__
+
 
 class _Tok(NamedTuple):
     kind: str  # "id" | "num" | "str" | "op" | "eof"
@@ -115,7 +119,7 @@ def _tokenize(text: str, max_identifier_length: int) -> list[_Tok]:
             line += 1
             line_start = m.end()
         elif kind in ("num", "op"):
-            append(_Tok(kind, m.group(kind), line, col))
+            append(_new(_Tok, (kind, m.group(kind), line, col)))
         elif kind == "id":
             value = m.group("id")
             if value[0] == "_":
@@ -124,12 +128,12 @@ def _tokenize(text: str, max_identifier_length: int) -> list[_Tok]:
                 raise RapidSyntaxError(
                     line, col, f"identifier {value!r} longer than {max_identifier_length} chars"
                 )
-            append(_Tok("id", value, line, col))
+            append(_new(_Tok, ("id", value, line, col)))
         elif kind == "str":
             value = m.group("str")
             if len(value) - 2 > 80:
                 raise RapidSyntaxError(line, col, "string longer than 80 characters")
-            append(_Tok("str", value[1:-1], line, col))
+            append(_new(_Tok, ("str", value[1:-1], line, col)))
         elif kind == "badnum":
             raise RapidSyntaxError(line, col, "bad identifier: must start with a letter")
         elif kind == "bad":
@@ -139,7 +143,7 @@ def _tokenize(text: str, max_identifier_length: int) -> list[_Tok]:
             raise RapidSyntaxError(line, col, f"unexpected character {ch!r}")
         elif kind == "end" or kind is None:
             break
-    toks.append(_Tok("eof", "", line, len(text) - line_start + 1))
+    toks.append(_new(_Tok, ("eof", "", line, len(text) - line_start + 1)))
     return toks
 
 
@@ -311,16 +315,16 @@ class _Parser:
             return self._num(float(tok.text), tok)
         if tok.kind == "str":
             self.advance()
-            return _Str(tok.text, tok.line, tok.col)
+            return _new(_Str, (tok.text, tok.line, tok.col))
         if tok.kind == "id":
             up = tok.text.upper()
             if up in ("TRUE", "FALSE"):
                 self.advance()
-                return _Bool(up == "TRUE", tok.line, tok.col)
+                return _new(_Bool, (up == "TRUE", tok.line, tok.col))
             if up in RESERVED_WORDS:
                 raise self.error(f"unexpected reserved word {tok.text!r}")
             self.advance()
-            return _Ident(tok.text, tok.line, tok.col)
+            return _new(_Ident, (tok.text, tok.line, tok.col))
         if self.is_op("["):
             self.advance()
             items = [self.value()]
@@ -330,13 +334,13 @@ class _Parser:
             if not self.is_op("]"):
                 raise self.error(f"expected ',' or ']' in aggregate, found {self.describe(tok)}")
             self.advance()
-            return _Agg(tuple(items), tok.line, tok.col)
+            return _new(_Agg, (tuple(items), tok.line, tok.col))
         raise self.error(f"expected a value, found {self.describe(tok)}")
 
     def _num(self, v: float, tok: _Tok) -> _Num:
         if not math.isfinite(v) or abs(v) > SINGLE_MAX:
             raise self.error("number out of the single-precision range", tok)
-        return _Num(v, tok.line, tok.col)
+        return _new(_Num, (v, tok.line, tok.col))
 
 
 @dataclass
