@@ -128,14 +128,19 @@ def main() -> int:
         sizes = [c[0].stat().st_size / 1e6 for c in cases]
         print(f"models: {', '.join(f'{s:.1f} MB' for s in sizes)}", flush=True)
 
-        # Baseline first, on a quiet machine: the engine alone in W processes.
+        # Baseline: the engine alone in W processes, before and after the service run (the
+        # machine is shared, so the load may change; both are reported, their mean is used).
         work = [(str(cases[i % len(cases)][0]), str(cases[i % len(cases)][1]), i)
                 for i in range(args.baseline_jobs)]  # fmt: skip
-        started = time.perf_counter()
-        with get_context("spawn").Pool(args.workers) as pool:
-            engine_times = pool.map(engine_job, work)
-        engine_wall = time.perf_counter() - started
-        engine_rate = len(work) / engine_wall * 60
+
+        def baseline() -> tuple[float, list[float]]:
+            started = time.perf_counter()
+            with get_context("spawn").Pool(args.workers) as pool:
+                times = pool.map(engine_job, work)
+            return len(work) / (time.perf_counter() - started) * 60, times
+
+        engine_rate_before, engine_times = baseline()
+        print(f"engine alone: {engine_rate_before:.1f} jobs/min", flush=True)
 
         redis_port = free_port()
         procs.append(subprocess.Popen(
@@ -198,6 +203,10 @@ def main() -> int:
         submit_wall = time.perf_counter() - submit_start
         latencies = [r[0] * 1000 for r in results]
         job_ids = [r[1] for r in results]
+        p50, p95, p99 = (percentile(latencies, q) for q in (50, 95, 99))
+        print(
+            f"POST p50/p95/p99 {p50:.0f}/{p95:.0f}/{p99:.0f} ms in {submit_wall:.1f} s", flush=True
+        )
 
         deadline = time.monotonic() + args.timeout
         while True:
@@ -238,6 +247,9 @@ def main() -> int:
             )  # type: ignore[arg-type]
             timings = session.scalars(select(Job.timings_s)).all()
         engine.dispose()
+        engine_rate_after, more_times = baseline()
+        engine_times += more_times
+        engine_rate = (engine_rate_before + engine_rate_after) / 2
         once = all(regs.get(j) == 1 and paths.get(j) == 1 and mods.get(j) == 1 for j in job_ids)
         service_rate = len(job_ids) / total_wall * 60
         stage_s = [sum(float(v) for v in t.values()) for t in timings if t]
@@ -249,7 +261,6 @@ def main() -> int:
             f"| jobs / clients / worker processes | {args.jobs} / {args.clients} / {args.workers} |"
         )
         print(f"| model size | {min(sizes):.1f}-{max(sizes):.1f} MB |")
-        p50, p95, p99 = (percentile(latencies, q) for q in (50, 95, 99))
         print(f"| POST latency p50 / p95 / p99 | {p50:.0f} / {p95:.0f} / {p99:.0f} ms |")
         print(
             f"| submission phase | {submit_wall:.1f} s ({len(job_ids) / submit_wall:.1f} POST/s) |"
@@ -257,8 +268,9 @@ def main() -> int:
         print(f"| end states | {states} |")
         print(f"| every job completed exactly once | {once} |")
         print(f"| service throughput | {service_rate:.1f} jobs/min ({total_wall:.0f} s wall) |")
-        print(f"| engine alone, {args.workers} processes | {engine_rate:.1f} jobs/min "
-              f"(mean {statistics.mean(engine_times):.2f} s/job, {len(work)} jobs) |")  # fmt: skip
+        print(f"| engine alone, {args.workers} processes, before / after | "
+              f"{engine_rate_before:.1f} / {engine_rate_after:.1f} jobs/min "
+              f"(mean {statistics.mean(engine_times):.2f} s/job, 2x{len(work)} jobs) |")  # fmt: skip
         print(f"| worker stage time, mean | {statistics.mean(stage_s):.2f} s/job |")
         print(f"| ratio service / engine alone | {service_rate / engine_rate:.2f} |")
         ok = percentile(latencies, 99) < 300 and once and service_rate >= 0.8 * engine_rate
