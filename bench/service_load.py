@@ -268,9 +268,10 @@ def main() -> int:
         print(f"| end states | {states} |")
         print(f"| every job completed exactly once | {once} |")
         print(f"| service throughput | {service_rate:.1f} jobs/min ({total_wall:.0f} s wall) |")
+        mean_job = statistics.mean(engine_times)
         print(f"| engine alone, {args.workers} processes, before / after | "
               f"{engine_rate_before:.1f} / {engine_rate_after:.1f} jobs/min "
-              f"(mean {statistics.mean(engine_times):.2f} s/job, 2x{len(work)} jobs) |")  # fmt: skip
+              f"(mean {mean_job:.2f} s/job, 2x{len(work)} jobs) |")  # fmt: skip
         print(f"| worker stage time, mean | {statistics.mean(stage_s):.2f} s/job |")
         print(f"| ratio service / engine alone | {service_rate / engine_rate:.2f} |")
         ok = percentile(latencies, 99) < 300 and once and service_rate >= 0.8 * engine_rate
