@@ -65,7 +65,7 @@ class SearchConfig:
     # Offsets in the model's PCA frame: in-plane (x, y) and along z.
     offset_range_mm: float = 14.0
     offset_step_mm: float = 2.0
-    z_range_mm: float = 4.0
+    z_range_mm: float = 2.0
     z_step_mm: float = 2.0
     # Curve points used to score each hypothesis (evenly spread along the curve).
     score_points: int = 32
@@ -107,7 +107,7 @@ class RefineConfig:
     # only the first: it is exact).
     iterations: int = 15
     coarse_convergence_mm: float = 1e-4
-    fine_iterations: int = 4
+    fine_iterations: int = 3
     convergence_mm: float = 1e-6
     # On a point cloud the surface near a query is fitted to this many nearest samples:
     # "normals" (mean point and normal), "plane" (weighted PCA plane) or "quadric" (quadratic
@@ -115,9 +115,9 @@ class RefineConfig:
     # nearest sample's tangent plane 0.012 mm, plane of 8 0.012 mm, quadric of 12 0.007 mm.
     cloud_neighbours: int = 12
     cloud_fit: str = "quadric"
-    # A cloud's full-resolution points within this of the ICP result are the refinement's
-    # surface (the refinement moves the curve by well under 1 mm).
-    local_radius_mm: float = 2.0
+    # A cloud's full-resolution points in the voxels within this of the ICP result are the
+    # refinement's surface (the refinement moves the curve by well under 0.5 mm).
+    local_radius_mm: float = 1.0
     # Huber scale = max(huber_noise_factor * noise, huber_min_mm); points beyond
     # reject_mm from the surface get weight zero (outliers).
     huber_noise_factor: float = 2.0

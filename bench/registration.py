@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -44,8 +45,8 @@ STAGES = ("prepare", "search", "icp", "refine", "score")
 
 def naive_paper(case: DentalCase, config: PaperConfig = PaperConfig(), voxel_mm: float = 0.5):  # noqa: B008
     """The paper's algorithm written the obvious way with Open3D: every ICP call and every
-    distance query builds its own KD-tree. Returns (T_model_curve, seconds)."""
-    start = time.perf_counter()
+    distance query builds its own KD-tree. Returns (T_model_curve, {"total": wall s, "cpu": s})."""
+    start, cpu = time.perf_counter(), time.process_time()
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(case.model_cloud.points))
     target = target.voxel_down_sample(voxel_mm)
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(case.curve))
@@ -84,15 +85,16 @@ def naive_paper(case: DentalCase, config: PaperConfig = PaperConfig(), voxel_mm:
             best = (mean, T)
             break
     T_final = best[1] if best is not None else states["aligned"]
-    return T_final, time.perf_counter() - start
+    return T_final, {"total": time.perf_counter() - start, "cpu": time.process_time() - cpu}
 
 
 def timed_register(case: DentalCase, config: RegistrationConfig, repeats: int):
     """Median timings over repeats, traced peak memory of one run, success."""
     runs = []
     for _ in range(repeats):
+        cpu = time.process_time()
         result = register(case.model_cloud, case.curve, config)
-        runs.append(result.timings_s)
+        runs.append({**result.timings_s, "cpu": time.process_time() - cpu})
     tracemalloc.start()
     result = register(case.model_cloud, case.curve, config)
     _, peak = tracemalloc.get_traced_memory()
@@ -128,12 +130,14 @@ def main() -> None:
     scans = [load_scan(p) for p in scan_paths()]
     print(
         f"registration benchmark: {args.cases} real scans per size, noise {NOISE_MM} mm, "
-        f"median of {args.repeats} runs; numpy {np.__version__}, open3d {o3d.__version__}"
+        f"median of {args.repeats} runs; numpy {np.__version__}, open3d {o3d.__version__}; "
+        f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (cpu s = process "
+        "CPU time, which a busy shared machine does not inflate)"
     )
     header = (
         f"{'size':>14} {'method':<8} "
         + " ".join(f"{s:>8}" for s in STAGES)
-        + f" {'total s':>8} {'peak MB':>8} {'right':>6} {'ok':>4}"
+        + f" {'total s':>8} {'cpu s':>8} {'peak MB':>8} {'right':>6} {'ok':>4}"
     )
     print(header)
     print("-" * len(header))
@@ -151,9 +155,9 @@ def main() -> None:
             case = make_case(mesh, labels, spec)
             rows["robust"].append(timed_register(case, RegistrationConfig(), args.repeats))
             rows["paper"].append(timed_register(case, RegistrationConfig(method="paper"), 1))
-            T, seconds = naive_paper(case)
+            T, naive_timings = naive_paper(case)
             right = pose_is_right(pose_error(T, case.T_model_curve_true, case.curve), NOISE_MM)
-            rows["naive"].append(({"total": seconds}, float("nan"), right, "-"))
+            rows["naive"].append((naive_timings, float("nan"), right, "-"))
         size = f"{n_model}/{n_curve}"
         medians = {}
         for method, results in rows.items():
@@ -161,21 +165,24 @@ def main() -> None:
                 s: statistics.median(r[0].get(s, float("nan")) for r in results) for s in STAGES
             }
             total = statistics.median(r[0]["total"] for r in results)
+            cpu = statistics.median(r[0]["cpu"] for r in results)
             peak = max(r[1] for r in results)
             right = sum(r[2] for r in results)
             ok = sum(r[3] == "ok" for r in results)
-            medians[method] = total
+            medians[method] = (total, cpu)
             cells = " ".join(f"{stage[s]:8.3f}" for s in STAGES)
             print(
-                f"{size:>14} {method:<8} {cells} {total:8.3f} {peak:8.1f} "
+                f"{size:>14} {method:<8} {cells} {total:8.3f} {cpu:8.3f} {peak:8.1f} "
                 f"{right:>3}/{len(results):<2} {ok if method != 'naive' else '-':>4}"
             )
         summary.append((size, medians))
     print()
     for size, m in summary:
         print(
-            f"{size}: naive paper / robust = {m['naive'] / m['robust']:.1f}x, "
-            f"paper mode / robust = {m['paper'] / m['robust']:.1f}x, robust {m['robust']:.3f} s"
+            f"{size}: naive paper / robust = {m['naive'][0] / m['robust'][0]:.1f}x wall, "
+            f"{m['naive'][1] / m['robust'][1]:.1f}x cpu; paper mode / robust = "
+            f"{m['paper'][0] / m['robust'][0]:.1f}x wall; robust {m['robust'][0]:.3f} s wall, "
+            f"{m['robust'][1]:.3f} s cpu"
         )
     cli = cli_startup(case)
     print(
