@@ -126,6 +126,19 @@ def list_controllers(
 
 
 @router.get(
+    "/api/v1/controllers/{name}",
+    response_model=ControllerOut,
+    responses=problem_responses(401, 403, 404),
+)
+def get_controller(
+    name: ControllerName,
+    _: Annotated[Principal, Depends(staff)],
+    session: Annotated[Session, Depends(get_session)],
+) -> ControllerOut:
+    return ControllerOut.of(_require(session, name))
+
+
+@router.get(
     "/api/v1/controllers/{name}/uploads",
     response_model=list[UploadOut],
     responses=problem_responses(401, 403, 404),

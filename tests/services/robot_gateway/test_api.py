@@ -41,6 +41,9 @@ def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> No
     assert created.json()["password_env"] == "API_TEST_PASSWORD"
     again = api.client.post("/api/v1/controllers", json=body(rws1), headers=api.admin)
     assert again.status_code == 409
+    one = api.client.get("/api/v1/controllers/cell-a", headers=api.operator)
+    assert one.status_code == 200 and one.json()["port"] == rws1.endpoint.port
+    assert api.client.get("/api/v1/controllers/nope", headers=api.operator).status_code == 404
     listed = api.client.get("/api/v1/controllers", headers=api.operator)
     assert [c["name"] for c in listed.json()] == ["cell-a"]
     tested = api.client.post("/api/v1/controllers/cell-a/test", headers=api.admin)
