@@ -51,6 +51,10 @@ class ToolpathConfig:
     on_surface_tolerance_mm : a curve point farther than this from the model is off the model.
     max_off_surface_fraction : up to this fraction of off-model points (outliers) are dropped
         and counted in the summary; more and the curve is rejected as not on the model.
+    outlier_distance_mm / outlier_passes : a point farther than this from the chord of its
+        neighbours (a local peak of that distance) is a stray point and is dropped, in up to
+        this many passes (counted with the off-model ones against max_off_surface_fraction);
+        a 1 mm scallop of the line sits ~0.15 mm off its neighbours' chord.
     max_gap_mm : largest allowed gap between consecutive kept curve points (closing included).
     curve_smoothing_sigma_mm / curve_smoothing_rounds : Gaussian smoothing along the loop, each
         round followed by a projection back onto the surface.
@@ -77,6 +81,8 @@ class ToolpathConfig:
     spacing_mm: float = 0.5
     on_surface_tolerance_mm: float = 0.5
     max_off_surface_fraction: float = 0.1
+    outlier_distance_mm: float = 0.5
+    outlier_passes: int = 6
     max_gap_mm: float = 10.0
     curve_smoothing_sigma_mm: float = 0.5
     curve_smoothing_rounds: int = 2
@@ -135,6 +141,16 @@ def _check_curve(curve: np.ndarray) -> np.ndarray:
     return curve
 
 
+def _chord_distance(points: np.ndarray) -> np.ndarray:
+    """Distance (n,) of each point of a closed polyline (n, 3) from the segment joining its
+    two neighbours."""
+    a, b = np.roll(points, 1, axis=0), np.roll(points, -1, axis=0)
+    ab = b - a
+    t = np.einsum("ij,ij->i", points - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    foot = a + np.clip(t, 0.0, 1.0)[:, None] * ab
+    return np.asarray(np.linalg.norm(points - foot, axis=1))
+
+
 def _spread(W: np.ndarray, sigma_samples: float) -> np.ndarray:
     """Blend tilt rotation vectors W (n, 3) into their neighbours along the loop: a peak-1
     Gaussian window summed, clipped to the largest tilt nearby (so a tilt is kept at its
@@ -187,7 +203,26 @@ def plan_toolpath(
             f"{config.on_surface_tolerance_mm} mm from the surface (point {worst} is "
             f"{proj.distance[worst]:.2f} mm away)",
         )
-    kept = curve[~off]
+    # Stray points along the sequence (a registered curve keeps the input's outliers, some of
+    # them on the surface): a point far from the chord of its two kept neighbours, and farther
+    # than they are from theirs, is dropped; repeated so a dropped point's neighbours are
+    # judged again against their new neighbours.
+    keep = ~off
+    for _ in range(config.outlier_passes):
+        idx = np.flatnonzero(keep)
+        d = _chord_distance(curve[idx])
+        peak = (d >= np.roll(d, 1)) & (d >= np.roll(d, -1)) & (d > config.outlier_distance_mm)
+        if not peak.any():
+            break
+        keep[idx[peak]] = False
+    dropped = int((~keep).sum())
+    if dropped > config.max_off_surface_fraction * len(curve):
+        raise AlignerInputError(
+            "curve",
+            f"{dropped} of {len(curve)} points are off the model or stray from the line "
+            f"(more than {config.max_off_surface_fraction:.0%}): not a usable trim line",
+        )
+    kept = curve[keep]
     seg = np.linalg.norm(np.diff(np.vstack([kept, kept[:1]]), axis=0), axis=1)
     if seg.max() > config.max_gap_mm:
         i = int(np.argmax(seg))
@@ -409,7 +444,8 @@ def plan_toolpath(
     summary: dict[str, Any] = {
         "n_input_points": len(curve),
         "n_off_surface_dropped": int(off.sum()),
-        "max_input_distance_to_surface_mm": float(proj.distance[~off].max()),
+        "n_stray_dropped": dropped - int(off.sum()),
+        "max_input_distance_to_surface_mm": float(proj.distance[keep].max()),
         "n_loop_points": n,
         "n_targets": len(li),
         "spacing_mm": float(spacing),

@@ -42,10 +42,10 @@ def smooth_directions(vectors: np.ndarray, sigma_samples: float) -> np.ndarray:
 
 
 def polyline_deviation(points: np.ndarray, reference: np.ndarray, step_mm: float = 0.05) -> float:
-    """Largest distance (mm) between the closed polylines ``points`` and ``reference``, both
-    ways (symmetric Hausdorff distance, measured on a dense resampling)."""
+    """Largest distance (mm) from the closed polyline ``points`` to the closed polyline
+    ``reference`` (directed Hausdorff distance, on a dense resampling of both): how far the
+    smoothed loop departs from the line it was given. Input noise or stray points the
+    smoothing does not follow do not count."""
     a = resample_closed(points, step_mm)
     b = resample_closed(reference, step_mm)
-    d_ab = cKDTree(b).query(a)[0].max()
-    d_ba = cKDTree(a).query(b)[0].max()
-    return float(max(d_ab, d_ba))
+    return float(cKDTree(b).query(a)[0].max())

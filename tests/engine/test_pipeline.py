@@ -162,3 +162,17 @@ def test_tool_on_robot_and_split_program() -> None:
     n_moves = sum(len(check_module(m.text).moves) for m in out.modules)
     assert n_moves == len(out.toolpath)
     assert np.isfinite(out.summary["cycle_time_s"])
+
+
+def test_noisy_registered_curve_with_outliers(make_dental_case: Callable[..., DentalCase]) -> None:
+    damaged = make_dental_case(
+        "iosseg_016_lower", seed=32, noise_sigma_mm=0.05, outlier_fraction=0.04
+    )
+    reg = register(damaged.mesh, damaged.curve)
+    assert reg.status != "failed"
+    out = plan_and_post(damaged.mesh, reg.registered_curve, CellProfile(), INFO, registration=reg)
+    s = out.summary
+    assert s["n_off_surface_dropped"] + s["n_stray_dropped"] > 0
+    assert s["interference_free"] is True
+    assert s["max_smoothing_deviation_mm"] <= 0.5
+    check_module(out.modules[0].text)

@@ -161,3 +161,16 @@ def test_approach_along_the_axis_into_an_overhang_fails() -> None:
     with pytest.raises(PathPlanningError, match="approach or retract") as info:
         plan_toolpath(plane_model(overhang), circle(), CELL)
     assert 0 in info.value.points
+
+
+def test_stray_points_on_the_surface_are_dropped() -> None:
+    # Outliers a registration keeps: moved 2 mm within the plane (still on the surface).
+    curve = circle()
+    curve[5::40, :2] *= (15.0 + 2.0) / 15.0  # 10 points pushed 2 mm outwards
+    path = plan_toolpath(plane_model(), curve, CELL)
+    assert path.summary["n_stray_dropped"] == 10
+    assert path.summary["n_off_surface_dropped"] == 0
+    radius = np.linalg.norm(path.loop_points[:, :2], axis=1)
+    assert np.abs(radius - 15.0).max() < 0.1
+    # a clean line loses nothing
+    assert plan_toolpath(plane_model(), circle(), CELL).summary["n_stray_dropped"] == 0
