@@ -1,7 +1,8 @@
 """The real service for the browser tests: uvicorn (API + dashboard) and a real Celery worker
-on a fresh PostgreSQL database and a private Redis (no other test's worker takes its tasks), with
-real jobs submitted through the REST API and processed by the worker; and headless Chromium
-(Debian's /usr/bin/chromium) driven by Playwright."""
+(compute and upload queues, as the embedded `aligner serve` runs it) on a fresh PostgreSQL
+database and a private Redis (no other test's worker takes its tasks), a mocked FTP controller
+on loopback, real jobs submitted through the REST API and processed by the worker; and headless
+Chromium (Debian's /usr/bin/chromium) driven by Playwright."""
 
 from __future__ import annotations
 
@@ -20,6 +21,9 @@ import pytest
 
 from services.common import keys as keys_service
 from services.common.db import make_engine, make_session_factory
+from services.robot_gateway import service as gateway
+from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
+from services.robot_gateway.mock_controller.state import MockController
 from tests.conftest import REPO_ROOT, missing
 from tests.services.common.helpers import (
     PrivateRedis,
@@ -48,12 +52,17 @@ DOCS_IMAGES = REPO_ROOT / "docs" / "images"
 SETTLED = {"done", "needs_review", "failed", "cancelled"}
 
 
+CONTROLLER = "mock-ftp"
+FTP_USER, FTP_PASSWORD = "robot", "browser-test-secret"
+
+
 @dataclass
 class LiveService:
     url: str
     operator_key: str
     jobs: dict[str, str]  # role in the test -> job id
     api: httpx.Client
+    controller_home: Path  # the mocked controller's disk
 
     def job(self, job_id: str) -> dict[str, object]:
         response = self.api.get(f"/api/v1/jobs/{job_id}")
@@ -61,14 +70,16 @@ class LiveService:
         return dict(response.json())
 
 
-def _submit(api: httpx.Client, order_id: str, model: Path, curve: Path) -> str:
+def _submit(
+    api: httpx.Client, order_id: str, model: Path, curve: Path, controller: str | None
+) -> str:
+    fields = {"order_id": order_id, "case_id": "CASE-" + order_id, "arch": "upper", "stage": "3"}
+    if controller:
+        fields["controller"] = controller
     with model.open("rb") as m, curve.open("rb") as c:
         response = api.post(
-            "/api/v1/jobs",
-            files={"model": (model.name, m), "curve": (curve.name, c)},
-            data={"order_id": order_id, "case_id": "CASE-" + order_id, "arch": "upper",
-                  "stage": "3"},
-        )  # fmt: skip
+            "/api/v1/jobs", files={"model": (model.name, m), "curve": (curve.name, c)}, data=fields
+        )
     assert response.status_code == 202, response.text
     return str(response.json()["id"])
 
@@ -114,9 +125,21 @@ def live_service(
     ):
         tmp_path = Path(tmp)
         upgrade_to_head(db_url)
+        ftp = MockFtpServer(
+            MockController(tmp_path / "controller", username=FTP_USER, password=FTP_PASSWORD)
+        )
+        ftp.start()
         engine = make_engine(db_url)
         with make_session_factory(engine)() as session:
             _, key = keys_service.create_key(session, name="ann", role="operator")
+            gateway.add_controller(
+                session,
+                gateway.ControllerSpec(
+                    name=CONTROLLER, protocol="ftp", host="127.0.0.1", port=ftp.port,
+                    remote_dir="/trim", username_env="MOCK_FTP_USER",
+                    password_env="MOCK_FTP_PASSWORD", connect_timeout_s=3, io_timeout_s=10,
+                ),
+            )  # fmt: skip
         engine.dispose()
         redis = PrivateRedis(tmp_path)
         redis.start()
@@ -125,6 +148,9 @@ def live_service(
             ALIGNER_DATABASE_URL=db_url,
             ALIGNER_BROKER_URL=redis.url,
             ALIGNER_RUN_SWEEPER="false",
+            ALIGNER_QUEUES="compute,upload",
+            MOCK_FTP_USER=FTP_USER,
+            MOCK_FTP_PASSWORD=FTP_PASSWORD,
         )
         port = free_port()
         log = (tmp_path / "api.log").open("wb")
@@ -133,15 +159,16 @@ def live_service(
              "--host", "127.0.0.1", "--port", str(port)],
             cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
-        worker = WorkerProcess(env, tmp_path / "worker.log")
+        worker = WorkerProcess(env, tmp_path / "worker.log", queues="compute,upload")
         url = f"http://127.0.0.1:{port}"
         api = httpx.Client(base_url=url, headers={"X-API-Key": key}, timeout=30)
         try:
             wait_for(lambda: _up(url), 60, "the API on " + url)
             worker.start()
             model, curve = write_case(dental_dir / "iosseg_001_upper.ply", tmp_path / "case")
+            # The needs_review job names the controller: approving it sends it to the robot.
             jobs = {
-                role: _submit(api, f"B{i}", model, path)
+                role: _submit(api, f"B{i}", model, path, CONTROLLER if role == "review" else None)
                 for i, (role, path) in enumerate(_curves(tmp_path / "case", curve).items())
             }
             wait_for(
@@ -152,11 +179,12 @@ def live_service(
                 "the worker to finish the three jobs",
                 step=0.5,
             )
-            yield LiveService(url=url, operator_key=key, jobs=jobs, api=api)
+            yield LiveService(url, key, jobs, api, controller_home=tmp_path / "controller")
         finally:
             api.close()
             worker.stop()
             redis.stop()
+            ftp.stop()
             api_proc.terminate()
             try:
                 api_proc.wait(timeout=20)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
-from tests.browser.conftest import LiveService, save_screenshot
+from tests.browser.conftest import CONTROLLER, LiveService, save_screenshot
 
 # Pixels of the 3D canvas that differ from its clear colour (0x1d2330), and pixels of the
 # trim line's red (0xff3b30).
@@ -87,17 +87,21 @@ def test_operator_filters_opens_approves_retries_and_signs_out(
     save_screenshot(page, "dashboard_job.png", full_page=False)  # status, 3D view, scores
     save_screenshot(page, "dashboard_job_full.png")
 
-    # Approve the needs_review job: confirmed, then its state changes on this page (no reload).
+    # Approve the needs_review job: confirmed, then its state changes on this page (no reload)
+    # while the gateway uploads its module to the mocked controller.
     page.goto(f"{live.url}/dashboard/jobs/{review}")
     assert "distance_over_limit" in page.locator("#reasons").inner_text()
     page.evaluate("window.__notReloaded = true")
     page.click("#action-approve")
     page.wait_for_selector("#job-state:not([data-state=needs_review])")
+    page.wait_for_selector("#job-state[data-state=done]", timeout=60_000)
     assert page.evaluate("window.__notReloaded") is True
-    assert page.locator("#job-state").get_attribute("data-state") == "done"
-    assert "approved by operator" in page.locator("#job-events").inner_text()
-    assert "operator:ann" in page.locator("#job-events").inner_text()
+    events = page.locator("#job-events").inner_text()
+    assert "approved by operator" in events and "operator:ann" in events
+    assert f"module uploaded to {CONTROLLER}" in events
+    assert page.locator("#job-uploads tr.upload-ok").count() == 1
     assert live.job(review)["state"] == "done"
+    assert len(list(live.controller_home.rglob("*.mod"))) == 1  # on the controller's disk
 
     # Retry the failed job: queued again, and the worker runs it again (live, no reload).
     page.goto(f"{live.url}/dashboard/jobs/{failed}")

@@ -29,6 +29,9 @@ from services.common.models import (
 from services.common.repositories import jobs as jobs_repo
 
 PAGE_SIZES = (25, 50, 100, 200)
+# States the pages keep polling for: the running ones, and `ready` (a built module waiting for
+# the gateway; without a controller a job goes on to `done` in the same transaction).
+LIVE_STATES = ACTIVE_STATES | {"ready"}
 # Bulk retry acts on at most this many jobs per confirmation (the count is shown first).
 BULK_RETRY_LIMIT = 1000
 RECENT_FAILURES = 5
@@ -163,7 +166,7 @@ class JobRow:
 
     @property
     def active(self) -> bool:
-        return self.state in ACTIVE_STATES
+        return self.state in LIVE_STATES
 
 
 ROW_COLUMNS = (

@@ -133,9 +133,7 @@ def _seconds(value: float | None) -> str:
 
 
 templates.env.filters.update(utc=_utc, mm=_mm, seconds=_seconds)
-templates.env.globals.update(
-    ACTIVE_STATES=jobs_service.ACTIVE_STATES, STATES=jobs_service.STATES, age=_age
-)
+templates.env.globals.update(LIVE_STATES=queries.LIVE_STATES, STATES=jobs_service.STATES, age=_age)
 
 
 def _actions(job: Job) -> list[str]:
@@ -474,7 +472,7 @@ def job_live(job_id: str, user: User, session: Db) -> JSONResponse:
     return JSONResponse(
         {
             "state": job.state,
-            "active": job.state in jobs_service.ACTIVE_STATES,
+            "active": job.state in queries.LIVE_STATES,
             "progress_pct": job.progress_pct,
             "progress_stage": job.progress_stage,
             "updated_at": job.updated_at.isoformat(),

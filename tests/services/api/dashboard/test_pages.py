@@ -205,6 +205,8 @@ def test_approve_sends_to_the_gateway_and_records_the_operator(dash: Dash) -> No
     response = dash.client.post(url, headers={"Accept": "application/json", "X-CSRF-Token": csrf})
     assert response.status_code == 200 and response.json()["state"] == "ready"
     assert (UPLOAD_TASK, job_id, UPLOAD_QUEUE) in dash.sent
+    # Waiting for the gateway counts as live: the page keeps polling until the upload ends.
+    assert dash.client.get(f"/dashboard/jobs/{job_id}/live").json()["active"] is True
     with dash.sessions() as s:
         last = s.scalars(
             select(JobEvent).where(JobEvent.job_id == job_id).order_by(JobEvent.id.desc())
