@@ -6,10 +6,11 @@ last, ``result.json`` (the registration result plus a ``path`` summary). Prints 
 JSON on stdout.
 
 Exit codes (as ``aligner register``): 0 ok; 3 needs_review (the path and module are still
-written, for the operator to review); 4 failed — registration failed (no module is written)
-or no safe path exists (``result.json`` carries ``path.error`` and the uncleared points);
-2 bad input (model, curve or cell file; one line on stderr, nothing written); 1 the outputs
-cannot be written. Only the standard library is imported at module level.
+written, for the operator to review); 4 failed — registration failed (no module is written),
+or no path for the registered curve: no safe pose (``result.json`` carries ``path.error`` and
+the uncleared points) or an unusable curve (a gap, not on the model); 2 bad input (model,
+curve or cell file that cannot be read or registered; one line on stderr, nothing written);
+1 the outputs cannot be written. Only the standard library is imported at module level.
 """
 
 from __future__ import annotations
@@ -102,14 +103,13 @@ def cmd_process(args: argparse.Namespace) -> int:
     else:
         try:
             path = plan_and_post(model, result.registered_curve, cell, info, registration=result)
-        except AlignerInputError as exc:
-            print(f"aligner: error: {exc}", file=sys.stderr)
-            return EXIT_BAD_INPUT
         except PathPlanningError as exc:
             print(f"aligner: path planning failed: {exc}", file=sys.stderr)
             out["path"] = {"error": str(exc), "uncleared_points": list(exc.points)}
             code = EXIT_FAILED
         except AlignerError as exc:
+            # e.g. the registered curve has a gap (a partial trim line) or is not on the model:
+            # the registration's outputs are still written, for the operator.
             print(f"aligner: error: {exc}", file=sys.stderr)
             out["path"] = {"error": str(exc)}
             code = EXIT_FAILED

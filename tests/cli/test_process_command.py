@@ -187,3 +187,32 @@ def test_missing_model_is_bad_input(
     assert code == EXIT_BAD_INPUT
     assert "none.ply" in err
     assert not (tmp_path / "o").exists()
+
+
+def test_partial_trim_line_fails_the_path_but_keeps_the_registration(
+    dental_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    mesh, labels = load_scan(dental_dir / "iosseg_064_upper.ply")
+    case = make_case(mesh, labels, CaseSpec(seed=4, n_model_points=1000, missing_fraction=0.1))
+    assert mesh.triangles is not None
+    write_mesh_ply(tmp_path / "model.ply", mesh.points, mesh.triangles, mesh.normals)
+    write_curve_csv(tmp_path / "partial.csv", case.curve)
+    out = tmp_path / "out"
+    code, _, err = run(
+        [
+            "process",
+            str(tmp_path / "model.ply"),
+            str(tmp_path / "partial.csv"),
+            "--out",
+            str(out),
+            "--job-id",
+            "PARTIAL",
+        ],
+        capsys,
+    )
+    assert code == EXIT_FAILED
+    assert "gap of" in err
+    assert not list(out.glob("*.mod"))
+    result = json.loads((out / "result.json").read_text())
+    assert "gap of" in result["path"]["error"]
+    assert (out / "registration.png").exists() and (out / "registered_curve.csv").exists()
