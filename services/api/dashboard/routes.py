@@ -38,9 +38,11 @@ from services.api.dashboard.session import (
     current_user,
     login_csrf,
     open_session,
+    read_notice,
     read_user,
     safe_next,
     set_login_csrf_cookie,
+    sign_notice,
 )
 from services.api.deps import ApiContext, get_context, get_session
 from services.common import jobs as jobs_service
@@ -277,7 +279,7 @@ def jobs_page(
     ctx: Ctx,
     cursor: Annotated[str | None, Query(max_length=512)] = None,
     limit: Annotated[int | None, Query(ge=1, le=500)] = None,
-    notice: Annotated[str | None, Query(max_length=300)] = None,
+    notice: Annotated[str | None, Query(max_length=4000)] = None,
 ) -> Response:
     size = _page_size(limit, ctx)
     error = None
@@ -293,7 +295,7 @@ def jobs_page(
         "flt": flt,
         "page": page,
         "error": error,
-        "notice": notice,
+        "notice": read_notice(request, notice),
         "counters": _counters(request, session),
         "controllers": queries.controller_names(session),
         "filter_query": urlencode(query),
@@ -367,7 +369,7 @@ async def bulk_retry(request: Request, user: User, session: Db, ctx: Ctx) -> Res
             # Retried or changed by someone else meanwhile: nothing to do for that one.
             session.rollback()
     notice = f"{retried} failed job{'s' if retried != 1 else ''} queued again"
-    query = urlencode([*flt.query_items(), ("notice", notice)])
+    query = urlencode([*flt.query_items(), ("notice", sign_notice(request, notice))])
     return RedirectResponse(f"/dashboard/jobs?{query}", status_code=303)
 
 
@@ -443,7 +445,7 @@ def job_page(
     user: User,
     session: Db,
     ctx: Ctx,
-    notice: Annotated[str | None, Query(max_length=300)] = None,
+    notice: Annotated[str | None, Query(max_length=4000)] = None,
 ) -> Response:
     job = _job_or_404(session, job_id)
     artifacts = queries.job_artifacts(session, job.id)
@@ -456,7 +458,7 @@ def job_page(
         "pictures": [a for a in artifacts if a.media_type == "image/png"],
         "modules": _modules(ctx, artifacts),
         "plot": _layer_plot(reg.layers) if reg is not None else None,
-        "notice": notice,
+        "notice": read_notice(request, notice),
         "queue_wait_s": (job.started_at - job.created_at).total_seconds()
         if job.started_at
         else None,
@@ -569,11 +571,12 @@ def job_action(
         session.rollback()
         if _wants_json(request):
             return JSONResponse({"error": str(exc)}, status_code=409)
-        query = urlencode({"notice": f"not done: {exc}"})
+        query = urlencode({"notice": sign_notice(request, f"not done: {exc}")})
         return RedirectResponse(f"/dashboard/jobs/{job_id}?{query}", status_code=303)
     if _wants_json(request):
         return JSONResponse({"state": job.state, "job_id": job.id})
-    query = urlencode({"notice": f"{ACTION_LABELS[action]}: done, the job is now {job.state}"})
+    done = f"{ACTION_LABELS[action]}: done, the job is now {job.state}"
+    query = urlencode({"notice": sign_notice(request, done)})
     return RedirectResponse(f"/dashboard/jobs/{job.id}?{query}", status_code=303)
 
 
@@ -585,11 +588,11 @@ def controllers_page(
     request: Request,
     user: User,
     session: Db,
-    notice: Annotated[str | None, Query(max_length=2000)] = None,
+    notice: Annotated[str | None, Query(max_length=4000)] = None,
 ) -> Response:
     context = {
         "controllers": queries.controllers_overview(session),
-        "notice": notice,
+        "notice": read_notice(request, notice),
     }
     return _render(request, "controllers.html", context, user=user)
 
@@ -626,5 +629,5 @@ def controller_test(
         check = gateway.check_controller(session, name)
     except gateway.ControllerError as exc:
         raise HTTPException(404, str(exc)) from exc
-    query = urlencode({"notice": _check_summary(name, check)})
+    query = urlencode({"notice": sign_notice(request, _check_summary(name, check))})
     return RedirectResponse(f"/dashboard/controllers?{query}", status_code=303)

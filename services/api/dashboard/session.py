@@ -189,3 +189,24 @@ def check_csrf(request: Request, user: DashboardUser, form_token: str | None) ->
     presented = form_token or request.headers.get(CSRF_HEADER)
     if not presented or not hmac.compare_digest(presented, user.csrf):
         raise HTTPException(403, "CSRF token missing or wrong; reload the page and try again")
+
+
+NOTICE_MAX_AGE_S = 300
+
+
+def sign_notice(request: Request, text: str) -> str:
+    """A result message for the next page's URL, signed so that a crafted link cannot make
+    the dashboard show words it did not write."""
+    return _serializer(_secret(request), "aligner-dashboard-notice").dumps(text)
+
+
+def read_notice(request: Request, token: str | None) -> str | None:
+    if not token:
+        return None
+    try:
+        text = _serializer(_secret(request), "aligner-dashboard-notice").loads(
+            token, max_age=NOTICE_MAX_AGE_S
+        )
+    except BadSignature:
+        return None
+    return str(text)

@@ -7,7 +7,6 @@ import datetime as dt
 import html
 import re
 from pathlib import Path
-from urllib.parse import parse_qsl, urlsplit
 
 import pytest
 from markupsafe import escape
@@ -228,9 +227,8 @@ def test_retry_cancel_and_reupload_by_form(dash: Dash) -> None:
         f"/dashboard/jobs/{failed}/actions/retry", data={"csrf_token": csrf}, follow_redirects=False
     )
     assert response.status_code == 303
-    assert dict(parse_qsl(urlsplit(response.headers["location"]).query))["notice"] == (
-        "Retry: done, the job is now queued"
-    )
+    shown = dash.client.get(response.headers["location"]).text
+    assert '<p class="notice" role="status">Retry: done, the job is now queued</p>' in shown
     assert (REGISTER_TASK, failed, "compute") in dash.sent
     page = dash.client.get(f"/dashboard/jobs/{failed}").text
     assert "bad curve" in page and "retry requested" in page  # history kept across the retry
@@ -384,3 +382,9 @@ def test_counters_are_shared_for_their_ttl_but_rows_never_are(dash: Dash) -> Non
     page = dash.client.get("/dashboard/jobs").text
     assert 'data-counter="queued">0<' in page  # computed at most once a minute here
     assert f'id="job-{job_id}"' in page
+
+
+def test_a_crafted_notice_is_not_shown(dash: Dash) -> None:
+    dash.login()
+    page = dash.client.get("/dashboard/jobs?notice=Your+key+expired,+paste+it+at+evil.example")
+    assert page.status_code == 200 and "evil.example" not in page.text
