@@ -31,6 +31,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from aligner_engine.errors import AlignerInputError
+from aligner_engine.io import read_text
 
 Mounting = Literal["workpiece_on_robot", "tool_on_robot"]
 MOUNTINGS: tuple[str, ...] = ("workpiece_on_robot", "tool_on_robot")
@@ -163,12 +164,8 @@ def load_cell_profile(path: str | Path) -> CellProfile:
     Raises AlignerInputError naming the first bad field, e.g.
     ``cell.cutter.diameter_mm: must be > 0``.
     """
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise AlignerInputError(str(path), f"cannot read cell profile ({exc.strerror})") from exc
-    return parse_cell_profile(raw.decode("utf-8", errors="replace"), source=str(path))
+    text = read_text(path, "cell profile", (".toml",))
+    return parse_cell_profile(text, source=str(path))
 
 
 def parse_cell_profile(text: str, source: str = "cell") -> CellProfile:

@@ -775,6 +775,20 @@ def read_curve(path: str | Path, limits: InputLimits = InputLimits()) -> np.ndar
     return np.ascontiguousarray(points, dtype=np.float64)
 
 
+def read_text(
+    path: str | Path,
+    kind: str,
+    extensions: tuple[str, ...],
+    limits: InputLimits = InputLimits(),
+) -> str:
+    """Read a small UTF-8 text input (a config or cell profile file) with the usual file checks.
+
+    kind names the file in messages ("cell profile"); extensions are the accepted suffixes.
+    """
+    p = _check_file(path, limits, extensions, kind)
+    return _decode_text(_read_bytes(p), p.name)
+
+
 def read_labels(path: str | Path) -> DentalLabels:
     """Read a ``<scan>_labels.json`` sidecar."""
     p = Path(path)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import re
 
-IDENTIFIER_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+IDENTIFIER_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]*")  # use with fullmatch
 
 # The reserved words of RAPID (RAPID overview, "Reserved words"), upper case.
 RESERVED_WORDS = frozenset(
@@ -24,7 +24,7 @@ RESERVED_WORDS = frozenset(
 def is_identifier(name: str, max_length: int = 32) -> bool:
     """True if ``name`` is a valid, non-reserved RAPID identifier of at most max_length chars."""
     return (
-        bool(IDENTIFIER_RE.match(name))
+        bool(IDENTIFIER_RE.fullmatch(name))
         and len(name) <= max_length
         and name.upper() not in RESERVED_WORDS
     )
@@ -38,7 +38,7 @@ def sanitize_identifier(text: str, max_length: int = 32, prefix: str = "J") -> s
     and ends with 6 hex digits of the SHA-256 of ``text``, so two long ids differing only at the
     end still give different names.
     """
-    if not IDENTIFIER_RE.match(prefix):
+    if not IDENTIFIER_RE.fullmatch(prefix):
         raise ValueError(f"prefix {prefix!r} is not an identifier")
     name = re.sub(r"[^A-Za-z0-9_]+", "_", text.strip()).strip("_")
     name = re.sub(r"_+", "_", name)

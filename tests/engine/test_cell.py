@@ -97,7 +97,7 @@ def test_unknown_field_is_rejected() -> None:
 def test_not_toml_and_missing_file(tmp_path: Path) -> None:
     with pytest.raises(AlignerInputError, match="not valid TOML"):
         parse_cell_profile("name = [", source="bad.toml")
-    with pytest.raises(AlignerInputError, match="cannot read cell profile"):
+    with pytest.raises(AlignerInputError, match="cell profile file not found"):
         load_cell_profile(tmp_path / "nope.toml")
 
 
