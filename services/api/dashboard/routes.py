@@ -447,7 +447,10 @@ def job_page(
     ctx: Ctx,
     notice: Annotated[str | None, Query(max_length=4000)] = None,
 ) -> Response:
-    job = _job_or_404(session, job_id)
+    job = jobs_repo.get(session, job_id)
+    if job is None:
+        context = {"title": "No such job", "message": f"There is no job {job_id}."}
+        return _render(request, "error.html", context, status_code=404, user=user)
     artifacts = queries.job_artifacts(session, job.id)
     reg = job.registration
     context = {

@@ -187,7 +187,8 @@ def test_job_page_shows_review_reasons_timings_plot_module(dash: Dash) -> None:
     # Events timeline, kept across a retry.
     assert "registration needs an operator&#39;s review" in page
     assert dash.client.get(f"/dashboard/jobs/{job_id}/artifacts/nope.mod").status_code == 404
-    assert dash.client.get("/dashboard/jobs/JNOPE").status_code == 404
+    missing = dash.client.get("/dashboard/jobs/J<b>NOPE")
+    assert missing.status_code == 404 and "There is no job J&lt;b&gt;NOPE." in missing.text
 
 
 def test_approve_sends_to_the_gateway_and_records_the_operator(dash: Dash) -> None:
