@@ -34,7 +34,7 @@ ROUTER_MODULES: tuple[str, ...] = (
     "services.api.routes.keys",
     "services.api.routes.cells",
     "services.api.routes.controllers",  # robot gateway (issue 5)
-    "services.api.routes.dashboard",  # dashboard (issue 6)
+    "services.api.dashboard.routes",  # dashboard (issue 6)
 )
 SUBMIT_PATH = "/api/v1/jobs"
 # Multipart overhead allowed on top of the two files when checking Content-Length.
@@ -47,7 +47,8 @@ def _routers(modules: Sequence[str]) -> list[APIRouter]:
         try:
             module = importlib.import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name != name:
+            # Only the router's own module (or its package) missing means "not built yet".
+            if exc.name is None or not (name == exc.name or name.startswith(exc.name + ".")):
                 raise
             continue
         routers.append(module.router)

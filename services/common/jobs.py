@@ -14,6 +14,7 @@ import hashlib
 import secrets
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 from sqlalchemy.exc import IntegrityError
@@ -148,6 +149,14 @@ class Submission:
     curve_filename: str
     curve_bytes: bytes
 
+    @cached_property
+    def model_sha256(self) -> str:
+        return hashlib.sha256(self.model_bytes).hexdigest()
+
+    @cached_property
+    def curve_sha256(self) -> str:
+        return hashlib.sha256(self.curve_bytes).hexdigest()
+
     def request_sha256(self) -> str:
         digest = hashlib.sha256()
         for part in (
@@ -159,8 +168,8 @@ class Submission:
             self.controller or "",
             str(self.priority),
             self.callback_url or "",
-            hashlib.sha256(self.model_bytes).hexdigest(),
-            hashlib.sha256(self.curve_bytes).hexdigest(),
+            self.model_sha256,
+            self.curve_sha256,
         ):
             digest.update(part.encode() + b"\0")
         return digest.hexdigest()
@@ -202,8 +211,8 @@ def submit_job(
     if sub.controller is not None and not controller_exists(session, sub.controller):
         raise UnknownReferenceError(f"unknown controller {sub.controller!r}")
 
-    model_blob = store.put(sub.model_bytes)
-    curve_blob = store.put(sub.curve_bytes)
+    model_blob = store.put(sub.model_bytes, sha256=sub.model_sha256)
+    curve_blob = store.put(sub.curve_bytes, sha256=sub.curve_sha256)
     now = utcnow()
     job = Job(
         id=new_job_id(),

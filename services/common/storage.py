@@ -28,7 +28,9 @@ class ArtifactNotFoundError(KeyError):
 
 
 class ArtifactStore(Protocol):
-    def put(self, data: bytes) -> StoredBlob: ...
+    def put(self, data: bytes, sha256: str | None = None) -> StoredBlob:
+        """Store ``data`` (``sha256``: its digest when the caller computed it already)."""
+        ...
 
     def get(self, key: str) -> bytes: ...
 
@@ -51,8 +53,8 @@ class LocalArtifactStore:
             raise ArtifactNotFoundError(key)
         return self.root / key[:2] / key[2:4] / key
 
-    def put(self, data: bytes) -> StoredBlob:
-        digest = hashlib.sha256(data).hexdigest()
+    def put(self, data: bytes, sha256: str | None = None) -> StoredBlob:
+        digest = sha256 or hashlib.sha256(data).hexdigest()
         path = self._path(digest)
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
