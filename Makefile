@@ -16,6 +16,7 @@ $(BIN)/python:
 $(VENV)/.installed: pyproject.toml requirements.lock | $(BIN)/python
 	scripts/install_system_deps.sh
 	$(BIN)/pip install -q -c requirements.lock -e '.[dev]'
+	scripts/vendor_static.sh
 	touch $@
 
 install: $(VENV)/.installed
@@ -43,6 +44,7 @@ run: install
 
 bench: install
 	$(BIN)/python bench/registration.py
+	$(BIN)/python bench/toolpath.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .mypy_cache .ruff_cache
