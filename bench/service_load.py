@@ -110,6 +110,11 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--baseline-jobs", type=int, default=12)
     parser.add_argument("--timeout", type=float, default=3600)
+    parser.add_argument("--api-workers", type=int, default=1, help="uvicorn worker processes")
+    parser.add_argument(
+        "--submit-only", action="store_true",
+        help="no compute worker, no baseline: the API's submission latency alone",
+    )  # fmt: skip
     args = parser.parse_args()
     if not DENTAL.is_dir():
         raise SystemExit(f"the real scans are not in {DENTAL}")
@@ -139,8 +144,9 @@ def main() -> int:
                 times = pool.map(engine_job, work)
             return len(work) / (time.perf_counter() - started) * 60, times
 
-        engine_rate_before, engine_times = baseline()
-        print(f"engine alone: {engine_rate_before:.1f} jobs/min", flush=True)
+        if not args.submit_only:
+            engine_rate_before, engine_times = baseline()
+            print(f"engine alone: {engine_rate_before:.1f} jobs/min", flush=True)
 
         redis_port = free_port()
         procs.append(subprocess.Popen(
@@ -166,7 +172,8 @@ def main() -> int:
         log = (tmp / "stack.log").open("wb")
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "uvicorn", "--factory", "services.api.main:app_from_env",
-             "--host", "127.0.0.1", "--port", str(api_port), "--log-level", "warning"],
+             "--host", "127.0.0.1", "--port", str(api_port), "--log-level", "warning",
+             "--workers", str(args.api_workers)],
             env=env, cwd=REPO_ROOT, stdout=log, stderr=subprocess.STDOUT,
         ))  # fmt: skip
         procs.append(subprocess.Popen(
@@ -174,7 +181,7 @@ def main() -> int:
              "compute", "-c", str(args.workers), "--pool", "prefork", "--without-gossip",
              "--without-mingle", "--loglevel", "WARNING"],
             env=env, cwd=REPO_ROOT, stdout=log, stderr=subprocess.STDOUT,
-        ))  # fmt: skip
+        ) if not args.submit_only else subprocess.Popen(["true"]))  # fmt: skip
         wait_port(api_port, 60)
         payloads = [(c[0].read_bytes(), c[1].read_bytes(), c[2]) for c in cases]
         base = f"http://127.0.0.1:{api_port}"
@@ -208,6 +215,11 @@ def main() -> int:
             f"POST p50/p95/p99 {p50:.0f}/{p95:.0f}/{p99:.0f} ms in {submit_wall:.1f} s", flush=True
         )
 
+        if args.submit_only:
+            print(f"| API alone ({args.api_workers} process), {args.clients} clients, "
+                  f"{min(sizes):.1f}-{max(sizes):.1f} MB models | p50 {p50:.0f} / p95 {p95:.0f} "
+                  f"/ p99 {p99:.0f} ms, {len(job_ids) / submit_wall:.1f} POST/s |")  # fmt: skip
+            return 0
         deadline = time.monotonic() + args.timeout
         while True:
             with sessions() as session:
