@@ -6,6 +6,7 @@ scans (noisy trim lines, sigma 0.03 mm): time per stage, total in-process time, 
 memory, success, and the ratio naive / robust. Then the CLI's own start-up.
 
     .venv/bin/python bench/registration.py [--cases 3] [--repeats 3]
+    .venv/bin/python bench/registration.py --voxel-sweep   # why voxel_mm = 0.5
 """
 
 from __future__ import annotations
@@ -122,12 +123,47 @@ def cli_startup(case: DentalCase) -> dict[str, float]:
     return {"help": help_s, "wall": wall, **timings}
 
 
+def voxel_sweep(scans: list) -> None:  # type: ignore[type-arg]
+    """Why voxel_mm = 0.5: 2 noisy cases per scan, robust on all, paper mode on every 4th."""
+    cases = [
+        make_case(
+            mesh,
+            labels,
+            CaseSpec(
+                seed=700 + 10 * s + k, n_model_points=209_705, n_curve_points=826,
+                noise_sigma_mm=NOISE_MM,
+            ),
+        )
+        for k, (mesh, labels) in enumerate(scans)
+        for s in range(2)
+    ]  # fmt: skip
+    print(f"voxel sweep: {len(cases)} noisy 209,705/826 cases; load {os.getloadavg()[0]:.1f}")
+    print(f"{'voxel mm':>8} {'method':<7} {'right':>6} {'median s':>9} {'median cpu s':>12}")
+    for voxel in (0.25, 0.5, 1.0):
+        for method, chosen in (("robust", cases), ("paper", cases[::4])):
+            config = RegistrationConfig(method=method, voxel_mm=voxel)
+            rows = [timed_register(case, config, 1) for case in chosen]
+            print(
+                f"{voxel:>8} {method:<7} {sum(r[2] for r in rows):>3}/{len(rows):<2} "
+                f"{statistics.median(r[0]['total'] for r in rows):>9.3f} "
+                f"{statistics.median(r[0]['cpu'] for r in rows):>12.3f}"
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, default=3, help="scans per case size")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--voxel-sweep",
+        action="store_true",
+        help="instead: right/time of both methods for voxel 0.25, 0.5, 1.0 mm (209,705/826)",
+    )
     args = parser.parse_args()
     scans = [load_scan(p) for p in scan_paths()]
+    if args.voxel_sweep:
+        voxel_sweep(scans)
+        return
     print(
         f"registration benchmark: {args.cases} real scans per size, noise {NOISE_MM} mm, "
         f"median of {args.repeats} runs; numpy {np.__version__}, open3d {o3d.__version__}; "
