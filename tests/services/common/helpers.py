@@ -165,13 +165,14 @@ class WorkerProcess:
         return self.log_path.read_text(errors="replace")[-4000:]
 
 
-def write_case(scan: Path, out_dir: Path, seed: int = 7) -> tuple[Path, Path]:
+def write_case(scan: Path, out_dir: Path, seed: int = 7, **spec: float) -> tuple[Path, Path]:
     """A realistic case from a real scan (the engine's generator): model in the machining frame,
-    trim line in another frame. Returns (model .ply, curve .csv)."""
+    trim line in another frame (``spec``: CaseSpec damage, e.g. noise_sigma_mm). Returns
+    (model .ply, curve .csv)."""
     from aligner_engine import cases, io
 
     mesh, labels = cases.load_scan(scan)
-    case = cases.make_case(mesh, labels, cases.CaseSpec(seed=seed), name=scan.stem)
+    case = cases.make_case(mesh, labels, cases.CaseSpec(seed=seed, **spec), name=scan.stem)  # type: ignore[arg-type]
     out_dir.mkdir(parents=True, exist_ok=True)
     model_path = out_dir / "model.ply"
     curve_path = out_dir / "curve.csv"

@@ -164,3 +164,39 @@ def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> 
         assert b'"event": "job.done"' in body and job_id.encode() in body
     finally:
         receiver.close()
+
+
+def test_an_untrusted_registration_waits_for_review_with_its_path_then_approval_finishes_it(
+    stack: Stack, dental_dir: Path, tmp_path: Path
+) -> None:
+    from tests.services.common.helpers import write_case
+
+    # 8 % outliers on the trim line: the engine's trust check asks for a review.
+    model, curve = write_case(dental_dir / "iosseg_001_upper.ply", tmp_path, outlier_fraction=0.08)
+    job_id = submit(stack, "ORD-REVIEW", model=model, curve=curve)
+    held = wait_end(stack, [job_id], timeout=120)[job_id]
+    assert held["state"] == "needs_review", (held["error"], held["registration_status"])
+    assert held["registration"]["reasons"]
+    assert any(a["name"].endswith(".mod") for a in held["artifacts"])  # the operator sees it
+    approved = stack.client.post(f"/api/v1/jobs/{job_id}/approve", headers=stack.headers)
+    assert approved.status_code == 200, approved.text
+    assert (
+        approved.json()["state"] == "done" and approved.json()["approved_by"] == "operator:line-1"
+    )
+    events = stack.client.get(f"/api/v1/jobs/{job_id}/events", headers=stack.headers).json()
+    assert [e["to_state"] for e in events][-3:] == ["needs_review", "ready", "done"]
+
+
+def test_a_registration_that_finds_no_fit_ends_failed_with_the_reason(
+    stack: Stack, dental_dir: Path, tmp_path: Path
+) -> None:
+    from tests.services.common.helpers import write_case
+
+    model, curve = write_case(
+        dental_dir / "iosseg_001_upper.ply", tmp_path, noise_sigma_mm=0.6, outlier_fraction=0.4
+    )
+    job_id = submit(stack, "ORD-NOFIT", model=model, curve=curve)
+    final = wait_end(stack, [job_id], timeout=120)[job_id]
+    assert final["state"] == "failed" and final["error"]["kind"] == "registration"
+    assert final["error"]["message"].startswith("registration failed: no_fit")
+    assert not any(a["name"].endswith(".mod") for a in final["artifacts"])
