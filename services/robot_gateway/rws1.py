@@ -37,6 +37,9 @@ class Rws1Transport(RwsTransport):
     def _loadmod_url(self, task: str) -> tuple[str, dict[str, str]]:
         return f"/rw/rapid/tasks/{task}", {"action": "loadmod"}
 
+    def _unloadmod_url(self, task: str) -> tuple[str, dict[str, str]]:
+        return f"/rw/rapid/tasks/{task}", {"action": "unloadmod"}
+
     def _modules_url(self, task: str) -> tuple[str, dict[str, str]]:
         return "/rw/rapid/modules", {"task": task}
 

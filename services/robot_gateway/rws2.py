@@ -43,6 +43,9 @@ class Rws2Transport(RwsTransport):
     def _loadmod_url(self, task: str) -> tuple[str, dict[str, str]]:
         return f"/rw/rapid/tasks/{task}/loadmod", {"mastership": "explicit"}
 
+    def _unloadmod_url(self, task: str) -> tuple[str, dict[str, str]]:
+        return f"/rw/rapid/tasks/{task}/unloadmod", {}
+
     def _modules_url(self, task: str) -> tuple[str, dict[str, str]]:
         return f"/rw/rapid/tasks/{task}/modules", {}
 

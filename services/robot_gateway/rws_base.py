@@ -78,6 +78,9 @@ class RwsTransport(ControllerTransport):
     def _loadmod_url(self, task: str) -> tuple[str, dict[str, str]]: ...
 
     @abc.abstractmethod
+    def _unloadmod_url(self, task: str) -> tuple[str, dict[str, str]]: ...
+
+    @abc.abstractmethod
     def _modules_url(self, task: str) -> tuple[str, dict[str, str]]: ...
 
     @abc.abstractmethod
@@ -243,6 +246,11 @@ class RwsTransport(ControllerTransport):
         form = {"modulepath": module_path, "replace": "true" if replace else "false"}
         response = self._request("POST", url, "loadmod", params=params, form=form)
         return f"loadmod {module_path} into {task}: HTTP {response.status_code}"
+
+    def unload_module(self, module: str, task: str) -> str:
+        url, params = self._unloadmod_url(task)
+        response = self._request("POST", url, "unloadmod", params=params, form={"module": module})
+        return f"unloadmod {module} from {task}: HTTP {response.status_code}"
 
     def list_modules(self, task: str) -> list[str]:
         url, params = self._modules_url(task)

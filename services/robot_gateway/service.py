@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from services.common import jobs
@@ -276,6 +277,24 @@ def controller_lock(
     return lambda: file_controller_lock(directory, controller, settings.lock_wait_s)
 
 
+def gateway_module_names(session: Session, controller_id: int) -> frozenset[str]:
+    """Main modules this gateway put on the controller (its ``ok`` upload records): the only
+    ones, with their parts, it may unload to make room for another job's module."""
+    # A query on upload records; here rather than in the shared uploads repository (another
+    # team's file) until it moves there.
+    remote_paths = session.scalars(
+        select(Upload.remote_path)
+        .where(Upload.controller_id == controller_id, Upload.result == "ok")
+        .distinct()
+    )
+    names = set()
+    for remote_path in remote_paths:
+        base = (remote_path or "").rsplit("/", 1)[-1]
+        if base.endswith(paths.MODULE_EXTENSION):
+            names.add(base[: -len(paths.MODULE_EXTENSION)])
+    return frozenset(names)
+
+
 def record_attempt(
     session: Session, job_id: str, controller_id: int, record: AttemptRecord
 ) -> Upload:
@@ -331,6 +350,8 @@ def send_job(
                 remote_dir=controller.remote_dir,
                 rapid_task=controller.rapid_task,
                 load=controller.load_after_upload,
+                owned_module_prefix=settings.owned_module_prefix,
+                owned_modules=gateway_module_names(session, controller.id),
             )
             endpoint = endpoint_of(controller)
         except (NotEligibleError, ControllerError, ValueError) as exc:

@@ -28,6 +28,11 @@ class GatewaySettings(BaseServiceSettings):
     lock_redis_url: str | None = None
     lock_ttl_s: float = Field(default=900.0, gt=0)  # a crashed holder frees it after this
     lock_wait_s: float = Field(default=60.0, ge=0)
+    # Before loading a job's module, the gateway unloads from the task the modules it loaded
+    # there for earlier jobs (each has a global PROC main: two would clash). Only names with
+    # this prefix (the RAPID writer's TRIM_<job>) that are also in its upload records, and
+    # their parts; "" = never unload anything.
+    owned_module_prefix: str = Field(default="TRIM_", pattern=r"^([A-Za-z][A-Za-z0-9_]*)?$")
 
     @property
     def redis_lock_url(self) -> str | None:

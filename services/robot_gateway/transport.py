@@ -215,5 +215,9 @@ class ControllerTransport(abc.ABC):
         """Load the module file into ``task``; returns the controller's answer (for the record)."""
         raise NotSupported(f"{self.protocol} cannot load modules")
 
+    def unload_module(self, module: str, task: str) -> str:
+        """Unload a module from ``task`` (mastership held); returns the controller's answer."""
+        raise NotSupported(f"{self.protocol} cannot unload modules")
+
     def list_modules(self, task: str) -> list[str]:
         raise NotSupported(f"{self.protocol} cannot list modules")

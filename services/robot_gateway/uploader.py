@@ -7,7 +7,9 @@ One attempt:
   4. delete an older ``NAME.mod`` if there is one, rename the temporary file into place,
      read the final file back and compare again;
   5. with loading enabled (RWS): check RAPID execution is stopped (never load over a running
-     program: ``busy``), take mastership, ``loadmod`` with replace, release mastership always.
+     program: ``busy``), read the task's module list, take mastership, ``unloadmod`` the
+     modules this gateway loaded there for other jobs (each job's module has its own global
+     ``PROC main``: two in one task clash), ``loadmod`` with replace, release mastership always.
 On any failure the temporary file is deleted when the connection still allows it; a later
 attempt overwrites it in any case, so the final name only ever holds a verified module.
 
@@ -21,8 +23,9 @@ import contextlib
 import datetime as dt
 import hashlib
 import random
+import re
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any
@@ -59,13 +62,38 @@ class RetryPolicy:
 
 @dataclass(frozen=True)
 class UploadTarget:
-    """Where a module goes on one controller (from its record)."""
+    """Where a module goes on one controller (from its record).
+
+    owned_module_prefix, owned_modules : which modules loaded in the task are this gateway's
+        own, to unload before loading another job's module (see :func:`is_gateway_module`);
+        an empty prefix unloads nothing.
+    """
 
     controller: str
     protocol: str
     remote_dir: str
     rapid_task: str = "T_ROB1"
     load: bool = False
+    owned_module_prefix: str = ""
+    owned_modules: frozenset[str] = frozenset()
+
+
+_PART_SUFFIX = re.compile(r"_P\d\d")  # the RAPID writer's part modules: <main>_P01, ...
+
+
+def is_gateway_module(name: str, prefix: str, owned_mains: Iterable[str]) -> bool:
+    """True for a loaded module this gateway may unload: its name starts with ``prefix`` AND
+    it is one of ``owned_mains`` (main modules the gateway loaded, from its upload records) or
+    a part ``<main>_Pnn`` of one (the main loads its parts itself and may have been stopped
+    before unloading them). Anything else (system modules, a person's module, even one named
+    with the prefix) is never touched. RAPID names are case-insensitive."""
+    upper = name.upper()
+    if not prefix or not upper.startswith(prefix.upper()):
+        return False
+    mains = {main.upper() for main in owned_mains}
+    if upper in mains:
+        return True
+    return _PART_SUFFIX.fullmatch(upper[-4:]) is not None and upper[:-4] in mains
 
 
 @dataclass
@@ -159,9 +187,13 @@ def _put_verified(transport: ControllerTransport, remote_dir: str, file: Prepare
 
 
 def _one_attempt(
-    transport: ControllerTransport, target: UploadTarget, files: Sequence[PreparedFile]
-) -> str | None:
-    """Steps 1-5 on an open transport; returns the controller's load answer (or None).
+    transport: ControllerTransport,
+    target: UploadTarget,
+    files: Sequence[PreparedFile],
+    answers: list[str],
+) -> None:
+    """Steps 1-5 on an open transport; the controller's unload/load answers go to ``answers``
+    (also when a later step fails, so the record says what was unloaded).
 
     Part modules go first and the main module last, so the main never names a part that is
     not there yet; only the main is loaded (it loads its parts itself).
@@ -172,15 +204,27 @@ def _one_attempt(
     for file in [*files[1:], files[0]]:
         _put_verified(transport, remote_dir, file)
     if not target.load:
-        return None
+        return
     if not transport.can_load:
         raise NotSupported(f"{transport.protocol} cannot load modules; turn loading off")
     state = transport.execution_state()
     if state != "stopped":
         raise Busy(f"RAPID execution is {state}; not loading over a running program")
+    main = files[0].name
+    stale = []
+    if target.owned_module_prefix:
+        # The module being loaded is replaced by loadmod itself; only other jobs' go.
+        stale = [
+            name
+            for name in transport.list_modules(target.rapid_task)
+            if name.upper() != main.upper()
+            and is_gateway_module(name, target.owned_module_prefix, {*target.owned_modules, main})
+        ]
     transport.request_mastership()
     try:
-        return transport.load_module(files[0].final_path, target.rapid_task, replace=True)
+        for name in stale:
+            answers.append(transport.unload_module(name, target.rapid_task))
+        answers.append(transport.load_module(files[0].final_path, target.rapid_task, replace=True))
     finally:
         with contextlib.suppress(TransportError):
             transport.release_mastership()
@@ -228,13 +272,15 @@ def upload_modules(
         )
         start = time.perf_counter()
         error: TransportError | None = None
+        answers: list[str] = []
         try:
             with lock():
                 transport = connect()
                 with transport:
-                    record.controller_answer = _one_attempt(transport, target, files)
+                    _one_attempt(transport, target, files, answers)
         except TransportError as exc:
             error = exc
+        record.controller_answer = "; ".join(answers) or None
         record.duration_s = time.perf_counter() - start
         if error is None:
             record.result = "ok"

@@ -428,15 +428,10 @@ class _Handler(BaseHTTPRequestHandler):
                 controller.load_module(session, modulepath, task, form.get("replace") == "true")
                 self._reply(204)
             elif self.command == "POST" and action == "unloadmod":
-                with controller.lock:
-                    if controller.mastership_holder != session:
-                        raise MockRejection(
-                            400,
-                            controller.codes["mastership_required"],
-                            "Rapid Mastership Required",
-                        )
-                    if controller.modules.get(task, {}).pop(form.get("module", ""), None) is None:
-                        raise MockRejection(404, controller.codes["file_missing"], "no such module")
+                module = form.get("module", "")
+                if not module:
+                    raise MockRejection(400, controller.codes["bad_request"], "module missing")
+                controller.unload_module(session, module, task)
                 self._reply(204)
             else:
                 raise MockRejection(400, controller.codes["bad_request"], f"bad request on {path}")
@@ -464,10 +459,17 @@ class _Handler(BaseHTTPRequestHandler):
     def _modules(self, query: dict[str, list[str]], task: str) -> None:
         if task not in self.controller.modules:
             raise MockRejection(404, self.controller.codes["bad_request"], f"no task {task}")
-        items = [
-            {"_type": "rap-module-info-li", "_title": name, "name": name, "type": "ProgMod"}
-            for name in sorted(self.controller.modules[task])
-        ]
+        controller = self.controller
+        with controller.lock:
+            items = [
+                {
+                    "_type": "rap-module-info-li",
+                    "_title": name,
+                    "name": name,
+                    "type": controller.module_type(task, name),
+                }
+                for name in sorted(controller.modules[task])
+            ]
         self._reply_state(query, items)
 
 

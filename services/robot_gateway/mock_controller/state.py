@@ -7,6 +7,7 @@ the scriptable faults.
 
 from __future__ import annotations
 
+import functools
 import re
 import threading
 from dataclasses import dataclass, field
@@ -24,9 +25,30 @@ DEFAULT_CODES = {
     "program_running": -1073400005,
     "disk_full": -1073400006,
     "bad_request": -1073400007,
+    "ambiguous_name": -1073400008,
 }
 
 _MODULE_HEADER = re.compile(r"^\s*MODULE\s+([A-Za-z][A-Za-z0-9_]*)", re.MULTILINE)
+# The checker returns routine names without their scope; LOCAL ones are found here.
+_LOCAL_PROC = re.compile(r"^\s*LOCAL\s+PROC\s+([A-Za-z][A-Za-z0-9_]*)", re.MULTILINE | re.I)
+
+
+@functools.lru_cache(maxsize=64)
+def global_symbols(text: str) -> frozenset[str]:
+    """Upper-cased names a module declares task-wide: its global routines and global CONST/VAR
+    data. Two such names in one task are ambiguous (RAPID names are case-insensitive); PERS
+    data is shared by name across modules, so it does not clash. Raises RapidSyntaxError."""
+    from aligner_engine.rapid.checker import check_module
+
+    checked = check_module(text)
+    local = {name.upper() for name in _LOCAL_PROC.findall(text)}
+    routines = {name.upper() for name in checked.routines} - local
+    data = {
+        d.name.upper()
+        for d in checked.declarations
+        if d.scope == "" and d.storage in ("CONST", "VAR")
+    }
+    return frozenset(routines | data)
 
 
 class MockRejection(Exception):  # noqa: N818 (a refusal, not a bug)
@@ -76,6 +98,7 @@ class MockController:
         self.mastership_holder: str | None = None
         self.rmmp_granted: set[str] = set()  # sessions the pendant user granted RMMP
         self.modules: dict[str, dict[str, str]] = {task: {} for task in self.tasks}
+        self.system_modules: set[tuple[str, str]] = set()  # (task, name) listed as SysMod
         self.events: list[tuple[str, ...]] = []  # what clients did, for tests
 
     # --- faults -----------------------------------------------------------------------------
@@ -140,9 +163,10 @@ class MockController:
                 self.mastership_holder = None
 
     def load_module(self, client: str, module_path: str, task: str, replace: bool) -> str:
-        """``loadmod``: mastership held, program stopped, file there, RAPID checker passes."""
+        """``loadmod``: mastership held, program stopped, file there, RAPID checker passes, no
+        global name that another module of the task declares."""
         # The project's checker (issue 3); no stand-in: without it loadmod cannot work.
-        from aligner_engine.rapid.checker import RapidSyntaxError, check_module
+        from aligner_engine.rapid.checker import RapidSyntaxError
 
         with self.lock:
             if task not in self.modules:
@@ -162,7 +186,7 @@ class MockController:
                 )
             text = path.read_text(encoding="utf-8", errors="replace")
             try:
-                check_module(text)
+                global_symbols(text)  # runs the checker
             except RapidSyntaxError as exc:
                 self.record("loadmod_rejected", task, module_path)
                 raise MockRejection(
@@ -176,6 +200,65 @@ class MockController:
                 raise MockRejection(
                     400, self.codes["module_exists"], f"module {name} is already loaded"
                 )
+            self._refuse_ambiguous_names(task, name, text, module_path)
             self.modules[task][name] = text
             self.record("loadmod", task, module_path, name)
             return name
+
+    def _refuse_ambiguous_names(self, task: str, name: str, text: str, module_path: str) -> None:
+        """A global name of the new module already declared by another module of the task:
+        the controller cannot link the task, so loadmod is refused [DOC 1.4: 400 + code; the
+        code and message are UNVERIFIED]. The module it replaces (same name) does not count."""
+        new = global_symbols(text)
+        for other, other_text in sorted(self.modules[task].items()):
+            if other.upper() == name.upper():
+                continue
+            clash = sorted(new & global_symbols(other_text))
+            if clash:
+                self.record("loadmod_rejected", task, module_path)
+                raise MockRejection(
+                    400,
+                    self.codes["ambiguous_name"],
+                    f"ambiguous name {clash[0]} in {module_path}: already declared global in "
+                    f"module {other} of task {task}",
+                )
+
+    def unload_module(self, client: str, module: str, task: str) -> None:
+        """``unloadmod``: mastership held, program stopped, module loaded in the task."""
+        with self.lock:
+            if task not in self.modules:
+                raise MockRejection(404, self.codes["bad_request"], f"no task {task}")
+            if self.mastership_holder != client:
+                raise MockRejection(
+                    400, self.codes["mastership_required"], "Rapid Mastership Required"
+                )
+            if self.execution_state == "running":
+                raise MockRejection(
+                    400, self.codes["program_running"], "RAPID execution is running"
+                )
+            if self.modules[task].pop(module, None) is None:
+                raise MockRejection(
+                    404, self.codes["file_missing"], f"no module {module} in task {task}"
+                )
+            self.system_modules.discard((task, module))
+            self.record("unloadmod", task, module)
+
+    def preload(self, task: str, text: str, system: bool = False) -> str:
+        """Put a module into a task as a person or the system would (pendant, RobotStudio,
+        system modules at start-up): checked, without mastership. Returns its name.
+
+        system : list it as ``SysMod`` (a flag here: the project's checker does not accept the
+            ``(SYSMODULE, ...)`` attribute list of real system modules yet)."""
+        global_symbols(text)  # must pass the checker like anything the task holds
+        match = _MODULE_HEADER.search(text)
+        if match is None:
+            raise ValueError("no MODULE header")
+        name = match.group(1)
+        with self.lock:
+            self.modules[task][name] = text
+            if system:
+                self.system_modules.add((task, name))
+        return name
+
+    def module_type(self, task: str, name: str) -> str:
+        return "SysMod" if (task, name) in self.system_modules else "ProgMod"

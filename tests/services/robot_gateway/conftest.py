@@ -42,6 +42,12 @@ BROKEN_MODULE = """MODULE JOB42
 ENDMODULE
 """
 
+
+def job_module(name: str, routine: str = "main") -> str:
+    """VALID_MODULE as module ``name`` with one routine (``PROC main()`` like every job's)."""
+    return VALID_MODULE.replace("JOB42", name).replace("PROC main()", f"PROC {routine}()")
+
+
 # No real waiting in tests; the delays asked for are recorded instead.
 FAST_RETRY = RetryPolicy(max_attempts=4, base_delay_s=0.5, max_delay_s=4.0)
 

@@ -26,6 +26,7 @@ from tests.services.robot_gateway.conftest import (
     FAST_RETRY,
     VALID_MODULE,
     Rig,
+    job_module,
 )
 
 
@@ -218,6 +219,165 @@ def test_rws_answers_xhtml_by_default_and_json_on_request(rws_rig: Rig) -> None:
         items = doc["_embedded"]["_state"] if rws_rig.protocol == "rws1" else doc["state"]
         assert items[0]["ctrlexecstate"] == "stopped"
     assert isinstance(plain, httpx.Response)
+
+
+# --- one job after another in the same task ---------------------------------------------------
+# Every job's module has its own global PROC main; a task cannot hold two. The gateway unloads
+# the modules it loaded for earlier jobs (prefix AND upload records) and nothing else.
+SYSTEM_MODULE = """MODULE BASE
+  PROC base_helper()
+    TPWrite "base";
+  ENDPROC
+ENDMODULE
+"""
+FOREIGN_MAIN = """MODULE USERMAIN
+  ! a person's program loaded at the pendant: also a global PROC main
+  PROC main()
+    TPWrite "user";
+  ENDPROC
+ENDMODULE
+"""
+
+
+def split_job(name: str) -> list[tuple[str, str]]:
+    """A main module plus one part, as the RAPID writer lays out a long program."""
+    return [(name, job_module(name)), (f"{name}_P01", job_module(f"{name}_P01", f"{name}_R01"))]
+
+
+def send_job(
+    rig: Rig, modules: list[tuple[str, str]], owned: set[str], records: list | None = None
+) -> UploadOutcome:
+    from dataclasses import replace
+
+    from services.robot_gateway.uploader import upload_modules
+
+    target = replace(rig.target(True), owned_module_prefix="TRIM_", owned_modules=frozenset(owned))
+    return upload_modules(
+        rig.connect, target, modules, policy=FAST_RETRY, sleep=lambda s: None,
+        on_attempt=None if records is None else records.append,
+    )  # fmt: skip
+
+
+def test_rws_two_jobs_in_a_row_the_second_replaces_the_first(rws_rig: Rig) -> None:
+    controller = rws_rig.controller
+    # Modules the gateway must leave alone: a system module, a person's module, and one that
+    # has the prefix but is not in the gateway's upload records.
+    controller.preload("T_ROB1", SYSTEM_MODULE, system=True)
+    controller.preload("T_ROB1", job_module("USERTOOLS", "user_tool"))
+    controller.preload("T_ROB1", job_module("TRIM_TOOLS", "trim_tool"))
+    untouched = {"BASE", "USERTOOLS", "TRIM_TOOLS"}
+
+    first = send_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set())
+    assert first.ok, first.error
+    assert set(controller.modules["T_ROB1"]) == untouched | {"TRIM_A"}
+    assert "unloadmod" not in (first.attempts[0].controller_answer or "")
+
+    records: list = []
+    second = send_job(rws_rig, [("TRIM_B", job_module("TRIM_B"))], {"TRIM_A"}, records)
+    assert second.ok and second.loaded, second.error
+    assert set(controller.modules["T_ROB1"]) == untouched | {"TRIM_B"}
+    [record] = records
+    assert record.controller_answer is not None
+    assert record.controller_answer.startswith("unloadmod TRIM_A from T_ROB1: HTTP 204; ")
+    assert "loadmod $home/trim/TRIM_B.mod into T_ROB1" in record.controller_answer
+    assert controller.mastership_holder is None
+    kinds = [event[0] for event in controller.events]
+    last_request = len(kinds) - 1 - kinds[::-1].index("mastership_request")
+    assert kinds[last_request:] == ["mastership_request", "unloadmod", "loadmod",
+                                    "mastership_release"]  # fmt: skip
+    assert [e for e in controller.events if e[0] == "unloadmod"] == [
+        ("unloadmod", "T_ROB1", "TRIM_A")
+    ]
+    with rws_rig.connect() as transport:
+        assert transport.list_modules("T_ROB1") == sorted(untouched | {"TRIM_B"})
+    # Both files stay on the controller's disk; only the task changed.
+    assert {"TRIM_A.mod", "TRIM_B.mod"} <= {p.name for p in rws_rig.home_subdir.iterdir()}
+
+
+def test_rws_same_job_again_is_replaced_not_unloaded(rws_rig: Rig) -> None:
+    assert send_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set()).ok
+    again = send_job(rws_rig, [("TRIM_A", job_module("TRIM_A", "main2"))], owned={"TRIM_A"})
+    assert again.ok, again.error
+    assert "PROC main2()" in rws_rig.controller.modules["T_ROB1"]["TRIM_A"]
+    assert "unloadmod" not in [event[0] for event in rws_rig.controller.events]
+
+
+def test_rws_split_programs_in_a_row_unload_the_old_main_and_its_parts(rws_rig: Rig) -> None:
+    controller = rws_rig.controller
+    first = send_job(rws_rig, split_job("TRIM_A"), owned=set())
+    assert first.ok, first.error
+    assert set(controller.modules["T_ROB1"]) == {"TRIM_A"}  # the main loads its parts itself
+    # TRIM_A ran and was stopped before its own UnLoad: its part is still in the task.
+    controller.preload("T_ROB1", (rws_rig.home_subdir / "TRIM_A_P01.mod").read_text())
+
+    second = send_job(rws_rig, split_job("TRIM_B"), owned={"TRIM_A"})
+    assert second.ok, second.error
+    assert set(controller.modules["T_ROB1"]) == {"TRIM_B"}
+    answer = second.attempts[0].controller_answer or ""
+    assert "unloadmod TRIM_A from" in answer and "unloadmod TRIM_A_P01 from" in answer
+    assert (rws_rig.home_subdir / "TRIM_B_P01.mod").read_text() == split_job("TRIM_B")[1][1]
+    assert controller.mastership_holder is None
+
+
+def test_rws_refuses_a_module_clashing_with_a_foreign_one_the_gateway_keeps(
+    rws_rig: Rig,
+) -> None:
+    controller = rws_rig.controller
+    controller.codes["ambiguous_name"] = -1073499999  # UNVERIFIED code: whatever it is, kept
+    controller.preload("T_ROB1", FOREIGN_MAIN)
+    records: list = []
+    outcome = send_job(rws_rig, [("TRIM_B", job_module("TRIM_B"))], {"TRIM_A"}, records)
+    assert not outcome.ok and outcome.error_kind == "rejected"
+    assert "(-1073499999)" in (outcome.error or "")
+    assert "MAIN" in (outcome.error or "") and "USERMAIN" in (outcome.error or "")
+    [record] = records  # rejected: one attempt, recorded, not retried
+    assert (record.result, record.error_kind) == ("failed", "rejected")
+    assert record.error == outcome.error
+    assert controller.mastership_holder is None  # released after the refusal
+    assert set(controller.modules["T_ROB1"]) == {"USERMAIN"}  # the foreign module stays
+    assert "unloadmod" not in [event[0] for event in controller.events]
+
+    # The transport's typed error carries the controller's code and message.
+    with rws_rig.connect() as transport:
+        transport.request_mastership()
+        try:
+            with pytest.raises(Rejected) as refused:
+                transport.load_module(f"{rws_rig.remote_dir}/TRIM_B.mod", "T_ROB1")
+        finally:
+            transport.release_mastership()
+    assert refused.value.code == "-1073499999"
+    assert refused.value.controller_message.startswith("ambiguous name MAIN in ")
+    assert "USERMAIN" in refused.value.controller_message
+
+
+def test_rws_unloadmod_needs_mastership_and_a_loaded_module(rws_rig: Rig) -> None:
+    rws_rig.controller.preload("T_ROB1", job_module("TRIM_A"))
+    with rws_rig.connect() as transport:
+        with pytest.raises(Rejected) as no_mastership:
+            transport.unload_module("TRIM_A", "T_ROB1")
+        assert no_mastership.value.code == str(rws_rig.controller.codes["mastership_required"])
+        transport.request_mastership()
+        try:
+            with pytest.raises(Rejected, match="no module NOPE"):
+                transport.unload_module("NOPE", "T_ROB1")
+            assert "HTTP 204" in transport.unload_module("TRIM_A", "T_ROB1")
+        finally:
+            transport.release_mastership()
+    assert rws_rig.controller.modules["T_ROB1"] == {}
+
+
+def test_gateway_modules_are_recognised_by_prefix_and_records_only() -> None:
+    from services.robot_gateway.uploader import is_gateway_module
+
+    owned = {"TRIM_A"}
+    assert is_gateway_module("TRIM_A", "TRIM_", owned)
+    assert is_gateway_module("trim_a", "TRIM_", owned)  # RAPID names ignore case
+    assert is_gateway_module("TRIM_A_P07", "TRIM_", owned)
+    assert not is_gateway_module("TRIM_A_P7", "TRIM_", owned)
+    assert not is_gateway_module("TRIM_AB", "TRIM_", owned)
+    assert not is_gateway_module("TRIM_TOOLS", "TRIM_", owned)  # prefix, but not ours
+    assert not is_gateway_module("USER", "TRIM_", {"USER"})  # ours by record, not by prefix
+    assert not is_gateway_module("TRIM_A", "", owned)  # no prefix: never unload
 
 
 def test_load_on_a_file_only_protocol_fails_clearly(file_rig: Rig) -> None:

@@ -31,7 +31,9 @@ def lock_url(redis_url: str) -> Iterator[str]:
 
 
 def module(name: str) -> str:
-    return f'MODULE {name}\n  PROC main()\n    TPWrite "{name}";\n  ENDPROC\nENDMODULE\n'
+    # Its own routine name: three modules with a global PROC main could not share the task
+    # (the gateway's unloading of earlier jobs is tested in test_contract.py).
+    return f'MODULE {name}\n  PROC {name}_main()\n    TPWrite "{name}";\n  ENDPROC\nENDMODULE\n'
 
 
 def intervals_on(rig: Rig, names: list[str], lock: Callable[[], AbstractContextManager[object]]):  # type: ignore[no-untyped-def]

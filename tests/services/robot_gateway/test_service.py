@@ -28,6 +28,7 @@ from tests.services.robot_gateway.conftest import (
     USERNAME,
     VALID_MODULE,
     Rig,
+    job_module,
     start_rig,
 )
 from tests.services.robot_gateway.jobflow import add_controller, make_job
@@ -96,6 +97,47 @@ def test_ok_job_ends_on_the_controller_with_its_upload_record(
     events_before = len(cell.controller.events)
     assert send(sessions, store, gateway_settings, job.id)[0] == "refused"
     assert len(cell.controller.events) == events_before
+
+
+def test_jobs_in_a_row_replace_each_other_in_the_task(
+    sessions: sessionmaker[Session],  # noqa: F811
+    store: LocalArtifactStore,  # noqa: F811
+    gateway_settings: GatewaySettings,
+    tmp_path: Path,
+    creds: None,
+) -> None:
+    """Which modules are the gateway's comes from its upload records: the first job's module
+    is unloaded for the second; a prefixed module it never loaded stays."""
+    rig = start_rig("rws1", tmp_path / "c1")
+    try:
+        register(sessions, rig)
+        rig.controller.preload("T_ROB1", job_module("TRIM_TOOLS", "trim_tool"))
+        first = make_job(sessions, store, controller="cell-a",
+                         modules={"TRIM_A": job_module("TRIM_A")}, order_id="ORD-A")  # fmt: skip
+        assert send(sessions, store, gateway_settings, first.id)[0] == "done"
+        second = make_job(sessions, store, controller="cell-a",
+                          modules={"TRIM_B": job_module("TRIM_B")}, order_id="ORD-B")  # fmt: skip
+        assert send(sessions, store, gateway_settings, second.id)[0] == "done"
+        assert set(rig.controller.modules["T_ROB1"]) == {"TRIM_TOOLS", "TRIM_B"}
+        with sessions() as session:
+            [row] = uploads_repo.for_job(session, second.id)
+            assert (row.controller_answer or "").startswith("unloadmod TRIM_A from T_ROB1")
+            controller_id = row.controller_id
+            assert service.gateway_module_names(session, controller_id) == {"TRIM_A", "TRIM_B"}
+
+        # With no prefix the gateway unloads nothing: the controller refuses the clash.
+        no_unload = gateway_settings.model_copy(update={"owned_module_prefix": ""})
+        third = make_job(sessions, store, controller="cell-a",
+                         modules={"TRIM_C": job_module("TRIM_C")}, order_id="ORD-C")  # fmt: skip
+        assert send(sessions, store, no_unload, third.id)[0] == "failed"
+        assert set(rig.controller.modules["T_ROB1"]) == {"TRIM_TOOLS", "TRIM_B"}
+        assert rig.controller.mastership_holder is None
+        with sessions() as session:
+            [row] = uploads_repo.for_job(session, third.id)
+            assert (row.result, row.error_kind) == ("failed", "rejected")
+            assert "ambiguous name MAIN" in (row.error or "") and "TRIM_B" in (row.error or "")
+    finally:
+        rig.server.stop()  # type: ignore[attr-defined]
 
 
 def test_unreviewed_and_failed_jobs_never_reach_the_robot(
