@@ -350,6 +350,21 @@ def test_rws_refuses_a_module_clashing_with_a_foreign_one_the_gateway_keeps(
     assert "USERMAIN" in refused.value.controller_message
 
 
+def test_rws_unload_before_a_refused_load_is_in_the_record(rws_rig: Rig) -> None:
+    # The old module has to go before the new one can be loaded; when the controller then
+    # refuses the new one, the record says the task lost the old one.
+    assert send_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set()).ok
+    broken = BROKEN_MODULE.replace("JOB42", "TRIM_B")
+    records: list = []
+    outcome = send_job(rws_rig, [("TRIM_B", broken)], {"TRIM_A"}, records)
+    assert not outcome.ok and outcome.error_kind == "rejected"
+    [record] = records
+    assert record.controller_answer == "unloadmod TRIM_A from T_ROB1: HTTP 204"
+    assert str(rws_rig.controller.codes["syntax_error"]) in (record.error or "")
+    assert rws_rig.controller.modules["T_ROB1"] == {}
+    assert rws_rig.controller.mastership_holder is None
+
+
 def test_rws_unloadmod_needs_mastership_and_a_loaded_module(rws_rig: Rig) -> None:
     rws_rig.controller.preload("T_ROB1", job_module("TRIM_A"))
     with rws_rig.connect() as transport:
