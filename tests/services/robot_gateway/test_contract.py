@@ -244,7 +244,7 @@ def split_job(name: str) -> list[tuple[str, str]]:
     return [(name, job_module(name)), (f"{name}_P01", job_module(f"{name}_P01", f"{name}_R01"))]
 
 
-def send_job(
+def upload_job(
     rig: Rig, modules: list[tuple[str, str]], owned: set[str], records: list | None = None
 ) -> UploadOutcome:
     from dataclasses import replace
@@ -267,13 +267,13 @@ def test_rws_two_jobs_in_a_row_the_second_replaces_the_first(rws_rig: Rig) -> No
     controller.preload("T_ROB1", job_module("TRIM_TOOLS", "trim_tool"))
     untouched = {"BASE", "USERTOOLS", "TRIM_TOOLS"}
 
-    first = send_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set())
+    first = upload_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set())
     assert first.ok, first.error
     assert set(controller.modules["T_ROB1"]) == untouched | {"TRIM_A"}
     assert "unloadmod" not in (first.attempts[0].controller_answer or "")
 
     records: list = []
-    second = send_job(rws_rig, [("TRIM_B", job_module("TRIM_B"))], {"TRIM_A"}, records)
+    second = upload_job(rws_rig, [("TRIM_B", job_module("TRIM_B"))], {"TRIM_A"}, records)
     assert second.ok and second.loaded, second.error
     assert set(controller.modules["T_ROB1"]) == untouched | {"TRIM_B"}
     [record] = records
@@ -295,8 +295,8 @@ def test_rws_two_jobs_in_a_row_the_second_replaces_the_first(rws_rig: Rig) -> No
 
 
 def test_rws_same_job_again_is_replaced_not_unloaded(rws_rig: Rig) -> None:
-    assert send_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set()).ok
-    again = send_job(rws_rig, [("TRIM_A", job_module("TRIM_A", "main2"))], owned={"TRIM_A"})
+    assert upload_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set()).ok
+    again = upload_job(rws_rig, [("TRIM_A", job_module("TRIM_A", "main2"))], owned={"TRIM_A"})
     assert again.ok, again.error
     assert "PROC main2()" in rws_rig.controller.modules["T_ROB1"]["TRIM_A"]
     assert "unloadmod" not in [event[0] for event in rws_rig.controller.events]
@@ -304,13 +304,13 @@ def test_rws_same_job_again_is_replaced_not_unloaded(rws_rig: Rig) -> None:
 
 def test_rws_split_programs_in_a_row_unload_the_old_main_and_its_parts(rws_rig: Rig) -> None:
     controller = rws_rig.controller
-    first = send_job(rws_rig, split_job("TRIM_A"), owned=set())
+    first = upload_job(rws_rig, split_job("TRIM_A"), owned=set())
     assert first.ok, first.error
     assert set(controller.modules["T_ROB1"]) == {"TRIM_A"}  # the main loads its parts itself
     # TRIM_A ran and was stopped before its own UnLoad: its part is still in the task.
     controller.preload("T_ROB1", (rws_rig.home_subdir / "TRIM_A_P01.mod").read_text())
 
-    second = send_job(rws_rig, split_job("TRIM_B"), owned={"TRIM_A"})
+    second = upload_job(rws_rig, split_job("TRIM_B"), owned={"TRIM_A"})
     assert second.ok, second.error
     assert set(controller.modules["T_ROB1"]) == {"TRIM_B"}
     answer = second.attempts[0].controller_answer or ""
@@ -326,7 +326,7 @@ def test_rws_refuses_a_module_clashing_with_a_foreign_one_the_gateway_keeps(
     controller.codes["ambiguous_name"] = -1073499999  # UNVERIFIED code: whatever it is, kept
     controller.preload("T_ROB1", FOREIGN_MAIN)
     records: list = []
-    outcome = send_job(rws_rig, [("TRIM_B", job_module("TRIM_B"))], {"TRIM_A"}, records)
+    outcome = upload_job(rws_rig, [("TRIM_B", job_module("TRIM_B"))], {"TRIM_A"}, records)
     assert not outcome.ok and outcome.error_kind == "rejected"
     assert "(-1073499999)" in (outcome.error or "")
     assert "MAIN" in (outcome.error or "") and "USERMAIN" in (outcome.error or "")
@@ -353,10 +353,10 @@ def test_rws_refuses_a_module_clashing_with_a_foreign_one_the_gateway_keeps(
 def test_rws_unload_before_a_refused_load_is_in_the_record(rws_rig: Rig) -> None:
     # The old module has to go before the new one can be loaded; when the controller then
     # refuses the new one, the record says the task lost the old one.
-    assert send_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set()).ok
+    assert upload_job(rws_rig, [("TRIM_A", job_module("TRIM_A"))], owned=set()).ok
     broken = BROKEN_MODULE.replace("JOB42", "TRIM_B")
     records: list = []
-    outcome = send_job(rws_rig, [("TRIM_B", broken)], {"TRIM_A"}, records)
+    outcome = upload_job(rws_rig, [("TRIM_B", broken)], {"TRIM_A"}, records)
     assert not outcome.ok and outcome.error_kind == "rejected"
     [record] = records
     assert record.controller_answer == "unloadmod TRIM_A from T_ROB1: HTTP 204"
