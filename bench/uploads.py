@@ -80,6 +80,8 @@ def upload_one(mock: MockProcess, i: int, lines: int, lock_dir: Path) -> tuple[f
     target = UploadTarget(
         controller=f"bench-{mock.protocol}", protocol=mock.protocol,
         remote_dir=REMOTE_DIRS[mock.protocol], load=cls.can_load,
+        # Every bench module has its own PROC main: the gateway unloads the earlier ones.
+        owned_module_prefix="B", owned_modules=frozenset(f"B{k:04d}" for k in range(i)),
     )  # fmt: skip
     name = f"B{i:04d}"
     start = time.perf_counter()

@@ -419,7 +419,11 @@ def check_module(
     if p.is_op("("):
         p.advance()
         while True:
-            attr = p.identifier("module attribute")
+            # SYSMODULE, NOVIEW, ... are reserved words, so read the word token as it is.
+            attr = p.tok
+            if attr.kind != "id":
+                raise p.error(f"expected a module attribute, found {p.describe(attr)}")
+            p.advance()
             if attr.text.upper() not in ("SYSMODULE", "NOVIEW", "NOSTEPIN", "VIEWONLY", "READONLY"):
                 raise p.error(f"unknown module attribute {attr.text!r}", attr)
             if p.is_op(","):

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from services.common import jobs
@@ -280,16 +279,9 @@ def controller_lock(
 def gateway_module_names(session: Session, controller_id: int) -> frozenset[str]:
     """Main modules this gateway put on the controller (its ``ok`` upload records): the only
     ones, with their parts, it may unload to make room for another job's module."""
-    # A query on upload records; here rather than in the shared uploads repository (another
-    # team's file) until it moves there.
-    remote_paths = session.scalars(
-        select(Upload.remote_path)
-        .where(Upload.controller_id == controller_id, Upload.result == "ok")
-        .distinct()
-    )
     names = set()
-    for remote_path in remote_paths:
-        base = (remote_path or "").rsplit("/", 1)[-1]
+    for remote_path in uploads_repo.ok_remote_paths(session, controller_id):
+        base = remote_path.rsplit("/", 1)[-1]
         if base.endswith(paths.MODULE_EXTENSION):
             names.add(base[: -len(paths.MODULE_EXTENSION)])
     return frozenset(names)

@@ -21,3 +21,16 @@ def for_controller(session: Session, controller_id: int, limit: int = 100) -> li
             .limit(limit)
         )
     )
+
+
+def ok_remote_paths(session: Session, controller_id: int) -> list[str]:
+    """Distinct remote paths of this controller's successful uploads."""
+    return [
+        path
+        for path in session.scalars(
+            select(Upload.remote_path)
+            .where(Upload.controller_id == controller_id, Upload.result == "ok")
+            .distinct()
+        )
+        if path
+    ]
