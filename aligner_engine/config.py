@@ -37,6 +37,11 @@ class GeometryChecks:
 class PaperConfig:
     """The paper's PCA-ICP with the z-layer search (defaults from the paper)."""
 
+    # Voxel of the model downsample: the paper does not give one. 0.5 mm measured best: 0.25
+    # was slower and no more accurate; at 1.0 the point-to-point ICP fails the acceptance
+    # limits more often and falls back to other states (2.6x slower).
+    voxel_mm: float = 0.5
+
     # D: a PCA initial state whose max curve-to-model nearest distance exceeds this is rejected.
     max_initial_distance_mm: float = 14.0
     # One ICP layer ranks the surviving initial states (Table 5).
@@ -161,10 +166,11 @@ class RegistrationConfig:
     """Everything ``register()`` needs to know; the defaults are the robust method."""
 
     method: Method = "robust"
-    # Voxel of the model downsample for ICP and the paper's nearest-distance scores: 0.5 mm
-    # keeps ICP's KD-tree small (about 28k points from 210k) while the final refinement and
-    # scores use the full surface (measured in docs/registration.md).
-    voxel_mm: float = 0.5
+    # Voxel of the model downsample (robust mode) for the PCA, the distance field's points,
+    # ICP and the rival scores; the final refinement and scores use the full surface. 1.0 mm
+    # was as accurate as 0.5 and 0.25 mm and the fastest (bench/registration.py
+    # --voxel-sweep, docs/registration.md); the paper mode has its own (PaperConfig.voxel_mm).
+    voxel_mm: float = 1.0
     checks: GeometryChecks = field(default_factory=GeometryChecks)
     paper: PaperConfig = field(default_factory=PaperConfig)
     search: SearchConfig = field(default_factory=SearchConfig)

@@ -297,10 +297,9 @@ def _prepare(model: Model, curve: np.ndarray, config: RegistrationConfig) -> _Pr
     if normals is None:  # a mesh without normals: area-weighted vertex normals from the faces
         assert model.triangles is not None
         normals = _vertex_normals(points, np.asarray(model.triangles))
-    ds_points, ds_normals, voxel_of_point = voxel_downsample(
-        points, np.asarray(normals), config.voxel_mm
-    )
     paper = config.method == "paper"
+    voxel_mm = config.paper.voxel_mm if paper else config.voxel_mm
+    ds_points, ds_normals, voxel_of_point = voxel_downsample(points, np.asarray(normals), voxel_mm)
     model_frame = pca_frame(ds_points)
     check_distinct_axes(model_frame, name, config.checks.min_pca_eigen_gap, all_axes=paper)
     curve_frame = pca_frame(curve)

@@ -44,12 +44,12 @@ NOISE_MM = 0.03
 STAGES = ("prepare", "search", "icp", "refine", "score")
 
 
-def naive_paper(case: DentalCase, config: PaperConfig = PaperConfig(), voxel_mm: float = 0.5):  # noqa: B008
+def naive_paper(case: DentalCase, config: PaperConfig = PaperConfig()):  # noqa: B008
     """The paper's algorithm written the obvious way with Open3D: every ICP call and every
     distance query builds its own KD-tree. Returns (T_model_curve, {"total": wall s, "cpu": s})."""
     start, cpu = time.perf_counter(), time.process_time()
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(case.model_cloud.points))
-    target = target.voxel_down_sample(voxel_mm)
+    target = target.voxel_down_sample(config.voxel_mm)
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(case.curve))
     states = initial_states(pca_frame(case.curve), pca_frame(np.asarray(target.points)))
     p2p = o3d.pipelines.registration.TransformationEstimationPointToPoint()
@@ -141,7 +141,11 @@ def voxel_sweep(scans: list) -> None:  # type: ignore[type-arg]
     print(f"{'voxel mm':>8} {'method':<7} {'right':>6} {'median s':>9} {'median cpu s':>12}")
     for voxel in (0.25, 0.5, 1.0):
         for method, chosen in (("robust", cases), ("paper", cases[::4])):
-            config = RegistrationConfig(method=method, voxel_mm=voxel)
+            config = (
+                RegistrationConfig(voxel_mm=voxel)
+                if method == "robust"
+                else RegistrationConfig(method="paper", paper=PaperConfig(voxel_mm=voxel))
+            )
             rows = [timed_register(case, config, 1) for case in chosen]
             print(
                 f"{voxel:>8} {method:<7} {sum(r[2] for r in rows):>3}/{len(rows):<2} "
