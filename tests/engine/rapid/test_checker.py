@@ -132,7 +132,10 @@ def test_limits_are_parameters() -> None:
 
 
 def test_module_attributes_are_reserved_words_yet_accepted() -> None:
-    text = "MODULE SYS_HELPERS(SYSMODULE, NOVIEW)\n  PROC helper()\n    WaitTime 1;\n  ENDPROC\nENDMODULE\n"
+    text = (
+        "MODULE SYS_HELPERS(SYSMODULE, NOVIEW)\n"
+        "  PROC helper()\n    WaitTime 1;\n  ENDPROC\nENDMODULE\n"
+    )
     assert check_module(text).name == "SYS_HELPERS"
     with pytest.raises(RapidSyntaxError, match="unknown module attribute"):
         check_module(text.replace("NOVIEW", "FAST"))
