@@ -9,6 +9,7 @@ imported here; the service code is imported inside the handlers.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import os
 import signal
@@ -162,30 +163,45 @@ def cmd_serve(args: argparse.Namespace) -> int:
     workers: list[subprocess.Popen[bytes]] = []
     compute_queues = "compute" if _gateway_available() else "compute,upload"
     env = {**os.environ, "ALIGNER_QUEUES": compute_queues}
-    workers.append(subprocess.Popen(worker_command(compute_queues, args.concurrency), env=env))
+    commands = [(worker_command(compute_queues, args.concurrency), env)]
     if _gateway_available():
         from services.robot_gateway.main import worker_argv
 
-        gateway = worker_argv(1)
-        workers.append(subprocess.Popen(gateway, env=os.environ.copy()))
-    print(
-        f"aligner service on http://{settings.host}:{settings.port} "
-        f"(data in {settings.data_dir}); OpenAPI at /docs",
-        file=sys.stderr,
-    )
+        commands.append((worker_argv(1), os.environ.copy()))
+    # uvicorn re-raises SIGTERM after its graceful shutdown; turn it into SystemExit so the
+    # workers below are always stopped.
+    signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
+        for cmd, cmd_env in commands:
+            # Each worker in a session of its own: stopping its group reaches its pool too.
+            workers.append(subprocess.Popen(cmd, env=cmd_env, start_new_session=True))
+        print(
+            f"aligner service on http://{settings.host}:{settings.port} "
+            f"(data in {settings.data_dir}); OpenAPI at /docs",
+            file=sys.stderr,
+        )
         uvicorn.run(create_app(settings), host=settings.host, port=settings.port)
     finally:
-        for proc in workers:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in workers:
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop_workers(workers)
     return 0
+
+
+def _exit_on_signal(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
+def _stop_workers(workers: list[subprocess.Popen[bytes]], grace_s: float = 20.0) -> None:
+    """SIGTERM each worker's process group (warm shutdown), SIGKILL what is left after grace."""
+    for proc in workers:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGTERM)
+    for proc in workers:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=grace_s)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # the pool processes too
+        proc.wait()
 
 
 def _gateway_available() -> bool:

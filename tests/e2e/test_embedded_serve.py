@@ -4,11 +4,11 @@ HTTP and fetch the RAPID module."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
@@ -67,12 +67,33 @@ def test_serve_embedded_from_post_to_the_module(dental_dir: Path, tmp_path: Path
             assert module.status_code == 200 and "ENDMODULE" in module.text
         assert (data_dir / "aligner.db").exists() and (data_dir / "broker.db").exists()
     finally:
-        os.killpg(serve.pid, signal.SIGTERM)
+        serve.send_signal(signal.SIGTERM)
         try:
-            serve.wait(timeout=30)
+            serve.wait(timeout=60)
         except subprocess.TimeoutExpired:
             os.killpg(serve.pid, signal.SIGKILL)
             serve.wait()
         log.close()
-        time.sleep(0.2)
-    assert serve.returncode is not None
+        leftovers = processes_using(data_dir)
+        for pid in leftovers:  # never leave a worker behind, even when the check below fails
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    # SIGTERM stops the service and every worker it started.
+    assert leftovers == [], f"processes left running: {leftovers}"
+
+
+def processes_using(data_dir: Path) -> list[int]:
+    """Live processes whose environment names this data dir (the workers serve started)."""
+    marker = f"ALIGNER_DATA_DIR={data_dir.resolve()}".encode()
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            if marker in (proc / "environ").read_bytes().split(b"\0"):
+                status = (proc / "status").read_text()
+                if "State:\tZ" not in status:
+                    found.append(int(proc.name))
+        except OSError:
+            continue
+    return found
