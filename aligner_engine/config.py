@@ -147,6 +147,9 @@ class TrustConfig:
     basin_deg: float = 2.0
     # needs_review when the best rival scores within this ratio of the best.
     min_ambiguity_ratio: float = 1.5
+    # The best rivals (distinct basins) refined and scored, and their refinement iterations.
+    rivals_refined: int = 2
+    rival_iterations: int = 8
     # needs_review when the inlier surface residual exceeds this many times the noise.
     max_residual_ratio: float = 3.0
     # needs_review when fewer curve points than this are inliers.

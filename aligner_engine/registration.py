@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -515,7 +515,6 @@ def _rival_score(
     candidates: list[_Candidate],
     noise: float,
     config: RegistrationConfig,
-    n_refined: int = 2,
 ) -> tuple[float | None, int]:
     """Best trimmed surface score among solutions in another basin (refined like the best).
 
@@ -523,16 +522,18 @@ def _rival_score(
     distinct basins found including the best).
     """
     t = config.trust
+    # Basins are told apart on the ICP subsample (evenly spread: the same max displacement).
+    sub = _subsample(curve, config.icp.max_points)
     basins: list[np.ndarray] = [T_best]
     for c in sorted(candidates, key=lambda c: c.score_mm):
-        if all(_other_basin(c.T_model_curve, T, curve, t.basin_mm, t.basin_deg) for T in basins):
+        if all(_other_basin(c.T_model_curve, T, sub, t.basin_mm, t.basin_deg) for T in basins):
             basins.append(c.T_model_curve)
     scores = []
-    sub = _subsample(curve, config.icp.max_points)
-    for T in basins[1 : 1 + n_refined]:
+    rival_config = replace(config, refine=replace(config.refine, iterations=t.rival_iterations))
+    for T in basins[1 : 1 + t.rivals_refined]:
         # Refined on the ICP subsample (cheap), scored on every point like the best.
-        T_refined, _, _ = _refine(prepared.coarse_surface, sub, T, noise, config, fine=False)
-        if not _other_basin(T_refined, T_best, curve, t.basin_mm, t.basin_deg):
+        T_refined, _, _ = _refine(prepared.coarse_surface, sub, T, noise, rival_config, False)
+        if not _other_basin(T_refined, T_best, sub, t.basin_mm, t.basin_deg):
             continue  # refinement pulled it into the best basin: not a rival
         d = prepared.coarse_surface.match(apply_T(T_refined, curve)).distances
         scores.append(trimmed_score_mm(d))
