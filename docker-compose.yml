@@ -3,7 +3,7 @@
 # a mocked ABB controller in the `dev` profile. Every setting is an ALIGNER_* variable of the
 # settings classes (services/common/settings.py and one subclass per service).
 #
-#   POSTGRES_PASSWORD=... ALIGNER_WEBHOOK_SECRET=... docker compose up -d
+#   POSTGRES_PASSWORD=... ALIGNER_WEBHOOK_SECRET=... ALIGNER_SESSION_SECRET=... docker compose up -d
 #   docker compose run --rm api aligner keys create --role admin --name ops
 
 x-aligner-env: &aligner-env
@@ -69,6 +69,7 @@ services:
       ALIGNER_PORT: "8000"
       ALIGNER_MAX_UPLOAD_BYTES: "104857600"
       ALIGNER_RUN_SWEEPER: "true"
+      ALIGNER_SESSION_SECRET: ${ALIGNER_SESSION_SECRET:?set ALIGNER_SESSION_SECRET}
     ports:
       - "8000:8000"
     depends_on:

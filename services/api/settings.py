@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, SecretStr, model_validator
 
-from services.common.settings import BaseServiceSettings
+from services.common.settings import BaseServiceSettings, SettingsError
+
+# Dev-only key for the dashboard's session cookies; production mode refuses it (or none).
+DEV_SESSION_SECRET = "dev-session-secret-change-me"
 
 
 class ApiSettings(BaseServiceSettings):
@@ -15,3 +18,17 @@ class ApiSettings(BaseServiceSettings):
     # Run the webhook/requeue sweep thread in this process (see services.common.sweeper).
     run_sweeper: bool = True
     default_page_size: int = Field(default=50, ge=1, le=500)
+    # Signs the dashboard's session cookies and CSRF tokens (ALIGNER_SESSION_SECRET).
+    session_secret: SecretStr | None = None
+
+    @model_validator(mode="after")
+    def _session_secret_policy(self) -> ApiSettings:
+        if self.session_secret is None and self.mode == "dev":
+            self.session_secret = SecretStr(DEV_SESSION_SECRET)
+        if self.mode == "production":
+            value = self.session_secret.get_secret_value() if self.session_secret else ""
+            if not value or value == DEV_SESSION_SECRET:
+                raise SettingsError(
+                    "ALIGNER_SESSION_SECRET must be set to a non-default value in production mode"
+                )
+        return self

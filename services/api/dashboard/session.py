@@ -11,7 +11,6 @@
 from __future__ import annotations
 
 import functools
-import hashlib
 import hmac
 import secrets
 from dataclasses import dataclass
@@ -52,17 +51,10 @@ class DashboardUser:
 
 
 def _secret(request: Request) -> str:
-    """The signing key: ``session_secret`` of the settings when the API has one, else one
-    derived from the webhook secret (which production mode requires to be set and non-default)
-    with a label, so the two uses never share a key."""
-    settings = get_context(request).settings
-    explicit = getattr(settings, "session_secret", None)
-    if explicit is not None:
-        value = explicit.get_secret_value() if hasattr(explicit, "get_secret_value") else explicit
-        return str(value)
-    assert settings.webhook_secret is not None
-    base = settings.webhook_secret.get_secret_value().encode()
-    return hmac.new(base, b"aligner-dashboard-session-v1", hashlib.sha256).hexdigest()
+    """The key that signs session cookies and CSRF tokens (ApiSettings.session_secret)."""
+    secret = get_context(request).settings.session_secret
+    assert secret is not None  # ApiSettings fills a dev key and refuses none in production
+    return secret.get_secret_value()
 
 
 @functools.lru_cache(maxsize=8)
