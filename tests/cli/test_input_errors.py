@@ -3,7 +3,6 @@ no traceback, nothing written."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -156,12 +155,7 @@ def test_console_script_prints_no_traceback(tmp_path: Path) -> None:
 
 
 # ---------------------------------------------------------------------------------------------
-# aligner register (another engineer's command; skipped only until it exists)
-
-
-def _register_available() -> None:
-    if importlib.util.find_spec("aligner_cli.register_command") is None:
-        pytest.skip("aligner_cli.register_command does not exist yet")
+# aligner register
 
 
 @pytest.fixture
@@ -187,7 +181,6 @@ def test_register_on_bad_models(
     make: Callable[[Path], bytes],
     words: str,
 ) -> None:
-    _register_available()
     path = tmp_path / name
     path.write_bytes(make(tmp_path))
     out = tmp_path / "out"
@@ -206,7 +199,6 @@ def test_register_on_bad_curves(
     make: Callable[[Path], bytes],
     words: str,
 ) -> None:
-    _register_available()
     path = tmp_path / name
     path.write_bytes(make(tmp_path))
     out = tmp_path / "out"
