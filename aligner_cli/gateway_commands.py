@@ -174,7 +174,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
     add = sub.add_parser("add", help="register a controller")
     add.add_argument("name")
-    add.add_argument("--protocol", required=True, choices=("ftp", "sftp", "rws1", "rws2"))
+    add.add_argument("--protocol", required=True, choices=("ftp", "ftps", "sftp", "rws1", "rws2"))
     add.add_argument("--host", required=True)
     add.add_argument("--port", required=True, type=int)
     add.add_argument("--remote-dir", help="default: $home/trim (RWS), /HOME/trim (FTP, SFTP)")

@@ -44,9 +44,10 @@ from services.robot_gateway.uploader import (
 
 log = logging.getLogger(__name__)
 
-PROTOCOLS = ("ftp", "sftp", "rws1", "rws2")
+PROTOCOLS = ("ftp", "ftps", "sftp", "rws1", "rws2")  # ftps: explicit FTPS (FTP transport)
 DEFAULT_REMOTE_DIRS = {
     "ftp": "/HOME/trim",
+    "ftps": "/HOME/trim",
     "sftp": "/HOME/trim",
     "rws1": "$home/trim",
     "rws2": "$home/trim",
@@ -66,7 +67,7 @@ class ControllerSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str
-    protocol: Literal["ftp", "sftp", "rws1", "rws2"]
+    protocol: Literal["ftp", "ftps", "sftp", "rws1", "rws2"]
     host: str
     port: int = Field(ge=1, le=65535)
     remote_dir: str | None = None  # default per protocol
@@ -173,11 +174,12 @@ def endpoint_of(row: Controller) -> Endpoint:
         connect_timeout_s=row.connect_timeout_s,
         io_timeout_s=row.io_timeout_s,
         tls=tls,
+        ftps=row.protocol == "ftps",
     )
 
 
 def transport_class(protocol: str) -> type[ControllerTransport]:
-    if protocol == "ftp":
+    if protocol in ("ftp", "ftps"):
         from services.robot_gateway.ftp import FtpTransport
 
         return FtpTransport

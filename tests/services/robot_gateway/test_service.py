@@ -53,7 +53,7 @@ def creds(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("TEST_ROBOT_PASSWORD", PASSWORD)
 
 
-@pytest.fixture(params=["ftp", "rws1"])
+@pytest.fixture(params=["ftp", "ftps", "rws1"])
 def cell(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
     rig = start_rig(request.param, tmp_path / "controller")
     yield rig
@@ -61,6 +61,8 @@ def cell(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
 
 
 def register(sessions: sessionmaker[Session], rig: Rig, **extra: object) -> None:  # noqa: F811
+    if rig.endpoint.tls.fingerprint_sha256:  # the mocks' self-signed certificates are pinned
+        extra.setdefault("tls_fingerprint_sha256", rig.endpoint.tls.fingerprint_sha256)
     add_controller(
         sessions, name="cell-a", protocol=rig.protocol, host=rig.endpoint.host,
         port=rig.endpoint.port, remote_dir=rig.remote_dir, username_env="TEST_ROBOT_USER",
