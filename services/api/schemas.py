@@ -7,6 +7,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from services.common.jobs import JobState
 from services.common.models import (
     ApiKey,
     Artifact,
@@ -17,17 +18,6 @@ from services.common.models import (
     ToolpathRecord,
 )
 
-JobState = Literal[
-    "queued",
-    "registering",
-    "planning",
-    "needs_review",
-    "ready",
-    "uploading",
-    "done",
-    "failed",
-    "cancelled",
-]
 Role = Literal["mes", "operator", "admin"]
 API = "/api/v1"
 

@@ -15,7 +15,7 @@ import secrets
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import Any, Literal, get_args
 
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -33,7 +33,7 @@ from services.common.repositories import events as events_repo
 from services.common.repositories import jobs as jobs_repo
 from services.common.storage import ArtifactStore
 
-STATES = (
+JobState = Literal[
     "queued",
     "registering",
     "planning",
@@ -43,7 +43,8 @@ STATES = (
     "done",
     "failed",
     "cancelled",
-)
+]
+STATES: tuple[JobState, ...] = get_args(JobState)
 
 # The one transition table: state -> states it may move to.
 TRANSITIONS: Mapping[str, frozenset[str]] = {

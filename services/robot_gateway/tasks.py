@@ -10,38 +10,22 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from functools import cached_property
 
 from celery import Celery, Task
-from sqlalchemy import Engine
-from sqlalchemy.orm import Session, sessionmaker
 
-from services.common.db import make_engine, make_session_factory
+from services.common.context import ServiceContext
 from services.common.jobs import UPLOAD_QUEUE, UPLOAD_TASK
 from services.common.settings import BaseServiceSettings
-from services.common.storage import LocalArtifactStore
 from services.robot_gateway.settings import GatewaySettings, gateway_settings_from
 
 log = logging.getLogger(__name__)
 
 
 @dataclass
-class GatewayContext:
-    """Created lazily in each worker process (after the fork)."""
+class GatewayContext(ServiceContext):
+    """The gateway worker's context (see ServiceContext)."""
 
     settings: GatewaySettings
-
-    @cached_property
-    def engine(self) -> Engine:
-        return make_engine(self.settings.db_url)
-
-    @cached_property
-    def sessions(self) -> sessionmaker[Session]:
-        return make_session_factory(self.engine)
-
-    @cached_property
-    def store(self) -> LocalArtifactStore:
-        return LocalArtifactStore(self.settings.artifacts_path)
 
 
 def run_upload(ctx: GatewayContext, app: Celery, job_id: str) -> str:

@@ -22,16 +22,13 @@ from typing import Any
 
 from celery import Celery, Task
 from celery.exceptions import SoftTimeLimitExceeded
-from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
-from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import jobs
 from services.common.celery_app import make_dispatch
-from services.common.db import make_engine, make_session_factory
+from services.common.context import ServiceContext
 from services.common.models import Job
 from services.common.repositories import cells as cells_repo
-from services.common.storage import LocalArtifactStore
 from services.worker.settings import WorkerSettings
 
 log = logging.getLogger(__name__)
@@ -46,23 +43,11 @@ class StageAbandonedError(Exception):
 
 
 @dataclass
-class WorkerContext:
-    """What the tasks need, created lazily in each worker process (after the fork)."""
+class WorkerContext(ServiceContext):
+    """What the compute tasks need (see ServiceContext), plus the Celery app to dispatch with."""
 
     settings: WorkerSettings
     app: Celery
-
-    @cached_property
-    def engine(self) -> Engine:
-        return make_engine(self.settings.db_url)
-
-    @cached_property
-    def sessions(self) -> sessionmaker[Session]:
-        return make_session_factory(self.engine)
-
-    @cached_property
-    def store(self) -> LocalArtifactStore:
-        return LocalArtifactStore(self.settings.artifacts_path)
 
     @cached_property
     def dispatch(self) -> jobs.Dispatch:
