@@ -74,6 +74,10 @@ class MockProcess:
         self.proc.wait(timeout=20)
 
 
+# All names the bench gives its modules (B0000, B0001, ...), so each run may unload the others.
+BENCH_MODULE_NAMES = frozenset(f"B{k:04d}" for k in range(10_000))
+
+
 def upload_one(mock: MockProcess, i: int, lines: int, lock_dir: Path) -> tuple[float, bool]:
     cls = transport_class(mock.protocol)
     endpoint = mock.endpoint()
@@ -81,7 +85,7 @@ def upload_one(mock: MockProcess, i: int, lines: int, lock_dir: Path) -> tuple[f
         controller=f"bench-{mock.protocol}", protocol=mock.protocol,
         remote_dir=REMOTE_DIRS[mock.protocol], load=cls.can_load,
         # Every bench module has its own PROC main: the gateway unloads the earlier ones.
-        owned_module_prefix="B", owned_modules=frozenset(f"B{k:04d}" for k in range(i)),
+        owned_module_prefix="B", owned_modules=BENCH_MODULE_NAMES,
     )  # fmt: skip
     name = f"B{i:04d}"
     start = time.perf_counter()
