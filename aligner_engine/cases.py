@@ -11,7 +11,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -21,9 +20,7 @@ from scipy.sparse.csgraph import dijkstra
 from aligner_engine.errors import AlignerInputError
 from aligner_engine.io import DentalLabels, Model, read_labels, read_model
 from aligner_engine.se3 import apply_T, invert_T, make_T, random_rotation
-
-if TYPE_CHECKING:
-    import open3d as o3d
+from aligner_engine.surface import Surface
 
 
 @dataclass(frozen=True)
@@ -126,38 +123,10 @@ def _edge_graph(points: np.ndarray, edges: np.ndarray) -> csr_matrix:
     return coo_matrix((np.r_[w, w], (rows, cols)), shape=(n, n)).tocsr()
 
 
-class _SurfaceProjector:
-    """Closest points on a triangle mesh (open3d RaycastingScene, exact point-to-triangle).
-
-    Open3D works in float32: coordinates are centred first so they keep about 1e-6 mm
-    resolution.
-    """
-
-    def __init__(self, mesh: Model) -> None:
-        import open3d as o3d
-
-        assert mesh.triangles is not None
-        self._o3d = o3d
-        self._centre = mesh.points.mean(axis=0)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(
-            o3d.core.Tensor.from_numpy((mesh.points - self._centre).astype(np.float32)),
-            o3d.core.Tensor.from_numpy(mesh.triangles.astype(np.uint32)),
-        )
-
-    def _query(self, points: np.ndarray) -> o3d.core.Tensor:
-        local = np.ascontiguousarray(np.asarray(points) - self._centre, np.float32)
-        return self._o3d.core.Tensor.from_numpy(local)
-
-    def distance(self, points: np.ndarray) -> np.ndarray:
-        """points : (n, 3) -> (n,) float64 distance to the nearest triangle."""
-        return self.scene.compute_distance(self._query(points)).numpy().astype(np.float64)
-
-    def project(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """points : (n, 3) -> closest surface points (n, 3) float64 and their face ids (n,)."""
-        ans = self.scene.compute_closest_points(self._query(points))
-        closest = ans["points"].numpy().astype(np.float64) + self._centre
-        return closest, ans["primitive_ids"].numpy().astype(np.int64)
+def _mesh_surface(mesh: Model) -> Surface:
+    """The exact (point-to-triangle) surface of a mesh."""
+    assert mesh.triangles is not None
+    return Surface(mesh.points, None, mesh.triangles)
 
 
 def _closed_length(points: np.ndarray) -> float:
@@ -284,7 +253,7 @@ def trim_line_on_mesh(
     # Distance of every vertex to the teeth surface (exact point-to-triangle): the iso-line at
     # offset_mm is the teeth boundary grown by offset_mm over the gum.
     teeth = Model(points, None, triangles[tooth_faces], mesh.name)
-    dist = _SurfaceProjector(teeth).distance(points)
+    dist = _mesh_surface(teeth).match(points).distances
     graph = _edge_graph(points, _unique_edges(triangles))
     field_values = dist - offset_mm
     field_values[field_values == 0] = 1e-9  # keep the iso-line off the vertices
@@ -306,15 +275,15 @@ def trim_line_on_mesh(
         allowed = (field_values >= 0) | _border_vertices(triangles, len(points))
         loop = _join_open_chains([p for p, c in chains if not c], graph, allowed, points)
     loop = _cut_pinches(loop, config.pinch_radius_mm, config.max_pinch_cut_mm)
-    projector = _SurfaceProjector(mesh)
+    surface = _mesh_surface(mesh)
     n = max(round(_closed_length(loop) / spacing_mm), 3)
     for _ in range(config.smoothing_rounds):
         dense = _resample_closed(loop, max(4 * n, 2000))
         step = _closed_length(dense) / len(dense)
         dense = gaussian_filter1d(dense, config.smoothing_sigma_mm / step, axis=0, mode="wrap")
-        loop = projector.project(dense)[0]
+        loop = surface.match(dense).closest
     n = max(round(_closed_length(loop) / spacing_mm), 3)
-    return projector.project(_resample_closed(loop, n))[0]
+    return surface.match(_resample_closed(loop, n)).closest
 
 
 def _cut_pinches(loop: np.ndarray, radius_mm: float, max_cut_mm: float) -> np.ndarray:
@@ -426,8 +395,7 @@ def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "")
     )
 
     line = trim_line_on_mesh(mesh, labels, offset, spacing_mm=1.0)
-    projector = _SurfaceProjector(mesh)
-    curve_on_model = projector.project(_resample_closed(line, n_curve))[0]
+    curve_on_model = _mesh_surface(mesh).match(_resample_closed(line, n_curve)).closest
 
     damaged = curve_on_model.copy()
     n_missing = round(spec.missing_fraction * n_curve)
@@ -504,7 +472,8 @@ def render_trim_lines(scans: list[tuple[str, Model, DentalLabels, np.ndarray]]) 
         frame[1] = np.cross(frame[2], frame[0])
         pts = (mesh.points - centre) @ frame.T
         loop = (np.vstack([line, line[:1]]) - centre) @ frame.T
-        _, faces = _SurfaceProjector(mesh).project(line)
+        faces = _mesh_surface(mesh).match(line).face_ids
+        assert faces is not None
         off_gum = np.r_[labels.face_labels[faces] != 0, False]
         tooth = np.zeros(len(mesh.points), bool)
         if mesh.triangles is not None:

@@ -1,7 +1,7 @@
 """ICP: point-to-point (the paper's), robust point-to-plane, and refinement on the surface.
 
 Every function takes a target whose nearest-neighbour structure was built ONCE (a
-:class:`PointTarget` or a :class:`aligner_engine.scoring.Surface`) and the curve points in
+:class:`PointTarget` or a :class:`aligner_engine.surface.Surface`) and the curve points in
 the curve frame with a start ``T_model_curve``; it returns the improved ``T_model_curve``.
 """
 
@@ -221,7 +221,7 @@ def icp_point_to_plane(
 
 
 class SurfaceMatchLike(Protocol):
-    """closest, normals : (n, 3); distances : (n,) (e.g. scoring.SurfaceMatch)."""
+    """closest, normals : (n, 3); distances : (n,) (e.g. surface.SurfaceMatch)."""
 
     @property
     def closest(self) -> np.ndarray: ...
@@ -232,7 +232,7 @@ class SurfaceMatchLike(Protocol):
 
 
 class MatchesSurface(Protocol):
-    """Anything that finds the closest surface points of queries (n, 3), e.g. scoring.Surface."""
+    """Anything that finds the closest surface points of queries (n, 3), e.g. surface.Surface."""
 
     def match(self, query: np.ndarray) -> SurfaceMatchLike: ...
 

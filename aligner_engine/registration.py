@@ -38,7 +38,6 @@ from aligner_engine.pca import PcaFrame, check_distinct_axes, initial_states, pc
 from aligner_engine.scoring import (
     RegistrationScores,
     Status,
-    Surface,
     TrustFigures,
     compute_scores,
     curve_noise_mm,
@@ -54,6 +53,7 @@ from aligner_engine.search import (
     max_nearest_distance,
     z_layer_search,
 )
+from aligner_engine.surface import Surface, voxel_downsample
 
 __all__ = ["LayerScore", "RegistrationResult", "RegistrationScores", "TrustFigures", "register"]
 
@@ -315,38 +315,6 @@ def _prepare(model: Model, curve: np.ndarray, config: RegistrationConfig) -> _Pr
         model_frame=model_frame,
         curve_frame=curve_frame,
     )
-
-
-def voxel_downsample(
-    points: np.ndarray, normals: np.ndarray, voxel_mm: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean point and mean (unit) normal of each occupied voxel, like Open3D's
-    ``voxel_down_sample``. points, normals : (n, 3) -> (m, 3), (m, 3), and (n,) the voxel
-    (row of the result) of each input point."""
-    ijk = np.floor((points - points.min(axis=0)) / voxel_mm).astype(np.int64)
-    dims = ijk.max(axis=0) + 1
-    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
-    cells = int(np.prod(dims))
-    if cells <= 16 * len(points):  # a dense count array is cheaper than sorting the keys
-        per_cell = np.bincount(keys, minlength=cells)
-        occupied = np.flatnonzero(per_cell)
-        remap = np.zeros(cells, dtype=np.int64)
-        remap[occupied] = np.arange(len(occupied))
-        inverse, counts = remap[keys], per_cell[occupied]
-    else:
-        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    m = len(counts)
-    mean_points = (
-        np.stack(
-            [np.bincount(inverse, weights=points[:, k], minlength=m) for k in range(3)], axis=1
-        )
-        / counts[:, None]
-    )
-    sum_normals = np.stack(
-        [np.bincount(inverse, weights=normals[:, k], minlength=m) for k in range(3)], axis=1
-    )
-    length = np.linalg.norm(sum_normals, axis=1, keepdims=True)
-    return mean_points, sum_normals / np.where(length > 0, length, 1.0), inverse
 
 
 def _vertex_normals(points: np.ndarray, triangles: np.ndarray) -> np.ndarray:

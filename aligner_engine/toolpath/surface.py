@@ -1,8 +1,9 @@
 """The model surface as the path planner sees it: projection, normals, interference points.
 
-A mesh is projected onto exactly (Open3D ray-casting scene: closest point on the triangles,
-normal interpolated from the outward vertex normals). A point cloud is projected onto the local
-plane of its nearest points, with their normals averaged.
+Projection goes through the engine's one :class:`aligner_engine.surface.Surface`. On a mesh:
+the exact closest point on the triangles, the normal interpolated from the outward vertex
+normals. On a point cloud: the foot on the local plane of the nearest points (their
+inverse-distance weighted mean point and mean normal).
 """
 
 from __future__ import annotations
@@ -10,11 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 from scipy.spatial import cKDTree
 
 from aligner_engine.errors import AlignerInputError
 from aligner_engine.io import Model
+from aligner_engine.surface import Surface as ModelSurface
+from aligner_engine.surface import voxel_first_points
 from aligner_engine.toolpath.interference import PointSet
 
 
@@ -28,20 +30,14 @@ class Projection:
     distance: np.ndarray
 
 
-def voxel_downsample(points: np.ndarray, voxel_mm: float) -> np.ndarray:
-    """The first point (in input order) of every occupied voxel, (k, 3); deterministic."""
-    keys = np.floor(points / voxel_mm).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
-    return np.asarray(points[np.sort(first)])
-
-
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return np.asarray(v / np.where(n > 1e-12, n, 1.0), dtype=np.float64)
 
 
 class Surface:
-    """Projection onto a model and the point sets used for interference checks.
+    """Projection onto a model (its shared :class:`ModelSurface`, ``self.surface``) and the
+    point sets used for interference checks.
 
     sample_spacing_mm : a mesh is sampled on its triangles at about this spacing (plus its
         vertices) so the interference check sees the surface between vertices; a cloud is
@@ -60,20 +56,19 @@ class Surface:
             raise AlignerInputError(model.name, "the model has no normals for the tool axis")
         self.model = model
         self.normals = _unit(np.asarray(model.normals, dtype=np.float64))
-        self._k = cloud_neighbours
+        self.surface = ModelSurface(
+            np.asarray(model.points, dtype=np.float64),
+            self.normals,
+            model.triangles,
+            neighbours=cloud_neighbours,
+            weights="inverse_distance",
+        )
         if model.triangles is not None:
-            self._scene = o3d.t.geometry.RaycastingScene()
-            self._scene.add_triangles(
-                o3d.core.Tensor.from_numpy(np.ascontiguousarray(model.points, dtype=np.float32)),
-                o3d.core.Tensor.from_numpy(np.ascontiguousarray(model.triangles, dtype=np.uint32)),
-            )
             dense = self._sample_mesh(sample_spacing_mm)
-            self._tree = None
         else:
-            self._tree = cKDTree(model.points)
             dense = np.asarray(model.points, dtype=np.float64)
-        fine = voxel_downsample(dense, sample_spacing_mm)
-        coarse = voxel_downsample(fine, coarse_spacing_mm)
+        fine = voxel_first_points(dense, sample_spacing_mm)
+        coarse = voxel_first_points(fine, coarse_spacing_mm)
         self.fine = PointSet(fine, cKDTree(fine))
         self.coarse = PointSet(coarse, cKDTree(coarse))
 
@@ -94,23 +89,13 @@ class Surface:
     def project(self, points: np.ndarray) -> Projection:
         """Closest surface points and outward normals for points : (n, 3)."""
         points = np.asarray(points, dtype=np.float64)
-        if self.model.triangles is not None:
-            res = self._scene.compute_closest_points(
-                o3d.core.Tensor.from_numpy(np.ascontiguousarray(points, dtype=np.float32))
-            )
-            ids = res["primitive_ids"].numpy().astype(np.int64)
-            uv = res["primitive_uvs"].numpy().astype(np.float64)
-            tri = self.model.triangles[ids]
-            w = np.column_stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
-            proj = np.einsum("ij,ijk->ik", w, self.model.points[tri])
-            normals = _unit(np.einsum("ij,ijk->ik", w, self.normals[tri]))
+        match = self.surface.match(points)
+        if self.surface.is_mesh:
+            proj = match.closest
+            normals = _unit(self.surface.interpolate(match, self.normals))
         else:
-            assert self._tree is not None
-            dist, idx = self._tree.query(points, k=self._k)
-            weights = 1.0 / (dist + 0.05)
-            normals = _unit(np.einsum("ij,ijk->ik", weights, self.normals[idx]))
-            centre = np.einsum("ij,ijk->ik", weights, self.model.points[idx]) / weights.sum(
-                axis=1, keepdims=True
-            )
-            proj = points - np.einsum("ij,ij->i", points - centre, normals)[:, None] * normals
+            # The foot on the fitted plane even when the point is off the sampled patch.
+            normals = match.normals
+            along = np.einsum("ij,ij->i", points - match.closest, normals)
+            proj = points - along[:, None] * normals
         return Projection(proj, normals, np.linalg.norm(points - proj, axis=1))

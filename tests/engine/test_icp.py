@@ -14,8 +14,8 @@ from aligner_engine.icp import (
     kabsch,
     refine_on_surface,
 )
-from aligner_engine.scoring import Surface
 from aligner_engine.se3 import apply_T, make_T, pose_error, rot_x, rot_z
+from aligner_engine.surface import Surface
 
 
 def _wavy_grid(step: float = 0.25) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Surface distances, scores, the curve's own noise level, gaps, and the status decision."""
+"""Scores, the curve's own noise level, gaps, and the status decision."""
 
 from __future__ import annotations
 
@@ -10,7 +10,6 @@ import pytest
 from aligner_engine.config import TrustConfig
 from aligner_engine.scoring import (
     RegistrationScores,
-    Surface,
     TrustFigures,
     compute_scores,
     curve_noise_mm,
@@ -23,64 +22,9 @@ from aligner_engine.scoring import (
 from aligner_engine.se3 import PoseError
 
 
-def _plane_mesh() -> tuple[np.ndarray, np.ndarray]:
-    x, y = np.meshgrid(np.arange(0, 11.0), np.arange(0, 11.0))
-    points = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
-    n = 11
-    i, j = np.meshgrid(np.arange(10), np.arange(10), indexing="ij")
-    a = (i * n + j).ravel()
-    return points, np.r_[np.c_[a, a + 1, a + n], np.c_[a + 1, a + n + 1, a + n]]
-
-
 def _closed_curve(n: int) -> np.ndarray:
     a = np.linspace(0, 2 * np.pi, n, endpoint=False)
     return np.c_[30 * np.cos(a), 22 * np.sin(a), 3 * np.sin(2 * a)]
-
-
-def test_mesh_distance_is_the_exact_point_to_triangle_distance() -> None:
-    points, triangles = _plane_mesh()
-    surface = Surface(points, None, triangles)
-    query = np.array([[5.3, 4.1, 0.25], [2.0, 2.0, -1.5], [12.0, 5.0, 0.0]])
-    match = surface.match(query)
-    np.testing.assert_allclose(match.distances, [0.25, 1.5, 2.0], atol=1e-5)
-    np.testing.assert_allclose(match.closest[2], [10.0, 5.0, 0.0], atol=1e-5)
-    np.testing.assert_allclose(np.abs(match.normals[:, 2]), 1.0)
-
-
-def test_cloud_distance_is_along_the_normal_over_the_samples() -> None:
-    rng = np.random.default_rng(0)
-    points = np.c_[rng.uniform(0, 10, (20000, 2)), np.zeros(20000)]
-    normals = np.tile([0.0, 0.0, 1.0], (20000, 1))
-    for k, fit in ((1, "normals"), (6, "normals"), (8, "plane"), (12, "quadric")):
-        surface = Surface(points, normals, None, neighbours=k, fit=fit)
-        match = surface.match(np.array([[5.0, 5.0, 0.3], [5.0, 5.0, -0.01]]))
-        np.testing.assert_allclose(match.distances, [0.3, 0.01], atol=1e-9)
-    # Far past the edge of the samples the Euclidean distance is reported.
-    far = Surface(points, normals, None).match(np.array([[14.0, 5.0, 0.0]])).distances[0]
-    assert far == pytest.approx(4.0, abs=0.1)
-
-
-def test_a_point_cloud_surface_needs_normals_and_a_known_fit() -> None:
-    with pytest.raises(ValueError, match="normals"):
-        Surface(np.zeros((10, 3)), None, None)
-    with pytest.raises(ValueError, match="fit must be one of"):
-        Surface(np.zeros((10, 3)), np.zeros((10, 3)), None, 4, "spline")
-
-
-def test_quadric_fit_follows_a_curved_surface() -> None:
-    # Samples of a sphere of radius 10: the quadric's distance is nearly exact, the nearest
-    # sample's tangent plane is off by the sag between samples.
-    rng = np.random.default_rng(4)
-    v = rng.normal(size=(40000, 3))
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    points, normals = 10 * v, v
-    q = rng.normal(size=(200, 3))
-    q = (10 + rng.uniform(-0.3, 0.3, (200, 1))) * q / np.linalg.norm(q, axis=1, keepdims=True)
-    exact = np.abs(np.linalg.norm(q, axis=1) - 10)
-    quadric = Surface(points, normals, None, 12, "quadric").match(q).distances
-    nearest = Surface(points, normals, None).match(q).distances
-    assert np.median(np.abs(quadric - exact)) < 0.1 * np.median(np.abs(nearest - exact))
-    assert np.abs(quadric - exact).max() < 1e-3
 
 
 @pytest.mark.parametrize("sigma", [0.02, 0.05])

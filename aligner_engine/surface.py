@@ -1,0 +1,255 @@
+"""The model surface: closest point, normal, distance (and face id on a mesh) of query points.
+
+A mesh is answered exactly (Open3D ``RaycastingScene``: closest point on the triangles, the
+face's normal and id, barycentric coordinates for interpolating vertex values). A point cloud
+with normals is answered by the tangent plane of its nearest sample, or by a local surface
+fitted to its k nearest samples (see :meth:`Surface.match`). Also the voxel grid that thins
+point sets (:func:`voxel_downsample`, :func:`voxel_first_points`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from aligner_engine.icp import PointTarget
+
+CLOUD_FITS = ("normals", "plane", "quadric")
+# How a cloud's k nearest samples are weighted: "gaussian" (width 1.5 x the nearest distance:
+# local, for scoring and registration) or "inverse_distance" (1 / (d + softening): smoother
+# normals, for the path planner's tool axes).
+CLOUD_WEIGHTS = ("gaussian", "inverse_distance")
+INVERSE_DISTANCE_SOFTENING_MM = 0.05
+
+
+@dataclass(frozen=True)
+class SurfaceMatch:
+    """Closest surface point of each query: closest, normals : (n, 3); distances : (n,).
+
+    On a mesh also face_ids : (n,) int64 (row of the triangles) and uvs : (n, 2) float32, the
+    barycentric coordinates of the closest point on that face (for :meth:`Surface.interpolate`);
+    None on a cloud.
+    """
+
+    closest: np.ndarray
+    normals: np.ndarray
+    distances: np.ndarray
+    face_ids: np.ndarray | None = None
+    uvs: np.ndarray | None = None
+
+
+class Surface:
+    """The model surface: mesh (point-to-triangle) or cloud with normals (point-to-plane).
+
+    points : (m, 3) float64; normals : (m, 3) unit or None (a cloud needs them); triangles :
+    (f, 3) int or None. On a cloud with ``neighbours`` = 1 the surface is the nearest sample's
+    tangent plane; with more, the local surface fitted as ``fit`` says to the samples weighted
+    as ``weights`` says (see :meth:`match`).
+    """
+
+    def __init__(
+        self,
+        points: np.ndarray,
+        normals: np.ndarray | None,
+        triangles: np.ndarray | None,
+        neighbours: int = 1,
+        fit: str = "normals",
+        weights: str = "gaussian",
+    ) -> None:
+        if fit not in CLOUD_FITS:
+            raise ValueError(f"cloud surface fit must be one of {CLOUD_FITS}, not {fit!r}")
+        if weights not in CLOUD_WEIGHTS:
+            raise ValueError(f"cloud weights must be one of {CLOUD_WEIGHTS}, not {weights!r}")
+        self.is_mesh = triangles is not None
+        self.neighbours = neighbours
+        self.fit = fit
+        self.weights = weights
+        # Open3D works in float32: centre the coordinates so they keep ~1e-5 mm resolution.
+        self._centre = points.mean(axis=0)
+        if triangles is not None:
+            import open3d as o3d  # only meshes need it; a cloud's registration starts faster
+
+            tri = np.asarray(triangles, dtype=np.int64)
+            p = points[tri]
+            n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+            length = np.linalg.norm(n, axis=1, keepdims=True)
+            self._triangles = tri
+            self._face_normals = n / np.where(length > 0, length, 1.0)
+            self._scene = o3d.t.geometry.RaycastingScene()
+            self._scene.add_triangles(
+                o3d.core.Tensor.from_numpy((points - self._centre).astype(np.float32)),
+                o3d.core.Tensor.from_numpy(tri.astype(np.uint32)),
+            )
+        else:
+            if normals is None:
+                raise ValueError("a point-cloud surface needs normals")
+            self._cloud = PointTarget.build(points, normals)
+
+    @classmethod
+    def from_target(cls, target: PointTarget) -> Surface:
+        """A cloud surface over an existing KD-tree (nearest samples' tangent planes)."""
+        surface = object.__new__(cls)
+        surface.is_mesh, surface.neighbours, surface.fit = False, 1, "normals"
+        surface.weights = "gaussian"
+        surface._centre = target.points.mean(axis=0)
+        surface._cloud = target
+        return surface
+
+    def coarse(self) -> Surface:
+        """The same surface answered cheaply: a cloud by its nearest sample's tangent plane
+        (a mesh is exact and cheap already). Used to converge before the fine fit."""
+        if self.is_mesh or self.neighbours <= 1:
+            return self
+        view = object.__new__(Surface)
+        view.__dict__.update(self.__dict__)
+        view.neighbours, view.fit = 1, "normals"
+        return view
+
+    def interpolate(self, match: SurfaceMatch, vertex_values: np.ndarray) -> np.ndarray:
+        """Per-vertex values (m, d) of a mesh interpolated at the matched points -> (n, d)."""
+        if match.face_ids is None or match.uvs is None:
+            raise ValueError("only a mesh match carries faces to interpolate over")
+        uv = match.uvs.astype(np.float64)
+        w = np.column_stack([1 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]])
+        return np.einsum("ij,ijk->ik", w, vertex_values[self._triangles[match.face_ids]])
+
+    def match(self, query: np.ndarray) -> SurfaceMatch:
+        """Closest surface points of query (n, 3) float64."""
+        if self.is_mesh:
+            import open3d as o3d
+
+            local = np.ascontiguousarray(query - self._centre, dtype=np.float32)
+            answer = self._scene.compute_closest_points(o3d.core.Tensor.from_numpy(local))
+            closest = answer["points"].numpy().astype(np.float64) + self._centre
+            face_ids = answer["primitive_ids"].numpy().astype(np.int64)
+            distances = np.linalg.norm(query - closest, axis=1)
+            return SurfaceMatch(
+                closest,
+                self._face_normals[face_ids],
+                distances,
+                face_ids,
+                answer["primitive_uvs"].numpy(),
+            )
+        if self.neighbours <= 1:
+            euclid, indices = self._cloud.nearest(query)
+            closest = self._cloud.points[indices]
+            assert self._cloud.normals is not None
+            normals = self._cloud.normals[indices]
+        else:
+            # The surface near the query from its k nearest samples (weighted):
+            # "normals": their mean point and mean normal; "plane": their weighted PCA plane
+            # (oriented like their normals); "quadric": a quadratic height field over it.
+            d, idx = self._cloud.tree.query(query, k=self.neighbours)
+            if self.weights == "gaussian":
+                h = np.maximum(d[:, :1], 1e-9) * 1.5
+                w = np.exp(-((d / h) ** 2))
+            else:
+                w = 1.0 / (d + INVERSE_DISTANCE_SOFTENING_MM)
+            w /= w.sum(axis=1, keepdims=True)
+            nb = self._cloud.points[idx]
+            closest = np.einsum("ij,ijk->ik", w, nb)
+            assert self._cloud.normals is not None
+            normals = np.einsum("ij,ijk->ik", w, self._cloud.normals[idx])
+            normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+            if self.fit in ("plane", "quadric"):
+                centred = nb - closest[:, None, :]
+                cov = np.einsum("ij,ijk,ijl->ikl", w, centred, centred)
+                _, vecs = np.linalg.eigh(cov)
+                fitted = vecs[:, :, 0]
+                sign = np.sign((fitted * normals).sum(axis=1, keepdims=True))
+                normals = fitted * np.where(sign == 0, 1.0, sign)
+                if self.fit == "quadric":
+                    closest, normals = _quadric_foot(query, nb, w, closest, vecs, normals)
+            euclid = d[:, 0]
+        along = np.abs(((query - closest) * normals).sum(axis=1))
+        # The tangent-plane distance holds while the point is over the sampled patch; past
+        # a few sample spacings sideways the Euclidean distance is the honest figure.
+        sideways = np.sqrt(np.maximum(euclid**2 - along**2, 0.0))
+        distances = np.where(sideways < 0.5, along, euclid)
+        # Project onto the local plane, so point-to-plane steps see the plane's foot point.
+        foot = query - ((query - closest) * normals).sum(axis=1, keepdims=True) * normals
+        return SurfaceMatch(np.where((sideways < 0.5)[:, None], foot, closest), normals, distances)
+
+
+def _quadric_foot(
+    query: np.ndarray,
+    nb: np.ndarray,
+    w: np.ndarray,
+    centre: np.ndarray,
+    frames: np.ndarray,
+    normals: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted least-squares height field h(u, v) (quadratic) over the fitted plane."""
+    e1, e2 = frames[:, :, 2], frames[:, :, 1]
+    rel = nb - centre[:, None, :]
+    u = np.einsum("ijk,ik->ij", rel, e1)
+    v = np.einsum("ijk,ik->ij", rel, e2)
+    h = np.einsum("ijk,ik->ij", rel, normals)
+    basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)  # (n, k, 6)
+    A = np.einsum("ij,ijk,ijl->ikl", w, basis, basis) + 1e-9 * np.eye(6)
+    b = np.einsum("ij,ijk,ij->ik", w, basis, h)
+    c = np.linalg.solve(A, b[:, :, None])[:, :, 0]
+    q = query - centre
+    uq = np.einsum("ij,ij->i", q, e1)
+    vq = np.einsum("ij,ij->i", q, e2)
+    hq = (
+        c[:, 0] * uq**2
+        + c[:, 1] * uq * vq
+        + c[:, 2] * vq**2
+        + c[:, 3] * uq
+        + c[:, 4] * vq
+        + c[:, 5]
+    )
+    hu = 2 * c[:, 0] * uq + c[:, 1] * vq + c[:, 3]
+    hv = c[:, 1] * uq + 2 * c[:, 2] * vq + c[:, 4]
+    foot = centre + uq[:, None] * e1 + vq[:, None] * e2 + hq[:, None] * normals
+    n = normals - hu[:, None] * e1 - hv[:, None] * e2
+    return foot, n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _voxel_cells(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The occupied voxel (grid anchored at the points' minimum) of each point: (n,) row of
+    the occupied cells in key order, and (m,) the number of points in each cell."""
+    ijk = np.floor((points - points.min(axis=0)) / voxel_mm).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    cells = int(np.prod(dims))
+    if cells <= 16 * len(points):  # a dense count array is cheaper than sorting the keys
+        per_cell = np.bincount(keys, minlength=cells)
+        occupied = np.flatnonzero(per_cell)
+        remap = np.zeros(cells, dtype=np.int64)
+        remap[occupied] = np.arange(len(occupied))
+        return remap[keys], per_cell[occupied]
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return inverse, counts
+
+
+def voxel_downsample(
+    points: np.ndarray, normals: np.ndarray, voxel_mm: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean point and mean (unit) normal of each occupied voxel, like Open3D's
+    ``voxel_down_sample``. points, normals : (n, 3) -> (m, 3), (m, 3), and (n,) the voxel
+    (row of the result) of each input point."""
+    inverse, counts = _voxel_cells(points, voxel_mm)
+    m = len(counts)
+    mean_points = (
+        np.stack(
+            [np.bincount(inverse, weights=points[:, k], minlength=m) for k in range(3)], axis=1
+        )
+        / counts[:, None]
+    )
+    sum_normals = np.stack(
+        [np.bincount(inverse, weights=normals[:, k], minlength=m) for k in range(3)], axis=1
+    )
+    length = np.linalg.norm(sum_normals, axis=1, keepdims=True)
+    return mean_points, sum_normals / np.where(length > 0, length, 1.0), inverse
+
+
+def voxel_first_points(points: np.ndarray, voxel_mm: float) -> np.ndarray:
+    """The first point (in input order) of every occupied voxel, (k, 3); deterministic.
+    Unlike :func:`voxel_downsample` the kept points are samples, so they stay on the surface."""
+    inverse, counts = _voxel_cells(points, voxel_mm)
+    first = np.full(len(counts), len(points), dtype=np.int64)
+    np.minimum.at(first, inverse, np.arange(len(points)))
+    return np.asarray(points[np.sort(first)])
