@@ -24,11 +24,14 @@ import numpy as np
 from aligner_engine.cell import CellProfile
 from aligner_engine.errors import AlignerError, AlignerInputError
 from aligner_engine.io import Model
+from aligner_engine.pca import pca_frame
 from aligner_engine.plots import registration_png, tool_frames_png, zlayers_png
 from aligner_engine.rapid.checker import RapidSyntaxError, check_module
 from aligner_engine.rapid.module import RapidFile
 from aligner_engine.rapid.program import module_name_for, toolpath_modules
 from aligner_engine.registration import RegistrationResult
+from aligner_engine.search import LayerScore
+from aligner_engine.surface import Surface as ModelSurface
 from aligner_engine.toolpath.planner import ToolPath, ToolpathConfig, plan_toolpath
 from aligner_engine.toolpath.surface import Surface
 
@@ -88,10 +91,38 @@ def curve_csv_bytes(points: np.ndarray) -> bytes:
     return buf.getvalue().encode("ascii")
 
 
+def z_profile(
+    model: Model,
+    registered_curve: np.ndarray,
+    range_mm: float = 7.5,
+    step_mm: float = 0.25,
+) -> tuple[LayerScore, ...]:
+    """Surface distances of the registered curve shifted by dz along the model's PCA z axis.
+
+    The robust method searches without z layers, so this is its Fig. 12: how sharply the
+    chosen height is pinned (no ICP per layer; ``iterations`` is 0). registered_curve : (n, 3)
+    float64 in the model frame; dz over -range_mm..+range_mm in step_mm steps (the paper's).
+    """
+    z_axis = pca_frame(model.points).axes[:, 2]
+    surface = ModelSurface(model.points, model.normals, model.triangles)
+    offsets = np.linspace(-range_mm, range_mm, round(2 * range_mm / step_mm) + 1)
+    layers = []
+    for dz in offsets:
+        distances = surface.match(registered_curve + dz * z_axis).distances
+        layers.append(LayerScore(float(dz), float(distances.mean()), float(distances.max()), 0))
+    return tuple(layers)
+
+
 def registration_artifacts(model: Model, registration: RegistrationResult) -> tuple[Artifact, ...]:
-    """``registered_curve.csv``, ``registration.png`` (curve on the model), ``zlayers.png``."""
+    """``registered_curve.csv``, ``registration.png`` (curve on the model), ``zlayers.png``
+    (the paper's z-layer table, or for the robust method the z profile of its result)."""
     s = registration.scores
     title = f"{model.name}: {registration.status}, mean {s.mean_mm:.3f} mm, max {s.max_mm:.3f} mm"
+    if registration.layers:
+        layers, layers_title = registration.layers, "z-layer scores (paper method, ICP per layer)"
+    else:
+        layers = z_profile(model, registration.registered_curve)
+        layers_title = "z profile of the robust result (curve shifted along the model's PCA z)"
     return (
         Artifact(
             "registered_curve.csv", "text/csv", curve_csv_bytes(registration.registered_curve)
@@ -104,7 +135,7 @@ def registration_artifacts(model: Model, registration: RegistrationResult) -> tu
         Artifact(
             "zlayers.png",
             "image/png",
-            zlayers_png(registration.layers, f"z-layer scores ({registration.method} method)"),
+            zlayers_png(layers, layers_title),
         ),
     )
 

@@ -86,7 +86,7 @@ def registration_png(model: Model, registered_curve: np.ndarray, title: str = ""
 def zlayers_png(layers: Sequence[LayerScore], title: str = "") -> bytes:
     """Mean and max distance (mm) against the z offset of each layer (paper Fig. 12).
 
-    With no layers (the robust method keeps no layer table) the figure says so.
+    With no layers the figure says so (callers give the robust method's z profile instead).
     """
     fig = Figure(figsize=(7, 4.2))
     ax = fig.add_subplot(1, 1, 1)
@@ -102,7 +102,7 @@ def zlayers_png(layers: Sequence[LayerScore], title: str = "") -> bytes:
         ax.set_yscale("log")
         ax.legend()
     else:
-        ax.text(0.5, 0.5, "no z-layer table (robust method)", ha="center", va="center")
+        ax.text(0.5, 0.5, "no z layers", ha="center", va="center")
     ax.set_xlabel("z-layer offset dz (mm)")
     ax.set_ylabel("distance (mm)")
     ax.set_title(title or "z-layer scores")

@@ -13,7 +13,13 @@ from aligner_engine import __version__
 from aligner_engine.cases import DentalCase
 from aligner_engine.cell import CellProfile, ControllerProfile
 from aligner_engine.errors import AlignerError, AlignerInputError, PathPlanningError
-from aligner_engine.pipeline import PathResult, ProgramInfo, plan_and_post, registration_artifacts
+from aligner_engine.pipeline import (
+    PathResult,
+    ProgramInfo,
+    plan_and_post,
+    registration_artifacts,
+    z_profile,
+)
 from aligner_engine.rapid.checker import check_module
 from aligner_engine.registration import RegistrationResult, register
 from tests.engine.toolpath.synthetic import circle, plane_model
@@ -121,6 +127,18 @@ def test_registration_artifacts_alone(case: DentalCase, registration: Registrati
     arts = registration_artifacts(case.mesh, registration)
     assert [a.name for a in arts] == ["registered_curve.csv", "registration.png", "zlayers.png"]
     assert all(a.data for a in arts)
+
+
+def test_robust_z_profile_is_lowest_at_the_registered_height(
+    case: DentalCase, registration: RegistrationResult
+) -> None:
+    # The robust method has no z layers; the picture shows its result's z profile instead.
+    assert registration.layers == ()
+    layers = z_profile(case.mesh, registration.registered_curve)
+    assert len(layers) == 61 and layers[0].dz_mm == -7.5 and layers[-1].dz_mm == 7.5
+    best = min(layers, key=lambda layer: layer.mean_mm)
+    assert best.dz_mm == 0.0 and best.mean_mm < 0.1
+    assert min(layer.mean_mm for layer in layers if abs(layer.dz_mm) >= 1.0) > 0.3
 
 
 def test_failed_registration_gets_no_program(
