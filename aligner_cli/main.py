@@ -18,6 +18,8 @@ EXIT_ERROR = 1
 EXIT_BAD_INPUT = 2
 EXIT_NEEDS_REVIEW = 3
 EXIT_FAILED = 4
+# A registration's status as the exit code of `aligner register` and `aligner process`.
+EXIT_BY_STATUS = {"ok": EXIT_OK, "needs_review": EXIT_NEEDS_REVIEW, "failed": EXIT_FAILED}
 
 COMMAND_MODULES = (
     "aligner_cli.cases_commands",  # aligner cases make

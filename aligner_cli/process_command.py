@@ -22,15 +22,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from aligner_cli.main import (
-    EXIT_BAD_INPUT,
-    EXIT_ERROR,
-    EXIT_FAILED,
-    EXIT_NEEDS_REVIEW,
-    EXIT_OK,
-)
-
-EXIT_BY_STATUS = {"ok": EXIT_OK, "needs_review": EXIT_NEEDS_REVIEW, "failed": EXIT_FAILED}
+from aligner_cli.main import EXIT_BAD_INPUT, EXIT_BY_STATUS, EXIT_ERROR, EXIT_FAILED
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -15,15 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from aligner_cli.main import (
-    EXIT_BAD_INPUT,
-    EXIT_ERROR,
-    EXIT_FAILED,
-    EXIT_NEEDS_REVIEW,
-    EXIT_OK,
-)
-
-EXIT_BY_STATUS = {"ok": EXIT_OK, "needs_review": EXIT_NEEDS_REVIEW, "failed": EXIT_FAILED}
+from aligner_cli.main import EXIT_BAD_INPUT, EXIT_BY_STATUS, EXIT_ERROR
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -59,13 +51,9 @@ def _read_config_file(path: Path) -> dict[str, Any]:
     import tomllib
 
     from aligner_engine.errors import AlignerInputError
+    from aligner_engine.io import read_text
 
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise AlignerInputError(path.name, f"config file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise AlignerInputError(path.name, f"cannot read the config file ({exc})") from None
+    text = read_text(path, "config", (".json", ".toml"))
     try:
         if path.suffix.lower() == ".toml":
             data: Any = tomllib.loads(text)
