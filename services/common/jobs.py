@@ -26,11 +26,13 @@ from services.common.models import (
     Job,
     RegistrationRecord,
     ToolpathRecord,
+    Upload,
     utcnow,
 )
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import events as events_repo
 from services.common.repositories import jobs as jobs_repo
+from services.common.repositories import uploads as uploads_repo
 from services.common.storage import ArtifactStore
 
 JobState = Literal[
@@ -683,6 +685,21 @@ def mark_upload_started(session: Session, job_id: str, actor: str = "robot_gatew
     return job
 
 
+def _upload_record(upload: Upload) -> dict[str, Any]:
+    return {
+        "attempt": upload.attempt,
+        "protocol": upload.protocol,
+        "remote_path": upload.remote_path,
+        "sha256": upload.sha256,
+        "bytes": upload.bytes,
+        "started_at": upload.started_at.isoformat() if upload.started_at else None,
+        "duration_s": upload.duration_s,
+        "result": upload.result,
+        "error_kind": upload.error_kind,
+        "error": upload.error,
+    }
+
+
 def mark_upload_finished(
     session: Session,
     job_id: str,
@@ -698,7 +715,14 @@ def mark_upload_finished(
     job = _require(session, job_id)
     if job.state != "uploading":
         raise InvalidTransitionError(job.id, job.state, "done" if ok else "ready")
-    body: dict[str, Any] = {"ok": ok, "error": error, "attempt": job.upload_attempts}
+    body: dict[str, Any] = {
+        "ok": ok,
+        "error": error,
+        "attempt": job.upload_attempts,
+        "controller": job.controller,
+        # Every attempt's record (what the API lists under /jobs/{id}/uploads).
+        "uploads": [_upload_record(u) for u in uploads_repo.for_job(session, job.id)],
+    }
     if ok:
         job.upload_state = "done"
         transition(session, job, "done", f"module uploaded to {job.controller}", actor)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 import time
 
 import pytest
@@ -10,7 +11,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common import jobs
-from services.common.models import Controller, Job, JobEvent, WebhookDelivery
+from services.common.models import Controller, Job, JobEvent, Upload, WebhookDelivery
 from services.common.storage import LocalArtifactStore
 from tests.services.common.conftest import Sent
 
@@ -218,6 +219,41 @@ def test_a_final_upload_failure_fails_at_once(
         jobs.mark_upload_started(session, job.id)
         failed = jobs.mark_upload_finished(session, job.id, False, "auth refused", final=True)
     assert failed.state == "failed" and failed.error_kind == "upload"
+
+
+def test_the_upload_webhook_carries_every_attempt_record(
+    sessions: sessionmaker[Session], store: LocalArtifactStore, sent: Sent
+) -> None:
+    add_controller(sessions)
+    job = submit(sessions, store, sent, controller="cell1", callback_url="http://127.0.0.1:9/hook")
+    finish_plan(sessions, store, sent, run_to_planning(sessions, store, sent, job.id))
+    with sessions() as session:
+        jobs.mark_upload_started(session, job.id)
+        controller = session.scalars(select(Controller).where(Controller.name == "cell1")).one()
+        session.add(
+            Upload(
+                job_id=job.id, controller_id=controller.id, attempt=1, protocol="ftp",
+                remote_path="/HOME/trim/TRIM_X.mod", sha256="ab" * 32, bytes=1234,
+                duration_s=0.25, result="ok",
+            )
+        )  # fmt: skip
+        session.commit()
+        jobs.mark_upload_finished(session, job.id, True, None)
+        [delivery] = session.scalars(
+            select(WebhookDelivery).where(
+                WebhookDelivery.job_id == job.id, WebhookDelivery.event == "upload.finished"
+            )
+        ).all()
+    body = json.loads(delivery.body)
+    assert body["ok"] is True and body["controller"] == "cell1"
+    [record] = body["uploads"]
+    assert (record["protocol"], record["remote_path"], record["bytes"], record["result"]) == (
+        "ftp",
+        "/HOME/trim/TRIM_X.mod",
+        1234,
+        "ok",
+    )
+    assert record["sha256"] == "ab" * 32 and record["duration_s"] == 0.25
 
 
 def test_needs_review_never_reaches_the_gateway_until_approved(
