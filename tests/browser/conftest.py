@@ -63,11 +63,17 @@ class LiveService:
     jobs: dict[str, str]  # role in the test -> job id
     api: httpx.Client
     controller_home: Path  # the mocked controller's disk
+    model: Path  # the real scan's model, and the curves of the three jobs by role
+    curves: dict[str, Path]
 
     def job(self, job_id: str) -> dict[str, object]:
         response = self.api.get(f"/api/v1/jobs/{job_id}")
         response.raise_for_status()
         return dict(response.json())
+
+    def submit(self, order_id: str, role: str = "ok") -> str:
+        """Another job through the REST API, with the curve of that role's job."""
+        return _submit(self.api, order_id, self.model, self.curves[role], None)
 
 
 def _submit(
@@ -166,10 +172,11 @@ def live_service(
             wait_for(lambda: _up(url), 60, "the API on " + url)
             worker.start()
             model, curve = write_case(dental_dir / "iosseg_001_upper.ply", tmp_path / "case")
+            curves = _curves(tmp_path / "case", curve)
             # The needs_review job names the controller: approving it sends it to the robot.
             jobs = {
                 role: _submit(api, f"B{i}", model, path, CONTROLLER if role == "review" else None)
-                for i, (role, path) in enumerate(_curves(tmp_path / "case", curve).items())
+                for i, (role, path) in enumerate(curves.items())
             }
             wait_for(
                 lambda: all(
@@ -179,7 +186,9 @@ def live_service(
                 "the worker to finish the three jobs",
                 step=0.5,
             )
-            yield LiveService(url, key, jobs, api, controller_home=tmp_path / "controller")
+            yield LiveService(
+                url, key, jobs, api, tmp_path / "controller", model=model, curves=curves
+            )
         finally:
             api.close()
             worker.stop()

@@ -1,6 +1,7 @@
 """The dashboard in a real browser against the running service with real jobs: sign in, filter,
 open a job and see the 3D view render, approve a needs_review job and retry a failed one
-(state changes without reload), sign out; unauthenticated requests go to the login page."""
+(state changes without reload), sign out; unauthenticated requests go to the login page; jobs
+submitted after the list loaded appear on it when they match its filter."""
 
 from __future__ import annotations
 
@@ -124,3 +125,44 @@ def test_operator_filters_opens_approves_retries_and_signs_out(
     page.wait_for_url(re.compile(r"/login$"))
     page.goto(live.url + "/dashboard/jobs")
     assert "/login" in page.url
+
+
+def row_ids(page: Any) -> list[str]:
+    return list(
+        page.locator("#jobs tr[data-job-id]").evaluate_all("rs => rs.map(r => r.dataset.jobId)")
+    )
+
+
+def test_new_jobs_of_the_filter_appear_on_the_first_page_without_reload(
+    browser_page: Any, live_service: LiveService
+) -> None:
+    # Last in this module: its jobs would otherwise show in the other test's lists.
+    page = browser_page
+    live = live_service
+    sign_in(page, live, "/dashboard/jobs?q=LIVE-")
+    assert page.locator("#jobs td.empty").is_visible()  # nothing matches yet, nothing is active
+    page.evaluate("window.__notReloaded = true")
+    # The job outside the filter first: once the matching one shows, a poll ran after both.
+    other = live.submit("OTHER-1")
+    first = live.submit("LIVE-1")
+    page.wait_for_selector(f"#job-{first}.new-row", timeout=30_000)  # highlighted
+    assert page.locator(f"#job-{other}").count() == 0
+    assert page.locator("#jobs td.empty").count() == 0
+    assert page.locator("#total").inner_text() == "1 job"
+    # The next one goes on top: the page now asks from its newest row.
+    second = live.submit("LIVE-2")
+    page.wait_for_selector(f"#job-{second}.new-row", timeout=30_000)
+    assert row_ids(page) == [second, first]
+    save_screenshot(page, "dashboard_list_new_jobs.png")
+    # Rows taken in live are refreshed like the others while the worker runs them, and the
+    # highlight goes.
+    for job_id in (first, second):
+        page.wait_for_selector(f"#job-{job_id}[data-state=done]:not(.new-row)", timeout=120_000)
+    # Nothing on the page is active now, yet it keeps asking for new jobs (more slowly).
+    assert page.locator("#jobs tr[data-active='1']").count() == 0
+    assert page.locator("#live-indicator").is_visible()
+    third = live.submit("LIVE-3")
+    page.wait_for_selector(f"#job-{third}.new-row", timeout=30_000)
+    assert row_ids(page) == [third, second, first]
+    assert page.locator(f"#job-{other}").count() == 0
+    assert page.evaluate("window.__notReloaded") is True

@@ -2,7 +2,8 @@
 
 The jobs list selects only the columns a row shows (never the registration's stored result,
 which holds the whole curve), keyset-paginated on ``(created_at, id)`` like the REST API
-(``ix_jobs_created_at_id``; with states, ``ix_jobs_state_created_at``).
+(``ix_jobs_created_at_id``; with states, ``ix_jobs_state_created_at``). The first page's live
+poll asks for the jobs above its top row on the same keyset, through the same filter.
 """
 
 from __future__ import annotations
@@ -35,6 +36,9 @@ LIVE_STATES = ACTIVE_STATES | {"ready"}
 # Bulk retry acts on at most this many jobs per confirmation (the count is shown first).
 BULK_RETRY_LIMIT = 1000
 RECENT_FAILURES = 5
+# The first page of the list grows by at most this many rows submitted after it was rendered;
+# past that it only says how many are new (a reload shows them).
+NEW_ROWS_LIMIT = 50
 # Median registration time over at most this many of today's registrations.
 MEDIAN_SAMPLE = 2000
 
@@ -208,6 +212,20 @@ class JobPage:
     failed: int  # failed jobs within the filter (what "retry all failed" would retry)
 
 
+def _newest_first(stmt: Select[Any], limit: int) -> Select[Any]:
+    return stmt.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit)
+
+
+def _totals(session: Session, flt: JobListFilter) -> tuple[int, int]:
+    """Jobs within the filter, and the failed ones among them."""
+    total, failed = session.execute(
+        _where(
+            select(func.count(), func.count().filter(Job.state == "failed")).select_from(Job), flt
+        )
+    ).one()
+    return int(total), int(failed or 0)
+
+
 def list_jobs(
     session: Session, flt: JobListFilter, *, limit: int, cursor: str | None = None
 ) -> JobPage:
@@ -216,17 +234,58 @@ def list_jobs(
     if cursor:
         when, job_id = jobs_repo.decode_cursor(cursor)
         stmt = stmt.where(or_(Job.created_at < when, and_(Job.created_at == when, Job.id < job_id)))
-    result = session.execute(stmt.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit + 1))
-    rows = [JobRow(*r) for r in result]
+    rows = [JobRow(*r) for r in session.execute(_newest_first(stmt, limit + 1))]
     next_cursor = jobs_repo.encode_cursor(rows[limit - 1]) if len(rows) > limit else None  # type: ignore[arg-type]
-    total, failed = session.execute(
-        _where(
-            select(func.count(), func.count().filter(Job.state == "failed")).select_from(Job), flt
-        )
-    ).one()
-    return JobPage(
-        rows=rows[:limit], next_cursor=next_cursor, total=int(total), failed=int(failed or 0)
-    )
+    total, failed = _totals(session, flt)
+    return JobPage(rows=rows[:limit], next_cursor=next_cursor, total=total, failed=failed)
+
+
+def count_jobs(session: Session, flt: JobListFilter) -> int:
+    return _totals(session, flt)[0]
+
+
+@dataclass(frozen=True)
+class _Position:
+    """A place on the list's keyset that is no job's (what an empty page knows)."""
+
+    created_at: dt.datetime
+    id: str
+
+
+def top_position(rows: Sequence[JobRow], rendered_at: dt.datetime) -> str:
+    """Where the first page's live poll asks for newer jobs from: its top row, or for an empty
+    page the time its query ran (every job created after it is new to that page). In the
+    cursor encoding, so the REST API's decoder checks it."""
+    top = rows[0] if rows else _Position(rendered_at, "")
+    return jobs_repo.encode_cursor(top)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class NewJobs:
+    rows: list[JobRow]  # newest first; none when more are new than the page has room for
+    count: int  # jobs within the filter above `since`
+    since: str  # the newest position the page knows once it shows `rows`
+
+    @property
+    def too_many(self) -> bool:
+        return self.count > len(self.rows)
+
+
+def new_jobs(session: Session, flt: JobListFilter, *, since: str, room: int) -> NewJobs:
+    """Jobs within the filter above `since` on the list's keyset, newest first: all of them
+    when there are at most `room`, else none, only their count (the page says "reload"
+    instead of growing by hundreds of rows). Raises ValueError for a position this service did
+    not make."""
+    when, job_id = jobs_repo.decode_cursor(since)
+    room = max(room, 0)
+    newer = or_(Job.created_at > when, and_(Job.created_at == when, Job.id > job_id))
+    stmt = _newest_first(_where(_rows_select(), flt).where(newer), room + 1)
+    rows = [JobRow(*r) for r in session.execute(stmt)]
+    if len(rows) <= room:
+        since = jobs_repo.encode_cursor(rows[0]) if rows else since  # type: ignore[arg-type]
+        return NewJobs(rows=rows, count=len(rows), since=since)
+    count = session.scalar(_where(select(func.count()).select_from(Job), flt).where(newer))
+    return NewJobs(rows=[], count=int(count or 0), since=since)
 
 
 def job_rows(session: Session, job_ids: Sequence[str]) -> list[JobRow]:

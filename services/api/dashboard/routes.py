@@ -74,10 +74,13 @@ ACTION_LABELS = {
 @dataclass(frozen=True)
 class DashboardConfig:
     """poll_interval_ms : how often a page with active jobs asks for fresh rows.
+    idle_poll_interval_ms : how often the first page of the jobs list asks for new jobs while
+        nothing on it is active (new jobs can arrive at any time; nothing else changes).
     counters_ttl_s : the header counters are computed at most this often per API process
         (every open list polls them; 0 computes them on every request)."""
 
     poll_interval_ms: int = 2000
+    idle_poll_interval_ms: int = 5000
     counters_ttl_s: float = 5.0
 
 
@@ -283,6 +286,8 @@ def jobs_page(
 ) -> Response:
     size = _page_size(limit, ctx)
     error = None
+    # Before the query: a job created after this instant is new to an empty page.
+    queried_at = dt.datetime.now(dt.UTC)
     try:
         flt = _filter_from_query(request)
         page = queries.list_jobs(session, flt, limit=size, cursor=cursor)
@@ -291,6 +296,7 @@ def jobs_page(
         flt = queries.JobListFilter()
         page = queries.JobPage(rows=[], next_cursor=None, total=0, failed=0)
     query = flt.query_items()
+    first_page = cursor is None and error is None
     context = {
         "flt": flt,
         "page": page,
@@ -303,10 +309,38 @@ def jobs_page(
         if page.next_cursor
         else None,
         "first_query": urlencode([*query, ("limit", size)]) if cursor else None,
+        "reload_query": urlencode([*query, ("limit", size)]),
+        # Only the newest-first page without a cursor takes in new jobs (at its top).
+        "live_since": queries.top_position(page.rows, queried_at) if first_page else None,
+        "idle_poll_ms": _config(request).idle_poll_interval_ms,
         "failed_count": page.failed,
         "limit": size,
     }
     return _render(request, "jobs.html", context, status_code=400 if error else 200, user=user)
+
+
+def _row_json(row: queries.JobRow) -> dict[str, Any]:
+    return {"id": row.id, "html": _fragment("_job_row.html", row=row), "active": row.active}
+
+
+def _new_rows(request: Request, session: Session, since: str, added: int) -> dict[str, Any]:
+    """The jobs above `since` within the filter of the request's query (the page's own)."""
+    try:
+        flt = _filter_from_query(request)
+        new = queries.new_jobs(session, flt, since=since, room=queries.NEW_ROWS_LIMIT - added)
+    except (queries.FilterError, ValueError) as exc:
+        raise HTTPException(400, str(exc)) from exc
+    notice = None
+    if new.too_many:
+        notice = f"{new.count} new job{'s' if new.count != 1 else ''} — reload"
+    total = queries.count_jobs(session, flt) if new.count else None
+    return {
+        "rows": [_row_json(r) for r in new.rows],
+        "since": new.since,
+        "count": new.count,
+        "notice": notice,
+        "total_html": _fragment("_total.html", total=total) if total is not None else None,
+    }
 
 
 @router.get("/dashboard/jobs/live")
@@ -314,19 +348,23 @@ def jobs_live(
     request: Request,
     user: User,
     session: Db,
-    job_id: Annotated[list[str], Query(alias="id", max_length=max(queries.PAGE_SIZES))] = [],  # noqa: B006
+    job_id: Annotated[
+        list[str], Query(alias="id", max_length=max(queries.PAGE_SIZES) + queries.NEW_ROWS_LIMIT)
+    ] = [],  # noqa: B006
+    since: Annotated[str | None, Query(max_length=512)] = None,
+    added: Annotated[int, Query(ge=0)] = 0,
 ) -> JSONResponse:
-    """Fresh rows (rendered by the list's row template) and counters for the polling list."""
+    """Fresh rows (rendered by the list's row template) and counters for the polling list.
+    With `since` (the first page's newest position, and the page's filter in the query) also
+    the jobs submitted after it, newest first; `added` is how many the page took in already."""
     rows = queries.job_rows(session, job_id)
-    return JSONResponse(
-        {
-            "rows": {
-                r.id: {"html": _fragment("_job_row.html", row=r), "active": r.active} for r in rows
-            },
-            "counters_html": _fragment("_counters.html", counters=_counters(request, session)),
-        },
-        headers={"Cache-Control": "no-store"},
-    )
+    body: dict[str, Any] = {
+        "rows": {r.id: _row_json(r) for r in rows},
+        "counters_html": _fragment("_counters.html", counters=_counters(request, session)),
+    }
+    if since is not None:
+        body["new"] = _new_rows(request, session, since, added)
+    return JSONResponse(body, headers={"Cache-Control": "no-store"})
 
 
 @router.get("/dashboard/jobs/retry-failed")

@@ -1,6 +1,7 @@
 // Operator dashboard: confirmations, actions without reload, and live updates by polling the
 // server's HTML fragments (the same templates as the first render). Polling stops as soon as
-// nothing on the page is active.
+// nothing on the page is active, except on the first page of the jobs list, which also takes in
+// new jobs and so keeps asking (slower while nothing on it is active).
 const body = document.body;
 const csrf = body.dataset.csrf || "";
 const pollMs = Number(body.dataset.pollMs || 2000);
@@ -22,27 +23,83 @@ function setLive(on) {
 }
 
 // --- jobs list -----------------------------------------------------------------------------
+const jobsTable = document.getElementById("jobs");
+const NEW_ROW_MS = 5000; // how long a row taken in live stays highlighted
+
 function activeRowIds() {
   return [...document.querySelectorAll("#jobs tr[data-job-id][data-active='1']")].map((tr) => tr.dataset.jobId);
 }
 
+// Only the first page (newest first, no cursor) carries data-since: the server sets it.
+function takesNewJobs() {
+  return Boolean(jobsTable && jobsTable.dataset.since);
+}
+
+function listQuery(ids) {
+  const params = new URLSearchParams(ids.map((id) => ["id", id]));
+  if (takesNewJobs()) {
+    // The page's own filter: the server selects new jobs with the list's filter code.
+    for (const [name, value] of new URLSearchParams(jobsTable.dataset.filter || "")) params.append(name, value);
+    params.set("since", jobsTable.dataset.since);
+    params.set("added", jobsTable.dataset.added || "0");
+  }
+  return params.toString();
+}
+
+function rowElement(html) {
+  const template = document.createElement("template");
+  template.innerHTML = html.trim();
+  return template.content.firstElementChild;
+}
+
+function replaceRow(tr, html) {
+  const fresh = rowElement(html);
+  // A refresh keeps the highlight of a row taken in a moment ago.
+  if (tr.classList.contains("new-row")) fresh.classList.add("new-row");
+  tr.replaceWith(fresh);
+}
+
+function takeNewRows(news) {
+  jobsTable.dataset.since = news.since;
+  const notice = document.getElementById("new-jobs");
+  if (notice && news.notice) { notice.textContent = news.notice; notice.hidden = false; }
+  if (news.total_html) document.getElementById("total").innerHTML = news.total_html;
+  if (!news.rows.length) return;
+  const tbody = jobsTable.tBodies[0];
+  tbody.querySelector("td.empty")?.parentElement.remove();
+  const rows = news.rows.map((row) => rowElement(row.html)); // newest first, as the list
+  for (const tr of rows) tr.classList.add("new-row");
+  tbody.prepend(...rows);
+  jobsTable.dataset.added = String(Number(jobsTable.dataset.added || 0) + rows.length);
+  setTimeout(() => {
+    for (const row of news.rows) document.getElementById("job-" + row.id)?.classList.remove("new-row");
+  }, NEW_ROW_MS);
+}
+
+// Fast while a row is active, slower while only new jobs can change the first page, else none.
+function nextPollMs() {
+  if (activeRowIds().length) return pollMs;
+  if (takesNewJobs()) return Number(jobsTable.dataset.idlePollMs || 5000);
+  return null;
+}
+
 async function pollList() {
-  const ids = activeRowIds();
-  if (!ids.length) { setLive(false); return; }
+  if (nextPollMs() === null) { setLive(false); return; }
   setLive(true);
   try {
-    const query = ids.map((id) => "id=" + encodeURIComponent(id)).join("&");
-    const data = await getJson("/dashboard/jobs/live?" + query);
+    const data = await getJson("/dashboard/jobs/live?" + listQuery(activeRowIds()));
     for (const [id, row] of Object.entries(data.rows)) {
       const tr = document.getElementById("job-" + id);
-      if (tr) tr.outerHTML = row.html;
+      if (tr) replaceRow(tr, row.html);
     }
+    if (data.new) takeNewRows(data.new);
     const counters = document.getElementById("counters");
     if (counters && data.counters_html) counters.innerHTML = data.counters_html;
   } catch (err) {
     console.warn(err);
   }
-  if (activeRowIds().length) setTimeout(pollList, pollMs); else setLive(false);
+  const delay = nextPollMs();
+  if (delay === null) setLive(false); else setTimeout(pollList, delay);
 }
 
 // --- job detail ----------------------------------------------------------------------------
@@ -101,5 +158,5 @@ document.addEventListener("submit", async (event) => {
   }
 });
 
-if (document.getElementById("jobs")) setTimeout(pollList, pollMs);
+if (jobsTable) setTimeout(pollList, nextPollMs() ?? pollMs);
 if (document.getElementById("job")) scheduleJobPoll();

@@ -12,6 +12,7 @@ import pytest
 from markupsafe import escape
 from sqlalchemy import select, update
 
+from services.api.dashboard import queries
 from services.common.jobs import REGISTER_TASK, UPLOAD_QUEUE, UPLOAD_TASK
 from services.common.models import Job, JobEvent
 from tests.services.api.dashboard import seed
@@ -298,6 +299,77 @@ def test_live_endpoints_render_rows_and_job_fragments(dash: Dash) -> None:
     detail = dash.client.get(f"/dashboard/jobs/{job_id}/live").json()
     assert detail["state"] == "failed" and detail["active"] is False
     assert "gone wrong" in detail["events_html"] and 'id="action-retry"' in detail["actions_html"]
+
+
+def live_since(page_html: str) -> str:
+    match = re.search(r'<table class="jobs" id="jobs" data-since="([^"]+)"', page_html)
+    assert match, "the page takes in no new jobs"
+    return html.unescape(match.group(1))
+
+
+def test_first_page_takes_in_new_jobs_of_its_filter(dash: Dash) -> None:
+    dash.login()
+    known = seed.submit(dash.sessions, dash.store, order_id="N-1", case_id="CASE-N")
+    seed.submit(dash.sessions, dash.store, order_id="N-OLD", case_id="CASE-X")
+    page = dash.client.get("/dashboard/jobs?case_id=CASE-N&state=queued&state=failed").text
+    assert row_ids(page) == [known]
+    since = live_since(page)
+    # Only the first page takes in new jobs: an older page (a cursor) and a bad filter do not.
+    older = dash.client.get("/dashboard/jobs?case_id=CASE-N&limit=1&cursor=" + since).text
+    assert 'data-since="' not in older
+    assert 'data-since="' not in dash.client.get("/dashboard/jobs?state=sleeping").text
+
+    new = seed.submit(dash.sessions, dash.store, order_id="N-2", case_id="CASE-N")
+    newer = seed.submit(dash.sessions, dash.store, order_id="N-3", case_id="CASE-N")
+    seed.submit(dash.sessions, dash.store, order_id="N-4", case_id="CASE-Y")  # other case
+    done = seed.submit(dash.sessions, dash.store, order_id="N-5", case_id="CASE-N")
+    seed.register(dash.sessions, dash.store, done, seed.outcome())  # planning: other state
+
+    def poll(since: str, added: int = 0) -> dict[str, object]:
+        query = [("case_id", "CASE-N"), ("state", "queued"), ("state", "failed")]
+        query += [("since", since), ("added", str(added)), ("id", known)]
+        response = dash.client.get("/dashboard/jobs/live", params=query)
+        assert response.status_code == 200, response.text
+        body = response.json()
+        assert set(body["rows"]) == {known}  # the rows on the page are refreshed as before
+        return dict(body["new"])
+
+    fresh = poll(since)
+    rows = fresh["rows"]
+    assert isinstance(rows, list)
+    # Newest first, the list's own row template, nothing already on the page or outside it.
+    assert [r["id"] for r in rows] == [newer, new]
+    assert f'<tr id="job-{newer}"' in rows[0]["html"] and rows[0]["active"] is True
+    assert fresh["notice"] is None and fresh["count"] == 2
+    assert "3 jobs" in str(fresh["total_html"])
+    # The next poll asks from the newest row it took in: nothing is new twice.
+    again = poll(str(fresh["since"]), added=2)
+    assert again["rows"] == [] and again["count"] == 0 and again["total_html"] is None
+    assert again["since"] == fresh["since"]
+
+    # More new jobs than the page has room for: their count and a reload link, no rows.
+    full = poll(since, added=queries.NEW_ROWS_LIMIT - 1)
+    assert full["rows"] == [] and full["count"] == 2
+    assert full["notice"] == "2 new jobs — reload" and full["since"] == since
+    assert dash.client.get("/dashboard/jobs/live?since=garbage").status_code == 400
+    bad = dash.client.get("/dashboard/jobs/live", params={"state": "sleeping", "since": since})
+    assert bad.status_code == 400
+
+
+def test_new_jobs_past_the_limit_are_counted_not_sent(dash: Dash) -> None:
+    dash.login()
+    page = dash.client.get("/dashboard/jobs?q=CAP-").text
+    assert row_ids(page) == []
+    since = live_since(page)  # an empty page: every job created after it loaded is new
+    for i in range(queries.NEW_ROWS_LIMIT + 1):
+        seed.submit(dash.sessions, dash.store, order_id=f"CAP-{i}")
+    seed.submit(dash.sessions, dash.store, order_id="OTHER")
+    response = dash.client.get("/dashboard/jobs/live", params={"q": "CAP-", "since": since})
+    fresh = response.json()["new"]
+    assert fresh["rows"] == [] and fresh["count"] == queries.NEW_ROWS_LIMIT + 1
+    assert fresh["notice"] == f"{queries.NEW_ROWS_LIMIT + 1} new jobs — reload"
+    # Without `since` (any page but the first) the live poll sends no new jobs.
+    assert "new" not in dash.client.get("/dashboard/jobs/live?q=CAP-").json()
 
 
 def test_controllers_page(dash: Dash) -> None:
