@@ -1,11 +1,16 @@
 """Service load: N jobs from C concurrent clients with real 5-10 MB models, W worker processes.
 
-Starts the real stack on this machine — the API under uvicorn, a Celery worker with W prefork
-processes, a fresh PostgreSQL database on the local server, a private Redis — submits N jobs
-(models: dense clouds upsampled from the real scans by the engine's case generator, binary PLY
-of 5-10 MB) from C client threads, waits for every job to end, then checks each completed
-exactly once (one registration row, one tool-path row, one .mod). Baseline, measured in the
-same run: the engine alone (read, register, plan and post) in a loop in W processes.
+Starts the real stack on this machine — the API under uvicorn (A processes), a Celery worker
+with W prefork processes, a fresh PostgreSQL database on the local server, a private Redis —
+submits N jobs from C client threads (models: dense clouds from the real scans by the engine's
+case generator, binary PLY spread over 5-10 MB, every job's bytes distinct as every scan is),
+waits for every job to end, then checks each completed exactly once (one registration row, one
+tool-path row, one .mod). Baseline, measured in the same run: the engine alone (read, register,
+plan and post) in a loop in W processes.
+
+The clients send ready-made multipart bodies, so the client threads (on the same two cores as
+the server here; on the shop floor the MES is another machine) spend as little CPU as they can.
+One warm-up submission per API process is sent first and not counted.
 
     .venv/bin/python bench/service_load.py [--jobs 200] [--clients 20] [--workers 2]
 
@@ -65,7 +70,14 @@ def wait_port(port: int, timeout: float) -> None:
     raise SystemExit(f"nothing listens on {port} after {timeout}s")
 
 
+# Model sizes spread over the issue's 5-10 MB range (one per scan).
+TARGET_MB = (5.0, 6.7, 8.3, 10.0)
+PLY_COMMENT = b"comment written by aligner_engine"
+
+
 def make_cases(out: Path) -> list[tuple[Path, Path, str]]:
+    import numpy as np
+
     from aligner_engine import cases, io
 
     made = []
@@ -74,7 +86,10 @@ def make_cases(out: Path) -> list[tuple[Path, Path, str]]:
         case = cases.make_case(mesh, labels, cases.CaseSpec(seed=11 + i), name=scan)
         model = out / f"{scan}_cloud.ply"
         curve = out / f"{scan}_curve.csv"
-        io.write_point_cloud_ply(model, case.model_cloud.points, case.model_cloud.normals)
+        points, normals = case.model_cloud.points, case.model_cloud.normals
+        keep = min(len(points), int(TARGET_MB[i] * 1e6 / (points.itemsize * 6)))
+        pick = np.sort(np.random.default_rng(i).choice(len(points), keep, replace=False))
+        io.write_point_cloud_ply(model, points[pick], None if normals is None else normals[pick])
         io.write_curve_csv(curve, case.curve)
         made.append((model, curve, "upper" if "upper" in scan else "lower"))
     return made
@@ -98,6 +113,24 @@ def engine_job(args: tuple[str, str, int]) -> float:
     return time.perf_counter() - started
 
 
+def submission_body(
+    payloads: list[tuple[bytes, bytes, str]], n: int, order: str = "LOAD"
+) -> tuple[dict[str, str], bytes]:
+    """Job n's multipart body, encoded by httpx before the clock starts."""
+    model, curve, arch = payloads[n % len(payloads)]
+    # Every job a different scan, as on the shop floor: no two models share bytes, so the
+    # content-addressed store writes each one.
+    model = model.replace(PLY_COMMENT, PLY_COMMENT + b" for job %d" % n, 1)
+    request = httpx.Request(
+        "POST",
+        "http://x/",
+        data={"order_id": f"{order}-{n:04d}", "case_id": f"C{n % 4}", "arch": arch, "stage": "1"},
+        files={"model": ("model.ply", model), "curve": ("curve.csv", curve)},
+    )
+    body = request.read()
+    return {"content-type": request.headers["content-type"]}, body
+
+
 def percentile(values: list[float], q: float) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
@@ -110,7 +143,7 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--baseline-jobs", type=int, default=12)
     parser.add_argument("--timeout", type=float, default=3600)
-    parser.add_argument("--api-workers", type=int, default=1, help="uvicorn worker processes")
+    parser.add_argument("--api-workers", type=int, default=2, help="uvicorn worker processes")
     parser.add_argument(
         "--submit-only", action="store_true",
         help="no compute worker, no baseline: the API's submission latency alone",
@@ -190,18 +223,18 @@ def main() -> int:
             out = []
             with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=60) as http:
                 for n in range(client_no, args.jobs, args.clients):
-                    model, curve, arch = payloads[n % len(payloads)]
+                    headers, body = submission_body(payloads, n)
                     t0 = time.perf_counter()
-                    response = http.post(
-                        "/api/v1/jobs",
-                        data={"order_id": f"LOAD-{n:04d}", "case_id": f"C{n % 4}",
-                              "arch": arch, "stage": "1"},
-                        files={"model": ("model.ply", model), "curve": ("curve.csv", curve)},
-                    )  # fmt: skip
+                    response = http.post("/api/v1/jobs", content=body, headers=headers)
                     latency = time.perf_counter() - t0
                     assert response.status_code == 202, response.text
                     out.append((latency, response.json()["id"]))
             return out
+
+        with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=60) as http:
+            for n in range(args.api_workers):
+                headers, body = submission_body(payloads, args.jobs + n, order="WARM")
+                assert http.post("/api/v1/jobs", content=body, headers=headers).status_code == 202
 
         print(f"submitting {args.jobs} jobs from {args.clients} clients ...", flush=True)
         submit_start = time.perf_counter()

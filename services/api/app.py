@@ -8,18 +8,19 @@ from __future__ import annotations
 
 import importlib
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from typing import Any
 
 from celery import Celery
-from fastapi import APIRouter, FastAPI, Request, Response
+from fastapi import APIRouter, FastAPI
 from fastapi.openapi.utils import get_openapi
-from prometheus_client import Counter, Histogram
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import aligner_engine
 from services.api.deps import ApiContext
-from services.api.problems import install_problem_handlers, problem_openapi, problem_response
+from services.api.problems import install_problem_handlers, problem_openapi
 from services.api.routes import metrics as metrics_routes
 from services.api.settings import ApiSettings
 from services.common.celery_app import create_celery, make_dispatch
@@ -36,9 +37,6 @@ ROUTER_MODULES: tuple[str, ...] = (
     "services.api.routes.controllers",  # robot gateway (issue 5)
     "services.api.dashboard.routes",  # dashboard (issue 6)
 )
-SUBMIT_PATH = "/api/v1/jobs"
-# Multipart overhead allowed on top of the two files when checking Content-Length.
-MULTIPART_SLACK = 1024 * 1024
 
 
 def _routers(modules: Sequence[str]) -> list[APIRouter]:
@@ -55,6 +53,12 @@ def _routers(modules: Sequence[str]) -> list[APIRouter]:
     return routers
 
 
+def _pool_options(settings: ApiSettings) -> dict[str, int]:
+    if settings.db_url.startswith("sqlite"):
+        return {}  # SQLite's default pool (one connection per thread) needs no size
+    return {"pool_size": settings.db_pool_size, "max_overflow": settings.db_max_overflow}
+
+
 def create_app(
     settings: ApiSettings,
     *,
@@ -62,7 +66,7 @@ def create_app(
     router_modules: Sequence[str] = ROUTER_MODULES,
 ) -> FastAPI:
     settings.ensure_dirs()
-    engine = make_engine(settings.db_url)
+    engine = make_engine(settings.db_url, **_pool_options(settings))
     celery_app = celery or create_celery(settings)
     context = ApiContext(
         settings=settings,
@@ -100,7 +104,7 @@ def create_app(
     app.state.settings = settings
     app.state.metrics = metrics_routes.build_registry(context)
     install_problem_handlers(app)
-    _install_middleware(app, settings)
+    app.add_middleware(MetricsMiddleware, registry=app.state.metrics)
     for router in _routers(router_modules):
         app.include_router(router)
 
@@ -120,39 +124,42 @@ def create_app(
     return app
 
 
-def _install_middleware(app: FastAPI, settings: ApiSettings) -> None:
-    requests = Counter(
-        "aligner_http_requests",
-        "HTTP requests served",
-        ["method", "route", "status"],
-        registry=app.state.metrics,
-    )
-    latency = Histogram(
-        "aligner_http_request_duration_seconds",
-        "HTTP request latency",
-        ["method", "route"],
-        registry=app.state.metrics,
-    )
-    max_body = 2 * settings.max_upload_bytes + MULTIPART_SLACK
+class MetricsMiddleware:
+    """Counts and times every request by route template (pure ASGI: the request body streams
+    through untouched)."""
 
-    @app.middleware("http")
-    async def _observe(
-        request: Request, call_next: Callable[[Request], Awaitable[Response]]
-    ) -> Response:
-        # Refuse an oversize submission before its body is read.
-        if request.method == "POST" and request.url.path == SUBMIT_PATH:
-            length = request.headers.get("content-length")
-            if length is not None and length.isdigit() and int(length) > max_body:
-                return problem_response(
-                    request,
-                    413,
-                    "upload-too-large",
-                    f"request body is larger than the limit of {max_body} bytes",
-                )
+    def __init__(self, app: ASGIApp, registry: CollectorRegistry) -> None:
+        self.app = app
+        self.requests = Counter(
+            "aligner_http_requests",
+            "HTTP requests served",
+            ["method", "route", "status"],
+            registry=registry,
+        )
+        self.latency = Histogram(
+            "aligner_http_request_duration_seconds",
+            "HTTP request latency",
+            ["method", "route"],
+            registry=registry,
+        )
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
         started = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        requests.labels(request.method, path, str(response.status_code)).inc()
-        latency.labels(request.method, path).observe(time.perf_counter() - started)
-        return response
+        status = 500
+
+        async def send_observed(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_observed)
+        finally:
+            # The router has put the matched route in the scope by now.
+            path = getattr(scope.get("route"), "path", "unmatched")
+            self.requests.labels(scope["method"], path, str(status)).inc()
+            self.latency.labels(scope["method"], path).observe(time.perf_counter() - started)

@@ -26,7 +26,7 @@ class ApiContext:
 
 
 def get_context(request: Request) -> ApiContext:
-    return request.app.state.context  # type: ignore[no-any-return]
+    return request.app.state.context
 
 
 def get_session(request: Request) -> Iterator[Session]:

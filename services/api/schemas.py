@@ -22,6 +22,49 @@ Role = Literal["mes", "operator", "admin"]
 API = "/api/v1"
 
 
+SAFE_ID = r"^[\w.\-/]+$"
+
+
+class JobSubmission(BaseModel):
+    """A job submission: the text fields and, in the same multipart body, the files model and
+    curve."""
+
+    model_config = ConfigDict(title="JobSubmission")
+
+    order_id: str = Field(min_length=1, max_length=64, pattern=SAFE_ID)
+    case_id: str = Field(min_length=1, max_length=64, pattern=SAFE_ID)
+    arch: Literal["upper", "lower"]
+    stage: int = Field(ge=0, le=999, description="aligner stage number")
+    cell: str | None = Field(default=None, min_length=1, max_length=64)
+    controller: str | None = Field(default=None, min_length=1, max_length=64)
+    priority: int = Field(
+        default=5,
+        ge=0,
+        le=9,
+        description="0 is the most urgent, 9 the least; a worker takes the most urgent "
+        "waiting job first (first come, first served within one priority)",
+    )
+    callback_url: str | None = Field(default=None, max_length=2048, pattern=r"^https?://[^\s]+$")
+
+    @classmethod
+    def multipart_schema(cls) -> dict[str, Any]:
+        """The OpenAPI schema of the whole multipart body: these fields and the two files."""
+        schema = cls.model_json_schema()
+        files = {
+            "model": "dental model: .stl .ply .obj .pcd .xyz",
+            "curve": "trim line: .csv .txt .xyz .json .ply",
+        }
+        schema["properties"] = {
+            **{
+                name: {"type": "string", "format": "binary", "description": text}
+                for name, text in files.items()
+            },
+            **schema["properties"],
+        }
+        schema["required"] = [*files, *schema["required"]]
+        return schema
+
+
 class Progress(BaseModel):
     stage: str | None = Field(description="register | plan | the end state")
     percent: float = Field(ge=0, le=100)

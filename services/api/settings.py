@@ -18,6 +18,10 @@ class ApiSettings(BaseServiceSettings):
     # Run the webhook/requeue sweep thread in this process (see services.common.sweeper).
     run_sweeper: bool = True
     default_page_size: int = Field(default=50, ge=1, le=500)
+    # Database connections kept per API process, and extra ones allowed under bursts. A
+    # request holds one only while it reads or writes (never while an upload streams in).
+    db_pool_size: int = Field(default=10, ge=1)
+    db_max_overflow: int = Field(default=10, ge=0)
     # Signs the dashboard's session cookies and CSRF tokens (ALIGNER_SESSION_SECRET).
     session_secret: SecretStr | None = None
 

@@ -14,7 +14,6 @@ import hashlib
 import secrets
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
-from functools import cached_property
 from typing import Any, Literal, get_args
 
 from sqlalchemy.exc import IntegrityError
@@ -33,7 +32,7 @@ from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import events as events_repo
 from services.common.repositories import jobs as jobs_repo
 from services.common.repositories import uploads as uploads_repo
-from services.common.storage import ArtifactStore
+from services.common.storage import ArtifactStore, BlobWriter
 
 JobState = Literal[
     "queued",
@@ -138,6 +137,24 @@ def require_job(session: Session, job_id: str) -> Job:
 
 
 @dataclass(frozen=True)
+class InputFile:
+    """One submitted file: its name as sent and its bytes, written to the store but not yet
+    committed (``blob.sha256`` and ``blob.size`` are known)."""
+
+    filename: str
+    media_type: str
+    blob: BlobWriter
+
+    @classmethod
+    def of_bytes(
+        cls, store: ArtifactStore, filename: str, data: bytes, media_type: str = "text/plain"
+    ) -> InputFile:
+        blob = store.writer()
+        blob.write(data)
+        return cls(filename, media_type, blob)
+
+
+@dataclass(frozen=True)
 class Submission:
     order_id: str
     case_id: str
@@ -147,18 +164,8 @@ class Submission:
     controller: str | None
     priority: int
     callback_url: str | None
-    model_filename: str
-    model_bytes: bytes
-    curve_filename: str
-    curve_bytes: bytes
-
-    @cached_property
-    def model_sha256(self) -> str:
-        return hashlib.sha256(self.model_bytes).hexdigest()
-
-    @cached_property
-    def curve_sha256(self) -> str:
-        return hashlib.sha256(self.curve_bytes).hexdigest()
+    model: InputFile
+    curve: InputFile
 
     def request_sha256(self) -> str:
         digest = hashlib.sha256()
@@ -171,8 +178,8 @@ class Submission:
             self.controller or "",
             str(self.priority),
             self.callback_url or "",
-            self.model_sha256,
-            self.curve_sha256,
+            self.model.blob.sha256,
+            self.curve.blob.sha256,
         ):
             digest.update(part.encode() + b"\0")
         return digest.hexdigest()
@@ -180,16 +187,14 @@ class Submission:
 
 def submit_job(
     session: Session,
-    store: ArtifactStore,
     sub: Submission,
     *,
     submitted_by: str | None,
     actor: str,
     idempotency_key: str | None,
     dispatch: Dispatch,
-    media_types: tuple[str, str] = ("application/octet-stream", "text/plain"),
 ) -> tuple[Job, bool]:
-    """Store the inputs and the job, commit, then enqueue registration.
+    """Commit the staged inputs to the store, then the job, then enqueue registration.
 
     Returns (job, created). A repeated Idempotency-Key, or a repeated order_id+stage+arch,
     returns the existing job (created False). Raises IdempotencyConflictError when the key was
@@ -214,8 +219,9 @@ def submit_job(
     if sub.controller is not None and not controller_exists(session, sub.controller):
         raise UnknownReferenceError(f"unknown controller {sub.controller!r}")
 
-    model_blob = store.put(sub.model_bytes, sha256=sub.model_sha256)
-    curve_blob = store.put(sub.curve_bytes, sha256=sub.curve_sha256)
+    # Durable before the job row commits, so a committed job never lacks its inputs.
+    model_blob = sub.model.blob.commit()
+    curve_blob = sub.curve.blob.commit()
     now = utcnow()
     job = Job(
         id=new_job_id(),
@@ -233,21 +239,24 @@ def submit_job(
         state="queued",
         progress_stage="queued",
         progress_pct=0.0,
-        model_filename=sub.model_filename,
-        curve_filename=sub.curve_filename,
+        model_filename=sub.model.filename,
+        curve_filename=sub.curve.filename,
         model_sha256=model_blob.sha256,
         curve_sha256=curve_blob.sha256,
         timings_s={},
         attempts=0,
         upload_attempts=0,
+        # Known empty: set so that reading them answers without a query.
+        registration=None,
+        toolpath=None,
         created_at=now,
         updated_at=now,
         enqueued_at=now,
     )
     session.add(job)
     for name, blob, media_type in (
-        (input_name("model", sub.model_filename), model_blob, media_types[0]),
-        (input_name("curve", sub.curve_filename), curve_blob, media_types[1]),
+        (input_name("model", sub.model.filename), model_blob, sub.model.media_type),
+        (input_name("curve", sub.curve.filename), curve_blob, sub.curve.media_type),
     ):
         session.add(
             Artifact(

@@ -1,9 +1,17 @@
 """Content-addressed artifact store: bytes are kept under their SHA-256.
 
-One small interface (:class:`ArtifactStore`) with a local-directory implementation. For workers
-on several machines, an S3-compatible store implements the same four methods (``put`` =
-``PutObject`` under the hash, ``get`` = ``GetObject``, ``exists`` = ``HeadObject``, ``open_path``
-downloads to a temporary file); the database rows (``artifacts.storage_key``) do not change.
+One small interface (:class:`ArtifactStore`) with a local-directory implementation. Bytes
+arrive either whole (``put``) or streamed (``writer``: chunks are hashed as they are written, so
+a 10 MB upload is read once, hashed once and written once). A blob becomes visible under its
+hash only when it is complete and durable (``BlobWriter.commit``); until then it is a staged
+temporary that ``discard`` removes.
+
+For workers on several machines, an S3-compatible store implements the same interface:
+``writer`` = a multipart upload (``CreateMultipartUpload``/``UploadPart`` under a temporary
+key, hashing as it goes), ``commit`` = ``CompleteMultipartUpload`` then ``CopyObject`` to the
+hash key (skipped when ``HeadObject`` finds it), ``discard`` = ``AbortMultipartUpload``;
+``get`` = ``GetObject``, ``exists`` = ``HeadObject``, ``local_path`` downloads to a cache
+directory. The database rows (``artifacts.storage_key``) do not change.
 """
 
 from __future__ import annotations
@@ -27,9 +35,47 @@ class ArtifactNotFoundError(KeyError):
     """No bytes are stored under that key."""
 
 
+class BlobTooLargeError(ValueError):
+    """A streamed blob went over the writer's size limit (nothing was stored)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(f"larger than the limit of {limit} bytes")
+        self.limit = limit
+
+
+class BlobWriter(Protocol):
+    """A blob being written: ``write`` chunks, then ``commit`` (or ``discard``)."""
+
+    @property
+    def size(self) -> int:
+        """Bytes written so far."""
+        ...
+
+    @property
+    def sha256(self) -> str:
+        """Hex SHA-256 of the bytes written so far."""
+        ...
+
+    def write(self, chunk: bytes | memoryview) -> None:
+        """Append ``chunk``; raises BlobTooLargeError past the limit (the blob is discarded)."""
+        ...
+
+    def commit(self) -> StoredBlob:
+        """Make the bytes durable under their hash and return the blob (idempotent)."""
+        ...
+
+    def discard(self) -> None:
+        """Forget the bytes (no-op after commit)."""
+        ...
+
+
 class ArtifactStore(Protocol):
-    def put(self, data: bytes, sha256: str | None = None) -> StoredBlob:
-        """Store ``data`` (``sha256``: its digest when the caller computed it already)."""
+    def writer(self, max_bytes: int | None = None) -> BlobWriter:
+        """A new streamed blob, refused past ``max_bytes``."""
+        ...
+
+    def put(self, data: bytes) -> StoredBlob:
+        """Store ``data`` whole."""
         ...
 
     def get(self, key: str) -> bytes: ...
@@ -41,9 +87,78 @@ class ArtifactStore(Protocol):
         ...
 
 
+class LocalBlobWriter:
+    """A temporary file in the store's ``.incoming`` directory (same file system, so commit is
+    a rename), hashed as it is written."""
+
+    def __init__(self, store: LocalArtifactStore, max_bytes: int | None) -> None:
+        self._store = store
+        self._max_bytes = max_bytes
+        self._hash = hashlib.sha256()
+        self._size = 0
+        incoming = store.root / ".incoming"
+        incoming.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=incoming, prefix=".tmp-")
+        self._fd: int | None = fd
+        self._tmp = Path(tmp)
+        self._committed: StoredBlob | None = None
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    @property
+    def sha256(self) -> str:
+        return self._hash.hexdigest()
+
+    def write(self, chunk: bytes | memoryview) -> None:
+        if self._fd is None:
+            raise ValueError("this blob is closed")
+        if self._max_bytes is not None and self._size + len(chunk) > self._max_bytes:
+            self.discard()
+            raise BlobTooLargeError(self._max_bytes)
+        self._hash.update(chunk)
+        view = memoryview(chunk)
+        while view:
+            view = view[os.write(self._fd, view) :]
+        self._size += len(chunk)
+
+    def commit(self) -> StoredBlob:
+        if self._committed is not None:
+            return self._committed
+        if self._fd is None:
+            raise ValueError("this blob was discarded")
+        digest = self.sha256
+        path = self._store._path(digest)
+        try:
+            if path.exists():
+                # Same bytes stored before (content addressing): keep the existing file.
+                os.close(self._fd)
+                self._tmp.unlink()
+            else:
+                os.fsync(self._fd)
+                os.close(self._fd)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(self._tmp, path)
+                _fsync_dir(path.parent)
+        except BaseException:
+            self._tmp.unlink(missing_ok=True)
+            raise
+        finally:
+            self._fd = None
+        self._committed = StoredBlob(key=digest, sha256=digest, size=self._size)
+        return self._committed
+
+    def discard(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+            self._tmp.unlink(missing_ok=True)
+
+
 class LocalArtifactStore:
-    """Blobs under ``root/ab/cd/<sha256>``; written to a temporary file, then renamed, so a
-    reader never sees a half-written blob."""
+    """Blobs under ``root/ab/cd/<sha256>``; written to a temporary file, made durable, then
+    renamed, so a reader never sees a half-written blob and a committed one survives a crash."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
@@ -53,22 +168,16 @@ class LocalArtifactStore:
             raise ArtifactNotFoundError(key)
         return self.root / key[:2] / key[2:4] / key
 
-    def put(self, data: bytes, sha256: str | None = None) -> StoredBlob:
-        digest = sha256 or hashlib.sha256(data).hexdigest()
-        path = self._path(digest)
-        if not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-            try:
-                with os.fdopen(fd, "wb") as handle:
-                    handle.write(data)
-                    handle.flush()
-                    os.fsync(handle.fileno())
-                os.replace(tmp, path)
-            except BaseException:
-                Path(tmp).unlink(missing_ok=True)
-                raise
-        return StoredBlob(key=digest, sha256=digest, size=len(data))
+    def writer(self, max_bytes: int | None = None) -> LocalBlobWriter:
+        return LocalBlobWriter(self, max_bytes)
+
+    def put(self, data: bytes) -> StoredBlob:
+        blob = self.writer()
+        try:
+            blob.write(data)
+            return blob.commit()
+        finally:
+            blob.discard()
 
     def get(self, key: str) -> bytes:
         try:
@@ -87,3 +196,12 @@ class LocalArtifactStore:
         if not path.is_file():
             raise ArtifactNotFoundError(key)
         return path
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Persist a rename: the directory entry must reach the disk too."""
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

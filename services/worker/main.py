@@ -5,7 +5,11 @@ The settings are built once here (environment ``ALIGNER_*``) and passed down.
 
 from __future__ import annotations
 
+import os
+from typing import Any
+
 from celery import Celery
+from celery.signals import worker_process_init
 
 from services.common.celery_app import create_celery
 from services.worker.settings import WorkerSettings
@@ -25,7 +29,7 @@ def _include_gateway_tasks(app: Celery, settings: WorkerSettings) -> None:
     if "upload" not in settings.queues.split(","):
         return
     try:
-        from services.robot_gateway import tasks as gateway_tasks  # type: ignore[attr-defined]
+        from services.robot_gateway import tasks as gateway_tasks
     except ImportError:
         return
     register = getattr(gateway_tasks, "register_tasks", None)
@@ -33,5 +37,16 @@ def _include_gateway_tasks(app: Celery, settings: WorkerSettings) -> None:
         register(app, settings)
 
 
+def lower_cpu_priority(settings: WorkerSettings) -> None:
+    """Make this task process nicer by ``settings.cpu_nice`` (once per process)."""
+    if settings.cpu_nice:
+        os.nice(settings.cpu_nice)
+
+
 settings = WorkerSettings()
 app = create_worker_app(settings)
+
+
+@worker_process_init.connect
+def _on_process_init(**_: Any) -> None:
+    lower_cpu_priority(settings)

@@ -13,3 +13,7 @@ class WorkerSettings(BaseServiceSettings):
     # Seconds between database progress writes during registration (the z-layer search
     # reports many small steps).
     progress_interval_s: float = Field(default=0.5, ge=0)
+    # Niceness of the task processes: registrations are batch work that may wait a few
+    # milliseconds, the API's answers to the MES and the robot uploads on the same machine
+    # should not (0 leaves the priority unchanged).
+    cpu_nice: int = Field(default=10, ge=0, le=19)

@@ -192,7 +192,7 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
             ]
         outcome = outcome_of(result)
         with ctx.sessions() as session:
-            job = jobs.record_registration(
+            recorded = jobs.record_registration(
                 session,
                 ctx.store,
                 claim,
@@ -201,7 +201,7 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 elapsed_s=time.monotonic() - started,
                 dispatch=ctx.dispatch,
             )
-        return "recorded" if job is not None else "abandoned"
+        return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
         _fail(ctx, claim, "input" if isinstance(exc, AlignerInputError) else "engine", str(exc))
         return "failed"
@@ -285,7 +285,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
             )
         artifacts = [jobs.ArtifactData(a.name, a.media_type, a.data) for a in path.artifacts]
         with ctx.sessions() as session:
-            job = jobs.record_toolpath(
+            recorded = jobs.record_toolpath(
                 session,
                 ctx.store,
                 claim,
@@ -295,7 +295,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 elapsed_s=time.monotonic() - started,
                 dispatch=ctx.dispatch,
             )
-        return "recorded" if job is not None else "abandoned"
+        return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
         kind = (
             "path_planning"

@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Literal
+from collections.abc import Callable
+from typing import Annotated
 
-from fastapi import APIRouter, Depends, File, Form, Header, Query, Request, Response, UploadFile
+from fastapi import APIRouter, Depends, Header, Query, Request, Response
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
+from aligner_engine.io import CURVE_EXTENSIONS, MODEL_EXTENSIONS
 from services.api.auth import Principal, require_role
 from services.api.deps import ApiContext, get_context, get_session
 from services.api.problems import ProblemError, problem_responses
-from services.api.schemas import EventOut, JobOut, JobPage, JobState
+from services.api.schemas import EventOut, JobOut, JobPage, JobState, JobSubmission
+from services.api.uploads import FileCheck, ReceivedForm, receive_form
 from services.common import jobs as jobs_service
 from services.common.models import Job
 from services.common.repositories import artifacts as artifacts_repo
@@ -32,7 +38,6 @@ any_role = require_role("mes", "operator", "admin")
 operator = require_role("operator", "admin")
 submitter = require_role("mes", "operator", "admin")
 
-CHUNK = 1024 * 1024
 MEDIA_TYPES = {
     ".ply": "application/octet-stream",
     ".stl": "model/stl",
@@ -45,34 +50,24 @@ MEDIA_TYPES = {
 }
 
 
-def _read_limited(upload: UploadFile, field: str, limit: int) -> bytes:
-    chunks = []
-    total = 0
-    while True:
-        chunk = upload.file.read(CHUNK)
-        if not chunk:
-            break
-        total += len(chunk)
-        if total > limit:
+def _file_check(allowed: tuple[str, ...]) -> FileCheck:
+    """A check of a file part's name against the extensions the engine reads."""
+
+    def check(field: str, filename: str) -> str:
+        suffix = ("." + filename.rsplit(".", 1)[-1].lower()) if "." in filename else ""
+        if suffix not in allowed:
             raise ProblemError(
-                413, "upload-too-large", f"{field} file is larger than the limit of {limit} bytes"
+                415,
+                "unsupported-file-type",
+                f"{field} file {filename!r} must be one of {', '.join(allowed)}",
             )
-        chunks.append(chunk)
-    if total == 0:
-        raise ProblemError(422, "empty-file", f"{field} file is empty")
-    return b"".join(chunks)
+        return MEDIA_TYPES.get(suffix, "application/octet-stream")
+
+    return check
 
 
-def _check_extension(upload: UploadFile, field: str, allowed: tuple[str, ...]) -> str:
-    name = (upload.filename or "").strip()
-    suffix = ("." + name.rsplit(".", 1)[-1].lower()) if "." in name else ""
-    if suffix not in allowed:
-        raise ProblemError(
-            415,
-            "unsupported-file-type",
-            f"{field} file {name!r} must be one of {', '.join(allowed)}",
-        )
-    return name
+_model_check = _file_check(MODEL_EXTENSIONS)
+_curve_check = _file_check(CURVE_EXTENSIONS)
 
 
 def _visible_job(session: Session, job_id: str, principal: Principal) -> Job:
@@ -84,7 +79,7 @@ def _visible_job(session: Session, job_id: str, principal: Principal) -> Job:
 
 SUBMIT_RESPONSES = {
     200: {"description": "A retried submission: the job created before", "model": JobOut},
-    **problem_responses(401, 403, 409, 413, 415, 422, 503),
+    **problem_responses(400, 401, 403, 409, 413, 415, 422, 503),
 }
 
 
@@ -94,70 +89,87 @@ SUBMIT_RESPONSES = {
     response_model=JobOut,
     responses=SUBMIT_RESPONSES,
     summary="Submit a job (model + trim line)",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"multipart/form-data": {"schema": JobSubmission.multipart_schema()}},
+        }
+    },
 )
-def submit_job(
+async def submit_job(
     request: Request,
     response: Response,
-    model: Annotated[UploadFile, File(description="dental model: .stl .ply .obj .pcd .xyz")],
-    curve: Annotated[UploadFile, File(description="trim line: .csv .txt .xyz .json .ply")],
-    order_id: Annotated[str, Form(min_length=1, max_length=64, pattern=r"^[\w.\-/]+$")],
-    case_id: Annotated[str, Form(min_length=1, max_length=64, pattern=r"^[\w.\-/]+$")],
-    arch: Annotated[Literal["upper", "lower"], Form()],
-    stage: Annotated[int, Form(ge=0, le=999, description="aligner stage number")],
     principal: Annotated[Principal, Depends(submitter)],
     session: Annotated[Session, Depends(get_session)],
     ctx: Annotated[ApiContext, Depends(get_context)],
-    cell: Annotated[str | None, Form(min_length=1, max_length=64)] = None,
-    controller: Annotated[str | None, Form(min_length=1, max_length=64)] = None,
-    priority: Annotated[int, Form(ge=0, le=9)] = 5,
-    callback_url: Annotated[str | None, Form(max_length=2048, pattern=r"^https?://[^\s]+$")] = None,
     idempotency_key: Annotated[
         str | None, Header(alias="Idempotency-Key", min_length=1, max_length=128)
     ] = None,
 ) -> JobOut:
-    from aligner_engine.io import CURVE_EXTENSIONS, MODEL_EXTENSIONS
+    # The body is streamed into the store (services.api.uploads), not parsed by FastAPI: the
+    # key is checked before any byte of it is read, and each byte is read and written once.
+    # No database connection is held while the body streams in (the pool would run dry).
+    await run_in_threadpool(session.close)
+    form = await receive_form(
+        request,
+        ctx.store,
+        file_fields={"model": _model_check, "curve": _curve_check},
+        max_file_bytes=ctx.settings.max_upload_bytes,
+    )
+    try:
+        fields = _validated(form)
+        submission = jobs_service.Submission(
+            **fields.model_dump(), model=form.files["model"], curve=form.files["curve"]
+        )
+        # Every database call (and JobOut's relationship loads) off the event loop.
+        job, created = await run_in_threadpool(
+            _submit, session, submission, principal, idempotency_key, ctx
+        )
+    finally:
+        form.discard()
+    response.headers["Location"] = f"/api/v1/jobs/{job.id}"
+    if not created:
+        response.status_code = 200
+        response.headers["Idempotent-Replayed"] = "true"
+    return job
 
-    limit = ctx.settings.max_upload_bytes
-    model_name = _check_extension(model, "model", MODEL_EXTENSIONS)
-    curve_name = _check_extension(curve, "curve", CURVE_EXTENSIONS)
-    submission = jobs_service.Submission(
-        order_id=order_id,
-        case_id=case_id,
-        arch=arch,
-        stage=stage,
-        cell=cell,
-        controller=controller,
-        priority=priority,
-        callback_url=callback_url,
-        model_filename=model_name,
-        model_bytes=_read_limited(model, "model", limit),
-        curve_filename=curve_name,
-        curve_bytes=_read_limited(curve, "curve", limit),
-    )
-    media = (
-        MEDIA_TYPES.get("." + model_name.rsplit(".", 1)[-1].lower(), "application/octet-stream"),
-        MEDIA_TYPES.get("." + curve_name.rsplit(".", 1)[-1].lower(), "text/plain"),
-    )
+
+def _validated(form: ReceivedForm) -> JobSubmission:
+    """The text fields checked, and both files present; one 422 naming every problem."""
+    errors: list[dict[str, object]] = []
+    try:
+        fields = JobSubmission.model_validate(form.fields)
+    except ValidationError as exc:
+        errors += [{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]
+    for name in ("model", "curve"):
+        if name not in form.files:
+            errors.append({"type": "missing", "loc": ("body", name), "msg": "Field required"})
+    if errors:
+        raise RequestValidationError(errors)
+    return fields
+
+
+def _submit(
+    session: Session,
+    submission: jobs_service.Submission,
+    principal: Principal,
+    idempotency_key: str | None,
+    ctx: ApiContext,
+) -> tuple[JobOut, bool]:
     try:
         job, created = jobs_service.submit_job(
             session,
-            ctx.store,
             submission,
             submitted_by=principal.key_id,
             actor=principal.actor,
             idempotency_key=idempotency_key,
             dispatch=ctx.dispatch,
-            media_types=media,
         )
+        return JobOut.of(job), created
     except jobs_service.IdempotencyConflictError as exc:
         raise ProblemError(422, "idempotency-key-reused", str(exc)) from exc
     except jobs_service.UnknownReferenceError as exc:
         raise ProblemError(422, "unknown-reference", str(exc)) from exc
-    response.headers["Location"] = f"/api/v1/jobs/{job.id}"
-    if not created:
-        response.status_code = 200
-        response.headers["Idempotent-Replayed"] = "true"
-    return JobOut.of(job)
 
 
 @router.get("", response_model=JobPage, responses=problem_responses(401, 403, 422))
@@ -265,9 +277,9 @@ def get_artifact(
 ACTION_RESPONSES = problem_responses(401, 403, 404, 409)
 
 
-def _act(session: Session, job_id: str, action: object) -> Job:
+def _act(session: Session, job_id: str, action: Callable[[], Job]) -> Job:
     try:
-        return action()  # type: ignore[operator,no-any-return]
+        return action()
     except jobs_service.JobNotFoundError as exc:
         raise ProblemError(404, "job-not-found", str(exc)) from exc
     except jobs_service.InvalidTransitionError as exc:

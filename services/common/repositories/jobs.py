@@ -93,7 +93,7 @@ def list_page(
 
 
 def count_by_state(session: Session) -> dict[str, int]:
-    return dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).all())  # type: ignore[arg-type]
+    return dict(session.execute(select(Job.state, func.count()).group_by(Job.state)).all())
 
 
 def try_claim(

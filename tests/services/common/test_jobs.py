@@ -16,7 +16,7 @@ from services.common.storage import LocalArtifactStore
 from tests.services.common.conftest import Sent
 
 
-def submission(**overrides: object) -> jobs.Submission:
+def submission(store: LocalArtifactStore, **overrides: object) -> jobs.Submission:
     values: dict[str, object] = dict(
         order_id="ORD-1",
         case_id="CASE-1",
@@ -26,10 +26,8 @@ def submission(**overrides: object) -> jobs.Submission:
         controller=None,
         priority=5,
         callback_url=None,
-        model_filename="model.ply",
-        model_bytes=b"ply model bytes",
-        curve_filename="curve.csv",
-        curve_bytes=b"1,2,3\n",
+        model=jobs.InputFile.of_bytes(store, "model.ply", b"ply model bytes"),
+        curve=jobs.InputFile.of_bytes(store, "curve.csv", b"1,2,3\n"),
     )
     values.update(overrides)
     return jobs.Submission(**values)  # type: ignore[arg-type]
@@ -42,8 +40,7 @@ def submit(
     with sessions() as session:
         job, _ = jobs.submit_job(
             session,
-            store,
-            submission(**overrides),
+            submission(store, **overrides),
             submitted_by="k1",
             actor="mes:test",
             idempotency_key=key,  # type: ignore[arg-type]

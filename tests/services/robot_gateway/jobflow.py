@@ -36,12 +36,13 @@ def make_job(
     status ``failed`` stops after registration (the job is ``failed``)."""
     sub = jobs.Submission(
         order_id=order_id, case_id="CASE-1", arch="upper", stage=1, cell=None,
-        controller=controller, priority=5, callback_url=None, model_filename="model.ply",
-        model_bytes=b"ply", curve_filename="curve.csv", curve_bytes=b"1,2,3\n",
+        controller=controller, priority=5, callback_url=None,
+        model=jobs.InputFile.of_bytes(store, "model.ply", b"ply"),
+        curve=jobs.InputFile.of_bytes(store, "curve.csv", b"1,2,3\n"),
     )  # fmt: skip
     with sessions() as session:
         job, _ = jobs.submit_job(
-            session, store, sub, submitted_by=None, actor="test", idempotency_key=None,
+            session, sub, submitted_by=None, actor="test", idempotency_key=None,
             dispatch=noop_dispatch,
         )  # fmt: skip
     with sessions() as session:

@@ -72,14 +72,12 @@ def submit(
         controller=controller,
         priority=5,
         callback_url=None,
-        model_filename=model[0],
-        model_bytes=model[1],
-        curve_filename=curve[0],
-        curve_bytes=curve[1],
+        model=jobs.InputFile.of_bytes(store, *model),
+        curve=jobs.InputFile.of_bytes(store, *curve),
     )
     with sessions() as s:
         job, _ = jobs.submit_job(
-            s, store, sub, submitted_by=None, actor="mes:test", idempotency_key=None,
+            s, sub, submitted_by=None, actor="mes:test", idempotency_key=None,
             dispatch=dispatch or Sent(),
         )  # fmt: skip
         return job.id
