@@ -61,8 +61,9 @@ services:
 
   api:
     <<: *aligner-image
+    # Two processes: uploads are hashed and written as they stream in, one core each.
     command: ["uvicorn", "--factory", "services.api.main:app_from_env",
-              "--host", "0.0.0.0", "--port", "8000", "--proxy-headers"]
+              "--host", "0.0.0.0", "--port", "8000", "--proxy-headers", "--workers", "2"]
     environment:
       <<: *aligner-env
       ALIGNER_HOST: 0.0.0.0
@@ -93,6 +94,7 @@ services:
       <<: *aligner-env
       ALIGNER_QUEUES: compute
       ALIGNER_CONCURRENCY: "2"
+      ALIGNER_CPU_NICE: "10"   # registrations yield the CPU to the API and the uploads
       ALIGNER_TASK_SOFT_TIME_LIMIT_S: "600"
       ALIGNER_TASK_HARD_TIME_LIMIT_S: "660"
     depends_on:

@@ -4,6 +4,12 @@ Reliability settings: late acks and reject-on-worker-lost (a task whose worker d
 redelivered), prefetch 1 (a long registration never holds a second job hostage), soft and hard
 time limits, and a broker visibility timeout longer than the hard limit so Redis does not hand
 a running task to a second worker. Results are not stored: the database is the history.
+
+Priorities: every message carries its job's priority (0 the most urgent .. 9 the least). On
+Redis, kombu keeps one list per priority (``compute``, ``compute:1`` .. ``compute:9``) and a
+worker pops the most urgent non-empty list first, so an urgent job overtakes the waiting ones
+(not a running one: prefetch 1). kombu's SQLAlchemy transport (the embedded default) has no
+priorities: there the queues are first come, first served.
 """
 
 from __future__ import annotations
@@ -58,16 +64,21 @@ def _transport_options(settings: BaseServiceSettings) -> dict[str, object]:
         # kombu's SQLAlchemy transport hands its options to create_engine: engine options only
         # (a busy timeout, so the API and the worker processes can share the SQLite file).
         return {"connect_args": {"timeout": 30}}
-    return {"visibility_timeout": settings.task_hard_time_limit_s + 300}
+    return {
+        "visibility_timeout": settings.task_hard_time_limit_s + 300,
+        # One step per API priority (kombu's default is 4 coarse steps, 0 3 6 9).
+        "priority_steps": list(range(10)),
+        "sep": ":",
+    }
 
 
 def make_dispatch(app: Celery) -> Dispatch:
     """A Dispatch that sends tasks by name; a broker outage is logged, not raised (the job is
     committed already and :func:`services.common.jobs.requeue_stale` sends it again)."""
 
-    def dispatch(task_name: str, job_id: str, queue: str) -> None:
+    def dispatch(task_name: str, job_id: str, queue: str, priority: int) -> None:
         try:
-            app.send_task(task_name, args=[job_id], queue=queue)
+            app.send_task(task_name, args=[job_id], queue=queue, priority=priority)
         except Exception:
             log.exception(
                 "could not enqueue %s for job %s; the sweep will retry", task_name, job_id

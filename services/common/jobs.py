@@ -70,8 +70,9 @@ UPLOAD_TASK = "robot_gateway.upload_job"
 COMPUTE_QUEUE = "compute"
 UPLOAD_QUEUE = "upload"
 
-# dispatch(task_name, job_id, queue): sends one task message (after commit).
-Dispatch = Callable[[str, str, str], None]
+# dispatch(task_name, job_id, queue, priority): sends one task message (after commit);
+# priority is the job's, 0 the most urgent (see services.common.celery_app).
+Dispatch = Callable[[str, str, str, int], None]
 
 
 class JobServiceError(Exception):
@@ -283,7 +284,7 @@ def submit_job(
         if winner is None:
             raise
         return winner, False
-    dispatch(REGISTER_TASK, job.id, COMPUTE_QUEUE)
+    dispatch(REGISTER_TASK, job.id, COMPUTE_QUEUE, job.priority)
     return job, True
 
 
@@ -317,7 +318,7 @@ def retry_job(session: Session, job_id: str, *, actor: str, dispatch: Dispatch) 
     _reset_outputs(session, job)
     job.enqueued_at = utcnow()
     session.commit()
-    dispatch(REGISTER_TASK, job.id, COMPUTE_QUEUE)
+    dispatch(REGISTER_TASK, job.id, COMPUTE_QUEUE, job.priority)
     return job
 
 
@@ -355,7 +356,7 @@ def approve_job(session: Session, job_id: str, *, actor: str, dispatch: Dispatch
     send_upload = _finish_ready(session, job, actor)
     session.commit()
     if send_upload:
-        dispatch(UPLOAD_TASK, job.id, UPLOAD_QUEUE)
+        dispatch(UPLOAD_TASK, job.id, UPLOAD_QUEUE, job.priority)
     return job
 
 
@@ -367,7 +368,7 @@ def reupload_job(session: Session, job_id: str, *, actor: str, dispatch: Dispatc
     job.upload_attempts = 0
     job.upload_state = "queued"
     session.commit()
-    dispatch(UPLOAD_TASK, job.id, UPLOAD_QUEUE)
+    dispatch(UPLOAD_TASK, job.id, UPLOAD_QUEUE, job.priority)
     return job
 
 
@@ -594,7 +595,7 @@ def record_registration(
     job.progress_stage = "plan"
     job.enqueued_at = utcnow()
     session.commit()
-    dispatch(PLAN_TASK, job.id, COMPUTE_QUEUE)
+    dispatch(PLAN_TASK, job.id, COMPUTE_QUEUE, job.priority)
     return job
 
 
@@ -637,7 +638,7 @@ def record_toolpath(
         send_upload = _finish_ready(session, job, actor)
     session.commit()
     if send_upload:
-        dispatch(UPLOAD_TASK, job.id, UPLOAD_QUEUE)
+        dispatch(UPLOAD_TASK, job.id, UPLOAD_QUEUE, job.priority)
     return job
 
 
@@ -759,12 +760,12 @@ def requeue_stale(session: Session, *, requeue_after_s: float, dispatch: Dispatc
     stale = jobs_repo.stale(
         session, now=now, enqueued_before=now - dt.timedelta(seconds=requeue_after_s)
     )
-    sends: list[tuple[str, str]] = []
+    sends: list[tuple[str, str, int]] = []
     for job in stale:
         job.enqueued_at = now
         task = REGISTER_TASK if job.state in ("queued", "registering") else PLAN_TASK
-        sends.append((task, job.id))
+        sends.append((task, job.id, job.priority))
     session.commit()
-    for task, job_id in sends:
-        dispatch(task, job_id, COMPUTE_QUEUE)
-    return [job_id for _, job_id in sends]
+    for task, job_id, priority in sends:
+        dispatch(task, job_id, COMPUTE_QUEUE, priority)
+    return [job_id for _, job_id, _ in sends]

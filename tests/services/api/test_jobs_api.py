@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import redis
 from sqlalchemy import func, select
 
 from services.common import jobs
+from services.common.celery_app import create_celery, queue_depths
 from services.common.db import make_engine, make_session_factory
 from services.common.models import Controller, Job
 from tests.services.api.conftest import Api
@@ -43,11 +43,8 @@ def job_count(api: Api) -> int:
 
 
 def compute_queue_length(api: Api) -> int:
-    client = redis.Redis.from_url(api.settings.broker)
-    try:
-        return int(client.llen("compute"))
-    finally:
-        client.close()
+    """Messages waiting on Redis over every priority list of the compute queue."""
+    return queue_depths(create_celery(api.settings))[jobs.COMPUTE_QUEUE]
 
 
 def test_submit_returns_202_location_and_enqueues_on_redis(api: Api) -> None:

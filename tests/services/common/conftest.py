@@ -54,10 +54,16 @@ def store(tmp_path: Path) -> LocalArtifactStore:
 
 
 class Sent(list[tuple[str, str, str]]):
-    """Records what the service layer enqueues (the broker itself is tested with a real worker)."""
+    """Records what the service layer enqueues (the broker itself is tested with a real worker):
+    (task, job id, queue); the priority of each send in ``priorities``."""
 
-    def __call__(self, task: str, job_id: str, queue: str) -> None:
+    def __init__(self) -> None:
+        super().__init__()
+        self.priorities: list[int] = []
+
+    def __call__(self, task: str, job_id: str, queue: str, priority: int) -> None:
         self.append((task, job_id, queue))
+        self.priorities.append(priority)
 
 
 @pytest.fixture

@@ -10,7 +10,7 @@ from services.common.storage import LocalArtifactStore
 from services.robot_gateway import service
 
 
-def noop_dispatch(task: str, job_id: str, queue: str) -> None:
+def noop_dispatch(task: str, job_id: str, queue: str, priority: int) -> None:
     """The gateway is called directly in these tests; nothing is enqueued."""
 
 

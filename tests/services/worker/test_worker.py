@@ -15,12 +15,17 @@ END_STATES = {"done", "failed", "needs_review", "cancelled"}
 
 
 def submit(
-    stack: Stack, order_id: str, model: Path | None = None, curve: Path | None = None
+    stack: Stack,
+    order_id: str,
+    model: Path | None = None,
+    curve: Path | None = None,
+    priority: int = 5,
 ) -> str:
     model_path, curve_path = model or stack.case[0], curve or stack.case[1]
+    fields = {"order_id": order_id, "case_id": "iosseg_001", "arch": "upper", "stage": "1"}
     response = stack.client.post(
         "/api/v1/jobs",
-        data={"order_id": order_id, "case_id": "iosseg_001", "arch": "upper", "stage": "1"},
+        data={**fields, "priority": str(priority)},
         files={
             "model": (model_path.name, model_path.read_bytes()),
             "curve": (curve_path.name, curve_path.read_bytes()),
@@ -87,6 +92,25 @@ def test_a_model_the_engine_rejects_ends_failed_with_the_engine_message(
     assert final["error"]["kind"] == "input"
     assert "broken.ply" in final["error"]["message"]
     assert count(stack, RegistrationRecord, job_id) == 0
+
+
+def test_an_urgent_job_overtakes_the_jobs_waiting_before_it(stack: Stack, tmp_path: Path) -> None:
+    # Jobs the engine rejects at once keep the test short; the order the worker takes them in
+    # is the order of their "registering" events.
+    broken = tmp_path / "broken.ply"
+    broken.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n0 0 0\n")
+    stack.worker.stop()
+    waiting = [submit(stack, f"ORD-LOW-{n}", model=broken, priority=9) for n in range(3)]
+    normal = submit(stack, "ORD-NORMAL", model=broken, priority=5)
+    urgent = submit(stack, "ORD-URGENT", model=broken, priority=0)
+    stack.worker.start()
+    wait_end(stack, [*waiting, normal, urgent], timeout=90)
+    with stack.sessions() as session:
+        taken = session.scalars(
+            select(JobEvent.job_id).where(JobEvent.to_state == "registering").order_by(JobEvent.id)
+        ).all()
+    assert taken == [urgent, normal, *waiting]  # first come, first served within a priority
+    assert job(stack, urgent)["priority"] == 0
 
 
 def test_kill_9_mid_job_is_redelivered_and_completes_exactly_once(stack: Stack) -> None:
