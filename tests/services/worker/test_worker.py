@@ -3,6 +3,7 @@ a case made from a real scan; redelivery after kill -9; a Redis restart with job
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from sqlalchemy import func, select
@@ -224,3 +225,14 @@ def test_a_registration_that_finds_no_fit_ends_failed_with_the_reason(
     assert final["state"] == "failed" and final["error"]["kind"] == "registration"
     assert final["error"]["message"].startswith("registration failed: no_fit")
     assert not any(a["name"].endswith(".mod") for a in final["artifacts"])
+
+
+def test_task_processes_run_niced_so_the_api_keeps_the_cpu(stack: Stack) -> None:
+    children = stack.worker.children()
+    assert children, "the prefork pool has no process"
+    assert stack.worker.proc is not None
+    main_nice = os.getpriority(os.PRIO_PROCESS, stack.worker.proc.pid)
+    # ALIGNER_CPU_NICE defaults to 10; only the task processes are niced.
+    assert [os.getpriority(os.PRIO_PROCESS, pid) - main_nice for pid in children] == [10] * len(
+        children
+    )
