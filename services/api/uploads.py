@@ -50,7 +50,6 @@ class ReceivedForm:
 @dataclass
 class _Part:
     name: str = ""
-    filename: str | None = None
     blob: BlobWriter | None = None
     text: bytearray = field(default_factory=bytearray)
 
@@ -114,7 +113,6 @@ class _Receiver:
             raise ProblemError(422, "duplicate-file", f"{name} file given twice")
         filename = self._decode(options[b"filename"]).strip()
         media_type = check(name, filename)
-        self.part.filename = filename
         self.part.blob = self.store.writer(max_bytes=self.max_file_bytes)
         self.form.files[name] = InputFile(filename, media_type, self.part.blob)
 
