@@ -105,7 +105,13 @@ class FtpTransport(ControllerTransport):
             if isinstance(ftp, ftplib.FTP_TLS):
                 ftp.auth()
                 if pinned:
-                    der = ftp.sock.getpeercert(binary_form=True) if ftp.sock else None
+                    # auth() wrapped the control connection (typed a plain socket) in TLS.
+                    sock = ftp.sock
+                    der = (
+                        sock.getpeercert(binary_form=True)
+                        if isinstance(sock, ssl.SSLSocket)
+                        else None
+                    )
                     actual = certificate_fingerprint(der or b"")
                     if actual != normalise_fingerprint(pinned):
                         raise Rejected(

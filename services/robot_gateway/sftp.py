@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import hashlib
 import io
 import posixpath
@@ -160,7 +161,7 @@ class SftpTransport(ControllerTransport):
             try:
                 self.sftp.stat(current)
             except FileNotFoundError:
-                self._call("mkdir", lambda c=current: self.sftp.mkdir(c))
+                self._call("mkdir", functools.partial(self.sftp.mkdir, current))
             except (OSError, EOFError, paramiko.SSHException) as exc:
                 raise map_sftp_error(exc, "mkdir") from exc
 

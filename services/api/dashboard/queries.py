@@ -12,7 +12,7 @@ import datetime as dt
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeAlias, TypeVarTuple
 
 from sqlalchemy import Select, and_, func, or_, select
 from sqlalchemy.orm import Session
@@ -28,6 +28,11 @@ from services.common.models import (
     Upload,
 )
 from services.common.repositories import jobs as jobs_repo
+
+# `Select` is generic over its columns' types. The filters keep them; the wide row selects
+# (more columns than `select()`'s overloads spell out) are selects of any columns.
+_Columns = TypeVarTuple("_Columns")
+_AnySelect: TypeAlias = Select[*tuple[Any, ...]]
 
 PAGE_SIZES = (25, 50, 100, 200)
 # States the pages keep polling for: the running ones, and `ready` (a built module waiting for
@@ -121,7 +126,7 @@ def make_filter(
     return flt
 
 
-def _where(stmt: Select[Any], flt: JobListFilter) -> Select[Any]:
+def _where(stmt: Select[*_Columns], flt: JobListFilter) -> Select[*_Columns]:
     if flt.states:
         stmt = stmt.where(Job.state.in_(flt.states))
     if flt.order_id:
@@ -195,7 +200,7 @@ ROW_COLUMNS = (
 )
 
 
-def _rows_select() -> Select[Any]:
+def _rows_select() -> _AnySelect:
     return (
         select(*ROW_COLUMNS)
         .select_from(Job)
@@ -212,7 +217,7 @@ class JobPage:
     failed: int  # failed jobs within the filter (what "retry all failed" would retry)
 
 
-def _newest_first(stmt: Select[Any], limit: int) -> Select[Any]:
+def _newest_first(stmt: Select[*_Columns], limit: int) -> Select[*_Columns]:
     return stmt.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit)
 
 
@@ -388,11 +393,11 @@ class UploadRow:
     controller_answer: str | None
 
 
-def _upload_rows(session: Session, stmt: Select[Any]) -> list[UploadRow]:
+def _upload_rows(session: Session, stmt: _AnySelect) -> list[UploadRow]:
     return [UploadRow(*r) for r in session.execute(stmt)]
 
 
-def _uploads_select() -> Select[Any]:
+def _uploads_select() -> _AnySelect:
     return select(
         Controller.name,
         Upload.attempt,

@@ -96,9 +96,9 @@ def _counters(request: Request, session: Session) -> queries.Counters:
     state = request.app.state
     now = time.monotonic()
     with _counters_lock:
-        cached = getattr(state, "dashboard_counters", None)
+        cached: tuple[float, queries.Counters] | None = getattr(state, "dashboard_counters", None)
         if ttl > 0 and cached is not None and now - cached[0] < ttl:
-            return cached[1]  # type: ignore[no-any-return]
+            return cached[1]
     fresh = queries.counters(session)
     with _counters_lock:
         state.dashboard_counters = (now, fresh)
@@ -388,13 +388,19 @@ def bulk_retry_confirm(request: Request, user: User, session: Db) -> Response:
 async def bulk_retry(request: Request, user: User, session: Db, ctx: Ctx) -> Response:
     form = await request.form()
     check_csrf(request, user, str(form.get(CSRF_FIELD) or "") or None)
+
+    def form_value(name: str) -> str | None:
+        return str(form.get(name) or "") or None
+
     try:
         flt = queries.make_filter(
             [str(v) for v in form.getlist("state")],
-            *(str(form.get(k) or "") or None for k in ("order_id", "case_id", "controller")),
-            str(form.get("created_from") or "") or None,
-            str(form.get("created_to") or "") or None,
-            str(form.get("q") or "") or None,
+            form_value("order_id"),
+            form_value("case_id"),
+            form_value("controller"),
+            form_value("created_from"),
+            form_value("created_to"),
+            form_value("q"),
         )
     except queries.FilterError as exc:
         raise HTTPException(400, str(exc)) from exc
@@ -486,6 +492,7 @@ def job_page(
     notice: Annotated[str | None, Query(max_length=4000)] = None,
 ) -> Response:
     job = jobs_repo.get(session, job_id)
+    context: dict[str, Any]
     if job is None:
         context = {"title": "No such job", "message": f"There is no job {job_id}."}
         return _render(request, "error.html", context, status_code=404, user=user)
@@ -532,7 +539,8 @@ def _scenes(request: Request) -> SceneCache:
     state = request.app.state
     if not hasattr(state, "dashboard_scenes"):
         state.dashboard_scenes = SceneCache()
-    return state.dashboard_scenes  # type: ignore[no-any-return]
+    scenes: SceneCache = state.dashboard_scenes
+    return scenes
 
 
 @router.get("/dashboard/jobs/{job_id}/scene.json")

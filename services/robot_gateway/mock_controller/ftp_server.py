@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import io
 import logging
+import socket
 import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import IO, Any
 
 from pyftpdlib.authorizers import AuthenticationFailed, DummyAuthorizer
 from pyftpdlib.filesystems import AbstractedFS
@@ -42,7 +44,7 @@ class _CorruptedRead(io.BytesIO):
 class _FileSystem(AbstractedFS):
     controller: MockController
 
-    def open(self, filename: str, mode: str):  # type: ignore[override]
+    def open(self, filename: str, mode: str) -> IO[bytes]:
         if "r" in mode and "+" not in mode and self.controller.take("corrupt_readback"):
             with open(filename, "rb") as source:
                 data = bytearray(source.read())
@@ -86,7 +88,7 @@ class _Handler(FTPHandler):
             time.sleep(self.controller.faults.slow_response_s)
         super().pre_process_command(line, cmd, arg)
 
-    def ftp_STOR(self, file: str, mode: str = "w"):  # type: ignore[override]
+    def ftp_STOR(self, file: str, mode: str = "w") -> str | None:
         if self.controller.faults.disk_full:
             self.respond("552 Requested file action aborted. Exceeded storage allocation.")
             return None
@@ -98,11 +100,11 @@ class _Handler(FTPHandler):
 class _Server(ThreadedFTPServer):
     controller: MockController
 
-    def handle_accepted(self, sock, addr):  # type: ignore[no-untyped-def]
+    def handle_accepted(self, sock: socket.socket, addr: tuple[Any, ...]) -> None:
         if self.controller.take("refuse_connections"):
             sock.close()  # closed before the greeting
-            return None
-        return super().handle_accepted(sock, addr)
+            return
+        super().handle_accepted(sock, addr)
 
 
 class MockFtpServer:

@@ -370,7 +370,11 @@ class _Handler(BaseHTTPRequestHandler):
         controller = self.controller
         parts = [p for p in path.split("/") if p][1:]  # drop "rw"
         action = query.get("action", [""])[0]
-        form = self._form() if self.command == "POST" else (self._read_body() and {})
+        if self.command == "POST":
+            form = self._form()
+        else:
+            self._read_body()
+            form = {}
         if (
             self.v2
             and parts
@@ -532,7 +536,9 @@ class MockRwsServer:
         elif version != 1:
             raise ValueError(f"RWS version {version} is not 1 or 2")
         self._server = _RwsHttpServer((host, port), controller, version, tls)
-        self.host, self.port = self._server.server_address[:2]
+        bound, self.port = self._server.server_address[:2]
+        # getsockname() of an AF_INET socket: a str (typeshed also allows the bytes it accepts).
+        self.host = bound if isinstance(bound, str) else bytes(bound).decode()
         self._thread: threading.Thread | None = None
 
     @property
