@@ -32,10 +32,16 @@ ENDMODULE
 
 
 class Sent(list[tuple[str, str, str]]):
-    """Records what the service layer enqueues (server-side tests run no broker consumer)."""
+    """Records what the service layer enqueues (server-side tests run no broker consumer):
+    (task, job id, queue); the priority of each send in ``priorities``."""
 
-    def __call__(self, task: str, job_id: str, queue: str) -> None:
+    def __init__(self) -> None:
+        super().__init__()
+        self.priorities: list[int] = []
+
+    def __call__(self, task: str, job_id: str, queue: str, priority: int) -> None:
         self.append((task, job_id, queue))
+        self.priorities.append(priority)
 
 
 def add_controller(
