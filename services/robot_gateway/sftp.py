@@ -86,6 +86,10 @@ class SftpTransport(ControllerTransport):
         try:
             return fn()
         except (OSError, EOFError, paramiko.SSHException) as exc:
+            # paramiko reports a dead session as an errno-less OSError ("Socket is closed"),
+            # the same shape as a server's SSH_FX_FAILURE: the transport tells them apart.
+            if self._transport is None or not self._transport.is_active():
+                raise ConnectionLost(f"SFTP connection lost during {during}: {exc}") from exc
             raise map_sftp_error(exc, during) from exc
 
     def connect(self) -> None:
