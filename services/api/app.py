@@ -7,6 +7,7 @@ the dashboard add theirs without touching this function; a module not built yet 
 from __future__ import annotations
 
 import importlib
+import logging
 import time
 from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
@@ -16,6 +17,8 @@ from celery import Celery
 from fastapi import APIRouter, FastAPI
 from fastapi.openapi.utils import get_openapi
 from prometheus_client import CollectorRegistry, Counter, Histogram
+from sqlalchemy import Engine
+from sqlalchemy.exc import OperationalError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import aligner_engine
@@ -27,6 +30,8 @@ from services.common.celery_app import create_celery, make_dispatch
 from services.common.db import make_engine, make_session_factory
 from services.common.storage import LocalArtifactStore
 from services.common.sweeper import Sweeper
+
+log = logging.getLogger(__name__)
 
 ROUTER_MODULES: tuple[str, ...] = (
     "services.api.routes.health",
@@ -59,6 +64,23 @@ def _pool_options(settings: ApiSettings) -> dict[str, int]:
     return {"pool_size": settings.db_pool_size, "max_overflow": settings.db_max_overflow}
 
 
+def _fill_pool(engine: Engine, settings: ApiSettings) -> None:
+    """Open the pool's connections before the first request: a burst of submissions right
+    after a (re)start would otherwise wait for PostgreSQL to start a backend for each. A
+    database that is down is no reason not to start (/readyz says 503 until it is back)."""
+    if settings.db_url.startswith("sqlite"):
+        return
+    opened = []
+    try:
+        for _ in range(settings.db_pool_size):
+            opened.append(engine.connect())
+    except OperationalError as exc:
+        log.warning("database unavailable at start-up (%s); connecting on demand", exc)
+    finally:
+        for connection in opened:
+            connection.close()
+
+
 def create_app(
     settings: ApiSettings,
     *,
@@ -79,6 +101,7 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        _fill_pool(engine, settings)
         sweeper = None
         if settings.run_sweeper:
             sweeper = Sweeper(context.sessions, settings, context.dispatch)

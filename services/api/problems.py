@@ -110,8 +110,13 @@ def install_problem_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
-        from sqlalchemy.exc import OperationalError
+        from sqlalchemy.exc import DataError, OperationalError
 
+        if isinstance(exc, DataError) and "NUL" in str(exc.orig):
+            # PostgreSQL text cannot hold U+0000; any text value of the request may carry it.
+            return problem_response(
+                request, 422, "invalid-request", "text values may not contain NUL characters"
+            )
         if isinstance(exc, OperationalError):
             return problem_response(
                 request,

@@ -32,6 +32,17 @@ def test_admin_creates_lists_and_revokes_keys(api: Api) -> None:
     assert_problem(api.client.get("/api/v1/keys", headers=api.operator), 403, "needs admin")
 
 
+def test_nul_and_control_characters_are_422_not_500(api: Api) -> None:
+    # Found by the schemathesis contract run: PostgreSQL text cannot hold U+0000.
+    for name in ("bad\x00name", "line\n2"):
+        response = api.client.post(
+            "/api/v1/keys", json={"name": name, "role": "mes"}, headers=api.admin
+        )
+        assert_problem(response, 422, "name")
+    in_filter = api.client.get("/api/v1/jobs", params={"order_id": "A\x00B"}, headers=api.admin)
+    assert_problem(in_filter, 422, "text values may not contain NUL characters")
+
+
 def test_cells_are_validated_by_the_engine(api: Api) -> None:
     content = DEFAULT_CELL.read_text()
     put = api.client.put(
