@@ -240,7 +240,7 @@ def list_jobs(
         when, job_id = jobs_repo.decode_cursor(cursor)
         stmt = stmt.where(or_(Job.created_at < when, and_(Job.created_at == when, Job.id < job_id)))
     rows = [JobRow(*r) for r in session.execute(_newest_first(stmt, limit + 1))]
-    next_cursor = jobs_repo.encode_cursor(rows[limit - 1]) if len(rows) > limit else None  # type: ignore[arg-type]
+    next_cursor = jobs_repo.encode_cursor(rows[limit - 1]) if len(rows) > limit else None
     total, failed = _totals(session, flt)
     return JobPage(rows=rows[:limit], next_cursor=next_cursor, total=total, failed=failed)
 
@@ -262,7 +262,7 @@ def top_position(rows: Sequence[JobRow], rendered_at: dt.datetime) -> str:
     page the time its query ran (every job created after it is new to that page). In the
     cursor encoding, so the REST API's decoder checks it."""
     top = rows[0] if rows else _Position(rendered_at, "")
-    return jobs_repo.encode_cursor(top)  # type: ignore[arg-type]
+    return jobs_repo.encode_cursor(top)
 
 
 @dataclass(frozen=True)
@@ -287,7 +287,7 @@ def new_jobs(session: Session, flt: JobListFilter, *, since: str, room: int) -> 
     stmt = _newest_first(_where(_rows_select(), flt).where(newer), room + 1)
     rows = [JobRow(*r) for r in session.execute(stmt)]
     if len(rows) <= room:
-        since = jobs_repo.encode_cursor(rows[0]) if rows else since  # type: ignore[arg-type]
+        since = jobs_repo.encode_cursor(rows[0]) if rows else since
         return NewJobs(rows=rows, count=len(rows), since=since)
     count = session.scalar(_where(select(func.count()).select_from(Job), flt).where(newer))
     return NewJobs(rows=[], count=int(count or 0), since=since)

@@ -7,6 +7,7 @@ import datetime as dt
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.orm import Session
@@ -45,7 +46,17 @@ class JobFilter:
     extra: dict[str, str] = field(default_factory=dict)
 
 
-def encode_cursor(job: Job) -> str:
+class Positioned(Protocol):
+    """Anything with a job's place in the newest-first order (a Job, a dashboard row)."""
+
+    @property
+    def created_at(self) -> dt.datetime: ...
+
+    @property
+    def id(self) -> str: ...
+
+
+def encode_cursor(job: Positioned) -> str:
     raw = json.dumps([job.created_at.isoformat(), job.id]).encode()
     return base64.urlsafe_b64encode(raw).decode().rstrip("=")
 
