@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +17,10 @@ from services.common import keys
 from services.common.db import make_engine, make_session_factory
 from tests.services.common.conftest import empty_tables, migrated_postgres  # noqa: F401
 
-REDIS_DB = 13  # a database of its own on the shared Redis
+# A database of its own on the shared Redis, one per pytest-xdist worker (the tests count
+# the messages queued there).
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+REDIS_DB = (13, 12, 1, 2, 3, 4, 5, 6, 7, 8)[_WORKER % 10]
 
 
 @dataclass
