@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pydantic import Field, SecretStr, model_validator
 
-from services.common.settings import BaseServiceSettings, SettingsError
+from services.common.settings import BaseServiceSettings, secret_or_dev_default
 
 # Dev-only key for the dashboard's session cookies; production mode refuses it (or none).
 DEV_SESSION_SECRET = "dev-session-secret-change-me"
@@ -27,12 +27,10 @@ class ApiSettings(BaseServiceSettings):
 
     @model_validator(mode="after")
     def _session_secret_policy(self) -> ApiSettings:
-        if self.session_secret is None and self.mode == "dev":
-            self.session_secret = SecretStr(DEV_SESSION_SECRET)
-        if self.mode == "production":
-            value = self.session_secret.get_secret_value() if self.session_secret else ""
-            if not value or value == DEV_SESSION_SECRET:
-                raise SettingsError(
-                    "ALIGNER_SESSION_SECRET must be set to a non-default value in production mode"
-                )
+        self.session_secret = secret_or_dev_default(
+            self.session_secret,
+            mode=self.mode,
+            dev_default=DEV_SESSION_SECRET,
+            variable="ALIGNER_SESSION_SECRET",
+        )
         return self

@@ -24,6 +24,21 @@ class SettingsError(ValueError):
     """The settings cannot be used (e.g. a default secret in production mode)."""
 
 
+def secret_or_dev_default(
+    value: SecretStr | None, *, mode: str, dev_default: str, variable: str
+) -> SecretStr:
+    """``value``; in dev mode a missing one becomes ``dev_default``. Production mode refuses a
+    missing or default secret (SettingsError naming ``variable``)."""
+    if value is None and mode == "dev":
+        return SecretStr(dev_default)
+    if mode == "production":
+        plain = value.get_secret_value() if value else ""
+        if not plain or plain == dev_default:
+            raise SettingsError(f"{variable} must be set to a non-default value in production mode")
+    assert value is not None
+    return value
+
+
 class BaseServiceSettings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="ALIGNER_", extra="ignore")
 
@@ -63,16 +78,14 @@ class BaseServiceSettings(BaseSettings):
             self.broker_url = f"sqla+sqlite:///{data_dir / 'broker.db'}"
         if self.artifact_dir is None:
             self.artifact_dir = data_dir / "artifacts"
-        if self.webhook_secret is None and self.mode == "dev":
-            self.webhook_secret = SecretStr(DEV_WEBHOOK_SECRET)
+        self.webhook_secret = secret_or_dev_default(
+            self.webhook_secret,
+            mode=self.mode,
+            dev_default=DEV_WEBHOOK_SECRET,
+            variable="ALIGNER_WEBHOOK_SECRET",
+        )
         if self.task_hard_time_limit_s <= self.task_soft_time_limit_s:
             raise SettingsError("task_hard_time_limit_s must be greater than the soft limit")
-        if self.mode == "production":
-            secret = self.webhook_secret.get_secret_value() if self.webhook_secret else ""
-            if not secret or secret == DEV_WEBHOOK_SECRET:
-                raise SettingsError(
-                    "ALIGNER_WEBHOOK_SECRET must be set to a non-default value in production mode"
-                )
         return self
 
     @property

@@ -169,16 +169,7 @@ class MockController:
         from aligner_engine.rapid.checker import RapidSyntaxError
 
         with self.lock:
-            if task not in self.modules:
-                raise MockRejection(404, self.codes["bad_request"], f"no task {task}")
-            if self.mastership_holder != client:
-                raise MockRejection(
-                    400, self.codes["mastership_required"], "Rapid Mastership Required"
-                )
-            if self.execution_state == "running":
-                raise MockRejection(
-                    400, self.codes["program_running"], "RAPID execution is running"
-                )
+            self._require_program_access(client, task)
             path = self.resolve(module_path)
             if not path.is_file():
                 raise MockRejection(
@@ -186,7 +177,7 @@ class MockController:
                 )
             text = path.read_text(encoding="utf-8", errors="replace")
             try:
-                global_symbols(text)  # runs the checker
+                symbols = global_symbols(text)  # runs the checker
             except RapidSyntaxError as exc:
                 self.record("loadmod_rejected", task, module_path)
                 raise MockRejection(
@@ -200,16 +191,27 @@ class MockController:
                 raise MockRejection(
                     400, self.codes["module_exists"], f"module {name} is already loaded"
                 )
-            self._refuse_ambiguous_names(task, name, text, module_path)
+            self._refuse_ambiguous_names(task, name, symbols, module_path)
             self.modules[task][name] = text
             self.record("loadmod", task, module_path, name)
             return name
 
-    def _refuse_ambiguous_names(self, task: str, name: str, text: str, module_path: str) -> None:
+    def _require_program_access(self, client: str, task: str) -> None:
+        """What loadmod and unloadmod both need: the task, mastership held, program stopped."""
+        if task not in self.modules:
+            raise MockRejection(404, self.codes["bad_request"], f"no task {task}")
+        if self.mastership_holder != client:
+            raise MockRejection(400, self.codes["mastership_required"], "Rapid Mastership Required")
+        if self.execution_state == "running":
+            raise MockRejection(400, self.codes["program_running"], "RAPID execution is running")
+
+    def _refuse_ambiguous_names(
+        self, task: str, name: str, new: frozenset[str], module_path: str
+    ) -> None:
         """A global name of the new module already declared by another module of the task:
         the controller cannot link the task, so loadmod is refused [DOC 1.4: 400 + code; the
-        code and message are UNVERIFIED]. The module it replaces (same name) does not count."""
-        new = global_symbols(text)
+        code and message are UNVERIFIED]. The module it replaces (same name) does not count.
+        new : the new module's global names."""
         for other, other_text in sorted(self.modules[task].items()):
             if other.upper() == name.upper():
                 continue
@@ -226,16 +228,7 @@ class MockController:
     def unload_module(self, client: str, module: str, task: str) -> None:
         """``unloadmod``: mastership held, program stopped, module loaded in the task."""
         with self.lock:
-            if task not in self.modules:
-                raise MockRejection(404, self.codes["bad_request"], f"no task {task}")
-            if self.mastership_holder != client:
-                raise MockRejection(
-                    400, self.codes["mastership_required"], "Rapid Mastership Required"
-                )
-            if self.execution_state == "running":
-                raise MockRejection(
-                    400, self.codes["program_running"], "RAPID execution is running"
-                )
+            self._require_program_access(client, task)
             if self.modules[task].pop(module, None) is None:
                 raise MockRejection(
                     404, self.codes["file_missing"], f"no module {module} in task {task}"
