@@ -191,8 +191,8 @@ def submit_batch(
     started = time.perf_counter()
     with cf.ThreadPoolExecutor(clients) as pool:
         results = [r for chunk in pool.map(client_run, range(clients)) for r in chunk]
-    phase = Phase(name, [r[0] for r in results], [r[1] for r in results], 0.0)
-    phase.wall_s = time.perf_counter() - started
+    wall_s = time.perf_counter() - started
+    phase = Phase(name, [r[0] for r in results], [r[1] for r in results], wall_s)
     print(phase.row(), flush=True)
     return phase
 
