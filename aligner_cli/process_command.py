@@ -22,7 +22,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from aligner_cli.main import EXIT_BAD_INPUT, EXIT_BY_STATUS, EXIT_ERROR, EXIT_FAILED
+from aligner_cli.main import EXIT_BAD_INPUT, EXIT_BY_STATUS, EXIT_ERROR
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -88,7 +88,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     out: dict[str, Any] = result.to_dict()
     out["job_id"] = job_id
-    code = EXIT_BY_STATUS[result.status]
+    status, reasons = result.status, list(result.reasons)
     artifacts = []
     if result.status == "failed":
         out["path"] = {"error": "registration failed: no program written"}
@@ -98,16 +98,23 @@ def cmd_process(args: argparse.Namespace) -> int:
         except PathPlanningError as exc:
             print(f"aligner: path planning failed: {exc}", file=sys.stderr)
             out["path"] = {"error": str(exc), "uncleared_points": list(exc.points)}
-            code = EXIT_FAILED
+            status = "failed"
         except AlignerError as exc:
             # e.g. the registered curve has a gap (a partial trim line) or is not on the model:
             # the registration's outputs are still written, for the operator.
             print(f"aligner: error: {exc}", file=sys.stderr)
             out["path"] = {"error": str(exc)}
-            code = EXIT_FAILED
+            status = "failed"
         else:
             out["path"] = dict(path.summary)
             artifacts = list(path.artifacts)
+            if path.status == "needs_review" and status == "ok":
+                status = "needs_review"
+            reasons += list(path.reasons)
+    # The job's verdict: the worse of the registration's and the path's.
+    out["job_status"] = status
+    out["job_reasons"] = reasons
+    code = EXIT_BY_STATUS[status]
     if not artifacts:  # no path: still the registration's own outputs
         artifacts = list(registration_artifacts(model, result))
     try:
@@ -120,8 +127,8 @@ def cmd_process(args: argparse.Namespace) -> int:
         return EXIT_ERROR
     summary = {
         "job_id": job_id,
-        "status": result.status,
-        "reasons": list(result.reasons),
+        "status": status,
+        "reasons": reasons,
         "scores": out["scores"],
         "path": out["path"],
         "outputs": sorted([a.name for a in artifacts] + ["result.json"]),

@@ -17,7 +17,7 @@ import io
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -38,6 +38,7 @@ from aligner_engine.toolpath.surface import Surface
 __all__ = [
     "Artifact",
     "PathResult",
+    "PathStatus",
     "ProgramInfo",
     "plan_and_post",
     "registration_artifacts",
@@ -68,14 +69,24 @@ class Artifact:
     data: bytes
 
 
+PathStatus = Literal["ok", "needs_review"]
+
+
 @dataclass(frozen=True)
 class PathResult:
-    """Tool path, RAPID modules (main first), summary numbers and the artifacts to store."""
+    """Tool path, RAPID modules (main first), summary numbers and the artifacts to store.
+
+    status : the path stage's own verdict. ``needs_review`` (with ``reasons``, e.g.
+    ``deviates_from_design``) means a module was built but an operator must look before it
+    may reach a robot; a path that cannot be cut at all raises PathPlanningError instead.
+    """
 
     toolpath: ToolPath
     modules: tuple[RapidFile, ...]
     summary: Mapping[str, Any]
     artifacts: tuple[Artifact, ...]
+    status: PathStatus = "ok"
+    reasons: tuple[str, ...] = ()
 
 
 def _ascii(text: str) -> str:
@@ -243,9 +254,13 @@ def plan_and_post(
             ) from exc
         module_lines.append(checked.n_lines)
     model_obj = model.model if isinstance(model, Surface) else model
+    status: PathStatus = "ok"
+    reasons: tuple[str, ...] = ()
     summary: dict[str, Any] = dict(toolpath.summary)
     summary.update(
         {
+            "status": status,
+            "reasons": list(reasons),
             "modules": [m.filename for m in modules],
             "module_lines": module_lines,
             "cell": cell.name,
@@ -267,4 +282,4 @@ def plan_and_post(
     ]
     if registration is not None:
         artifacts += registration_artifacts(model_obj, registration)
-    return PathResult(toolpath, modules, summary, tuple(artifacts))
+    return PathResult(toolpath, modules, summary, tuple(artifacts), status, reasons)

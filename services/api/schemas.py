@@ -170,6 +170,9 @@ class JobOut(BaseModel):
     state: JobState
     progress: Progress
     registration_status: str | None
+    path_status: str | None = Field(
+        description="the path stage's verdict: ok, or needs_review (see toolpath.summary.reasons)"
+    )
     upload_state: str | None
     error: JobError | None
     attempts: int
@@ -205,6 +208,7 @@ class JobOut(BaseModel):
             state=job.state,  # type: ignore[arg-type]
             progress=Progress(stage=job.progress_stage, percent=job.progress_pct or 0.0),
             registration_status=job.registration_status,
+            path_status=job.path_status,
             upload_state=job.upload_state,
             error=JobError(kind=job.error_kind, message=job.error) if job.error else None,
             attempts=job.attempts,

@@ -12,7 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import secrets
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, get_args
 
@@ -328,6 +328,7 @@ def _reset_outputs(session: Session, job: Job) -> None:
     job.error = None
     job.error_kind = None
     job.registration_status = None
+    job.path_status = None
     job.upload_state = None
     job.progress_stage = "queued"
     job.progress_pct = 0.0
@@ -370,6 +371,14 @@ def reupload_job(session: Session, job_id: str, *, actor: str, dispatch: Dispatc
     session.commit()
     dispatch(UPLOAD_TASK, job.id, UPLOAD_QUEUE, job.priority)
     return job
+
+
+def may_reach_robot(job: Job) -> bool:
+    """The one rule: a module goes to a robot only when both the registration and the path
+    were ``ok``, or an operator approved the job after looking at it."""
+    if job.approved_at is not None:
+        return True
+    return job.registration_status == "ok" and job.path_status == "ok"
 
 
 def _finish_ready(session: Session, job: Job, actor: str) -> bool:
@@ -610,10 +619,16 @@ def record_toolpath(
     elapsed_s: float,
     dispatch: Dispatch,
     actor: str = "worker",
+    status: str = "ok",
+    reasons: Sequence[str] = (),
 ) -> Job | None:
+    """Store the path stage's outputs; ``status`` (ok | needs_review) and ``reasons`` are the
+    path's own verdict, combined with the registration's to decide whether an operator
+    must look before the module may reach a robot."""
     job = _owned(session, claim)
     if job is None:
         return None
+    job.path_status = status
     cycle = summary.get("cycle_time_s")
     n_points = summary.get("n_targets")
     session.add(
@@ -629,8 +644,14 @@ def record_toolpath(
     job.timings_s = {**job.timings_s, "planning": round(elapsed_s, 3)}
     job.progress_pct = 100.0
     send_upload = False
+    review = []
     if job.registration_status == "needs_review":
-        transition(session, job, "needs_review", "registration needs an operator's review", actor)
+        review.append("registration needs an operator's review")
+    if status == "needs_review":
+        why = f" ({', '.join(reasons)})" if reasons else ""
+        review.append(f"path needs an operator's review{why}")
+    if review:
+        transition(session, job, "needs_review", "; ".join(review), actor)
     else:
         transition(session, job, "ready", "module built", actor)
         job.claim_token = None
@@ -678,7 +699,7 @@ def mark_upload_started(session: Session, job_id: str, actor: str = "robot_gatew
         return job
     if job.state != "ready":
         raise InvalidTransitionError(job.id, job.state, "uploading")
-    if job.registration_status != "ok" and job.approved_at is None:
+    if not may_reach_robot(job):
         raise InvalidTransitionError(job.id, f"{job.state} (not approved)", "uploading")
     if not job.controller:
         raise InvalidTransitionError(job.id, f"{job.state} (no controller)", "uploading")

@@ -88,6 +88,9 @@ class Job(Base):
     progress_stage: Mapped[str | None] = mapped_column(String(32), nullable=True)
     progress_pct: Mapped[float] = mapped_column(Float, default=0.0)
     registration_status: Mapped[str | None] = mapped_column(String(16), nullable=True, index=True)
+    # The path stage's own verdict (ok | needs_review): a cut that deviates from the design or
+    # runs only inside the robot's margins waits for an operator like a doubtful registration.
+    path_status: Mapped[str | None] = mapped_column(String(16), nullable=True, index=True)
     upload_state: Mapped[str | None] = mapped_column(String(16), nullable=True)
     error_kind: Mapped[str | None] = mapped_column(String(32), nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)

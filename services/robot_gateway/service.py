@@ -244,9 +244,10 @@ def check_eligible(job: Job) -> None:
     approved; a failed or unreviewed job never reaches a robot."""
     if job.state not in ("ready", "uploading"):
         raise NotEligibleError(f"job {job.id} is {job.state}, not ready")
-    if job.registration_status != "ok" and not job.approved_by:
+    if not jobs.may_reach_robot(job):
         raise NotEligibleError(
-            f"job {job.id} registration is {job.registration_status} and nobody approved it"
+            f"job {job.id} registration is {job.registration_status}, path is"
+            f" {job.path_status}, and nobody approved it"
         )
     if not job.controller:
         raise NotEligibleError(f"job {job.id} names no controller")

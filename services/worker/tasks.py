@@ -294,6 +294,8 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 artifacts,
                 elapsed_s=time.monotonic() - started,
                 dispatch=ctx.dispatch,
+                status=path.status,
+                reasons=path.reasons,
             )
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:

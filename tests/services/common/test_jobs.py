@@ -89,12 +89,14 @@ def run_to_planning(sessions, store, sent, job_id: str, status: str = "ok") -> j
     return plan
 
 
-def finish_plan(sessions, store, sent, claim: jobs.Claim) -> Job:  # type: ignore[no-untyped-def]
+def finish_plan(  # type: ignore[no-untyped-def]
+    sessions, store, sent, claim: jobs.Claim, status: str = "ok", reasons: tuple[str, ...] = ()
+) -> Job:
     artifacts = [jobs.ArtifactData("T1.mod", "text/plain", b"MODULE T1\nENDMODULE\n")]
     with sessions() as session:
         job = jobs.record_toolpath(
             session, store, claim, {"cycle_time_s": 42.0}, ["T1"], artifacts,
-            elapsed_s=1.0, dispatch=sent,
+            elapsed_s=1.0, dispatch=sent, status=status, reasons=reasons,
         )  # fmt: skip
     assert job is not None
     return job
@@ -271,6 +273,26 @@ def test_needs_review_never_reaches_the_gateway_until_approved(
     assert sent[-1] == (jobs.UPLOAD_TASK, job.id, "upload")
     with sessions() as session:
         assert jobs.mark_upload_started(session, job.id).state == "uploading"
+
+
+def test_a_path_that_needs_review_holds_an_ok_registration_until_approved(
+    sessions: sessionmaker[Session], store: LocalArtifactStore, sent: Sent
+) -> None:
+    add_controller(sessions)
+    job = submit(sessions, store, sent, controller="cell1")
+    claim = run_to_planning(sessions, store, sent, job.id, "ok")
+    held = finish_plan(sessions, store, sent, claim, "needs_review", ("deviates_from_design",))
+    assert held.state == "needs_review" and held.path_status == "needs_review"
+    assert not jobs.may_reach_robot(held)
+    assert all(task != jobs.UPLOAD_TASK for task, _, _ in sent)
+    last = events(sessions, job.id)[-1]
+    assert last == ("planning", "needs_review")
+    with sessions() as session, pytest.raises(jobs.InvalidTransitionError):
+        jobs.mark_upload_started(session, job.id)
+    with sessions() as session:
+        approved = jobs.approve_job(session, job.id, actor="operator:ann", dispatch=sent)
+    assert approved.state == "ready" and jobs.may_reach_robot(approved)
+    assert sent[-1] == (jobs.UPLOAD_TASK, job.id, "upload")
 
 
 def test_invalid_transitions_raise_and_change_nothing(
