@@ -32,6 +32,7 @@ from scipy.spatial.transform import Rotation
 
 from aligner_engine.errors import AlignerInputError
 from aligner_engine.io import read_text
+from aligner_engine.robot.catalogue import CATALOGUE
 
 Mounting = Literal["workpiece_on_robot", "tool_on_robot"]
 MOUNTINGS: tuple[str, ...] = ("workpiece_on_robot", "tool_on_robot")
@@ -69,6 +70,30 @@ class ControllerProfile:
     max_lines_per_module: int = 5000  # RoboDK's MAX_LINES_X_PROG
     max_line_length: int = 80
     max_identifier_length: int = 32
+    # Shortest time between consecutive cutting targets at the feed. Denser targets stop the
+    # program with event 50078 "too many closely spaced positions"; the threshold depends on
+    # speed and zones and is not documented (abb_controller_interface.md §6a): UNVERIFIED.
+    # 0.04 s (25 targets/s, 0.88 mm at 22 mm/s) is almost half the 0.5 mm / 44 targets/s
+    # posted before and keeps the chord error of the scans' trim lines within the chord
+    # tolerance (docs/robot_kinematics.md); raise it if a controller still reports 50078.
+    min_target_interval_s: float = 0.04
+
+
+@dataclass(frozen=True)
+class RobotProfile:
+    """The arm that runs the cell's programs, and how close to its limits it may go.
+
+    model : a catalogue name (aligner_engine.robot.catalogue, e.g. ``IRB1600-6/1.2``).
+    base_frame : the robot base frame in WORLD (ABB's base frame: z up along axis 1).
+    limit_margin_deg : a program is ``ok`` only if every joint stays this far inside its
+        limits; closer (but inside) it needs an operator's review.
+    singularity_margin_deg : the same for |J5| (the wrist singularity at J5 = 0).
+    """
+
+    model: str = "IRB1600-6/1.2"
+    base_frame: Pose = Pose()
+    limit_margin_deg: float = 5.0
+    singularity_margin_deg: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -138,6 +163,9 @@ class ProcessProfile:
     loop_zone_mm: float = 0.3  # corner zone on the loop (z0 size); plunge and retract are fine
     offset_normal_mm: float = -1.25
     offset_lateral_mm: float = 0.0
+    # Largest distance the programmed (straight) moves may leave the planned cutting line
+    # when targets are thinned out to the controller's spacing.
+    chord_tolerance_mm: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -148,6 +176,7 @@ class CellProfile:
     mounting: Mounting = "workpiece_on_robot"
     sheet_thickness_mm: float = 0.75
     controller: ControllerProfile = ControllerProfile()
+    robot: RobotProfile = RobotProfile()
     tool: ToolProfile = ToolProfile()
     workobject: WorkObjectProfile = WorkObjectProfile()
     cutter: CutterProfile = CutterProfile()
@@ -270,6 +299,9 @@ def _check_cell(cell: CellProfile) -> None:
         raise AlignerInputError("cell.controller.name", "must not be empty")
     if not c.module_dir or '"' in c.module_dir or len(c.module_dir) > 60:
         raise AlignerInputError("cell.controller.module_dir", "must be a path of 1..60 chars")
+    if not 0 <= c.min_target_interval_s <= 1.0:
+        raise AlignerInputError("cell.controller.min_target_interval_s", "must be 0..1 s")
+    _check_robot(cell.robot)
     _identifier(cell.tool.name, "cell.tool.name", c.max_identifier_length)
     _identifier(cell.workobject.name, "cell.workobject.name", c.max_identifier_length)
     if cell.tool.name == cell.workobject.name:
@@ -310,5 +342,19 @@ def _check_cell(cell: CellProfile) -> None:
         raise AlignerInputError("cell.process.feed_mm_s", "must be ≤ 500 mm/s for trimming")
     if not _SIGNAL_RE.match(p.spindle_signal):
         raise AlignerInputError("cell.process.spindle_signal", "must be a RAPID signal name")
+    if not 0.001 <= p.chord_tolerance_mm <= 1.0:
+        raise AlignerInputError("cell.process.chord_tolerance_mm", "must be 0.001..1 mm")
     if p.approach_mm <= cu.cut_depth_mm:
         raise AlignerInputError("cell.process.approach_mm", "must be > cutter.cut_depth_mm")
+
+
+def _check_robot(robot: RobotProfile) -> None:
+    if robot.model not in CATALOGUE:
+        raise AlignerInputError(
+            "cell.robot.model", f"must be one of {', '.join(sorted(CATALOGUE))}"
+        )
+    _check_pose(robot.base_frame, "cell.robot.base_frame")
+    if not 0 <= robot.limit_margin_deg <= 45:
+        raise AlignerInputError("cell.robot.limit_margin_deg", "must be 0..45°")
+    if not 0 <= robot.singularity_margin_deg <= 45:
+        raise AlignerInputError("cell.robot.singularity_margin_deg", "must be 0..45°")

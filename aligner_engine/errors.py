@@ -39,3 +39,15 @@ class PathPlanningError(AlignerError):
         self.points = points
         suffix = f" (points {', '.join(map(str, points[:20]))}{'…' if len(points) > 20 else ''})"
         super().__init__(problem + (suffix if points else ""))
+
+
+class RobotReachError(PathPlanningError):
+    """The cell's arm cannot run the path for any tool rotation in one configuration.
+
+    The message is one line naming the first target (program order) and axis, e.g.
+    ``target 212: J4 203.1° beyond +200° for every tool rotation``; ``target`` is that index.
+    """
+
+    def __init__(self, problem: str, target: int) -> None:
+        super().__init__(problem)
+        self.target = target

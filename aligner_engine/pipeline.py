@@ -13,6 +13,7 @@ Deterministic: the same inputs (including ``ProgramInfo``) give byte-identical a
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from collections.abc import Mapping
@@ -22,16 +23,19 @@ from typing import Any, Literal
 import numpy as np
 
 from aligner_engine.cell import CellProfile
-from aligner_engine.errors import AlignerError, AlignerInputError
+from aligner_engine.errors import AlignerError, AlignerInputError, RobotReachError
 from aligner_engine.io import Model
 from aligner_engine.pca import pca_frame
-from aligner_engine.plots import registration_png, tool_frames_png, zlayers_png
+from aligner_engine.plots import joints_png, registration_png, tool_frames_png, zlayers_png
 from aligner_engine.rapid.checker import RapidSyntaxError, check_module
 from aligner_engine.rapid.module import RapidFile
 from aligner_engine.rapid.program import module_name_for, toolpath_modules
 from aligner_engine.registration import RegistrationResult
+from aligner_engine.robot.arm import ArmPlan, plan_arm
+from aligner_engine.robot.redundancy import ArmReachError
 from aligner_engine.search import LayerScore
 from aligner_engine.surface import Surface as ModelSurface
+from aligner_engine.toolpath.frames import turn_angles_deg
 from aligner_engine.toolpath.planner import ToolPath, ToolpathConfig, plan_toolpath
 from aligner_engine.toolpath.surface import Surface
 
@@ -156,6 +160,7 @@ def _header(
     cell: CellProfile,
     toolpath: ToolPath,
     registration: RegistrationResult | None,
+    arm: ArmPlan,
 ) -> list[str]:
     s = toolpath.summary
     lines = [
@@ -183,6 +188,16 @@ def _header(
         "robtargets: TCP pose in the work-object (model) frame, mm, quaternion"
         " [w,x,y,z]; TCP z axis along the cutter into the work. With a stationary tool"
         " the robot moves the model to the spindle (robot-held wobjdata).",
+    ]
+    sol = arm.solution
+    margins = " ".join(f"{m:.0f}" for m in sol.margin_deg)
+    lines += [
+        f"robot {arm.model.name}, base {_ascii(str(list(cell.robot.base_frame.xyz_mm)))},"
+        f" cfx {int(sol.confdata[0, 3])} kept on every target, ConfL On",
+        f"joints: min |J5| {sol.min_abs_j5_deg:.1f} deg, J4 travel {sol.travel_deg[3]:.0f},"
+        f" J6 travel {sol.travel_deg[5]:.0f}, margins J1..J6 {margins} deg",
+        f"joint-limited cycle {arm.joint_limited_cycle_time_s:.1f} s"
+        f" (feed {arm.feed_cycle_time_s:.1f} s)",
     ]
     return lines
 
@@ -238,8 +253,16 @@ def plan_and_post(
     if not info.job_id.strip():
         raise AlignerInputError("job_id", "must not be empty")
     toolpath = plan_toolpath(model, curve_on_model, cell, config)
+    arm = _arm_plan(toolpath, cell)
+    toolpath = _with_arm(toolpath, arm)
     name = module_name_for(info.job_id, cell)
-    modules = toolpath_modules(toolpath, cell, name, _header(info, cell, toolpath, registration))
+    modules = toolpath_modules(
+        toolpath,
+        cell,
+        name,
+        _header(info, cell, toolpath, registration, arm),
+        arm.solution.confdata,
+    )
     module_lines = []
     for module in modules:
         try:
@@ -254,9 +277,14 @@ def plan_and_post(
             ) from exc
         module_lines.append(checked.n_lines)
     model_obj = model.model if isinstance(model, Surface) else model
-    status: PathStatus = "ok"
-    reasons: tuple[str, ...] = ()
     summary: dict[str, Any] = dict(toolpath.summary)
+    summary["robot"] = arm.summary(cell)
+    # The path's verdict: every source of doubt adds a reason; any reason means review.
+    review: list[str] = []
+    review += _robot_reasons(arm)
+    review += _spacing_reasons(summary, config)
+    reasons = tuple(review)
+    status: PathStatus = "needs_review" if reasons else "ok"
     summary.update(
         {
             "status": status,
@@ -269,6 +297,11 @@ def plan_and_post(
         }
     )
     csv_bytes, table = _path_tables(toolpath)
+    for target, q, conf in zip(
+        table["targets"], arm.solution.joints_deg, arm.solution.confdata, strict=True
+    ):
+        target["joints_deg"] = [round(float(v), 4) for v in q]
+        target["robconf"] = [int(c) for c in conf]
     path_json = {"summary": summary, "module": name, **table}
     artifacts = [Artifact(m.filename, "text/plain", m.text.encode("ascii")) for m in modules]
     artifacts += [
@@ -279,7 +312,67 @@ def plan_and_post(
             (json.dumps(path_json, sort_keys=True, indent=1) + "\n").encode("ascii"),
         ),
         Artifact("tool_frames.png", "image/png", tool_frames_png(toolpath, model_obj)),
+        Artifact("joints.csv", "text/csv", joints_csv_bytes(arm.solution.joints_deg)),
+        Artifact("joints.png", "image/png", _joints_picture(toolpath, arm, cell)),
     ]
     if registration is not None:
         artifacts += registration_artifacts(model_obj, registration)
     return PathResult(toolpath, modules, summary, tuple(artifacts), status, reasons)
+
+
+def joints_csv_bytes(joints_deg: np.ndarray) -> bytes:
+    """``target,j1,..,j6`` in degrees (4 decimals), one row per robtarget in program order."""
+    rows = ["target,j1,j2,j3,j4,j5,j6"]
+    for k, q in enumerate(np.asarray(joints_deg, dtype=np.float64)):
+        rows.append(f"{k}," + ",".join(f"{v:.4f}" for v in q))
+    return ("\n".join(rows) + "\n").encode("ascii")
+
+
+def _arm_plan(toolpath: ToolPath, cell: CellProfile) -> ArmPlan:
+    """The cell's arm on the path; an arm that cannot run it fails the path stage."""
+    try:
+        return plan_arm(toolpath, cell)
+    except ArmReachError as exc:
+        raise RobotReachError(str(exc), exc.target) from exc
+
+
+def _with_arm(toolpath: ToolPath, arm: ArmPlan) -> ToolPath:
+    """The path with the orientations the arm will run (turned about the tool axis; the axes,
+    hence interference and the axis rate, are unchanged) and the frame figures redone."""
+    rotations = arm.solution.rotations
+    loop = [k for k, kd in enumerate(toolpath.kinds) if kd in ("plunge", "cut")]
+    turns = turn_angles_deg(np.concatenate([rotations[loop], rotations[loop][:1]]))
+    steps = np.linalg.norm(
+        np.diff(np.vstack([toolpath.positions[loop], toolpath.positions[loop][:1]]), axis=0),
+        axis=1,
+    )
+    summary = dict(toolpath.summary)
+    summary["total_frame_turn_deg"] = float(turns.sum())
+    summary["max_frame_turn_deg_per_mm"] = float((turns / np.maximum(steps, 1e-9)).max())
+    summary["twist_mode"] = "robot"
+    return dataclasses.replace(toolpath, quaternions=arm.quaternions, summary=summary)
+
+
+def _robot_reasons(arm: ArmPlan) -> list[str]:
+    return [] if arm.solution.within_margins else ["robot_margins"]
+
+
+def _spacing_reasons(summary: Mapping[str, Any], config: ToolpathConfig) -> list[str]:
+    # Thinning to the controller's spacing may not move the cut off the given line by more
+    # than the path tolerance the smoothing is held to.
+    deviation = summary.get("max_programmed_deviation_mm", 0.0)
+    return ["chord_error"] if deviation > config.max_curve_deviation_mm else []
+
+
+def _joints_picture(toolpath: ToolPath, arm: ArmPlan, cell: CellProfile) -> bytes:
+    s = arm.solution
+    verdict = "within margins" if s.within_margins else "NEEDS REVIEW: " + "; ".join(s.problems[:2])
+    return joints_png(
+        s.joints_deg,
+        arm.model.lower_deg,
+        arm.model.upper_deg,
+        cell.robot.limit_margin_deg,
+        toolpath.kinds,
+        f"{arm.model.name} ({cell.mounting}), cfx {int(s.confdata[0, 3])}, "
+        f"min |J5| {s.min_abs_j5_deg:.1f}°: {verdict}",
+    )

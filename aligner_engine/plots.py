@@ -3,6 +3,7 @@
 - ``registration_png``: the registered trim line on the model (top and side views).
 - ``zlayers_png``: the paper's Fig. 12, mean and max distance per z layer of the search.
 - ``tool_frames_png``: the paper's Fig. 21, tool frames along the path (red x, green y, blue z).
+- ``joints_png``: the arm's six joints along the program with their limits shaded.
 
 Figures are drawn on their own ``Figure`` (no pyplot global state, safe in worker threads);
 PNG metadata carries no date, so the same input gives the same bytes.
@@ -149,4 +150,43 @@ def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: in
         f"tool frames: {len(toolpath)} targets, max tilt {s['max_tilt_deg']:.1f}°, "
         f"max {s['max_deg_per_mm']:.1f}°/mm"
     )
+    return _png(fig)
+
+
+def joints_png(
+    joints_deg: np.ndarray,
+    lower_deg: Sequence[float],
+    upper_deg: Sequence[float],
+    margin_deg: float,
+    kinds: Sequence[str],
+    title: str = "",
+) -> bytes:
+    """The six joints along the program (one panel each, target index on x), the range beyond
+    the limits shaded red and the margin inside them amber: "can the arm do it" at a glance.
+
+    joints_deg : (k, 6) in program order; kinds : the role of each target (the cut is drawn
+    solid, approach / retract moves dashed).
+    """
+    q = np.asarray(joints_deg, dtype=np.float64)
+    t = np.arange(len(q))
+    cut = np.array([kd not in ("approach", "retract") for kd in kinds])
+    fig = Figure(figsize=(9, 8.5))
+    axes = fig.subplots(6, 1, sharex=True)
+    for j, ax in enumerate(axes):
+        lo, hi = float(lower_deg[j]), float(upper_deg[j])
+        # The whole range, a little beyond the limits, so the distance to them is visible.
+        pad = 0.08 * (hi - lo)
+        y0, y1 = lo - pad, hi + pad
+        ax.axhspan(y0, lo, color="#e06666", alpha=0.4, lw=0)
+        ax.axhspan(hi, y1, color="#e06666", alpha=0.4, lw=0)
+        ax.axhspan(lo, lo + margin_deg, color="#f6b26b", alpha=0.4, lw=0)
+        ax.axhspan(hi - margin_deg, hi, color="#f6b26b", alpha=0.4, lw=0)
+        ax.plot(t, np.where(cut, q[:, j], np.nan), color="k", lw=1.0)
+        ax.plot(t, np.where(cut, np.nan, q[:, j]), color="k", lw=1.0, ls="--")
+        ax.set_ylim(y0, y1)
+        ax.set_ylabel(f"J{j + 1} °")
+        ax.text(1.005, 0.5, f"{lo:g}..{hi:g}", transform=ax.transAxes, fontsize=7, va="center")
+    axes[-1].set_xlabel("target (program order)")
+    fig.suptitle(title or "joints along the program", fontsize=10)
+    fig.tight_layout()
     return _png(fig)

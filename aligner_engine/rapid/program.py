@@ -1,4 +1,4 @@
-"""A planned tool path as RAPID module(s) for the cell.
+r"""A planned tool path as RAPID module(s) for the cell.
 
 What a robtarget means here. ``workpiece_on_robot`` (the paper's cell): the spindle is a
 stationary tool (``tooldata`` robhold FALSE, ``tframe`` in WORLD) and the model a robot-held
@@ -10,17 +10,24 @@ positions and speed refer to the work object). So the robtargets are exactly the
 poses in the model frame: position p_t, orientation of the TCP frame (z = -e1, into the work).
 ``tool_on_robot`` mirrors the data (tool robhold TRUE, frame in tool0; work object fixed, uframe
 in WORLD); the robtargets are the same numbers, still the TCP in the object frame.
+
+Every robtarget carries the robconf of the arm solution planned for it (aligner_engine.robot)
+and configuration monitoring stays on (``ConfL \On``): the controller follows the planned
+configuration or stops before moving (abb_controller_interface.md §6a).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from aligner_engine.cell import CellProfile
 from aligner_engine.cell import Pose as CellPose
 from aligner_engine.rapid.module import RapidFile, RapidLimits, write_modules
 from aligner_engine.rapid.names import sanitize_identifier
 from aligner_engine.rapid.types import (
+    ConfData,
     ConfL,
     Declaration,
     Instruction,
@@ -82,21 +89,32 @@ def module_name_for(job_id: str, cell: CellProfile) -> str:
 
 
 def toolpath_modules(
-    toolpath: ToolPath, cell: CellProfile, module_name: str, header: Sequence[str]
+    toolpath: ToolPath,
+    cell: CellProfile,
+    module_name: str,
+    header: Sequence[str],
+    robconf: np.ndarray,
 ) -> tuple[RapidFile, ...]:
     """The program: spindle off at the approach point, spindle on + spin-up wait, plunge
     (fine), the loop with the small zone, the overlap ending fine, retract (fine), spindle off.
+
+    robconf : (k, 4) int [cf1, cf4, cf6, cfx] of every target (the arm solution).
     Returns the main module first (plus part modules when the program is split)."""
     tool, wobj = cell.tool.name, cell.workobject.name
     signal = cell.process.spindle_signal
+    conf = np.asarray(robconf, dtype=np.int64)
+    if conf.shape != (len(toolpath), 4):
+        raise ValueError(f"robconf must be ({len(toolpath)}, 4), got {conf.shape}")
 
     def move(k: int, speed: str, zone: str) -> MoveL:
-        target = robtarget_from_pose(toolpath.positions[k], toolpath.quaternions[k])
+        target = robtarget_from_pose(
+            toolpath.positions[k], toolpath.quaternions[k], ConfData(*(int(c) for c in conf[k]))
+        )
         return MoveL(target, speed, zone, tool, wobj)
 
     kinds = toolpath.kinds
     last_cut = max(k for k, kind in enumerate(kinds) if kind == OVERLAP)
-    setup: list[Instruction] = [ConfL(on=False)]
+    setup: list[Instruction] = [ConfL(on=True)]
     body: list[Instruction] = []
     teardown: list[Instruction] = []
     for k, kind in enumerate(kinds):

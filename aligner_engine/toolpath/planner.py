@@ -32,7 +32,7 @@ from aligner_engine.toolpath.frames import (
     turn_angles_deg,
 )
 from aligner_engine.toolpath.interference import ToolShape, interfering_points
-from aligner_engine.toolpath.leads import APPROACH, RETRACT, plan_leads
+from aligner_engine.toolpath.leads import APPROACH, CUT, OVERLAP, PLUNGE, RETRACT, plan_leads
 from aligner_engine.toolpath.smoothing import (
     closed_arc_length,
     polyline_deviation,
@@ -40,6 +40,7 @@ from aligner_engine.toolpath.smoothing import (
     smooth_closed,
     smooth_directions,
 )
+from aligner_engine.toolpath.spacing import Thinning, thin_targets
 from aligner_engine.toolpath.surface import Surface
 
 
@@ -76,6 +77,9 @@ class ToolpathConfig:
     twist_mode : "min_rotation" (free rotation used to turn the workpiece least) or "tangent"
         (the paper's e2 = tangent, for comparison).
     twist_offset_steps : angles tried for the constant twist offset.
+    axis_interpolation_tolerance_deg : when targets are thinned to the controller's spacing,
+        the tool axis the controller interpolates between kept targets may differ this much
+        from the planned one at a dropped target.
     """
 
     spacing_mm: float = 0.5
@@ -101,6 +105,7 @@ class ToolpathConfig:
     holder_sample_spacing_mm: float = 1.0
     twist_mode: Literal["min_rotation", "tangent"] = "min_rotation"
     twist_offset_steps: int = 72
+    axis_interpolation_tolerance_deg: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -422,10 +427,16 @@ def plan_toolpath(
             "the approach or retract move along the tool axis runs into the model",
             tuple(int(li[lifted][k]) for k in np.flatnonzero(lift_hit)),
         )
+    kinds = leads.kinds
+    thinning = _thin_for_controller(
+        positions, axes[li], loop[li], normals[li], kinds, cell, config, surface, shape
+    )
+    thin_keep = thinning.keep
+    li, positions = li[thin_keep], positions[thin_keep]
+    kinds = tuple(kd for kd, k in zip(kinds, thin_keep, strict=True) if k)
     R = R_loop[li]
     quats = rotations_to_quaternions(R)
     speed = np.full(len(li), proc.feed_mm_s)
-    kinds = leads.kinds
     speed[[k for k, kind in enumerate(kinds) if kind == APPROACH]] = proc.approach_speed_mm_s
     speed[1] = proc.plunge_speed_mm_s
     speed[[k for k, kind in enumerate(kinds) if kind == RETRACT]] = proc.approach_speed_mm_s
@@ -473,6 +484,10 @@ def plan_toolpath(
         "twist_mode": config.twist_mode,
         "offset_normal_mm": proc.offset_normal_mm,
         "offset_lateral_mm": proc.offset_lateral_mm,
+        **_spacing_summary(positions, kinds, speed, thinning, cell),
+        "max_programmed_deviation_mm": polyline_deviation(
+            loop[li[[k for k, kd in enumerate(kinds) if kd in (PLUNGE, CUT)]]], kept
+        ),
     }
     return ToolPath(
         positions=positions,
@@ -488,3 +503,67 @@ def plan_toolpath(
         cycle_time=cycle,
         summary=summary,
     )
+
+
+def _thin_for_controller(
+    positions: np.ndarray,
+    axes: np.ndarray,
+    curve_points: np.ndarray,
+    normals: np.ndarray,
+    kinds: tuple[str, ...],
+    cell: CellProfile,
+    config: ToolpathConfig,
+    surface: Surface,
+    shape: ToolShape,
+) -> Thinning:
+    """The cutting targets thinned to the controller's spacing (toolpath/spacing.py); the pose
+    the controller passes at a dropped target is checked for interference like a planned one."""
+
+    def interferes(idx: np.ndarray, p: np.ndarray, a: np.ndarray) -> np.ndarray:
+        hit, _, _ = interfering_points(
+            (surface.fine, surface.coarse),
+            p,
+            a,
+            curve_points[idx],
+            normals[idx],
+            shape,
+            config.kerf_margin_mm,
+            config.kerf_radius_mm,
+        )
+        return np.asarray(hit)
+
+    return thin_targets(
+        positions,
+        axes,
+        kinds,
+        cell.controller.min_target_interval_s * cell.process.feed_mm_s,
+        cell.process.chord_tolerance_mm,
+        config.axis_interpolation_tolerance_deg,
+        interferes,
+    )
+
+
+def _spacing_summary(
+    positions: np.ndarray,
+    kinds: tuple[str, ...],
+    speed: np.ndarray,
+    thinning: Thinning,
+    cell: CellProfile,
+) -> dict[str, Any]:
+    """Spacing, targets per second and chord error of the cutting moves after thinning."""
+    cut = np.array([kd in (CUT, OVERLAP) for kd in kinds])
+    step = np.linalg.norm(np.diff(positions, axis=0), axis=1)[cut[1:]]
+    rate = speed[1:][cut[1:]] / np.maximum(step, 1e-9)
+    return {
+        "n_planned_targets": len(thinning.keep),
+        "min_target_spacing_mm": cell.controller.min_target_interval_s * cell.process.feed_mm_s,
+        "target_spacing_mm": {
+            "min": float(step.min()),
+            "median": float(np.median(step)),
+            "max": float(step.max()),
+        },
+        "targets_per_s": {"max": float(rate.max()), "mean": float(rate.mean())},
+        "max_chord_error_mm": float(thinning.chord_error_mm.max()),
+        "chord_tolerance_mm": cell.process.chord_tolerance_mm,
+        "max_axis_interpolation_deg": float(thinning.axis_error_deg.max()),
+    }

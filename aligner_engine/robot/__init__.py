@@ -1,0 +1,1 @@
+"""The robot arm that runs a program: catalogue, kinematics, redundancy resolution."""

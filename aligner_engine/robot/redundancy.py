@@ -1,0 +1,456 @@
+"""The free rotation about the tool axis, chosen for the arm (redundancy resolution).
+
+The cutter is round, so every target may turn about its TCP z axis (the cutter axis) by any
+angle ψ without changing the cut. For each target, ``rotation_samples`` angles (default 36,
+10° apart) × the eight IK branches are solved (``kinematics.inverse_all``). Dynamic programming
+over the program's targets, one IK branch for the whole program (the arm keeps ONE
+configuration: no elbow, shoulder or wrist flip), then picks ψ along the path:
+
+- a state outside a joint's limits is forbidden; inside the limit margin (default 5°) or with
+  |J5| under the singularity margin (default 10°) it costs a penalty, so the search stays
+  inside the margins where it can and reports where it cannot;
+- ψ may change by at most ``max_rotation_step`` samples between neighbouring targets and not at
+  all on the approach and retract moves (they run along the tool axis);
+- a move costs the time the joints need beyond the feed (each joint's angle over its maximum
+  speed) plus a small weight on the total joint motion, so joint motion stays smooth and fast;
+- multi-turn axes (range over 360°, e.g. J4 ±200° and J6 ±400° on the IRB 1600) are followed
+  unwrapped along each state's best predecessor: a path whose travel no longer fits the range
+  (for any whole number of turns at the start, i.e. the approach) is forbidden, one that fits
+  only without the margin is penalised. The start turn is then chosen to centre the travel.
+
+The chosen ψ staircase (10° steps) is smoothed along the path and solved again exactly for the
+chosen branch; the smoothed result is kept when it is as good (it is what the program carries).
+Everything is arrays: ~0.06 s IK + ~0.02 s DP for 600 targets × 36 rotations on this machine
+(bench/robot.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from aligner_engine.robot.catalogue import JOINT_NAMES, RobotModel
+from aligner_engine.robot.kinematics import confdata, inverse_all, wrap_deg
+
+_PENALTY = 1e3  # cost of one degree inside a margin, in seconds: margins win over speed
+_FORBIDDEN = np.inf
+
+
+@dataclass(frozen=True)
+class RedundancyConfig:
+    """Tunables of the tool-rotation search (the margins are the cell's, see RobotProfile).
+
+    rotation_samples : angles ψ tried per target (360° / samples apart).
+    max_rotation_step : samples ψ may change between neighbouring targets.
+    max_joint_step_deg : a move turning any joint more than this between two neighbouring
+        targets is a flip, not a move, and is forbidden.
+    motion_weight : weight of the total joint motion (s per s of joint time) against the time
+        the joints add beyond the feed.
+    smoothing_sigma_targets : Gaussian smoothing of the chosen ψ along the path.
+    """
+
+    rotation_samples: int = 36
+    max_rotation_step: int = 1
+    max_joint_step_deg: float = 30.0
+    motion_weight: float = 0.05
+    smoothing_sigma_targets: float = 2.0
+
+
+@dataclass(frozen=True)
+class Frames:
+    """The fixed frames that turn a target (TCP pose in the object frame) into a flange pose
+    in the robot base frame: flange = left · target^(±1) · right.
+
+    workpiece_on_robot : left = base⁻¹ · tool, right = oframe⁻¹ · uframe⁻¹, target inverted.
+    tool_on_robot : left = base⁻¹ · uframe · oframe, right = tool⁻¹, target as is.
+    """
+
+    left: np.ndarray
+    right: np.ndarray
+    invert_target: bool
+
+
+@dataclass(frozen=True)
+class ArmSolution:
+    """The arm's joints for every program target, and what they mean for the cell.
+
+    joints_deg : (k, 6) unwrapped joint angles (J4/J6 with their turns), the solution the
+        robconf encodes. confdata : (k, 4) int [cf1, cf4, cf6, cfx]. rotation_deg : (k,) ψ about
+        the TCP z axis applied to each target. rotations : (k, 3, 3) the targets' TCP
+        orientations after ψ. branch : the IK branch slot kept along the path.
+    feasible : every target inside the joint limits (hard). within_margins : also inside the
+        limit margin and |J5| over the singularity margin everywhere.
+    margin_deg : (6,) smallest distance to a limit per axis over the path.
+    min_abs_j5_deg, travel_deg : (6,) max - min per axis.
+    problems : one line per margin violation (first target and axis), empty when clean.
+    """
+
+    joints_deg: np.ndarray
+    confdata: np.ndarray
+    rotation_deg: np.ndarray
+    rotations: np.ndarray
+    branch: int
+    feasible: bool
+    within_margins: bool
+    margin_deg: np.ndarray
+    min_abs_j5_deg: float
+    travel_deg: np.ndarray
+    problems: tuple[str, ...] = field(default=())
+
+
+class ArmReachError(Exception):
+    """No tool rotation and no single arm configuration runs the path (one-line message that
+    names the first target and axis). The pipeline raises it as a PathPlanningError."""
+
+    def __init__(self, message: str, target: int) -> None:
+        self.target = target
+        super().__init__(message)
+
+
+def _rz(psi: np.ndarray) -> np.ndarray:
+    c, s = np.cos(psi), np.sin(psi)
+    R = np.zeros((len(psi), 4, 4))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = c, -s, s, c
+    R[:, 2, 2] = R[:, 3, 3] = 1.0
+    return R
+
+
+def _rigid_inverse(T: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def flange_poses(
+    frames: Frames, positions: np.ndarray, rotations: np.ndarray, psi_rad: np.ndarray
+) -> np.ndarray:
+    """Flange poses (k, m, 4, 4) in the base frame for targets (k, 3) / (k, 3, 3) turned by
+    each ψ (m,) about their TCP z axis."""
+    k = len(positions)
+    T = np.zeros((k, 4, 4))
+    T[:, :3, :3] = rotations
+    T[:, :3, 3] = positions
+    T[:, 3, 3] = 1.0
+    G = T[:, None] @ _rz(np.asarray(psi_rad, dtype=np.float64))[None]  # (k, m, 4, 4)
+    if frames.invert_target:
+        G = _rigid_inverse(G)
+    return np.asarray(frames.left @ G @ frames.right)
+
+
+def _limits(model: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    lo, hi = np.asarray(model.lower_deg), np.asarray(model.upper_deg)
+    return lo, hi, (hi - lo) > 360.0
+
+
+def _state_cost(
+    J: np.ndarray, lo: np.ndarray, hi: np.ndarray, multi: np.ndarray, margin: float, sing: float
+) -> np.ndarray:
+    """Cost (...,) of joint states J (..., 6): inf outside a single-turn limit or without a
+    solution, a penalty per degree inside the margins."""
+    single = ~multi
+    q = J[..., single]
+    m = np.minimum(q - lo[single], hi[single] - q)
+    cost = _PENALTY * np.clip(margin - m, 0.0, None).sum(axis=-1)
+    cost += _PENALTY * np.clip(sing - np.abs(J[..., 4]), 0.0, None)
+    cost[(m < 0).any(axis=-1) | np.isnan(J).any(axis=-1)] = _FORBIDDEN
+    return np.asarray(cost)
+
+
+def _turn_fit(
+    qmin: np.ndarray, qmax: np.ndarray, lo: np.ndarray, hi: np.ndarray, margin: float
+) -> np.ndarray:
+    """Whether unwrapped travel [qmin, qmax] fits [lo + margin, hi - margin] for some whole
+    number of turns."""
+    n = np.ceil((lo + margin - qmin) / 360.0 - 1e-9)
+    return np.asarray(qmax + 360.0 * n <= hi - margin + 1e-9)
+
+
+def resolve(
+    model: RobotModel,
+    frames: Frames,
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    fixed_rotation_after: np.ndarray,
+    feed_time_s: np.ndarray,
+    limit_margin_deg: float,
+    singularity_margin_deg: float,
+    config: RedundancyConfig = RedundancyConfig(),
+) -> ArmSolution:
+    """Choose ψ per target and one IK branch for the whole program.
+
+    positions : (k, 3), rotations : (k, 3, 3) the TCP targets in the object frame, in program
+    order. fixed_rotation_after : (k - 1,) bool, True where the move k -> k+1 must keep ψ (the
+    approach and retract moves). feed_time_s : (k - 1,) time of each move at its programmed
+    speed. Raises ArmReachError naming the first target and axis that no rotation and no
+    configuration can run.
+    """
+    k = len(positions)
+    M = config.rotation_samples
+    psi = np.arange(M) * (2 * np.pi / M)
+    lo, hi, multi = _limits(model)
+    speed = np.asarray(model.max_speed_deg_s)
+    J = inverse_all(model, flange_poses(frames, positions, rotations, psi).reshape(-1, 4, 4))
+    J = J.reshape(k, M, 8, 6)
+    cost = _state_cost(J, lo, hi, multi, limit_margin_deg, singularity_margin_deg)
+    reachable = np.isfinite(cost).any(axis=(1, 2))
+    if not reachable.all():
+        t = int(np.argmin(reachable))
+        raise ArmReachError(_unreachable_message(model, J[t], t, lo, hi, multi), t)
+
+    # Every move's cost for every shift d of ψ, computed at once: trans[i, t, m, b] is the
+    # move from sample (m - d_i) at target t to sample m at target t + 1, branch b.
+    shifts = np.arange(-config.max_rotation_step, config.max_rotation_step + 1)
+    src_of = (np.arange(M)[None, :] - shifts[:, None]) % M  # (D, M)
+    D = len(shifts)
+    # Joint-major layout (6, k, M, 8): the reductions over the joints are then elementwise.
+    Jt = np.ascontiguousarray(J.transpose(3, 0, 1, 2))
+    t_max = np.zeros((D, k - 1, M, 8))
+    t_sum = np.zeros((D, k - 1, M, 8))
+    jump = np.zeros((D, k - 1, M, 8), dtype=bool)
+    dq_multi = np.zeros((int(multi.sum()), D, k - 1, M, 8))
+    i_multi = 0
+    for j in range(6):
+        prev = np.stack([np.roll(Jt[j, :-1], int(d), axis=1) for d in shifts])  # (D, k-1, M, 8)
+        dq = Jt[j, 1:][None] - prev
+        if multi[j]:
+            dq -= 360.0 * np.round(dq / 360.0)
+            dq_multi[i_multi] = dq
+            i_multi += 1
+        adq = np.abs(dq)
+        jump |= adq > config.max_joint_step_deg
+        adq /= speed[j]
+        np.maximum(t_max, adq, out=t_max)
+        t_sum += adq
+    trans = np.clip(t_max - feed_time_s[None, :, None, None], 0.0, None)
+    trans += config.motion_weight * t_sum
+    trans[jump] = np.inf
+    trans[np.ix_(shifts != 0, fixed_rotation_after)] = np.inf
+    dq_multi = np.moveaxis(dq_multi, 0, -1)  # (D, k-1, M, 8, n_multi)
+    del t_max, t_sum, jump
+    lo_m, hi_m = lo[multi], hi[multi]
+
+    acc = cost[0].copy()  # (M, 8)
+    # Unwrapped value and running extremes of the multi-turn axes along each state's best path.
+    qcur = J[0][..., multi].copy()
+    qmin, qmax = qcur.copy(), qcur.copy()
+    back = np.zeros((k, M, 8), dtype=np.int8)
+    b_idx = np.arange(8)[None, :]
+    m_idx = np.arange(M)[:, None]
+    for t in range(1, k):
+        totals = acc[src_of] + trans[:, t - 1]  # (D, M, 8)
+        arg = np.argmin(totals, axis=0)
+        best = np.take_along_axis(totals, arg[None], axis=0)[0]
+        src = src_of[arg, m_idx]  # (M, 8) predecessor sample
+        qcur = qcur[src, b_idx] + dq_multi[arg, t - 1, m_idx, b_idx]
+        qmin = np.minimum(qmin[src, b_idx], qcur)
+        qmax = np.maximum(qmax[src, b_idx], qcur)
+        fits = _turn_fit(qmin, qmax, lo_m, hi_m, 0.0).all(axis=-1)
+        fits_m = _turn_fit(qmin, qmax, lo_m, hi_m, limit_margin_deg).all(axis=-1)
+        moves = np.isfinite(best + cost[t])
+        acc = best + cost[t] + np.where(fits_m, 0.0, _PENALTY * limit_margin_deg)
+        acc[~fits] = np.inf
+        back[t] = arg
+        if not np.isfinite(acc).any():
+            raise ArmReachError(
+                _dead_end_message(model, t, moves, qmin, qmax, multi, lo, hi, config), t
+            )
+    m_end, branch = np.unravel_index(int(np.argmin(acc)), acc.shape)
+    samples = np.zeros(k, dtype=np.int64)
+    samples[-1] = m_end
+    for t in range(k - 1, 0, -1):
+        samples[t - 1] = src_of[back[t, samples[t], branch], samples[t]]
+    psi_path = psi[samples]
+    b = int(branch)
+    stair = _candidate(J[np.arange(k), samples, b], psi_path, rotations, b, multi)
+    chosen = _finish(model, stair, lo, hi, multi, limit_margin_deg, singularity_margin_deg)
+    smooth_psi = _smoothed(psi_path, fixed_rotation_after, config.smoothing_sigma_targets)
+    q = inverse_all(model, _flanges_at(frames, positions, rotations, smooth_psi))[:, b]
+    if not np.isnan(q).any():
+        smooth = _finish(
+            model,
+            _candidate(q, smooth_psi, rotations, b, multi),
+            lo,
+            hi,
+            multi,
+            limit_margin_deg,
+            singularity_margin_deg,
+        )
+        steps = np.abs(np.diff(smooth.joints_deg, axis=0)).max(initial=0.0)
+        if (
+            smooth.feasible
+            and smooth.within_margins >= chosen.within_margins
+            and steps <= config.max_joint_step_deg
+        ):
+            chosen = smooth
+    return chosen
+
+
+def _smoothed(psi: np.ndarray, fixed_after: np.ndarray, sigma: float) -> np.ndarray:
+    """ψ (k,) unwrapped and Gaussian-smoothed along the path, still constant across the moves
+    that must keep it (approach at the start, retract at the end)."""
+    s = np.unwrap(psi)
+    if sigma > 0 and len(s) >= 3:
+        s = gaussian_filter1d(s, sigma, mode="nearest")
+    for t in np.flatnonzero(fixed_after):
+        if t < len(s) // 2:
+            s[: t + 1] = s[t + 1]
+        else:
+            s[t + 1 :] = s[t]
+    return np.asarray(s)
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    joints: np.ndarray  # (k, 6) unwrapped, start turn not yet chosen
+    psi: np.ndarray
+    rotations: np.ndarray  # (k, 3, 3) targets turned by ψ
+    branch: int
+
+
+def _flanges_at(
+    frames: Frames, positions: np.ndarray, rotations: np.ndarray, psi: np.ndarray
+) -> np.ndarray:
+    """Flange poses (k, 4, 4) for each target turned by its own ψ (k,)."""
+    k = len(psi)
+    T = np.zeros((k, 4, 4))
+    T[:, :3, :3] = rotations
+    T[:, :3, 3] = positions
+    T[:, 3, 3] = 1.0
+    G = T @ _rz(psi)
+    if frames.invert_target:
+        G = _rigid_inverse(G)
+    return np.asarray(frames.left @ G @ frames.right)
+
+
+def _candidate(
+    q: np.ndarray, psi: np.ndarray, rotations: np.ndarray, branch: int, multi: np.ndarray
+) -> _Candidate:
+    """Joints (k, 6) wrapped -> unwrapped along the path on the multi-turn axes."""
+    dq = np.diff(q, axis=0)
+    dq[:, multi] = wrap_deg(dq[:, multi])
+    un = np.vstack([q[:1], q[:1] + np.cumsum(dq, axis=0)])
+    Rz = _rz(psi)[:, :3, :3]
+    return _Candidate(un, np.asarray(psi), rotations @ Rz, branch)
+
+
+def _place_turns(q: np.ndarray, lo: np.ndarray, hi: np.ndarray, multi: np.ndarray) -> np.ndarray:
+    """Shift each multi-turn axis by whole turns so its travel sits best inside its range."""
+    q = q.copy()
+    for j in np.flatnonzero(multi):
+        qmin, qmax = q[:, j].min(), q[:, j].max()
+        options = np.arange(-3, 4) * 360.0
+        margins = np.minimum(qmin + options - lo[j], hi[j] - (qmax + options))
+        q[:, j] += options[int(np.argmax(margins))]
+    return q
+
+
+def _margins(q: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.asarray(np.minimum(q - lo, hi - q).min(axis=0))
+
+
+def _finish(
+    model: RobotModel,
+    c: _Candidate,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    multi: np.ndarray,
+    margin: float,
+    sing: float,
+) -> ArmSolution:
+    q = _place_turns(c.joints, lo, hi, multi)
+    per_target = np.minimum(q - lo, hi - q)  # (k, 6)
+    margins = per_target.min(axis=0)
+    abs_j5 = np.abs(q[:, 4])
+    feasible = bool((per_target >= -1e-9).all())
+    problems: list[str] = []
+    for j in range(6):
+        low = np.flatnonzero(per_target[:, j] < margin)
+        if len(low):
+            t = int(low[0])
+            side = "-" if q[t, j] - lo[j] < hi[j] - q[t, j] else "+"
+            limit = lo[j] if side == "-" else hi[j]
+            problems.append(
+                f"target {t}: {JOINT_NAMES[j]} {q[t, j]:.1f}° within {margin:g}° of "
+                f"{side}{abs(limit):g}°"
+            )
+    weak = np.flatnonzero(abs_j5 < sing)
+    if len(weak):
+        t = int(weak[0])
+        problems.append(f"target {t}: |J5| {abs_j5[t]:.1f}° under the {sing:g}° singularity margin")
+    return ArmSolution(
+        joints_deg=q,
+        confdata=confdata(model, q),
+        rotation_deg=np.rad2deg(c.psi),
+        rotations=c.rotations,
+        branch=c.branch,
+        feasible=feasible,
+        within_margins=feasible and not problems,
+        margin_deg=margins,
+        min_abs_j5_deg=float(abs_j5.min()),
+        travel_deg=q.max(axis=0) - q.min(axis=0),
+        problems=tuple(problems),
+    )
+
+
+def _violation(q: np.ndarray, lo: np.ndarray, hi: np.ndarray, multi: np.ndarray) -> np.ndarray:
+    """Degrees (..., 6) beyond the limits of wrapped joint states (0 inside); multi-turn axes
+    can always be brought inside by a turn, so they never violate here."""
+    v = np.maximum(lo - q, q - hi)
+    v[..., multi] = 0.0
+    return np.asarray(np.where(np.isnan(q), np.inf, np.clip(v, 0.0, None)))
+
+
+def _unreachable_message(
+    model: RobotModel, J_t: np.ndarray, t: int, lo: np.ndarray, hi: np.ndarray, multi: np.ndarray
+) -> str:
+    """'target 212: J4 203.1° beyond +200° for every tool rotation' for the least bad state."""
+    if np.isnan(J_t).all():
+        return (
+            f"target {t}: out of the {model.name}'s reach (no arm solution) for every tool rotation"
+        )
+    v = _violation(J_t, lo, hi, multi)  # (M, 8, 6)
+    total = v.sum(axis=-1)
+    m, b = np.unravel_index(int(np.argmin(total)), total.shape)
+    j = int(np.argmax(v[m, b]))
+    q = J_t[m, b, j]
+    side, limit = ("+", hi[j]) if q > hi[j] else ("-", lo[j])
+    return (
+        f"target {t}: {JOINT_NAMES[j]} {q:.1f}° beyond {side}{abs(limit):g}° for every tool "
+        "rotation"
+    )
+
+
+def _dead_end_message(
+    model: RobotModel,
+    t: int,
+    moves: np.ndarray,
+    qmin: np.ndarray,
+    qmax: np.ndarray,
+    multi: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    config: RedundancyConfig,
+) -> str:
+    """Every target has solutions, but none continues the path at target t in one
+    configuration: either a multi-turn axis would wind past its range or every move is a
+    flip."""
+    if moves.any():
+        axes = np.flatnonzero(multi)
+        travel = np.where(moves[..., None], qmax - qmin, np.inf)  # (M, 8, n_multi)
+        best = np.unravel_index(int(np.argmin(travel.max(axis=-1))), moves.shape)
+        i = int(np.argmax(travel[best] - (hi[axes] - lo[axes])))
+        j = int(axes[i])
+        span = float(travel[best][i])
+        return (
+            f"target {t}: {JOINT_NAMES[j]} travel {span:.1f}° beyond its "
+            f"{lo[j]:g}..{hi[j]:g}° range for every tool rotation"
+        )
+    return (
+        f"target {t}: no single arm configuration continues the path here (a joint would "
+        f"jump more than {config.max_joint_step_deg:g}°, a flip) for every tool rotation"
+    )
