@@ -17,6 +17,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from aligner_cli.cells_command import add_check
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 WORKER_APP = "services.worker.main"
 GATEWAY_APP = "services.robot_gateway.main"
@@ -244,3 +246,4 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     add.add_argument("file")
     _add_data_dir(add)
     add.set_defaults(handler=cmd_cells_add)
+    add_check(cells_sub)

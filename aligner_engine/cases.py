@@ -377,6 +377,15 @@ def _outliers(curve: np.ndarray, start: np.ndarray, rng: np.random.Generator) ->
     return out
 
 
+def trim_line_points(
+    mesh: Model, labels: DentalLabels, offset_mm: float, n_points: int
+) -> np.ndarray:
+    """The trim line of a labelled scan as ``n_points`` (n, 3) float64 points on the mesh: the
+    clean line of a case (``DentalCase.curve_on_model``)."""
+    line = trim_line_on_mesh(mesh, labels, offset_mm, spacing_mm=1.0)
+    return np.asarray(_mesh_surface(mesh).match(_resample_closed(line, n_points)).closest)
+
+
 def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "") -> DentalCase:
     """Build a case from a labelled scan. Independent random streams per aspect, so a noisy
     case and a clean case with the same seed share the trim line and the pose."""
@@ -394,8 +403,7 @@ def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "")
         spec.gum_offset_mm if spec.gum_offset_mm is not None else float(r_sizes.uniform(0.5, 2.0))
     )
 
-    line = trim_line_on_mesh(mesh, labels, offset, spacing_mm=1.0)
-    curve_on_model = _mesh_surface(mesh).match(_resample_closed(line, n_curve)).closest
+    curve_on_model = trim_line_points(mesh, labels, offset, n_curve)
 
     damaged = curve_on_model.copy()
     n_missing = round(spec.missing_fraction * n_curve)

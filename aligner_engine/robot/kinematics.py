@@ -103,8 +103,9 @@ def inverse_all(model: RobotModel, T_base_flange: np.ndarray) -> np.ndarray:
     J = np.empty((n, N_BRANCHES, 6))
     J[:, :4] = np.stack([th1, th2, th3, th4, th5, th6], axis=-1)
     J[:, 4:] = np.stack([th1, th2, th3, th4f, -th5, th6f], axis=-1)
-    J = np.rad2deg(J) + np.asarray(p.offsets_deg)
-    return wrap_deg(J)
+    J = wrap_deg(np.rad2deg(J) + np.asarray(p.offsets_deg))
+    J[np.isnan(J).any(axis=-1)] = np.nan
+    return J
 
 
 def confdata(model: RobotModel, joints_deg: np.ndarray) -> np.ndarray:

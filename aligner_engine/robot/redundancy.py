@@ -35,6 +35,9 @@ from aligner_engine.robot.catalogue import JOINT_NAMES, RobotModel
 from aligner_engine.robot.kinematics import confdata, inverse_all, wrap_deg
 
 _PENALTY = 1e3  # cost of one degree inside a margin, in seconds: margins win over speed
+# Cost of one degree inside the comfort zone (three margins from a limit, or from J5 = 0):
+# where it costs no time, the search keeps the joints well away from their limits.
+_COMFORT = 1e-3
 _FORBIDDEN = np.inf
 
 
@@ -157,6 +160,8 @@ def _state_cost(
     m = np.minimum(q - lo[single], hi[single] - q)
     cost = _PENALTY * np.clip(margin - m, 0.0, None).sum(axis=-1)
     cost += _PENALTY * np.clip(sing - np.abs(J[..., 4]), 0.0, None)
+    cost += _COMFORT * np.clip(3 * margin - m, 0.0, None).sum(axis=-1)
+    cost += _COMFORT * np.clip(3 * sing - np.abs(J[..., 4]), 0.0, None)
     cost[(m < 0).any(axis=-1) | np.isnan(J).any(axis=-1)] = _FORBIDDEN
     return np.asarray(cost)
 

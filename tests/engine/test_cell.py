@@ -47,7 +47,7 @@ def test_example_file_is_the_default_cell_of_the_paper() -> None:
 def test_pose_matrix_is_the_quaternion_rotation() -> None:
     T = CellProfile().tool.frame.matrix()  # 180° about y
     assert np.allclose(T[:3, :3], np.diag([-1.0, 1.0, -1.0]), atol=1e-12)
-    assert np.allclose(T[:3, 3], [800.0, 0.0, 600.0])
+    assert np.allclose(T[:3, 3], [650.0, 0.0, 900.0])
 
 
 @pytest.mark.parametrize(
@@ -58,6 +58,9 @@ def test_pose_matrix_is_the_quaternion_rotation() -> None:
         ("mounting", "", "cell.mounting"),
         ("quat_wxyz", "tool.frame", "cell.tool.frame.quat_wxyz"),
         ("task", "controller", "cell.controller.task"),
+        ("model", "robot", "cell.robot.model"),
+        ("xyz_mm", "robot.base_frame", "cell.robot.base_frame.xyz_mm"),
+        ("min_target_interval_s", "controller", "cell.controller.min_target_interval_s"),
     ],
 )
 def test_missing_field_is_named(key: str, table: str, field: str) -> None:
@@ -81,6 +84,14 @@ def test_missing_field_is_named(key: str, table: str, field: str) -> None:
         ("name", "tool", '"1tool"', "cell.tool.name: must be a RAPID identifier"),
         ("max_lines_per_module", "controller", "5000.5", "must be an integer"),
         ("sheet_thickness_mm", "", "0", "cell.sheet_thickness_mm: must be > 0"),
+        ("model", "robot", '"IRB9999"', "cell.robot.model: must be one of IRB1200-5/0.9"),
+        ("model", "robot", "1600", "cell.robot.model: must be a string"),
+        ("quat_wxyz", "robot.base_frame", "[0.0, 0.0, 0.0, 0.0]", "cell.robot.base_frame.quat"),
+        ("xyz_mm", "robot.base_frame", "[0.0, 0.0]", "cell.robot.base_frame.xyz_mm: must be"),
+        ("limit_margin_deg", "robot", "-1.0", "cell.robot.limit_margin_deg: must be 0..45°"),
+        ("singularity_margin_deg", "robot", "90.0", "cell.robot.singularity_margin_deg: must"),
+        ("min_target_interval_s", "controller", "2.0", "cell.controller.min_target_interval_s"),
+        ("chord_tolerance_mm", "process", "0.0", "cell.process.chord_tolerance_mm: must be"),
     ],
 )
 def test_invalid_field_is_named(key: str, table: str, value: str, message: str) -> None:
@@ -104,3 +115,12 @@ def test_not_toml_and_missing_file(tmp_path: Path) -> None:
 def test_tool_on_robot_profile_loads() -> None:
     cell = parse_cell_profile(replace_line(example_text(), "mounting", '"tool_on_robot"'))
     assert cell.mounting == "tool_on_robot"
+
+
+def test_a_cell_that_names_no_robot_is_refused() -> None:
+    # Every program is solved for the cell's arm: a profile without one cannot be used.
+    text = example_text()
+    start = text.index("[robot]")
+    end = text.index("[tool]")
+    with pytest.raises(AlignerInputError, match=r"^cell\.robot: missing$"):
+        parse_cell_profile(text[:start] + text[end:])
