@@ -59,6 +59,7 @@ class MoveTarget:
     zone: str
     tool: str
     wobj: str | None
+    robconf: tuple[int, int, int, int] = (0, 0, 0, 0)
 
 
 @dataclass(frozen=True)
@@ -591,12 +592,23 @@ def _check_call(
             if not held:
                 raise _fail(call, f"{name} with stationary tool {tool} needs a robot-held \\WObj")
         if isinstance(target, _Agg):
-            t, q = target.items[0], target.items[1]
-            assert isinstance(t, _Agg) and isinstance(q, _Agg)
+            t, q, c = target.items[0], target.items[1], target.items[2]
+            assert isinstance(t, _Agg) and isinstance(q, _Agg) and isinstance(c, _Agg)
             px, py, pz = (float(x.value) for x in t.items)
             qw, qx, qy, qz = (float(x.value) for x in q.items)
+            cf1, cf4, cf6, cfx = (int(float(x.value)) for x in c.items)
             moves.append(
-                MoveTarget(name, call.line, (px, py, pz), (qw, qx, qy, qz), speed, zone, tool, wobj)
+                MoveTarget(
+                    name,
+                    call.line,
+                    (px, py, pz),
+                    (qw, qx, qy, qz),
+                    speed,
+                    zone,
+                    tool,
+                    wobj,
+                    (cf1, cf4, cf6, cfx),
+                )
             )
     elif name == "SetDO":
         _arity(call, 2, ("SDelay", "Sync"))

@@ -14,6 +14,7 @@ anyway and the larger chord error is reported (the caller decides what that mean
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -83,7 +84,11 @@ def thin_targets(
     first, last = int(np.argmax(cut)), int(k - 1 - np.argmax(cut[::-1]))
     keep = ~cut
     keep[first] = keep[last] = True
-    if min_spacing_mm > 0:
+    # The return to the plunge point closes the loop exactly where it began: always a target.
+    seam = [t for t, kd in enumerate(kinds) if kd == OVERLAP]
+    if seam:
+        keep[seam[0]] = True
+    if last > first:
         # Candidate moves i -> i + w for w = 1..W, evaluated at once.
         idx = np.arange(first, last)
         W = min(_WINDOW, last - first)
@@ -103,18 +108,20 @@ def thin_targets(
         table_ok[src - first, dst - src - 1] = ok
         table_d[src - first, dst - src - 1] = dist
         arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
-        i = first
-        while i < last:
-            row_ok, row_d = table_ok[i - first], table_d[i - first]
-            n_ok = int(np.argmin(row_ok)) if not row_ok.all() else len(row_ok)
-            n_ok = max(n_ok, 1)  # the next target is always a valid move
-            far = np.flatnonzero(row_d >= min_spacing_mm)
-            n_min = int(far[0]) + 1 if len(far) else last - i
-            step = min(max(n_ok, n_min), last - i)
-            if arc[last] - arc[i + step] < min_spacing_mm:
-                step = last - i  # no short move before the final fine point
-            i += step
-            keep[i] = True
+        stops = sorted({first, last, *([seam[0]] if seam else [])})
+        for start, stop in itertools.pairwise(stops):
+            i = start
+            while i < stop:
+                row_ok, row_d = table_ok[i - first], table_d[i - first]
+                n_ok = int(np.argmin(row_ok)) if not row_ok.all() else len(row_ok)
+                n_ok = max(n_ok, 1)  # the next target is always a valid move
+                far = np.flatnonzero(row_d >= min_spacing_mm)
+                n_min = int(far[0]) + 1 if len(far) else stop - i
+                step = min(max(n_ok, n_min), stop - i)
+                if arc[stop] - arc[i + step] < min_spacing_mm:
+                    step = stop - i  # no short move before a target that must be kept
+                i += step
+                keep[i] = True
     # Interpolated poses at dropped targets that interfere: keep those targets, again.
     for _ in range(10):
         chord, axis_err = _errors(positions, axes, keep)

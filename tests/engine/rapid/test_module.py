@@ -14,15 +14,35 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from aligner_engine.cell import CellProfile, ControllerProfile
+from aligner_engine.cell import CellProfile, ControllerProfile, load_cell_profile
 from aligner_engine.rapid.checker import check_module
 from aligner_engine.rapid.module import RapidFile, wrap_statement
-from aligner_engine.rapid.program import module_name_for, toolpath_modules
+from aligner_engine.rapid.program import module_name_for
+from aligner_engine.rapid.program import toolpath_modules as write_program
+from aligner_engine.robot.arm import plan_arm
 from aligner_engine.toolpath import ToolPath, plan_toolpath
 from tests.engine.toolpath.synthetic import circle, plane_model
 
 GOLDEN = Path(__file__).parent / "golden"
 HEADER = ["golden test program", "job GOLDEN1, order O-1, created 2026-01-01T00:00:00Z"]
+TOOL_ON_ROBOT = (
+    Path(__file__).resolve().parents[3] / "examples" / "cells" / "irb1600_tool_on_robot.toml"
+)
+
+
+def cell_for(mounting: str) -> CellProfile:
+    if mounting == "tool_on_robot":
+        return load_cell_profile(TOOL_ON_ROBOT)
+    return CellProfile()
+
+
+def toolpath_modules(
+    path: ToolPath, cell: CellProfile, name: str, header: list[str]
+) -> tuple[RapidFile, ...]:
+    """The program as the pipeline writes it: the arm's tool rotation and robconf."""
+    arm = plan_arm(path, cell)
+    turned = dataclasses.replace(path, quaternions=arm.quaternions)
+    return write_program(turned, cell, name, header, arm.solution.confdata)
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +59,10 @@ def assert_golden(name: str, text: str) -> None:
 
 
 @pytest.mark.parametrize("mounting", ["workpiece_on_robot", "tool_on_robot"])
-def test_module_matches_golden_file(small_path: ToolPath, mounting: str) -> None:
-    cell = dataclasses.replace(CellProfile(), mounting=mounting)
-    (module,) = toolpath_modules(small_path, cell, module_name_for("GOLDEN1", cell), HEADER)
+def test_module_matches_golden_file(mounting: str) -> None:
+    cell = cell_for(mounting)
+    path = plan_toolpath(plane_model(), circle(radius_mm=3.0, n=60), cell)
+    (module,) = toolpath_modules(path, cell, module_name_for("GOLDEN1", cell), HEADER)
     assert_golden(f"small_{mounting}.mod", module.text)
     checked = check_module(module.text)
     tool = next(d for d in checked.declarations if d.type_name == "tooldata")
@@ -67,7 +88,8 @@ def test_program_structure(small_path: ToolPath) -> None:
     lines = module.text.splitlines()
     assert all(len(line) <= 80 for line in lines)
     body = [line.strip() for line in lines]
-    i_conf = body.index("ConfL \\Off;")
+    i_conf = body.index("ConfL \\On;")
+    assert "ConfL \\Off;" not in body
     i_on = body.index("SetDO doSpindleOn,1;")
     i_wait = body.index("WaitTime 2;")
     i_off = body.index("SetDO doSpindleOn,0;")
@@ -87,22 +109,32 @@ def test_program_structure(small_path: ToolPath) -> None:
 
 def test_robtargets_read_back_match_the_planned_poses(small_path: ToolPath) -> None:
     (module,) = toolpath_modules(small_path, CellProfile(), "TRIM_X", HEADER)
+    arm = plan_arm(small_path, CellProfile())
     moves = check_module(module.text).moves
     pos = np.array([m.position_mm for m in moves])
     quat = np.array([m.quat_wxyz for m in moves])
     assert np.abs(pos - small_path.positions).max() <= 0.0005 + 1e-9
     read = Rotation.from_quat(np.column_stack([quat[:, 1:], quat[:, 0]]))
-    plan = Rotation.from_quat(
-        np.column_stack([small_path.quaternions[:, 1:], small_path.quaternions[:, 0]])
-    )
+    plan = Rotation.from_quat(np.column_stack([arm.quaternions[:, 1:], arm.quaternions[:, 0]]))
     assert np.rad2deg((read.inv() * plan).magnitude()).max() < 0.01
+    # The arm only turned the targets about the cutter: the tool axis is the planned one.
+    z_read = read.apply([0.0, 0.0, 1.0])
+    assert np.abs(z_read + small_path.axes).max() < 1e-3
+    assert [m.robconf for m in moves] == [tuple(c) for c in arm.solution.confdata.tolist()]
 
 
-def test_long_program_is_split_into_parts_loaded_by_main(small_path: ToolPath) -> None:
-    cell = dataclasses.replace(
-        CellProfile(), controller=dataclasses.replace(ControllerProfile(), max_lines_per_module=100)
+def test_long_program_is_split_into_parts_loaded_by_main() -> None:
+    # Every planned target kept (no spacing floor, a tight chord tolerance): a long program.
+    dense = dataclasses.replace(
+        CellProfile(),
+        controller=dataclasses.replace(ControllerProfile(), min_target_interval_s=0.0),
+        process=dataclasses.replace(CellProfile().process, chord_tolerance_mm=0.001),
     )
-    (single,) = toolpath_modules(small_path, CellProfile(), "TRIM_X", HEADER)
+    small_path = plan_toolpath(plane_model(), circle(radius_mm=3.0, n=60), dense)
+    cell = dataclasses.replace(
+        dense, controller=dataclasses.replace(dense.controller, max_lines_per_module=100)
+    )
+    (single,) = toolpath_modules(small_path, dense, "TRIM_X", HEADER)
     files = toolpath_modules(small_path, cell, "TRIM_X", HEADER)
     assert len(files) >= 3
     main, parts = files[0], files[1:]

@@ -1,7 +1,7 @@
 MODULE TRIM_X
   ! golden test program
   ! job GOLDEN1, order O-1, created 2026-01-01T00:00:00Z
-  PERS tooldata tSpindle:=[FALSE,[[800.000,0.000,600.000],[0.000000,0.000000,
+  PERS tooldata tSpindle:=[FALSE,[[650.000,0.000,900.000],[0.000000,0.000000,
     1.000000,0.000000]],[0.5,[0.000,0.000,40.000],[1.000000,0.000000,0.000000,
     0.000000],0,0,0]];
   PERS wobjdata wModel:=[TRUE,TRUE,"",[[0.000,0.000,60.000],[1.000000,0.000000,
@@ -14,17 +14,17 @@ MODULE TRIM_X
   PROC main()
     Load \Dynamic,"HOME:/trim/TRIM_X_P01.mod";
     Load \Dynamic,"HOME:/trim/TRIM_X_P02.mod";
-    ConfL \Off;
-    MoveL [[2.915,0.000,8.750],[0.000000,0.707107,0.707107,0.000000],[0,0,0,0],
-      [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
+    ConfL \On;
+    MoveL [[2.915,0.000,8.750],[0.000000,-0.258819,0.965926,0.000000],[0,-2,1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,1;
     WaitTime 2;
-    MoveL [[2.915,0.000,-1.250],[0.000000,0.707107,0.707107,0.000000],[0,0,0,0],
-      [9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
+    MoveL [[2.915,0.000,-1.250],[0.000000,-0.258819,0.965926,0.000000],[0,-2,1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
     %"TRIM_X_R01"%;
     %"TRIM_X_R02"%;
-    MoveL [[1.085,2.699,8.750],[0.000000,0.707107,0.707107,0.000000],[0,0,0,0],
-      [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
+    MoveL [[1.085,2.699,8.750],[0.000000,-0.258819,0.965926,0.000000],[-1,-2,1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,0;
     UnLoad "HOME:/trim/TRIM_X_P01.mod";
     UnLoad "HOME:/trim/TRIM_X_P02.mod";
