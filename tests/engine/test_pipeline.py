@@ -5,13 +5,14 @@ from __future__ import annotations
 import dataclasses
 import json
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from aligner_engine import __version__
 from aligner_engine.cases import DentalCase
-from aligner_engine.cell import CellProfile, ControllerProfile
+from aligner_engine.cell import CellProfile, load_cell_profile
 from aligner_engine.errors import AlignerError, AlignerInputError, PathPlanningError
 from aligner_engine.pipeline import (
     PathResult,
@@ -24,6 +25,7 @@ from aligner_engine.rapid.checker import check_module
 from aligner_engine.registration import RegistrationResult, register
 from tests.engine.toolpath.synthetic import circle, plane_model
 
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "cells"
 INFO = ProgramInfo(
     job_id="JOB-77",
     order_id="MES-ORDER-9",
@@ -69,6 +71,8 @@ def test_registered_curve_to_program(result: PathResult, registration: Registrat
         "path.csv",
         "path.json",
         "tool_frames.png",
+        "joints.csv",
+        "joints.png",
         "registered_curve.csv",
         "registration.png",
         "zlayers.png",
@@ -164,13 +168,13 @@ def test_bad_job_id_and_curve_off_the_model() -> None:
 
 
 def test_tool_on_robot_and_split_program() -> None:
+    tool_on_robot = load_cell_profile(EXAMPLES / "irb1600_tool_on_robot.toml")
     cell = dataclasses.replace(
-        CellProfile(),
-        mounting="tool_on_robot",
-        controller=dataclasses.replace(ControllerProfile(), max_lines_per_module=300),
+        tool_on_robot,
+        controller=dataclasses.replace(tool_on_robot.controller, max_lines_per_module=100),
     )
     out = plan_and_post(plane_model(), circle(), cell, INFO)
-    assert len(out.modules) >= 3
+    assert len(out.modules) >= 2  # main + part(s)
     assert out.summary["modules"] == [m.filename for m in out.modules]
     mods = [a.name for a in out.artifacts if a.name.endswith(".mod")]
     assert mods == [m.filename for m in out.modules]

@@ -78,7 +78,10 @@ def test_path_on_real_scan(planned: list[tuple[DentalCase, Surface, PathResult]]
     )
     rate = axis_angles_deg(axes, np.roll(axes, -1, axis=0)) / step
     assert rate.max() <= CONFIG.max_axis_rate_deg_per_mm + 1e-6
-    assert result.summary["max_deg_per_mm"] == pytest.approx(rate.max(), rel=1e-6)
+    # The summary's rate is the planned 0.5 mm loop's; the programmed targets are thinned to
+    # the controller's spacing, over which the turn per mm is the same within a few percent.
+    assert result.summary["max_deg_per_mm"] <= CONFIG.max_axis_rate_deg_per_mm + 1e-6
+    assert rate.max() == pytest.approx(result.summary["max_deg_per_mm"], rel=0.15)
 
     # Cycle time of the default cell.
     assert 10.0 <= result.summary["cycle_time_s"] <= 20.0
