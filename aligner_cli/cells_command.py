@@ -51,13 +51,13 @@ def cmd_cells_check(args: argparse.Namespace) -> int:
         print(f"cell {report.cell}: {report.model}, {len(report.arches)} reference arches")
         for a in report.arches:
             verdict = "ok" if a.within_margins else "inside margins only" if a.feasible else "FAILS"
-            figures = (
-                f"min margin {a.margin_deg.min():.1f}°, min |J5| {a.min_abs_j5_deg:.1f}°"
-                if a.margin_deg is not None and a.min_abs_j5_deg is not None
-                else ""
-            )
-            tail = f" — {a.problem}" if a.problem else ""
-            print(f"  {a.name}: {verdict}  {figures}{tail}")
+            parts = [f"{a.name}: {verdict}"]
+            if a.margin_deg is not None and a.min_abs_j5_deg is not None:
+                parts.append(
+                    f"min margin {a.margin_deg.min():.1f}°, min |J5| {a.min_abs_j5_deg:.1f}°"
+                )
+            line = "  " + "  ".join(parts)
+            print(f"{line} — {a.problem}" if a.problem else line)
         margins = report.min_margin_deg()
         if margins:
             print("smallest margin per axis: " + ", ".join(f"{k} {v}°" for k, v in margins.items()))

@@ -1,14 +1,16 @@
 """`aligner process MODEL CURVE --out DIR`: registration, cutting path and RAPID post in one run.
 
-Writes into DIR: the RAPID module(s) ``*.mod``, ``path.csv``, ``path.json``, the pictures
-(``registration.png``, ``zlayers.png``, ``tool_frames.png``), ``registered_curve.csv`` and,
-last, ``result.json`` (the registration result plus a ``path`` summary). Prints the summary
+Writes into DIR: the RAPID module(s) ``*.mod``, ``path.csv``, ``path.json``, ``joints.csv``
+(the arm's joints per robtarget), the pictures (``registration.png``, ``zlayers.png``,
+``tool_frames.png``, ``joints.png``), ``registered_curve.csv`` and, last, ``result.json``
+(the registration result plus a ``path`` summary and the ``robot`` section). Prints the summary
 JSON on stdout.
 
 Exit codes (as ``aligner register``): 0 ok; 3 needs_review (the path and module are still
 written, for the operator to review); 4 failed — registration failed (no module is written),
 or no path for the registered curve: no safe pose (``result.json`` carries ``path.error`` and
-the uncleared points) or an unusable curve (a gap, not on the model); 2 bad input (model,
+the uncleared points), an arm that cannot run it (``robot.feasible`` false, the first target
+and axis) or an unusable curve (a gap, not on the model); 2 bad input (model,
 curve or cell file that cannot be read or registered; one line on stderr, nothing written);
 1 the outputs cannot be written. Only the standard library is imported at module level.
 """
@@ -61,7 +63,12 @@ def cmd_process(args: argparse.Namespace) -> int:
     from aligner_engine import __version__
     from aligner_engine.cell import CellProfile, load_cell_profile
     from aligner_engine.config import RegistrationConfig
-    from aligner_engine.errors import AlignerError, AlignerInputError, PathPlanningError
+    from aligner_engine.errors import (
+        AlignerError,
+        AlignerInputError,
+        PathPlanningError,
+        RobotReachError,
+    )
     from aligner_engine.io import read_curve, read_model, sha256_file, write_bytes, write_json
     from aligner_engine.pipeline import ProgramInfo, plan_and_post, registration_artifacts
     from aligner_engine.registration import register
@@ -98,6 +105,16 @@ def cmd_process(args: argparse.Namespace) -> int:
         except PathPlanningError as exc:
             print(f"aligner: path planning failed: {exc}", file=sys.stderr)
             out["path"] = {"error": str(exc), "uncleared_points": list(exc.points)}
+            if isinstance(exc, RobotReachError):
+                out["robot"] = {
+                    "model": cell.robot.model,
+                    "base_frame": {
+                        "xyz_mm": list(cell.robot.base_frame.xyz_mm),
+                        "quat_wxyz": list(cell.robot.base_frame.quat_wxyz),
+                    },
+                    "feasible": False,
+                    "reasons": [str(exc)],
+                }
             status = "failed"
         except AlignerError as exc:
             # e.g. the registered curve has a gap (a partial trim line) or is not on the model:
@@ -107,6 +124,7 @@ def cmd_process(args: argparse.Namespace) -> int:
             status = "failed"
         else:
             out["path"] = dict(path.summary)
+            out["robot"] = path.summary["robot"]
             artifacts = list(path.artifacts)
             if path.status == "needs_review" and status == "ok":
                 status = "needs_review"

@@ -75,6 +75,8 @@ def test_process_writes_program_path_and_pictures(
     assert files == sorted(
         [
             module,
+            "joints.csv",
+            "joints.png",
             "path.csv",
             "path.json",
             "registered_curve.csv",
@@ -103,6 +105,38 @@ def test_process_writes_program_path_and_pictures(
     assert len(checked.moves) == path["n_targets"]
     text = (out / module).read_text()
     assert "ORD-5" in text and CREATED in text and sha256_file(EXAMPLE_CELL) in text
+    robot = result["robot"]
+    assert robot == path["robot"]
+    assert robot["model"] == "IRB1600-6/1.2" and robot["feasible"] is True
+    for key in ("min_abs_j5_deg", "j4_travel_deg", "j6_travel_deg", "min_margin_deg"):
+        assert key in robot, key
+    joints = (out / "joints.csv").read_text().splitlines()
+    assert joints[0] == "target,j1,j2,j3,j4,j5,j6" and len(joints) == len(checked.moves) + 1
+
+
+def test_unreachable_cell_fails_the_path_with_the_target_and_axis(
+    inputs: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    far = EXAMPLE_CELL.read_text().replace(
+        "[robot.base_frame]\n# The robot base frame in WORLD (z up along axis 1).\n"
+        "xyz_mm = [0.0, 0.0, 0.0]",
+        "[robot.base_frame]\nxyz_mm = [4000.0, 0.0, 0.0]",
+    )
+    assert "4000.0" in far
+    cell = tmp_path / "far.toml"
+    cell.write_text(far)
+    model, curve = inputs
+    code, _, err = run(
+        ["process", str(model), str(curve), "--cell", str(cell), "--out", str(tmp_path / "o")],
+        capsys,
+    )
+    assert code == EXIT_FAILED
+    line = err.strip().splitlines()[-1]
+    assert line.startswith("aligner: path planning failed: target 0: out of the IRB1600-6/1.2")
+    result = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert result["robot"]["feasible"] is False
+    assert result["job_status"] == "failed"
+    assert not list((tmp_path / "o").glob("*.mod"))
 
 
 def test_same_run_gives_the_same_module(
