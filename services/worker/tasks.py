@@ -251,7 +251,12 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
     import aligner_engine
     from aligner_engine import pipeline, registration
     from aligner_engine.cell import CellProfile, parse_cell_profile
-    from aligner_engine.errors import AlignerError, AlignerInputError, PathPlanningError
+    from aligner_engine.errors import (
+        AlignerError,
+        AlignerInputError,
+        PathPlanningError,
+        RobotReachError,
+    )
     from aligner_engine.io import read_model
 
     claim = _claim(ctx, task, job_id, "plan")
@@ -300,7 +305,9 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
         kind = (
-            "path_planning"
+            "robot_reach"  # the cell's arm cannot run the path (the dashboard filters on it)
+            if isinstance(exc, RobotReachError)
+            else "path_planning"
             if isinstance(exc, PathPlanningError)
             else "input"
             if isinstance(exc, AlignerInputError)

@@ -48,6 +48,10 @@ NEW_ROWS_LIMIT = 50
 MEDIAN_SAMPLE = 2000
 
 
+# Failure kinds the list can filter on (services/worker/tasks.py sets them), with their labels.
+ERROR_KINDS = {"robot_reach": "arm cannot run the path", "path_planning": "no safe path"}
+
+
 class FilterError(ValueError):
     """A filter value the dashboard cannot use (shown to the operator)."""
 
@@ -63,6 +67,7 @@ class JobListFilter:
     created_from: dt.datetime | None = None
     created_to: dt.datetime | None = None
     text: str | None = None
+    error_kind: str | None = None  # e.g. "robot_reach": jobs the cell's arm cannot run
 
     def query_items(self) -> list[tuple[str, str]]:
         """The URL query of this filter (datetimes as the form's ``datetime-local`` value)."""
@@ -77,6 +82,8 @@ class JobListFilter:
             items.append(("created_to", _local(self.created_to)))
         if self.text:
             items.append(("q", self.text))
+        if self.error_kind:
+            items.append(("error_kind", self.error_kind))
         return items
 
 
@@ -103,11 +110,14 @@ def make_filter(
     created_from: str | None,
     created_to: str | None,
     text: str | None,
+    error_kind: str | None = None,
 ) -> JobListFilter:
     """Raises FilterError naming the bad value."""
     unknown = [s for s in states if s not in STATES]
     if unknown:
         raise FilterError(f"unknown state {unknown[0]!r} (one of {', '.join(STATES)})")
+    if error_kind and error_kind not in ERROR_KINDS:
+        raise FilterError(f"unknown failure kind {error_kind!r} (one of {', '.join(ERROR_KINDS)})")
 
     def clean(value: str | None) -> str | None:
         return value.strip() or None if value is not None else None
@@ -120,6 +130,7 @@ def make_filter(
         created_from=parse_time(created_from, "from"),
         created_to=parse_time(created_to, "to"),
         text=clean(text),
+        error_kind=clean(error_kind),
     )
     if flt.created_from and flt.created_to and flt.created_from >= flt.created_to:
         raise FilterError("the 'from' time must be before the 'to' time")
@@ -139,6 +150,8 @@ def _where(stmt: Select[*_Columns], flt: JobListFilter) -> Select[*_Columns]:
         stmt = stmt.where(Job.created_at >= flt.created_from)
     if flt.created_to:
         stmt = stmt.where(Job.created_at < flt.created_to)
+    if flt.error_kind:
+        stmt = stmt.where(Job.error_kind == flt.error_kind)
     if flt.text:
         # Free text: a substring of the ids, the controller or the failure reason.
         stmt = stmt.where(

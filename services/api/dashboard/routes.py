@@ -138,7 +138,12 @@ def _seconds(value: float | None) -> str:
 
 
 templates.env.filters.update(utc=_utc, mm=_mm, seconds=_seconds)
-templates.env.globals.update(LIVE_STATES=queries.LIVE_STATES, STATES=jobs_service.STATES, age=_age)
+templates.env.globals.update(
+    LIVE_STATES=queries.LIVE_STATES,
+    STATES=jobs_service.STATES,
+    ERROR_KINDS=queries.ERROR_KINDS,
+    age=_age,
+)
 
 
 def _actions(job: Job) -> list[str]:
@@ -266,6 +271,7 @@ def _filter_from_query(request: Request) -> queries.JobListFilter:
         q.get("created_from"),
         q.get("created_to"),
         q.get("q"),
+        q.get("error_kind"),
     )
 
 
@@ -401,6 +407,7 @@ async def bulk_retry(request: Request, user: User, session: Db, ctx: Ctx) -> Res
             form_value("created_from"),
             form_value("created_to"),
             form_value("q"),
+            form_value("error_kind"),
         )
     except queries.FilterError as exc:
         raise HTTPException(400, str(exc)) from exc
@@ -503,7 +510,11 @@ def job_page(
         "reg": reg,
         "toolpath": job.toolpath,
         "artifacts": artifacts,
-        "pictures": [a for a in artifacts if a.media_type == "image/png"],
+        "pictures": [
+            a for a in artifacts if a.media_type == "image/png" and a.name != "joints.png"
+        ],
+        "joints_picture": next((a for a in artifacts if a.name == "joints.png"), None),
+        "robot": (job.toolpath.summary or {}).get("robot") if job.toolpath else None,
         "modules": _modules(ctx, artifacts),
         "plot": _layer_plot(reg.layers) if reg is not None else None,
         "notice": read_notice(request, notice),

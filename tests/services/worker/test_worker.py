@@ -21,9 +21,12 @@ def submit(
     model: Path | None = None,
     curve: Path | None = None,
     priority: int = 5,
+    cell: str | None = None,
 ) -> str:
     model_path, curve_path = model or stack.case[0], curve or stack.case[1]
     fields = {"order_id": order_id, "case_id": "iosseg_001", "arch": "upper", "stage": "1"}
+    if cell is not None:
+        fields["cell"] = cell
     response = stack.client.post(
         "/api/v1/jobs",
         data={**fields, "priority": str(priority)},
@@ -77,7 +80,8 @@ def test_a_real_scan_goes_from_post_to_the_rapid_module(stack: Stack) -> None:
     assert module.status_code == 200 and module.text.lstrip().startswith(("%%%", "MODULE"))
     assert "ENDMODULE" in module.text
     names = {a["name"] for a in final["artifacts"]}
-    assert {"path.csv", "path.json", "registered_curve.csv"} <= names
+    assert {"path.csv", "path.json", "registered_curve.csv", "joints.csv", "joints.png"} <= names
+    assert "ConfL \\On;" in module.text
     events = stack.client.get(f"/api/v1/jobs/{job_id}/events", headers=stack.headers).json()
     assert [e["to_state"] for e in events] == ["queued", "registering", "planning", "ready", "done"]
 
@@ -236,3 +240,24 @@ def test_task_processes_run_niced_so_the_api_keeps_the_cpu(stack: Stack) -> None
     assert [os.getpriority(os.PRIO_PROCESS, pid) - main_nice for pid in children] == [10] * len(
         children
     )
+
+
+def test_a_cell_whose_arm_cannot_run_the_path_fails_the_job_naming_target_and_axis(
+    stack: Stack,
+) -> None:
+    from services.common.cells import upsert_cell
+
+    default = Path(__file__).resolve().parents[3] / "examples" / "cells" / "default.toml"
+    far = default.read_text().replace(
+        "xyz_mm = [650.0, 0.0, 900.0]", "xyz_mm = [2650.0, 0.0, 900.0]"
+    )
+    with stack.sessions() as session:
+        upsert_cell(session, name="far-cell", filename="far.toml", content=far)
+    job_id = submit(stack, "ORD-FAR", cell="far-cell")
+    final = wait_end(stack, [job_id], timeout=120)[job_id]
+    assert final["state"] == "failed", final
+    assert final["error"]["kind"] == "robot_reach"
+    message = final["error"]["message"]
+    assert "\n" not in message
+    assert message.startswith("target 0: out of the IRB1600-6/1.2's reach")
+    assert count(stack, Artifact, job_id, name="TRIM_" + job_id + ".mod") == 0

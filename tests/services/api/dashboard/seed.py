@@ -154,6 +154,8 @@ def plan(
     module_name: str = "T1",
     module_text: str | None = None,
     path_json: bytes | None = None,
+    summary: dict[str, Any] | None = None,
+    extra: list[jobs.ArtifactData] | None = None,
 ) -> None:
     claim = _claim(sessions, job_id, "plan")
     text = (
@@ -164,11 +166,21 @@ def plan(
     artifacts = [jobs.ArtifactData(f"{module_name}.mod", "text/plain", text.encode())]
     if path_json is not None:
         artifacts.append(jobs.ArtifactData("path.json", "application/json", path_json))
+    artifacts += extra or []
     with sessions() as s:
         jobs.record_toolpath(
-            s, store, claim, {"cycle_time_s": 41.5, "n_points": 812}, [module_name], artifacts,
-            elapsed_s=1.2, dispatch=Sent(),
+            s, store, claim, summary or {"cycle_time_s": 41.5, "n_points": 812}, [module_name],
+            artifacts, elapsed_s=1.2, dispatch=Sent(),
         )  # fmt: skip
+
+
+def fail_plan(sessions: sessionmaker[Session], store: ArtifactStore, job_id: str, message: str,
+              kind: str = "robot_reach") -> None:  # fmt: skip
+    """A registered job whose path stage fails (e.g. the arm cannot run it)."""
+    register(sessions, store, job_id, outcome())
+    claim = _claim(sessions, job_id, "plan")
+    with sessions() as s:
+        jobs.fail_stage(s, claim, kind=kind, message=message)
 
 
 def needs_review(

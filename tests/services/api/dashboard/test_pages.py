@@ -13,6 +13,7 @@ from markupsafe import escape
 from sqlalchemy import select, update
 
 from services.api.dashboard import queries
+from services.common import jobs
 from services.common.jobs import REGISTER_TASK, UPLOAD_QUEUE, UPLOAD_TASK
 from services.common.models import Job, JobEvent
 from tests.services.api.dashboard import seed
@@ -461,3 +462,61 @@ def test_a_crafted_notice_is_not_shown(dash: Dash) -> None:
     dash.login()
     page = dash.client.get("/dashboard/jobs?notice=Your+key+expired,+paste+it+at+evil.example")
     assert page.status_code == 200 and "evil.example" not in page.text
+
+
+ROBOT = {
+    "model": "IRB1600-6/1.2",
+    "mounting": "workpiece_on_robot",
+    "base_frame": {"xyz_mm": [0.0, 0.0, 0.0], "quat_wxyz": [1.0, 0.0, 0.0, 0.0]},
+    "feasible": True,
+    "within_margins": False,
+    "configuration": 0,
+    "min_abs_j5_deg": 61.7,
+    "singularity_margin_deg": 10.0,
+    "j4_travel_deg": 137.2,
+    "j6_travel_deg": 141.7,
+    "min_margin_deg": {"J1": 170.4, "J2": 70.4, "J3": 27.6, "J4": 42.9, "J5": 3.5, "J6": 223.2},
+    "cycle_time_feed_s": 15.3,
+    "cycle_time_joint_limited_s": 15.4,
+    "joint_paced_moves": 2,
+    "joint_paced_by": {"J4": 2},
+    "reasons": ["target 414: J5 -111.3° within 5° of -115°"],
+}
+PNG = b"\x89PNG\r\n\x1a\n" + b"0" * 16
+
+
+def test_robot_figures_joints_picture_and_infeasible_filter(dash: Dash) -> None:
+    dash.login()
+    planned = seed.submit(dash.sessions, dash.store, order_id="R-1")
+    seed.register(dash.sessions, dash.store, planned, seed.outcome())
+    seed.plan(
+        dash.sessions,
+        dash.store,
+        planned,
+        summary={"cycle_time_s": 15.3, "n_targets": 180, "robot": ROBOT},
+        extra=[jobs.ArtifactData("joints.png", "image/png", PNG)],
+    )
+    unreachable = seed.submit(dash.sessions, dash.store, order_id="R-2")
+    line = "target 212: J4 203.1° beyond +200° for every tool rotation"
+    seed.fail_plan(dash.sessions, dash.store, unreachable, line)
+    other = seed.submit(dash.sessions, dash.store, order_id="R-3")
+    seed.fail(dash.sessions, other, "model has no triangles")
+
+    page = dash.client.get(f"/dashboard/jobs/{planned}").text
+    figures = page[page.index('id="robot-figures"') :]
+    assert "IRB1600-6/1.2" in figures and "61.7°" in figures and "137° / 142°" in figures
+    assert "J5 3.5°" in figures and "only inside the margins: review" in figures
+    assert "target 414: J5 -111.3° within 5° of -115°" in figures
+    assert f'src="/dashboard/jobs/{planned}/artifacts/joints.png"' in page
+    picture = dash.client.get(f"/dashboard/jobs/{planned}/artifacts/joints.png")
+    assert picture.status_code == 200 and picture.content == PNG
+
+    failed_page = dash.client.get(f"/dashboard/jobs/{unreachable}").text
+    assert f"The arm cannot run this path: {line}" in failed_page
+
+    listed = dash.client.get("/dashboard/jobs?error_kind=robot_reach")
+    assert listed.status_code == 200
+    assert set(row_ids(listed.text)) == {unreachable}
+    assert 'value="robot_reach" selected' in listed.text
+    assert dash.client.get("/dashboard/jobs?error_kind=nonsense").status_code in (200, 400)
+    assert "unknown failure kind" in dash.client.get("/dashboard/jobs?error_kind=nonsense").text
