@@ -1,11 +1,12 @@
 """Benchmark: cutting path + RAPID post for an 826-point trim line, on every real scan.
 
 One row per scan: the one-off surface set-up (per model, reusable across jobs), the path
-planning, the RAPID post (module text), our RAPID checker over the text (plan_and_post runs it
-as a guard), and path + post against the 0.2 s target. The baseline, planned in the same run
-on the same curve, is the paper's frame choice (e2 = tangent): the ratio shows what using the
-free rotation about the tool axis costs in time, the last two columns what it buys (total
-rotation of the workpiece around the loop, degrees).
+planning, the RAPID post (the arm's tool rotation + module text), our RAPID checker over the
+text (plan_and_post runs it as a guard), and path + post against the 0.2 s target. The
+baseline, planned in the same run on the same curve, is the paper's frame choice (e2 =
+tangent): the ratio shows what using the free rotation about the tool axis costs in time, the
+last two columns what it buys (total rotation of the workpiece around the loop, degrees; with
+a robot the rotation is then chosen for the arm, see bench/robot.py).
 
     .venv/bin/python bench/toolpath.py [--scans N] [--repeat R]
 
@@ -29,6 +30,7 @@ from aligner_engine.cases import CaseSpec, load_scan, make_case  # noqa: E402
 from aligner_engine.cell import CellProfile  # noqa: E402
 from aligner_engine.rapid.checker import check_module  # noqa: E402
 from aligner_engine.rapid.program import toolpath_modules  # noqa: E402
+from aligner_engine.robot.arm import plan_arm  # noqa: E402
 from aligner_engine.toolpath import ToolpathConfig, plan_toolpath  # noqa: E402
 from aligner_engine.toolpath.surface import Surface  # noqa: E402
 
@@ -44,6 +46,15 @@ def best_of(repeat: int, fn: Callable[..., Any], *args: Any) -> tuple[float, Any
         out = fn(*args)
         best = min(best, time.perf_counter() - t0)
     return best, out
+
+
+def post(path: Any, cell: CellProfile) -> Any:
+    """The arm's tool rotation and robconf, then the module text (as plan_and_post does)."""
+    import dataclasses
+
+    arm = plan_arm(path, cell)
+    turned = dataclasses.replace(path, quaternions=arm.quaternions)
+    return toolpath_modules(turned, cell, "TRIM_B", ["b"], arm.solution.confdata)
 
 
 def check_all(modules: Any) -> None:
@@ -79,7 +90,7 @@ def main() -> int:
         curve = make_case(mesh, labels, spec).curve_on_model
         t_surface, surface = best_of(1, Surface, mesh)
         t_plan, path = best_of(args.repeat, plan_toolpath, surface, curve, cell, ours)
-        t_post, modules = best_of(args.repeat, toolpath_modules, path, cell, "TRIM_B", ["b"])
+        t_post, modules = best_of(args.repeat, post, path, cell)
         t_check, _ = best_of(args.repeat, check_all, modules)
         t_paper, paper_path = best_of(args.repeat, plan_toolpath, surface, curve, cell, paper)
         s = path.summary
