@@ -9,7 +9,7 @@ this solver against the library branch by branch (same slots, same angles) and e
 through the library's forward kinematics; the planner checks the chosen solution the same way.
 
 Branch slots follow the library: ``s = 4·wrist_flip + 2·shoulder + elbow``. Joint angles are
-degrees, wrapped to (-180, 180]; J4/J6 turns beyond that are chosen by the redundancy search.
+degrees, wrapped to [-180, 180]; J4/J6 turns beyond that are chosen by the redundancy search.
 Poses are flange (tool0) frames in the robot base frame, (n, 4, 4), mm.
 
 confdata (ABB RAPID reference, data type confdata; see ../shared/docs/abb_controller_interface.md
@@ -48,8 +48,8 @@ def forward(model: RobotModel, joints_deg: np.ndarray) -> np.ndarray:
 
 
 def wrap_deg(angles: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-180, 180]."""
-    return np.asarray(180.0 - np.mod(180.0 - angles, 360.0))
+    """Angles wrapped to [-180, 180] (the nearest value modulo a turn)."""
+    return np.asarray(angles - 360.0 * np.round(angles / 360.0))
 
 
 def inverse_all(model: RobotModel, T_base_flange: np.ndarray) -> np.ndarray:

@@ -213,9 +213,9 @@ def resolve(
     src_of = (np.arange(M)[None, :] - shifts[:, None]) % M  # (D, M)
     D = len(shifts)
     # Joint-major layout (6, k, M, 8): the reductions over the joints are then elementwise.
-    Jt = np.ascontiguousarray(J.transpose(3, 0, 1, 2))
-    t_max = np.zeros((D, k - 1, M, 8))
-    t_sum = np.zeros((D, k - 1, M, 8))
+    Jt = np.ascontiguousarray(J.transpose(3, 0, 1, 2), dtype=np.float32)
+    t_max = np.zeros((D, k - 1, M, 8), dtype=np.float32)
+    t_sum = np.zeros((D, k - 1, M, 8), dtype=np.float32)
     jump = np.zeros((D, k - 1, M, 8), dtype=bool)
     dq_multi = np.zeros((int(multi.sum()), D, k - 1, M, 8))
     i_multi = 0
@@ -223,16 +223,17 @@ def resolve(
         prev = np.stack([np.roll(Jt[j, :-1], int(d), axis=1) for d in shifts])  # (D, k-1, M, 8)
         dq = Jt[j, 1:][None] - prev
         if multi[j]:
-            dq -= 360.0 * np.round(dq / 360.0)
+            dq -= np.float32(360.0) * np.round(dq / np.float32(360.0))
             dq_multi[i_multi] = dq
             i_multi += 1
         adq = np.abs(dq)
-        jump |= adq > config.max_joint_step_deg
-        adq /= speed[j]
+        jump |= adq > np.float32(config.max_joint_step_deg)
+        adq /= np.float32(speed[j])
         np.maximum(t_max, adq, out=t_max)
         t_sum += adq
-    trans = np.clip(t_max - feed_time_s[None, :, None, None], 0.0, None)
-    trans += config.motion_weight * t_sum
+    trans = np.clip(t_max - feed_time_s[None, :, None, None].astype(np.float32), 0.0, None)
+    trans += np.float32(config.motion_weight) * t_sum
+    trans = trans.astype(np.float64)
     trans[jump] = np.inf
     trans[np.ix_(shifts != 0, fixed_rotation_after)] = np.inf
     dq_multi = np.moveaxis(dq_multi, 0, -1)  # (D, k-1, M, 8, n_multi)
@@ -240,29 +241,39 @@ def resolve(
     lo_m, hi_m = lo[multi], hi[multi]
 
     acc = cost[0].copy()  # (M, 8)
-    # Unwrapped value and running extremes of the multi-turn axes along each state's best path.
-    qcur = J[0][..., multi].copy()
-    qmin, qmax = qcur.copy(), qcur.copy()
+    # Unwrapped value and running extremes of the multi-turn axes along each state's best
+    # path, side by side: Q[..., 0] current, 1 min, 2 max (n_multi axes each).
+    Q = np.repeat(J[0][..., multi][..., None, :], 3, axis=-2)  # (M, 8, 3, n_multi)
     back = np.zeros((k, M, 8), dtype=np.int8)
     b_idx = np.arange(8)[None, :]
     m_idx = np.arange(M)[:, None]
+    # Turn fit as a bound on the span: for a range [lo, hi] the travel [qmin, qmax] fits some
+    # whole number of turns iff qmax + 360·ceil((lo + g - qmin) / 360) <= hi - g.
+    lo_g = np.stack([lo_m, lo_m + limit_margin_deg])  # (2, n_multi): hard, with margin
+    hi_g = np.stack([hi_m, hi_m - limit_margin_deg])
+    margin_cost = _PENALTY * limit_margin_deg
     for t in range(1, k):
         totals = acc[src_of] + trans[:, t - 1]  # (D, M, 8)
-        arg = np.argmin(totals, axis=0)
-        best = np.take_along_axis(totals, arg[None], axis=0)[0]
+        arg = totals.argmin(axis=0)
+        best = totals[arg, m_idx, b_idx]
         src = src_of[arg, m_idx]  # (M, 8) predecessor sample
-        qcur = qcur[src, b_idx] + dq_multi[arg, t - 1, m_idx, b_idx]
-        qmin = np.minimum(qmin[src, b_idx], qcur)
-        qmax = np.maximum(qmax[src, b_idx], qcur)
-        fits = _turn_fit(qmin, qmax, lo_m, hi_m, 0.0).all(axis=-1)
-        fits_m = _turn_fit(qmin, qmax, lo_m, hi_m, limit_margin_deg).all(axis=-1)
-        moves = np.isfinite(best + cost[t])
-        acc = best + cost[t] + np.where(fits_m, 0.0, _PENALTY * limit_margin_deg)
-        acc[~fits] = np.inf
+        Q = Q[src, b_idx]
+        Q[..., 0, :] += dq_multi[arg, t - 1, m_idx, b_idx]
+        np.minimum(Q[..., 1, :], Q[..., 0, :], out=Q[..., 1, :])
+        np.maximum(Q[..., 2, :], Q[..., 0, :], out=Q[..., 2, :])
+        turns = np.ceil((lo_g - Q[..., 1:2, :]) / 360.0 - 1e-9)  # (M, 8, 2, n_multi)
+        fit = (Q[..., 2:3, :] + 360.0 * turns <= hi_g + 1e-9).all(axis=-1)  # (M, 8, 2)
+        step = best + cost[t]
+        acc = np.where(fit[..., 1], step, step + margin_cost)
+        acc[~fit[..., 0]] = np.inf
         back[t] = arg
         if not np.isfinite(acc).any():
+            moves = np.isfinite(step)
             raise ArmReachError(
-                _dead_end_message(model, t, moves, qmin, qmax, multi, lo, hi, config), t
+                _dead_end_message(
+                    model, t, moves, Q[..., 1, :], Q[..., 2, :], multi, lo, hi, config
+                ),
+                t,
             )
     m_end, branch = np.unravel_index(int(np.argmin(acc)), acc.shape)
     samples = np.zeros(k, dtype=np.int64)
