@@ -262,6 +262,7 @@ def plan_and_post(
         name,
         _header(info, cell, toolpath, registration, arm),
         arm.solution.confdata,
+        arm.solution.joints_deg[0],
     )
     module_lines = []
     for module in modules:

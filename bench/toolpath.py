@@ -54,7 +54,8 @@ def post(path: Any, cell: CellProfile) -> Any:
 
     arm = plan_arm(path, cell)
     turned = dataclasses.replace(path, quaternions=arm.quaternions)
-    return toolpath_modules(turned, cell, "TRIM_B", ["b"], arm.solution.confdata)
+    s = arm.solution
+    return toolpath_modules(turned, cell, "TRIM_B", ["b"], s.confdata, s.joints_deg[0])
 
 
 def check_all(modules: Any) -> None:

@@ -7,8 +7,8 @@ or late-bound calls ``%"name"%;``. Literals: numbers, strings, TRUE/FALSE, aggre
 ``[...]``. Checked beyond syntax: the arity (shape) of robtarget / tooldata / wobjdata /
 speeddata / zonedata / loaddata / pose / confdata literals, unit quaternions, identifiers
 (letter first, letters/digits/_, length limit, not reserved), the line-length limit, the
-arguments of the instructions we emit (MoveL/MoveJ, SetDO, WaitTime, ConfL/ConfJ, Load, UnLoad,
-TPWrite, Stop) and that the data they name is declared with the right type.
+arguments of the instructions we emit (MoveL/MoveJ/MoveAbsJ, SetDO, WaitTime, ConfL/ConfJ,
+Load, UnLoad, TPWrite, Stop) and that the data they name is declared with the right type.
 
 It is not ABB's parser: a real controller or RobotStudio remains the final check (see
 abb_controller_interface.md §6). The mock controller uses ``check_module`` to accept or
@@ -73,6 +73,7 @@ class CheckedModule:
     late_calls: tuple[str, ...]
     loads: tuple[str, ...]
     n_lines: int
+    joint_moves: tuple[tuple[float, ...], ...] = ()  # MoveAbsJ targets [j1..j6], in order
 
 
 # ----------------------------------------------------------------------------------------------
@@ -193,6 +194,8 @@ _SHAPES: dict[str, tuple[str, ...]] = {
     "confdata": ("num",) * 4,
     "extjoint": ("num",) * 6,
     "robtarget": ("pos", "orient", "confdata", "extjoint"),
+    "robjoint": ("num",) * 6,
+    "jointtarget": ("robjoint", "extjoint"),
     "loaddata": ("num", "pos", "orient", "num", "num", "num"),
     "tooldata": ("bool", "pose", "loaddata"),
     "wobjdata": ("bool", "bool", "string", "pose", "pose"),
@@ -501,6 +504,7 @@ def check_module(
 
     routine_names = {r.upper() for r, _ in routines}
     moves: list[MoveTarget] = []
+    joint_moves: list[tuple[float, ...]] = []
     late_calls: list[str] = []
     loads: list[str] = []
     for _, calls in routines:
@@ -508,7 +512,7 @@ def check_module(
             if call.late:
                 late_calls.append(call.name)
                 continue
-            _check_call(call, values, routine_names, moves, loads, p.quat_tol)
+            _check_call(call, values, routine_names, moves, loads, p.quat_tol, joint_moves)
     return CheckedModule(
         name=name,
         routines=tuple(r for r, _ in routines),
@@ -517,6 +521,7 @@ def check_module(
         late_calls=tuple(late_calls),
         loads=tuple(loads),
         n_lines=text.count("\n"),
+        joint_moves=tuple(joint_moves),
     )
 
 
@@ -558,15 +563,20 @@ def _check_call(
     moves: list[MoveTarget],
     loads: list[str],
     quat_tol: float,
+    joint_moves: list[tuple[float, ...]] | None = None,
 ) -> None:
     name = call.name
-    if name in ("MoveL", "MoveJ"):
-        _arity(call, 4, ("WObj", "TLoad", "Inpos", "V", "T", "Z", "Conc"))
+    if name in ("MoveL", "MoveJ", "MoveAbsJ"):
+        absolute = name == "MoveAbsJ"
+        optional = ("WObj", "TLoad", "Inpos", "V", "T", "Z", "Conc")
+        _arity(call, 4, optional + (("ID", "NoEOffs") if absolute else ()))
         target = call.args[0]
+        kind = "jointtarget" if absolute else "robtarget"
+        what = f"{name} {'ToJointPos' if absolute else 'ToPoint'}"
         if isinstance(target, _Agg):
-            _check_shape(target, "robtarget", f"{name} ToPoint", quat_tol)
+            _check_shape(target, kind, what, quat_tol)
         else:
-            _ref(target, "robtarget", values, f"{name} ToPoint")
+            _ref(target, kind, values, what)
         speed = _ref(call.args[1], "speeddata", values, f"{name} Speed")
         zone = _ref(call.args[2], "zonedata", values, f"{name} Zone")
         tool = _ref(call.args[3], "tooldata", values, f"{name} Tool")
@@ -591,7 +601,12 @@ def _check_call(
             )
             if not held:
                 raise _fail(call, f"{name} with stationary tool {tool} needs a robot-held \\WObj")
-        if isinstance(target, _Agg):
+        if absolute:
+            if isinstance(target, _Agg) and joint_moves is not None:
+                joints = target.items[0]
+                assert isinstance(joints, _Agg)
+                joint_moves.append(tuple(float(x.value) for x in joints.items))
+        elif isinstance(target, _Agg):
             t, q, c = target.items[0], target.items[1], target.items[2]
             assert isinstance(t, _Agg) and isinstance(q, _Agg) and isinstance(c, _Agg)
             px, py, pz = (float(x.value) for x in t.items)

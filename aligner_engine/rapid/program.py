@@ -31,7 +31,9 @@ from aligner_engine.rapid.types import (
     ConfL,
     Declaration,
     Instruction,
+    JointTarget,
     LoadData,
+    MoveAbsJ,
     MoveL,
     Orient,
     Pos,
@@ -94,11 +96,15 @@ def toolpath_modules(
     module_name: str,
     header: Sequence[str],
     robconf: np.ndarray,
+    start_joints_deg: Sequence[float],
 ) -> tuple[RapidFile, ...]:
-    """The program: spindle off at the approach point, spindle on + spin-up wait, plunge
-    (fine), the loop with the small zone, the overlap ending fine, retract (fine), spindle off.
+    """The program: a joint move to the approach point's planned joints (the arm takes the
+    planned configuration before any linear move), the approach point, spindle on + spin-up
+    wait, plunge (fine), the loop with the small zone, the overlap ending fine, retract (fine),
+    spindle off.
 
-    robconf : (k, 4) int [cf1, cf4, cf6, cfx] of every target (the arm solution).
+    robconf : (k, 4) int [cf1, cf4, cf6, cfx] of every target (the arm solution);
+    start_joints_deg : (6,) the solution's joints at the approach target.
     Returns the main module first (plus part modules when the program is split)."""
     tool, wobj = cell.tool.name, cell.workobject.name
     signal = cell.process.spindle_signal
@@ -114,11 +120,15 @@ def toolpath_modules(
 
     kinds = toolpath.kinds
     last_cut = max(k for k, kind in enumerate(kinds) if kind == OVERLAP)
+    q0 = tuple(float(v) for v in start_joints_deg)
+    if len(q0) != 6:
+        raise ValueError(f"start_joints_deg must have 6 angles, got {len(q0)}")
     setup: list[Instruction] = [ConfL(on=True)]
     body: list[Instruction] = []
     teardown: list[Instruction] = []
     for k, kind in enumerate(kinds):
         if kind == APPROACH:
+            setup.append(MoveAbsJ(JointTarget(q0), SPEED_AIR, "fine", tool, wobj))
             setup.append(move(k, SPEED_AIR, "fine"))
             setup.append(SetDO(signal, 1))
             setup.append(WaitTime(cell.process.spin_up_s))

@@ -87,7 +87,8 @@ class Pose:
 
 @dataclass(frozen=True)
 class ConfData:
-    """``confdata`` [cf1, cf4, cf6, cfx]: axis quadrants; with ``ConfL \\Off`` only a hint."""
+    """``confdata`` [cf1, cf4, cf6, cfx]: quadrants of J1, J4, J6 and the arm configuration
+    (aligner_engine.robot.kinematics.confdata); with ``ConfL \\On`` the controller holds to it."""
 
     cf1: int = 0
     cf4: int = 0
@@ -121,6 +122,23 @@ class RobTarget:
         return (
             f"[{self.trans.render()},{self.rot.render()},"
             f"{self.robconf.render()},{self.extax.render()}]"
+        )
+
+
+@dataclass(frozen=True)
+class JointTarget:
+    """``jointtarget`` [robax, extax]: axis angles J1..J6 in degrees (4 decimals)."""
+
+    robax: tuple[float, ...]
+    extax: ExtJoint = field(default_factory=ExtJoint)
+
+    def __post_init__(self) -> None:
+        if len(self.robax) != 6:
+            raise ValueError(f"jointtarget needs 6 axis angles, got {len(self.robax)}")
+
+    def render(self) -> str:
+        return (
+            "[[" + ",".join(render_number(v, 4) for v in self.robax) + f"],{self.extax.render()}]"
         )
 
 
@@ -254,6 +272,24 @@ class MoveL:
 
 
 @dataclass(frozen=True)
+class MoveAbsJ:
+    """``MoveAbsJ ToJointPos, Speed, Zone, Tool \\WObj:=WObj;``: a joint move to given angles
+    (the configuration is then exactly the planned one)."""
+
+    target: JointTarget
+    speed: str
+    zone: str
+    tool: str
+    wobj: str
+
+    def render(self) -> str:
+        return (
+            f"MoveAbsJ {self.target.render()},{self.speed},{self.zone},{self.tool}"
+            f"\\WObj:={self.wobj};"
+        )
+
+
+@dataclass(frozen=True)
 class SetDO:
     """``SetDO Signal, Value;``."""
 
@@ -324,7 +360,7 @@ class Comment:
         return f"! {self.text}" if self.text else "!"
 
 
-Instruction = MoveL | SetDO | WaitTime | ConfL | Load | UnLoad | LateCall | Comment
+Instruction = MoveL | MoveAbsJ | SetDO | WaitTime | ConfL | Load | UnLoad | LateCall | Comment
 
 
 def robtarget_from_pose(

@@ -139,3 +139,25 @@ def test_module_attributes_are_reserved_words_yet_accepted() -> None:
     assert check_module(text).name == "SYS_HELPERS"
     with pytest.raises(RapidSyntaxError, match="unknown module attribute"):
         check_module(text.replace("NOVIEW", "FAST"))
+
+
+MOVE_ABS_J = VALID.replace(
+    "    ConfL \\Off;\n",
+    "    ConfL \\On;\n    MoveAbsJ [[0.5,-8.6,27.1,0,-108.4,-40.2],[9E9,9E9,9E9,9E9,9E9,9E9]],\n"
+    "      vTrim,fine,tSpindle\\WObj:=wModel;\n",
+)
+
+
+def test_move_abs_j_is_read_back_and_checked() -> None:
+    checked = check_module(MOVE_ABS_J)
+    assert checked.joint_moves == ((0.5, -8.6, 27.1, 0.0, -108.4, -40.2),)
+    assert len(checked.moves) == 2  # robtarget moves only
+    five = MOVE_ABS_J.replace("[[0.5,-8.6,27.1,0,-108.4,-40.2]", "[[0.5,-8.6,27.1,0,-108.4]")
+    with pytest.raises(RapidSyntaxError, match="robjoint needs 6 components"):
+        check_module(five)
+    no_wobj = MOVE_ABS_J.replace(
+        "      vTrim,fine,tSpindle\\WObj:=wModel;\n    MoveL",
+        "      vTrim,fine,tSpindle;\n    MoveL",
+    )
+    with pytest.raises(RapidSyntaxError, match="stationary tool tSpindle needs a robot-held"):
+        check_module(no_wobj)

@@ -42,7 +42,8 @@ def toolpath_modules(
     """The program as the pipeline writes it: the arm's tool rotation and robconf."""
     arm = plan_arm(path, cell)
     turned = dataclasses.replace(path, quaternions=arm.quaternions)
-    return write_program(turned, cell, name, header, arm.solution.confdata)
+    s = arm.solution
+    return write_program(turned, cell, name, header, s.confdata, s.joints_deg[0])
 
 
 @pytest.fixture(scope="module")
@@ -101,6 +102,13 @@ def test_program_structure(small_path: ToolPath) -> None:
     # approach fine, plunge fine, loop with the small zone, last overlap fine, retract fine
     assert zones[:2] == ["fine", "fine"] and zones[-2:] == ["fine", "fine"]
     assert set(zones[2:-2]) == {"zTrim"}
+    # Before any linear move, a joint move puts the arm in the planned configuration.
+    arm = plan_arm(small_path, cell)
+    assert body.index("ConfL \\On;") < next(
+        i for i, b in enumerate(body) if b.startswith("MoveAbsJ")
+    )
+    assert len(checked.joint_moves) == 1
+    assert np.abs(np.array(checked.joint_moves[0]) - arm.solution.joints_deg[0]).max() < 1e-4
     assert speeds[0] == "vAir" and speeds[1] == "vPlunge" and speeds[-1] == "vAir"
     assert set(speeds[2:-1]) == {"vTrim"}
     assert all(m.wobj == "wModel" and m.tool == "tSpindle" for m in moves)

@@ -13,6 +13,8 @@ MODULE TRIM_GOLDEN1
   LOCAL CONST zonedata zTrim:=[FALSE,0.3,0.3,0.3,0.03,0.3,0.03];
   PROC main()
     ConfL \On;
+    MoveAbsJ [[-0.5552,25.8438,-1.3252,0,65.4814,89.4448],[9E9,9E9,9E9,9E9,9E9,
+      9E9]],vAir,fine,tSpindle\WObj:=wModel;
     MoveL [[2.915,0.000,8.750],[0.000000,0.707107,0.707107,0.000000],[-1,0,0,0],
       [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,1;

@@ -13,6 +13,8 @@ MODULE TRIM_GOLDEN1
   LOCAL CONST zonedata zTrim:=[FALSE,0.3,0.3,0.3,0.03,0.3,0.03];
   PROC main()
     ConfL \On;
+    MoveAbsJ [[0.1657,-8.6454,27.0921,0,-108.4466,-40.1657],[9E9,9E9,9E9,9E9,
+      9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     MoveL [[2.915,0.000,8.750],[0.000000,-0.342020,0.939693,0.000000],[0,0,-1,
       1],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,1;

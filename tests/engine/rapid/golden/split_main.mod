@@ -15,6 +15,8 @@ MODULE TRIM_X
     Load \Dynamic,"HOME:/trim/TRIM_X_P01.mod";
     Load \Dynamic,"HOME:/trim/TRIM_X_P02.mod";
     ConfL \On;
+    MoveAbsJ [[0.129,-8.683,27.1249,0,-108.4419,-30.129],[9E9,9E9,9E9,9E9,9E9,
+      9E9]],vAir,fine,tSpindle\WObj:=wModel;
     MoveL [[2.915,0.000,8.750],[0.000000,-0.258819,0.965926,0.000000],[0,0,-1,
       1],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,1;
