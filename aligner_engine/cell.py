@@ -107,9 +107,9 @@ class ToolProfile:
     """
 
     name: str = "tSpindle"
-    # Spindle down at [650, 0, 900]: where the default arm (IRB 1600-6/1.2 at the origin)
+    # Spindle down at [750, 0, 1000]: where the default arm (IRB 1600-6/1.2 at the origin)
     # reaches every reference arch with margins (docs/robot_kinematics.md).
-    frame: Pose = Pose(xyz_mm=(650.0, 0.0, 900.0), quat_wxyz=(0.0, 0.0, 1.0, 0.0))
+    frame: Pose = Pose(xyz_mm=(750.0, 0.0, 1000.0), quat_wxyz=(0.0, 0.0, 1.0, 0.0))
     load_mass_kg: float = 0.5
     load_cog_mm: tuple[float, float, float] = (0.0, 0.0, 40.0)
 

@@ -49,7 +49,7 @@ def test_unreachable_and_margin_only_cells(
 ) -> None:
     text = (EXAMPLES / "default.toml").read_text()
     far = tmp_path / "far.toml"
-    far.write_text(text.replace("xyz_mm = [650.0, 0.0, 900.0]", "xyz_mm = [2650.0, 0.0, 900.0]"))
+    far.write_text(text.replace("xyz_mm = [750.0, 0.0, 1000.0]", "xyz_mm = [2750.0, 0.0, 1000.0]"))
     code, out, _ = check(far, capsys)
     assert code == EXIT_FAILED
     assert "FAILS — target 0: out of the IRB1600-6/1.2's reach" in out

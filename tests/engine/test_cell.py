@@ -47,7 +47,7 @@ def test_example_file_is_the_default_cell_of_the_paper() -> None:
 def test_pose_matrix_is_the_quaternion_rotation() -> None:
     T = CellProfile().tool.frame.matrix()  # 180° about y
     assert np.allclose(T[:3, :3], np.diag([-1.0, 1.0, -1.0]), atol=1e-12)
-    assert np.allclose(T[:3, 3], [650.0, 0.0, 900.0])
+    assert np.allclose(T[:3, 3], [750.0, 0.0, 1000.0])
 
 
 @pytest.mark.parametrize(

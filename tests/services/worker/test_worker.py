@@ -249,7 +249,7 @@ def test_a_cell_whose_arm_cannot_run_the_path_fails_the_job_naming_target_and_ax
 
     default = Path(__file__).resolve().parents[3] / "examples" / "cells" / "default.toml"
     far = default.read_text().replace(
-        "xyz_mm = [650.0, 0.0, 900.0]", "xyz_mm = [2650.0, 0.0, 900.0]"
+        "xyz_mm = [750.0, 0.0, 1000.0]", "xyz_mm = [2750.0, 0.0, 1000.0]"
     )
     with stack.sessions() as session:
         upsert_cell(session, name="far-cell", filename="far.toml", content=far)

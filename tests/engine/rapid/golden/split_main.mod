@@ -1,7 +1,7 @@
 MODULE TRIM_X
   ! golden test program
   ! job GOLDEN1, order O-1, created 2026-01-01T00:00:00Z
-  PERS tooldata tSpindle:=[FALSE,[[650.000,0.000,900.000],[0.000000,0.000000,
+  PERS tooldata tSpindle:=[FALSE,[[750.000,0.000,1000.000],[0.000000,0.000000,
     1.000000,0.000000]],[0.5,[0.000,0.000,40.000],[1.000000,0.000000,0.000000,
     0.000000],0,0,0]];
   PERS wobjdata wModel:=[TRUE,TRUE,"",[[0.000,0.000,60.000],[1.000000,0.000000,
@@ -15,18 +15,18 @@ MODULE TRIM_X
     Load \Dynamic,"HOME:/trim/TRIM_X_P01.mod";
     Load \Dynamic,"HOME:/trim/TRIM_X_P02.mod";
     ConfL \On;
-    MoveAbsJ [[0.129,-8.683,27.1249,0,-108.4419,-30.129],[9E9,9E9,9E9,9E9,9E9,
+    MoveAbsJ [[-0.111,1.2205,7.9034,-180,99.1239,-29.889],[9E9,9E9,9E9,9E9,9E9,
       9E9]],vAir,fine,tSpindle\WObj:=wModel;
-    MoveL [[2.915,0.000,8.750],[0.000000,-0.258819,0.965926,0.000000],[0,0,-1,
-      1],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
+    MoveL [[2.915,0.000,8.750],[0.000000,0.965926,0.258819,0.000000],[-1,-2,-1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,1;
     WaitTime 2;
-    MoveL [[2.915,0.000,-1.250],[0.000000,-0.258819,0.965926,0.000000],[0,0,-1,
-      1],[9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
+    MoveL [[2.915,0.000,-1.250],[0.000000,0.965926,0.258819,0.000000],[-1,-2,-1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
     %"TRIM_X_R01"%;
     %"TRIM_X_R02"%;
-    MoveL [[1.085,2.699,8.750],[0.000000,-0.258819,0.965926,0.000000],[-1,0,-1,
-      1],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
+    MoveL [[1.085,2.699,8.750],[0.000000,0.965926,0.258819,0.000000],[0,-2,-1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,0;
     UnLoad "HOME:/trim/TRIM_X_P01.mod";
     UnLoad "HOME:/trim/TRIM_X_P02.mod";
