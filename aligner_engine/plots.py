@@ -187,6 +187,7 @@ def joints_png(
         ax.set_ylabel(f"J{j + 1} °")
         ax.text(1.005, 0.5, f"{lo:g}..{hi:g}", transform=ax.transAxes, fontsize=7, va="center")
     axes[-1].set_xlabel("target (program order)")
-    fig.suptitle(title or "joints along the program", fontsize=10)
-    fig.tight_layout()
+    fig.suptitle(title or "joints along the program", fontsize=9)
+    # Fixed margins: tight_layout would cost more than drawing the figure.
+    fig.subplots_adjust(left=0.09, right=0.9, top=0.95, bottom=0.06, hspace=0.12)
     return _png(fig)

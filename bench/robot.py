@@ -24,10 +24,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -47,19 +44,11 @@ from aligner_engine.robot.kinematics import inverse_all, library_robot  # noqa: 
 from aligner_engine.robot.redundancy import ArmReachError, flange_poses  # noqa: E402
 from aligner_engine.toolpath import plan_toolpath  # noqa: E402
 from aligner_engine.toolpath.surface import Surface  # noqa: E402
+from bench.toolpath import best_of  # noqa: E402
 
 DENTAL = REPO.parent / "shared" / "data" / "dental"
 EXAMPLES = REPO / "examples" / "cells"
 ROTATIONS = 36
-
-
-def best_of(repeat: int, fn: Callable[..., Any], *args: Any) -> tuple[float, Any]:
-    best, out = float("inf"), None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn(*args)
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def speed(scan: Path, repeat: int) -> None:

@@ -101,27 +101,19 @@ def thin_targets(
         worst = np.zeros((2, len(src)))
         np.maximum.at(worst[0], owner, err[0])
         np.maximum.at(worst[1], owner, err[1])
-        ok = (worst[0] <= chord_tolerance_mm) & (worst[1] <= axis_tolerance_deg)
+        # How far each candidate move leaves the line beyond the tolerances (0 if within).
+        excess = np.maximum(worst[0] - chord_tolerance_mm, 0.0) + np.maximum(
+            worst[1] - axis_tolerance_deg, 0.0
+        ) * (chord_tolerance_mm / max(axis_tolerance_deg, 1e-9))
         dist = np.linalg.norm(positions[dst] - positions[src], axis=1)
-        table_ok = np.zeros((last - first, W), dtype=bool)
-        table_d = np.full((last - first, W), np.inf)
-        table_ok[src - first, dst - src - 1] = ok
+        table_x = np.full((last - first, W), np.inf)  # excess of the move i -> i + w
+        table_d = np.zeros((last - first, W))
+        table_x[src - first, dst - src - 1] = excess
         table_d[src - first, dst - src - 1] = dist
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
         stops = sorted({first, last, *([seam[0]] if seam else [])})
         for start, stop in itertools.pairwise(stops):
-            i = start
-            while i < stop:
-                row_ok, row_d = table_ok[i - first], table_d[i - first]
-                n_ok = int(np.argmin(row_ok)) if not row_ok.all() else len(row_ok)
-                n_ok = max(n_ok, 1)  # the next target is always a valid move
-                far = np.flatnonzero(row_d >= min_spacing_mm)
-                n_min = int(far[0]) + 1 if len(far) else stop - i
-                step = min(max(n_ok, n_min), stop - i)
-                if arc[stop] - arc[i + step] < min_spacing_mm:
-                    step = stop - i  # no short move before a target that must be kept
-                i += step
-                keep[i] = True
+            for t in _fewest_targets(table_x, table_d, first, start, stop, min_spacing_mm):
+                keep[t] = True
     # Interpolated poses at dropped targets that interfere: keep those targets, again.
     for _ in range(10):
         chord, axis_err = _errors(positions, axes, keep)
@@ -135,6 +127,53 @@ def thin_targets(
         keep[dropped[hit]] = True
     chord, axis_err = _errors(positions, axes, keep)
     return Thinning(keep, chord, axis_err)
+
+
+def _fewest_targets(
+    table_x: np.ndarray,
+    table_d: np.ndarray,
+    first: int,
+    start: int,
+    stop: int,
+    min_spacing_mm: float,
+) -> list[int]:
+    """The targets to keep from ``start`` to ``stop`` (both kept): by dynamic programming,
+    the sequence whose worst move leaves the line least beyond the tolerances, and among
+    those the one with the fewest targets; every move at least ``min_spacing_mm`` long where
+    the stretch allows it (a move may be shorter only when no longer one reaches the stop)."""
+    n = stop - start
+    W = table_x.shape[1]
+    worst = np.full(n + 1, np.inf)  # best worst-excess reaching start + j
+    count = np.zeros(n + 1, dtype=np.int64)
+    prev = np.full(n + 1, -1, dtype=np.int64)
+    worst[0] = 0.0
+    for j in range(1, n + 1):
+        lo = max(0, j - W)
+        i = np.arange(lo, j)
+        rows = start + i - first
+        x = table_x[rows, j - i - 1]
+        short = table_d[rows, j - i - 1] < min_spacing_mm
+        if j < n:
+            x = np.where(short, np.inf, x)
+        else:
+            # Into the stop: a short move only if nothing longer can end there.
+            long_ok = np.isfinite(np.where(short, np.inf, np.maximum(worst[i], x)))
+            if long_ok.any():
+                x = np.where(short, np.inf, x)
+        cand = np.maximum(worst[i], x)
+        # Lexicographic: least worst excess (to 1 µm), then fewest targets.
+        key = np.round(cand * 1e3) * 1e6 + count[i]
+        key[~np.isfinite(cand)] = np.inf
+        best = int(np.argmin(key))
+        if np.isfinite(key[best]):
+            worst[j], count[j], prev[j] = cand[best], count[i[best]] + 1, i[best]
+    if prev[n] < 0:  # no sequence of valid moves: keep every target of the stretch
+        return list(range(start, stop + 1))
+    out, j = [], n
+    while j > 0:
+        out.append(start + j)
+        j = int(prev[j])
+    return [start, *out[::-1]]
 
 
 def _neighbours(keep: np.ndarray, dropped: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
