@@ -7,9 +7,11 @@ at 22 mm/s; here the cutting targets are thinned so that consecutive targets are
 ``min_spacing_mm`` apart (the cell's ``min_target_interval_s`` × feed, UNVERIFIED default) while
 the straight moves between kept targets stay within ``chord_tolerance_mm`` of every dropped
 target and the tool axis, interpolated between kept targets, within ``axis_tolerance_deg`` of
-the planned one. The approach, plunge, last overlap (fine point) and retract targets are always
-kept. Where the spacing forces a longer move than the tolerance allows, the move is kept
-anyway and the larger chord error is reported (the caller decides what that means).
+the planned one: dynamic programming keeps the fewest targets whose worst move departs least
+from those tolerances. The approach, plunge, the return to the plunge point, the last
+overlap (fine point) and the retract targets are always kept. Where the spacing forces a
+longer move than the tolerance allows, the move is kept anyway and the larger chord error is
+reported (the caller decides what that means).
 """
 
 from __future__ import annotations
