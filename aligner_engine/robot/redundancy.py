@@ -129,20 +129,28 @@ def _rigid_inverse(T: np.ndarray) -> np.ndarray:
     return out
 
 
+def _target_matrices(positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    T = np.zeros((len(positions), 4, 4))
+    T[:, :3, :3] = rotations
+    T[:, :3, 3] = positions
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def _compose(frames: Frames, G: np.ndarray) -> np.ndarray:
+    """flange = left · G^(±1) · right for turned targets G (..., 4, 4)."""
+    if frames.invert_target:
+        G = _rigid_inverse(G)
+    return np.asarray(frames.left @ G @ frames.right)
+
+
 def flange_poses(
     frames: Frames, positions: np.ndarray, rotations: np.ndarray, psi_rad: np.ndarray
 ) -> np.ndarray:
     """Flange poses (k, m, 4, 4) in the base frame for targets (k, 3) / (k, 3, 3) turned by
     each ψ (m,) about their TCP z axis."""
-    k = len(positions)
-    T = np.zeros((k, 4, 4))
-    T[:, :3, :3] = rotations
-    T[:, :3, 3] = positions
-    T[:, 3, 3] = 1.0
-    G = T[:, None] @ _rz(np.asarray(psi_rad, dtype=np.float64))[None]  # (k, m, 4, 4)
-    if frames.invert_target:
-        G = _rigid_inverse(G)
-    return np.asarray(frames.left @ G @ frames.right)
+    T = _target_matrices(positions, rotations)
+    return _compose(frames, T[:, None] @ _rz(np.asarray(psi_rad, dtype=np.float64))[None])
 
 
 def _limits(model: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -332,15 +340,7 @@ def _flanges_at(
     frames: Frames, positions: np.ndarray, rotations: np.ndarray, psi: np.ndarray
 ) -> np.ndarray:
     """Flange poses (k, 4, 4) for each target turned by its own ψ (k,)."""
-    k = len(psi)
-    T = np.zeros((k, 4, 4))
-    T[:, :3, :3] = rotations
-    T[:, :3, 3] = positions
-    T[:, 3, 3] = 1.0
-    G = T @ _rz(psi)
-    if frames.invert_target:
-        G = _rigid_inverse(G)
-    return np.asarray(frames.left @ G @ frames.right)
+    return _compose(frames, _target_matrices(positions, rotations) @ _rz(psi))
 
 
 def _candidate(
