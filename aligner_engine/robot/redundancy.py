@@ -4,7 +4,8 @@ The cutter is round, so every target may turn about its TCP z axis (the cutter a
 angle ψ without changing the cut. For each target, ``rotation_samples`` angles (default 36,
 10° apart) × the eight IK branches are solved (``kinematics.inverse_all``). Dynamic programming
 over the program's targets, one IK branch for the whole program (the arm keeps ONE
-configuration: no elbow, shoulder or wrist flip), then picks ψ along the path:
+configuration: no elbow, shoulder or wrist flip; a branch without a usable state at some target
+is dropped before the search), then picks ψ along the path:
 
 - a state outside a joint's limits is forbidden; inside the limit margin (default 5°) or with
   |J5| under the singularity margin (default 10°) it costs a penalty, so the search stays
@@ -214,6 +215,14 @@ def resolve(
     if not reachable.all():
         t = int(np.argmin(reachable))
         raise ArmReachError(_unreachable_message(model, J[t], t, lo, hi, multi), t)
+    # One configuration for the whole program: a branch with no usable state at some target
+    # cannot be it, so the search runs over the others only (usually one or two of eight).
+    usable = np.isfinite(cost).any(axis=1)  # (k, 8)
+    branches = np.flatnonzero(usable.all(axis=0))
+    if len(branches) == 0:
+        raise ArmReachError(_no_single_branch_message(usable), _first_gap(usable))
+    J, cost = J[:, :, branches], cost[:, :, branches]
+    NB = len(branches)
 
     # Every move's cost for every shift d of ψ, computed at once: trans[i, t, m, b] is the
     # move from sample (m - d_i) at target t to sample m at target t + 1, branch b.
@@ -222,10 +231,10 @@ def resolve(
     D = len(shifts)
     # Joint-major layout (6, k, M, 8): the reductions over the joints are then elementwise.
     Jt = np.ascontiguousarray(J.transpose(3, 0, 1, 2), dtype=np.float32)
-    t_max = np.zeros((D, k - 1, M, 8), dtype=np.float32)
-    t_sum = np.zeros((D, k - 1, M, 8), dtype=np.float32)
-    jump = np.zeros((D, k - 1, M, 8), dtype=bool)
-    dq_multi = np.zeros((int(multi.sum()), D, k - 1, M, 8))
+    t_max = np.zeros((D, k - 1, M, NB), dtype=np.float32)
+    t_sum = np.zeros((D, k - 1, M, NB), dtype=np.float32)
+    jump = np.zeros((D, k - 1, M, NB), dtype=bool)
+    dq_multi = np.zeros((int(multi.sum()), D, k - 1, M, NB))
     i_multi = 0
     for j in range(6):
         prev = np.stack([np.roll(Jt[j, :-1], int(d), axis=1) for d in shifts])  # (D, k-1, M, 8)
@@ -252,8 +261,8 @@ def resolve(
     # Unwrapped value and running extremes of the multi-turn axes along each state's best
     # path, side by side: Q[..., 0] current, 1 min, 2 max (n_multi axes each).
     Q = np.repeat(J[0][..., multi][..., None, :], 3, axis=-2)  # (M, 8, 3, n_multi)
-    back = np.zeros((k, M, 8), dtype=np.int8)
-    b_idx = np.arange(8)[None, :]
+    back = np.zeros((k, M, NB), dtype=np.int8)
+    b_idx = np.arange(NB)[None, :]
     m_idx = np.arange(M)[:, None]
     # Turn fit as a bound on the span: for a range [lo, hi] the travel [qmin, qmax] fits some
     # whole number of turns iff qmax + 360·ceil((lo + g - qmin) / 360) <= hi - g.
@@ -289,8 +298,8 @@ def resolve(
     for t in range(k - 1, 0, -1):
         samples[t - 1] = src_of[back[t, samples[t], branch], samples[t]]
     psi_path = psi[samples]
-    b = int(branch)
-    stair = _candidate(J[np.arange(k), samples, b], psi_path, rotations, b, multi)
+    b = int(branches[branch])  # the IK slot
+    stair = _candidate(J[np.arange(k), samples, branch], psi_path, rotations, b, multi)
     chosen = _finish(model, stair, lo, hi, multi, limit_margin_deg, singularity_margin_deg)
     smooth_psi = _smoothed(psi_path, fixed_rotation_after, config.smoothing_sigma_targets)
     q = inverse_all(model, _flanges_at(frames, positions, rotations, smooth_psi))[:, b]
@@ -438,6 +447,20 @@ def _unreachable_message(
     return (
         f"target {t}: {JOINT_NAMES[j]} {q:.1f}° beyond {side}{abs(limit):g}° for every tool "
         "rotation"
+    )
+
+
+def _first_gap(usable: np.ndarray) -> int:
+    """The target where the branch that lasts longest first has no usable state."""
+    runs = [int(np.argmin(usable[:, b])) for b in range(usable.shape[1])]
+    return max(runs)
+
+
+def _no_single_branch_message(usable: np.ndarray) -> str:
+    t = _first_gap(usable)
+    return (
+        f"target {t}: no single arm configuration reaches every target (each one fails at "
+        "some target for every tool rotation)"
     )
 
 
