@@ -40,7 +40,7 @@ from aligner_engine.robot.cell_check import (  # noqa: E402
     reference_lines,
     reference_paths,
 )
-from aligner_engine.robot.kinematics import inverse_all, library_robot  # noqa: E402
+from aligner_engine.robot.kinematics import inverse_all  # noqa: E402
 from aligner_engine.robot.redundancy import ArmReachError, flange_poses  # noqa: E402
 from aligner_engine.toolpath import plan_toolpath  # noqa: E402
 from aligner_engine.toolpath.surface import Surface  # noqa: E402
@@ -52,7 +52,6 @@ ROTATIONS = 36
 
 
 def speed(scan: Path, repeat: int) -> None:
-    from scipy.spatial.transform import RigidTransform
 
     cell = CellProfile()
     dense = dataclasses.replace(
@@ -71,17 +70,11 @@ def speed(scan: Path, repeat: int) -> None:
     model = robot_model(cell.robot.model)
     t_ik, _ = best_of(repeat, inverse_all, model, flanges)
     t_arm, arm = best_of(repeat, plan_arm, path, dense)
-    poses = RigidTransform.from_matrix(flanges)
-    t_lib, _ = best_of(max(1, repeat // 2), library_robot(model).reach, poses)
     print(
         f"speed: {scan.stem}, {k} targets x {ROTATIONS} rotations = {len(flanges)} poses "
         f"x 8 branches, best of {repeat}"
     )
-    print(f"  our vectorised IK (all branches)      {t_ik * 1000:8.1f} ms")
-    print(
-        f"  py-opw-kinematics Robot.reach (same)  {t_lib * 1000:8.1f} ms   "
-        f"ratio {t_lib / t_ik:.1f}x"
-    )
+    print(f"  IK, py-opw-kinematics Robot.reach     {t_ik * 1000:8.1f} ms")
     print(
         f"  arm plan (IK + DP + re-solve + FK)    {t_arm * 1000:8.1f} ms   "
         f"feasible {arm.solution.feasible}, within margins {arm.solution.within_margins}"

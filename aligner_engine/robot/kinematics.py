@@ -1,12 +1,8 @@
 """Forward and inverse kinematics of the catalogue arms, and ABB's confdata.
 
-Forward kinematics is py-opw-kinematics (``Robot.batch_forward``, the Rust OPW solver). The
-inverse used inside the tool-rotation search is the same closed-form OPW solution written over
-numpy arrays, all eight branches at once: the search asks for 36 rotations × every target
-(about 20,000 poses), where the library's all-branch call ``Robot.reach`` (which also computes
-each branch's Jacobian) takes 0.2-0.45 s on this machine against ~0.06 s here. The tests check
-this solver against the library branch by branch (same slots, same angles) and every solution
-through the library's forward kinematics; the planner checks the chosen solution the same way.
+Both directions are py-opw-kinematics (the Rust OPW solver): ``Robot.batch_forward`` and
+``Robot.reach``, which returns all eight branches of every pose at once (the tool-rotation
+search asks for 36 rotations × every target of the thinned program, ~5,000 poses).
 
 Branch slots follow the library: ``s = 4·wrist_flip + 2·shoulder + elbow``. Joint angles are
 degrees, wrapped to [-180, 180]; J4/J6 turns beyond that are chosen by the redundancy search.
@@ -55,55 +51,16 @@ def wrap_deg(angles: np.ndarray) -> np.ndarray:
 def inverse_all(model: RobotModel, T_base_flange: np.ndarray) -> np.ndarray:
     """All eight OPW branches of flange poses (n, 4, 4) -> joints (n, 8, 6) degrees.
 
-    A branch that does not exist for a pose (wrist centre out of reach) is NaN. Limits are not
-    applied here.
+    py-opw-kinematics ``Robot.reach``: every branch that exists in a stable slot, no continuity
+    selection and no limit filtering (the redundancy search applies the limits with their
+    margins and the multi-turn ranges itself). A branch that does not exist for a pose (wrist
+    centre out of reach) is NaN.
     """
-    p = model.opw
+    from scipy.spatial.transform import RigidTransform
+
     T = np.asarray(T_base_flange, dtype=np.float64).reshape(-1, 4, 4)
-    n = len(T)
-    R = T[:, :3, :3]
-    C = T[:, :3, 3] - p.c4 * R[:, :, 2]  # wrist centre
-    cx, cy, cz = C[:, 0], C[:, 1], C[:, 2]
-    with np.errstate(invalid="ignore"):
-        nx1 = np.sqrt(cx**2 + cy**2 - p.b**2) - p.a1
-        t1 = np.arctan2(cy, cx)
-        t2 = np.arctan2(p.b, nx1 + p.a1)
-        th1_i, th1_ii = t1 - t2, t1 + t2 - np.pi
-        t3 = cz - p.c1
-        s1_2 = nx1**2 + t3**2
-        t4 = nx1 + 2.0 * p.a1
-        s2_2 = t4**2 + t3**2
-        k2 = p.a2**2 + p.c3**2
-        c2_2 = p.c2**2
-        s1, s2 = np.sqrt(s1_2), np.sqrt(s2_2)
-        A1 = np.arccos((s1_2 + c2_2 - k2) / (2.0 * s1 * p.c2))
-        A2 = np.arccos((s2_2 + c2_2 - k2) / (2.0 * s2 * p.c2))
-        k = 2.0 * p.c2 * np.sqrt(k2)
-        B1 = np.arccos((s1_2 - c2_2 - k2) / k)
-        B2 = np.arccos((s2_2 - c2_2 - k2) / k)
-    g1, g2, psi3 = np.arctan2(nx1, t3), np.arctan2(t4, t3), np.arctan2(p.a2, p.c3)
-    th1 = np.stack([th1_i, th1_i, th1_ii, th1_ii], axis=1)
-    th2 = np.stack([-A1 + g1, A1 + g1, -A2 - g2, A2 - g2], axis=1)
-    th3 = np.stack([B1 - psi3, -B1 - psi3, B2 - psi3, -B2 - psi3], axis=1)
-    # Wrist: R_36 = R_03^T R with R_03 = Rz(θ1) Ry(θ2 + θ3) (OPW zero: forearm up), and
-    # R_36 = Rz(θ4) Ry(θ5) Rz(θ6).
-    c1, s1_ = np.cos(th1), np.sin(th1)
-    c23, s23 = np.cos(th2 + th3), np.sin(th2 + th3)
-    R03 = np.empty((n, 4, 3, 3))
-    R03[..., 0, 0], R03[..., 0, 1], R03[..., 0, 2] = c1 * c23, -s1_, c1 * s23
-    R03[..., 1, 0], R03[..., 1, 1], R03[..., 1, 2] = s1_ * c23, c1, s1_ * s23
-    R03[..., 2, 0], R03[..., 2, 1], R03[..., 2, 2] = -s23, 0.0, c23
-    M = np.matmul(np.swapaxes(R03, -1, -2), R[:, None])
-    sb = np.sqrt(M[..., 0, 2] ** 2 + M[..., 1, 2] ** 2)
-    th5 = np.arctan2(sb, M[..., 2, 2])
-    th4 = np.arctan2(M[..., 1, 2], M[..., 0, 2])
-    th6 = np.arctan2(M[..., 2, 1], -M[..., 2, 0])
-    th4f = np.arctan2(-M[..., 1, 2], -M[..., 0, 2])
-    th6f = np.arctan2(-M[..., 2, 1], M[..., 2, 0])
-    J = np.empty((n, N_BRANCHES, 6))
-    J[:, :4] = np.stack([th1, th2, th3, th4, th5, th6], axis=-1)
-    J[:, 4:] = np.stack([th1, th2, th3, th4f, -th5, th6f], axis=-1)
-    J = wrap_deg(np.rad2deg(J) + np.asarray(p.offsets_deg))
+    reach = library_robot(model).reach(RigidTransform.from_matrix(T))
+    J = wrap_deg(np.asarray(reach.joints, dtype=np.float64).reshape(-1, N_BRANCHES, 6))
     J[np.isnan(J).any(axis=-1)] = np.nan
     return J
 

@@ -12,7 +12,6 @@ from aligner_engine.robot.kinematics import (
     confdata,
     forward,
     inverse_all,
-    library_robot,
     wrap_deg,
 )
 
@@ -69,17 +68,6 @@ def test_fk_of_every_ik_solution_gives_back_the_pose(model: RobotModel) -> None:
     # The joints the pose came from are one of the solutions (angles modulo a turn).
     d = np.abs(wrap_deg(J - wrap_deg(q)[:, None])).max(axis=-1)
     assert (np.nanmin(d, axis=1) < 1e-6).all()
-
-
-@pytest.mark.parametrize("model", ARMS, ids=IDS)
-def test_branches_match_the_library_slot_by_slot(model: RobotModel) -> None:
-    q = random_joints(model, 300, seed=1)
-    poses = library_robot(model).batch_forward(q)
-    reach = library_robot(model).reach(poses)
-    ours = inverse_all(model, poses.as_matrix())
-    both = ~np.isnan(reach.joints).any(-1) & ~np.isnan(ours).any(-1)
-    assert both.mean() > 0.5
-    assert np.abs(wrap_deg(reach.joints - ours))[both].max() < 1e-6
 
 
 @pytest.mark.parametrize("model", ARMS, ids=IDS)
