@@ -124,9 +124,13 @@ def z_profile(
     return tuple(layers)
 
 
-def registration_artifacts(model: Model, registration: RegistrationResult) -> tuple[Artifact, ...]:
-    """``registered_curve.csv``, ``registration.png`` (curve on the model), ``zlayers.png``
-    (the paper's z-layer table, or for the robust method the z profile of its result)."""
+def registration_artifacts(
+    model: Model, registration: RegistrationResult, toolpath: ToolPath | None = None
+) -> tuple[Artifact, ...]:
+    """``registered_curve.csv``, ``registration.png`` (curve on the model; with the tool path,
+    coloured by its deviation from the cut, outliers as dots, bridges in their own colour),
+    ``zlayers.png`` (the paper's z-layer table, or for the robust method the z profile of its
+    result)."""
     s = registration.scores
     title = f"{model.name}: {registration.status}, mean {s.mean_mm:.3f} mm, max {s.max_mm:.3f} mm"
     if registration.layers:
@@ -141,7 +145,13 @@ def registration_artifacts(model: Model, registration: RegistrationResult) -> tu
         Artifact(
             "registration.png",
             "image/png",
-            registration_png(model, registration.registered_curve, title),
+            registration_png(
+                model,
+                registration.registered_curve,
+                title,
+                toolpath.fit if toolpath is not None else None,
+                toolpath.summary["deviation_tolerance_mm"] if toolpath is not None else 0.3,
+            ),
         ),
         Artifact(
             "zlayers.png",
@@ -219,6 +229,44 @@ def _path_tables(toolpath: ToolPath) -> tuple[bytes, dict[str, Any]]:
     return ("\n".join(rows) + "\n").encode("ascii"), {"targets": targets}
 
 
+def design_verdict(
+    summary: Mapping[str, Any],
+) -> tuple[PathStatus, tuple[str, ...], list[dict[str, Any]]]:
+    """The path's verdict on the design: (status, reasons, one line per reason for people)."""
+    reasons: list[str] = []
+    review: list[dict[str, Any]] = []
+    if summary["deviation_max_mm"] > summary["deviation_tolerance_mm"]:
+        reasons.append("deviates_from_design")
+        spots = summary["deviation_spots"]
+        where = ", ".join(
+            f"points {s['first_index']}-{s['last_index']} ({s['deviation_mm']:.2f} mm)"
+            for s in spots[:3]
+        )
+        review.append(
+            {
+                "reason": "deviates_from_design",
+                "message": f"the cut is up to {summary['deviation_max_mm']:.2f} mm from the "
+                f"designed line (tolerance {summary['deviation_tolerance_mm']} mm) at "
+                f"{len(spots)} spot(s): {where}",
+            }
+        )
+    if summary["bridged_gaps"]:
+        reasons.append("bridged_gap")
+        gaps = ", ".join(
+            f"{g['length_mm']:.1f} mm between points {g['after_index']} and {g['before_index']}"
+            for g in summary["bridged_gaps"]
+        )
+        review.append(
+            {
+                "reason": "bridged_gap",
+                "message": f"missing stretch(es) bridged on the surface: {gaps} "
+                f"({summary['bridged_share']:.0%} of the loop)",
+            }
+        )
+    status: PathStatus = "needs_review" if reasons else "ok"
+    return status, tuple(reasons), review
+
+
 def plan_and_post(
     model: Model | Surface,
     curve_on_model: np.ndarray,
@@ -226,18 +274,24 @@ def plan_and_post(
     info: ProgramInfo,
     registration: RegistrationResult | None = None,
     config: ToolpathConfig = ToolpathConfig(),  # noqa: B008 (frozen, immutable)
+    directions: np.ndarray | None = None,
 ) -> PathResult:
     """Plan the path for ``curve_on_model`` (n, 3) float64 (the registered curve) and post it.
 
-    model : the model, or a Surface built on it (lets a caller reuse it). Raises
-    AlignerInputError (curve not on the model), PathPlanningError (no safe path) or
+    model : the model, or a Surface built on it (lets a caller reuse it). directions : (n, 3)
+    tool direction per curve point in the model frame, or None (see plan_toolpath). Raises
+    AlignerInputError (curve not on the model, open), PathPlanningError (no safe path) or
     AlignerError (a failed registration given, or a module our checker rejects).
+
+    Status ``needs_review`` with reason ``deviates_from_design`` when the loop is farther from
+    the designed line than ``config.design_tolerance_mm`` somewhere (the spots are in the
+    summary), ``bridged_gap`` when a missing stretch was bridged (its length in the summary).
     """
     if registration is not None and registration.status == "failed":
         raise AlignerError("registration failed: no program is written for a failed job")
     if not info.job_id.strip():
         raise AlignerInputError("job_id", "must not be empty")
-    toolpath = plan_toolpath(model, curve_on_model, cell, config)
+    toolpath = plan_toolpath(model, curve_on_model, cell, config, directions)
     name = module_name_for(info.job_id, cell)
     modules = toolpath_modules(toolpath, cell, name, _header(info, cell, toolpath, registration))
     module_lines = []
@@ -254,13 +308,13 @@ def plan_and_post(
             ) from exc
         module_lines.append(checked.n_lines)
     model_obj = model.model if isinstance(model, Surface) else model
-    status: PathStatus = "ok"
-    reasons: tuple[str, ...] = ()
+    status, reasons, review = design_verdict(toolpath.summary)
     summary: dict[str, Any] = dict(toolpath.summary)
     summary.update(
         {
             "status": status,
             "reasons": list(reasons),
+            "review": review,
             "modules": [m.filename for m in modules],
             "module_lines": module_lines,
             "cell": cell.name,
@@ -281,5 +335,5 @@ def plan_and_post(
         Artifact("tool_frames.png", "image/png", tool_frames_png(toolpath, model_obj)),
     ]
     if registration is not None:
-        artifacts += registration_artifacts(model_obj, registration)
+        artifacts += registration_artifacts(model_obj, registration, toolpath)
     return PathResult(toolpath, modules, summary, tuple(artifacts), status, reasons)

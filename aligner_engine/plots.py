@@ -4,6 +4,11 @@
 - ``zlayers_png``: the paper's Fig. 12, mean and max distance per z layer of the search.
 - ``tool_frames_png``: the paper's Fig. 21, tool frames along the path (red x, green y, blue z).
 
+With the path's fit to the design, the line is coloured by its deviation from the design
+(green within the tolerance, to red at twice it), dropped outliers are black crosses (never
+joined into the line), a bridged stretch is blue, and a missing stretch is never drawn as a
+chord.
+
 Figures are drawn on their own ``Figure`` (no pyplot global state, safe in worker threads);
 PNG metadata carries no date, so the same input gives the same bytes.
 """
@@ -19,6 +24,7 @@ from matplotlib.figure import Figure
 
 from aligner_engine.io import Model
 from aligner_engine.search import LayerScore
+from aligner_engine.toolpath.design import LoopFit
 from aligner_engine.toolpath.planner import ToolPath
 
 _MAX_MODEL_POINTS = 20_000
@@ -57,28 +63,82 @@ def _equal_3d(ax: object, pts: np.ndarray) -> None:
         getattr(ax, setter)(c - half, c + half)
 
 
-def registration_png(model: Model, registered_curve: np.ndarray, title: str = "") -> bytes:
+_DEVIATION_CMAP = "RdYlGn_r"
+_BRIDGE_COLOUR = "#1f5fd6"
+_GAP_BREAK_MM = 6.0
+
+
+def _broken_closed(points: np.ndarray, keep: np.ndarray, gap_mm: float) -> np.ndarray:
+    """The kept points (k, 3) as a closed polyline for ``plot`` with NaN rows where two
+    consecutive kept points are farther apart than gap_mm (a missing stretch is not a chord)."""
+    kept = points[keep]
+    closed = np.vstack([kept, kept[:1]])
+    jump = np.linalg.norm(np.diff(closed, axis=0), axis=1) > gap_mm
+    out = []
+    for i in range(len(kept)):
+        out.append(closed[i])
+        if jump[i]:
+            out.append(np.full(3, np.nan))
+    out.append(closed[-1])
+    return np.asarray(out)
+
+
+def _draw_fit(ax: object, curve: np.ndarray, fit: LoopFit, tolerance_mm: float) -> object:
+    """The design coloured by deviation, outliers as crosses, the bridged loop stretches."""
+    keep = ~fit.outliers
+    line = _broken_closed(curve, keep, _GAP_BREAK_MM)
+    ax.plot(line[:, 0], line[:, 1], line[:, 2], color="0.2", lw=0.6)  # type: ignore[attr-defined]
+    dev = fit.design_deviation_mm[keep]
+    pts = curve[keep]
+    sc = ax.scatter(  # type: ignore[attr-defined]
+        pts[:, 0], pts[:, 1], pts[:, 2], c=dev, cmap=_DEVIATION_CMAP, vmin=0.0,
+        vmax=2 * tolerance_mm, s=4, linewidths=0,
+    )  # fmt: skip
+    out = curve[fit.outliers]
+    if len(out):
+        ax.scatter(out[:, 0], out[:, 1], out[:, 2], marker="x", c="k", s=18, lw=0.8)  # type: ignore[attr-defined]
+    return sc
+
+
+def registration_png(
+    model: Model,
+    registered_curve: np.ndarray,
+    title: str = "",
+    fit: LoopFit | None = None,
+    tolerance_mm: float = 0.3,
+) -> bytes:
     """Model points (grey) and the registered curve (red) seen from two sides.
 
-    registered_curve : (n, 3) float64 in the model frame. The axes u, v, w are the curve's
-    principal axes (w across the arch plane).
+    registered_curve : (n, 3) float64 in the model frame. With ``fit`` (the path's fit to this
+    curve) the curve is coloured by its deviation from the cut, outliers are crosses and the
+    bridged loop stretches blue. The axes u, v, w are the curve's principal axes (w across
+    the arch plane).
     """
     curve = np.asarray(registered_curve, dtype=np.float64)
-    centre, R = _view_frame(curve)
+    centre, R = _view_frame(curve if fit is None else curve[~fit.outliers])
     pts = (_model_sample(model) - centre) @ R.T
     curve = (curve - centre) @ R.T
     closed = np.vstack([curve, curve[:1]])
     fig = Figure(figsize=(11, 5.2))
+    sc = None
     for k, (elev, azim, label) in enumerate(((90, -90, "top"), (15, -60, "oblique"))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
         ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.5, c="0.45", alpha=0.3, linewidths=0)
-        ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="red", lw=1.4)
+        if fit is None:
+            ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="red", lw=1.4)
+        else:
+            sc = _draw_fit(ax, curve, fit, tolerance_mm)
+            loop = (fit.loop - centre) @ R.T
+            bridged = np.where(fit.loop_bridged[:, None], loop, np.nan)
+            ax.plot(bridged[:, 0], bridged[:, 1], bridged[:, 2], color=_BRIDGE_COLOUR, lw=2.0)
         ax.view_init(elev=elev, azim=azim)
         _equal_3d(ax, pts)
         ax.set_title(label)
         ax.set_xlabel("u mm")
         ax.set_ylabel("v mm")
         ax.set_zlabel("w mm")
+    if sc is not None:
+        fig.colorbar(sc, ax=fig.axes, shrink=0.6, label="deviation from the cut (mm)")
     fig.suptitle(title or f"registered trim line on {model.name}")
     return _png(fig)
 
@@ -124,7 +184,19 @@ def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: in
         pts = (_model_sample(model) - centre) @ Rv.T
         ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.6, c="0.6", alpha=0.3, linewidths=0)
     closed = np.vstack([loop, loop[:1]])
-    ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="k", lw=0.8)
+    ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="k", lw=0.5)
+    fit = toolpath.fit
+    dev = np.nan_to_num(fit.loop_deviation_mm, nan=0.0)
+    tol = float(toolpath.summary.get("deviation_tolerance_mm", 0.3))
+    real = ~fit.loop_bridged
+    sc = ax.scatter(
+        loop[real, 0], loop[real, 1], loop[real, 2], c=dev[real], cmap=_DEVIATION_CMAP,
+        vmin=0.0, vmax=2 * tol, s=3, linewidths=0,
+    )  # fmt: skip
+    if fit.loop_bridged.any():
+        b = loop[fit.loop_bridged]
+        ax.scatter(b[:, 0], b[:, 1], b[:, 2], c=_BRIDGE_COLOUR, s=4, linewidths=0)
+    fig.colorbar(sc, ax=ax, shrink=0.6, label="deviation from the design (mm); blue: bridged")
     cut = np.array([k for k, kind in enumerate(toolpath.kinds) if kind == "cut"])
     pick = cut[:: max(1, len(cut) // n_frames)]
     q = toolpath.quaternions[pick]

@@ -10,7 +10,7 @@ turn the workpiece least; lead-in / lead-out; cycle time.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -21,6 +21,7 @@ from aligner_engine.cell import CellProfile
 from aligner_engine.errors import AlignerInputError, PathPlanningError
 from aligner_engine.io import Model
 from aligner_engine.toolpath.cycle_time import CycleTime, estimate_cycle_time
+from aligner_engine.toolpath.design import DesignConfig, LoopFit, deviation_report, fit_loop
 from aligner_engine.toolpath.frames import (
     axis_angles_deg,
     best_twist_offset,
@@ -35,8 +36,6 @@ from aligner_engine.toolpath.interference import ToolShape, interfering_points
 from aligner_engine.toolpath.leads import APPROACH, RETRACT, plan_leads
 from aligner_engine.toolpath.smoothing import (
     closed_arc_length,
-    polyline_deviation,
-    resample_closed,
     smooth_closed,
     smooth_directions,
 )
@@ -47,18 +46,14 @@ from aligner_engine.toolpath.surface import Surface
 class ToolpathConfig:
     """Tunables of the path planner (cell-independent).
 
-    spacing_mm : arc-length step of the resampled loop (issue 3: 0.5 mm).
-    on_surface_tolerance_mm : a curve point farther than this from the model is off the model.
-    max_off_surface_fraction : up to this fraction of off-model points (outliers) are dropped
-        and counted in the summary; more and the curve is rejected as not on the model.
-    outlier_distance_mm / outlier_passes : a point farther than this from the chord of its
-        neighbours (a local peak of that distance) is a stray point and is dropped, in up to
-        this many passes (counted with the off-model ones against max_off_surface_fraction);
-        a 1 mm scallop of the line sits ~0.15 mm off its neighbours' chord.
-    max_gap_mm : largest allowed gap between consecutive kept curve points (closing included).
-    curve_smoothing_sigma_mm / curve_smoothing_rounds : Gaussian smoothing along the loop, each
-        round followed by a projection back onto the surface.
-    max_curve_deviation_mm : the smoothed loop may differ from the input by at most this.
+    design : how the sent line becomes the loop (outliers, gaps, corners, smoothing; see
+        design.py).
+    design_tolerance_mm : largest deviation of the loop from the designed line for an ``ok``
+        path; beyond it the path is ``needs_review`` (``deviates_from_design``). 0.3 mm: the
+        controller's own corner zone on the loop is 0.3 mm, so the robot may round the path
+        by that much anyway; with the 1.5 mm cutter the designed line then stays inside the
+        kerf with 0.45 mm to spare for robot path accuracy (~0.1 mm) and registration
+        (≤ 0.1 mm); and it is within the ±0.5 mm to which trim lines are drawn on the gum.
     normal_smoothing_sigma_mm : Gaussian smoothing of the surface normals along the loop.
     max_axis_rate_deg_per_mm : bound on the tool-axis turn per mm of path (12°/mm is 264°/s at
         22 mm/s, within the 500°/s v_ori of the speeddata); max_rate_rounds : passes of
@@ -78,15 +73,8 @@ class ToolpathConfig:
     twist_offset_steps : angles tried for the constant twist offset.
     """
 
-    spacing_mm: float = 0.5
-    on_surface_tolerance_mm: float = 0.5
-    max_off_surface_fraction: float = 0.1
-    outlier_distance_mm: float = 0.5
-    outlier_passes: int = 6
-    max_gap_mm: float = 10.0
-    curve_smoothing_sigma_mm: float = 0.5
-    curve_smoothing_rounds: int = 2
-    max_curve_deviation_mm: float = 0.5
+    design: DesignConfig = field(default_factory=DesignConfig)
+    design_tolerance_mm: float = 0.3
     normal_smoothing_sigma_mm: float = 3.0
     max_axis_rate_deg_per_mm: float = 12.0
     max_rate_rounds: int = 30
@@ -113,6 +101,7 @@ class ToolPath:
     between axis and normal; kinds : role of each target (approach, plunge, cut, overlap,
     retract); speed_mm_s : (k,) speed of the move ending at each target; loop_index : (k,) loop
     pose of each target. loop_points : (n, 3) the smoothed loop. summary : numbers for reports.
+    fit : the loop against the design (per-point deviation, outliers, bridged stretches).
     """
 
     positions: np.ndarray
@@ -127,6 +116,7 @@ class ToolPath:
     loop_points: np.ndarray
     cycle_time: CycleTime
     summary: dict[str, Any]
+    fit: LoopFit
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -139,16 +129,6 @@ def _check_curve(curve: np.ndarray) -> np.ndarray:
     if not np.isfinite(curve).all():
         raise AlignerInputError("curve", "contains NaN or infinite coordinates")
     return curve
-
-
-def _chord_distance(points: np.ndarray) -> np.ndarray:
-    """Distance (n,) of each point of a closed polyline (n, 3) from the segment joining its
-    two neighbours."""
-    a, b = np.roll(points, 1, axis=0), np.roll(points, -1, axis=0)
-    ab = b - a
-    t = np.einsum("ij,ij->i", points - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-    foot = a + np.clip(t, 0.0, 1.0)[:, None] * ab
-    return np.asarray(np.linalg.norm(points - foot, axis=1))
 
 
 def _spread(W: np.ndarray, sigma_samples: float) -> np.ndarray:
@@ -165,12 +145,37 @@ def _spread(W: np.ndarray, sigma_samples: float) -> np.ndarray:
     return np.asarray(S * scale[:, None])
 
 
-def _axes_from_tilts(normals: np.ndarray, W: np.ndarray, cone_rad: float) -> np.ndarray:
-    # Only the component of W across the normal tilts the axis; clip to the cone.
-    Wp = W - np.einsum("ij,ij->i", W, normals)[:, None] * normals
+def _axes_from_tilts(base: np.ndarray, W: np.ndarray, cone_rad: float) -> np.ndarray:
+    # Only the component of W across the base axis tilts it; clip to the cone.
+    Wp = W - np.einsum("ij,ij->i", W, base)[:, None] * base
     ang = np.linalg.norm(Wp, axis=1)
     Wp = Wp * np.where(ang > cone_rad, cone_rad / np.maximum(ang, 1e-12), 1.0)[:, None]
-    return np.asarray(Rotation.from_rotvec(Wp).apply(normals))
+    return np.asarray(Rotation.from_rotvec(Wp).apply(base))
+
+
+def _given_axes(
+    directions: np.ndarray | None, fit: LoopFit, normals: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The untilted tool axis of each loop point (n, 3) and where it came from the design
+    (n,) bool: the sent direction of the nearest designed point where one is given (a zero or
+    non-finite row gives none), turned out of the surface as a whole if the design's point
+    into it, blended along the loop over 1 mm; elsewhere the smoothed surface normal."""
+    n = len(normals)
+    if directions is None:
+        return normals.copy(), np.zeros(n, bool)
+    d = np.asarray(directions, dtype=np.float64)
+    norm = np.linalg.norm(d, axis=1)
+    valid = np.isfinite(d).all(axis=1) & (norm > 1e-9)
+    src = fit.loop_source
+    use = valid[src] & ~fit.loop_bridged
+    if not use.any():
+        return normals.copy(), use
+    dirs = np.where(use[:, None], d[src] / np.where(norm[src] > 0, norm[src], 1.0)[:, None], 0.0)
+    if np.einsum("ij,ij->i", dirs[use], normals[use]).mean() < 0:
+        dirs = -dirs  # the design's directions point into the work: the axis points out
+    blended = smooth_closed(np.where(use[:, None], dirs, normals), 1.0 / spacing)
+    base = np.where(use[:, None], blended, normals)
+    return np.asarray(base / np.linalg.norm(base, axis=1, keepdims=True)), use
 
 
 def plan_toolpath(
@@ -178,14 +183,19 @@ def plan_toolpath(
     curve_on_model: np.ndarray,
     cell: CellProfile,
     config: ToolpathConfig = ToolpathConfig(),
+    directions: np.ndarray | None = None,
 ) -> ToolPath:
     """Plan the trimming targets for a trim line on the model.
 
     model : the model (machining frame) or a Surface already built on it (reuse across calls).
     curve_on_model : (n, 3) float64 closed trim line in the model frame (the registered curve).
-    Raises AlignerInputError when the curve is not on the model, PathPlanningError (with the
-    loop indices) when interference cannot be cleared within the cone or the orientation rate
-    bound cannot be met. Never returns an unsafe path.
+    directions : (n, 3) float64 tool direction per curve point in the model frame (the design's
+        "trim line directions"), or None; rows of zeros or NaN have none. Used as the untilted
+        tool axis; still checked for interference (tilted if needed) and the orientation rate.
+    Raises AlignerInputError when the curve is not on the model, open beyond what may be
+    bridged, or has too many outliers; PathPlanningError (with the loop indices) when
+    interference cannot be cleared within the cone or the orientation rate bound cannot be
+    met. Never returns an unsafe path.
     """
     surface = (
         model
@@ -193,71 +203,21 @@ def plan_toolpath(
         else Surface(model, config.interference_sample_spacing_mm, config.holder_sample_spacing_mm)
     )
     curve = _check_curve(curve_on_model)
-    proj = surface.project(curve)
-    off = proj.distance > config.on_surface_tolerance_mm
-    if off.mean() > config.max_off_surface_fraction:
-        worst = int(np.argmax(proj.distance))
+    if directions is not None and np.shape(directions) != curve.shape:
         raise AlignerInputError(
-            "curve",
-            f"not on the model: {int(off.sum())} of {len(curve)} points are more than "
-            f"{config.on_surface_tolerance_mm} mm from the surface (point {worst} is "
-            f"{proj.distance[worst]:.2f} mm away)",
+            "curve", f"directions have shape {np.shape(directions)}, the points {curve.shape}"
         )
-    # Stray points along the sequence (a registered curve keeps the input's outliers, some of
-    # them on the surface): a point far from the chord of its two kept neighbours, and farther
-    # than they are from theirs, is dropped; repeated so a dropped point's neighbours are
-    # judged again against their new neighbours.
-    keep = ~off
-    for _ in range(config.outlier_passes):
-        idx = np.flatnonzero(keep)
-        d = _chord_distance(curve[idx])
-        peak = (d >= np.roll(d, 1)) & (d >= np.roll(d, -1)) & (d > config.outlier_distance_mm)
-        if not peak.any():
-            break
-        keep[idx[peak]] = False
-    dropped = int((~keep).sum())
-    if dropped > config.max_off_surface_fraction * len(curve):
-        raise AlignerInputError(
-            "curve",
-            f"{dropped} of {len(curve)} points are off the model or stray from the line "
-            f"(more than {config.max_off_surface_fraction:.0%}): not a usable trim line",
-        )
-    kept = curve[keep]
-    seg = np.linalg.norm(np.diff(np.vstack([kept, kept[:1]]), axis=0), axis=1)
-    if seg.max() > config.max_gap_mm:
-        i = int(np.argmax(seg))
-        raise AlignerInputError(
-            "curve",
-            f"gap of {seg[i]:.1f} mm between points {i} and {(i + 1) % len(kept)} "
-            f"(limit {config.max_gap_mm} mm): not a closed trim line",
-        )
-
-    # Resample, smooth, back onto the surface.
-    loop = resample_closed(kept, config.spacing_mm)
-    n = len(loop)
-    spacing = closed_arc_length(loop)[-1] / n
-    sigma = config.curve_smoothing_sigma_mm / spacing
-    p = surface.project(loop)
-    for _ in range(config.curve_smoothing_rounds):
-        p = surface.project(smooth_closed(p.points, sigma))
-    # Re-even the spacing after smoothing: resample the on-surface polyline and keep those
-    # points (projecting again would bunch them where the line crosses a crease); their
-    # distance to the surface is a chord error of micrometres, reported in the summary.
-    loop = resample_closed(p.points, config.spacing_mm)
+    proc = cell.process
+    fit = fit_loop(surface, curve, config.design, proc.offset_lateral_mm)
+    loop = fit.loop
     p = surface.project(loop)
     n = len(loop)
     arc = closed_arc_length(loop)
     spacing = arc[-1] / n
-    deviation = polyline_deviation(loop, kept)
-    if deviation > config.max_curve_deviation_mm:
-        raise PathPlanningError(
-            f"smoothing moved the trim line {deviation:.2f} mm "
-            f"(limit {config.max_curve_deviation_mm} mm)"
-        )
     normals = smooth_directions(p.normals, config.normal_smoothing_sigma_mm / spacing)
     tangents = orthogonalise(closed_tangents(loop), normals)
     lateral = np.cross(normals, tangents)
-    proc = cell.process
+    base, given = _given_axes(directions, fit, normals, spacing)
     tips = loop + proc.offset_normal_mm * normals + proc.offset_lateral_mm * lateral
 
     # Interference: check, tilt the smallest angle that clears, spread, check again.
@@ -283,7 +243,7 @@ def plan_toolpath(
         )
         return hit, side
 
-    axes = normals.copy()
+    axes = base.copy()
     all_idx = np.arange(n)
     hit, side = check(axes, all_idx)
     initially_interfering = int(hit.sum())
@@ -339,7 +299,7 @@ def plan_toolpath(
                 cols = order[pending, :n_dirs]  # (k, m) direction indices, best first
                 rv = theta * np.take_along_axis(dirs[pending], cols[:, :, None], axis=1)
                 rep = np.repeat(todo[pending], n_dirs)
-                cand = Rotation.from_rotvec(rv.reshape(-1, 3)).apply(normals[rep])
+                cand = Rotation.from_rotvec(rv.reshape(-1, 3)).apply(base[rep])
                 ok = ~check(cand, rep)[0].reshape(len(pending), n_dirs)
                 first_ok = np.argmax(ok, axis=1)
                 cleared = ok.any(axis=1)
@@ -354,7 +314,7 @@ def plan_toolpath(
         W = _spread(
             np.where(has_req[:, None], required, 0.0), config.tilt_spread_sigma_mm / spacing
         )
-        axes = _axes_from_tilts(normals, W, cone)
+        axes = _axes_from_tilts(base, W, cone)
         hit, side = check(axes, all_idx)
     if len(uncleared) == 0 and hit.any():
         uncleared = np.flatnonzero(hit)
@@ -443,15 +403,32 @@ def plan_toolpath(
     turns = turn_angles_deg(np.concatenate([R_loop, R_loop[:1]]))
     summary: dict[str, Any] = {
         "n_input_points": len(curve),
-        "n_off_surface_dropped": int(off.sum()),
-        "n_stray_dropped": dropped - int(off.sum()),
-        "max_input_distance_to_surface_mm": float(proj.distance[keep].max()),
+        "n_off_surface_dropped": int(fit.off_surface.sum()),
+        "n_stray_dropped": int(fit.stray.sum()),
+        "outlier_indices": [int(i) for i in np.flatnonzero(fit.outliers)],
+        "input_noise_mm": fit.noise_mm,
+        "max_input_distance_to_surface_mm": float(fit.input_distance_mm[~fit.outliers].max()),
+        "bridged_gaps": [
+            {
+                "after_index": g.after,
+                "before_index": g.before,
+                "chord_mm": round(g.chord_mm, 3),
+                "length_mm": round(g.length_mm, 3),
+            }
+            for g in fit.gaps
+        ],
+        "bridged_length_mm": fit.bridged_length_mm,
+        "bridged_share": fit.bridged_length_mm / float(arc[-1]),
+        "n_bridged_loop_points": int(fit.loop_bridged.sum()),
+        "n_corners_kept": fit.n_corners,
+        "min_turn_radius_mm": fit.min_turn_radius_mm,
+        "n_given_directions": int(given.sum()),
+        **deviation_report(fit, curve, config.design_tolerance_mm),
         "n_loop_points": n,
         "n_targets": len(li),
         "spacing_mm": float(spacing),
         "loop_length_mm": float(arc[-1]),
         "length_mm": cut_len,
-        "max_smoothing_deviation_mm": deviation,
         "max_loop_distance_to_surface_mm": float(p.distance.max()),
         "cycle_time_s": cycle.total_s,
         "cycle_time_breakdown_s": {
@@ -487,4 +464,5 @@ def plan_toolpath(
         loop_points=loop,
         cycle_time=cycle,
         summary=summary,
+        fit=fit,
     )

@@ -39,7 +39,10 @@ SUMMARY_KEYS = {
     "max_tilt_deg",
     "n_tilted",
     "interference_free",
-    "max_smoothing_deviation_mm",
+    "deviation_max_mm",
+    "deviation_p95_mm",
+    "deviation_spots",
+    "bridged_gaps",
     "modules",
 }
 
@@ -192,5 +195,7 @@ def test_noisy_registered_curve_with_outliers(make_dental_case: Callable[..., De
     s = out.summary
     assert s["n_off_surface_dropped"] + s["n_stray_dropped"] > 0
     assert s["interference_free"] is True
-    assert s["max_smoothing_deviation_mm"] <= 0.5
+    # the outliers are dropped, the noisy design is cut within the tolerance: ok
+    assert s["deviation_max_mm"] <= s["deviation_tolerance_mm"]
+    assert out.status == "ok"
     check_module(out.modules[0].text)

@@ -38,7 +38,8 @@ def test_uniform_spacing_and_closed_loop(plane_path: ToolPath) -> None:
     seg = np.diff(closed_arc_length(loop))
     assert seg.min() == pytest.approx(0.5, abs=0.02) and seg.max() == pytest.approx(0.5, abs=0.02)
     assert plane_path.summary["n_loop_points"] == len(loop) == round(2 * np.pi * 15 / 0.5)
-    assert plane_path.summary["max_smoothing_deviation_mm"] < 0.05
+    assert plane_path.summary["deviation_max_mm"] < 0.02
+    assert plane_path.summary["deviation_spots"] == []
 
 
 def test_tcp_at_configured_offset_and_tool_axis_along_normal(plane_path: ToolPath) -> None:
@@ -134,7 +135,8 @@ def test_a_few_outliers_are_dropped_and_counted() -> None:
 
 
 def test_gap_and_bad_shapes_are_rejected() -> None:
-    with pytest.raises(AlignerInputError, match="gap of"):
+    # 150 of 400 points missing: 37 % of the loop, more than the 25 % that may be bridged
+    with pytest.raises(AlignerInputError, match=r"^curve: open: gap of .* not a closed trim line"):
         plan_toolpath(plane_model(), circle()[:250], CELL)
     with pytest.raises(AlignerInputError, match=r"must be \(n ≥ 8, 3\)"):
         plan_toolpath(plane_model(), np.zeros((5, 3)), CELL)
@@ -174,3 +176,80 @@ def test_stray_points_on_the_surface_are_dropped() -> None:
     assert np.abs(radius - 15.0).max() < 0.1
     # a clean line loses nothing
     assert plan_toolpath(plane_model(), circle(), CELL).summary["n_stray_dropped"] == 0
+
+
+def scalloped(
+    n_scallops: int = 12, depth_mm: float = 1.5, radius_mm: float = 20.0, n: int = 1600
+) -> np.ndarray:
+    """A closed line on the plane with V-shaped scallops (cusps pointing inwards, between
+    'teeth'), as dental CAD draws them: (n, 3), dense."""
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    phase = (t * n_scallops / (2 * np.pi)) % 1.0
+    v = np.clip(1.0 - np.abs(phase - 0.5) / 0.12, 0.0, None)  # a V 24 % of a tooth wide
+    r = radius_mm - depth_mm * v
+    return np.column_stack([r * np.cos(t), r * np.sin(t), np.zeros(n)])
+
+
+def test_scallops_jitter_and_outliers_together() -> None:
+    rng = np.random.default_rng(7)
+    design = scalloped()
+    sent = design + rng.normal(0.0, 0.05, design.shape) * [1, 1, 0]  # jitter in the plane
+    outliers = rng.choice(np.arange(len(sent)), round(0.02 * len(sent)), replace=False)
+    sideways = rng.uniform(1.0, 3.0, len(outliers))
+    sent[outliers, :2] *= (1 + sideways / np.linalg.norm(sent[outliers, :2], axis=1))[:, None]
+    sent[outliers[::2], 2] += 2.0  # half of them also lifted off the plane
+    path = plan_toolpath(plane_model(), sent, CELL)
+    fit = path.fit
+    # every outlier found, no genuine point (scallop tips included) dropped
+    assert set(np.flatnonzero(fit.outliers)) == set(outliers)
+    # the loop reaches every scallop tip: the design is cut within the tolerance
+    dense = resample_closed(path.loop_points, 0.02)
+    from scipy.spatial import cKDTree
+
+    tips = design[np.argsort(np.linalg.norm(design[:, :2], axis=1))[:12]]
+    assert cKDTree(dense).query(tips)[0].max() < 0.2
+    assert path.summary["deviation_max_mm"] <= ToolpathConfig().design_tolerance_mm
+    assert path.summary["n_corners_kept"] >= 12
+
+
+def test_a_smooth_line_keeps_its_points() -> None:
+    # scallops 1-2 mm deep without noise: nothing is an outlier, deviation tiny
+    for depth in (1.0, 2.0):
+        path = plan_toolpath(plane_model(), scalloped(depth_mm=depth), CELL)
+        assert path.summary["n_stray_dropped"] == 0
+        assert path.summary["deviation_p95_mm"] <= 0.05
+
+
+def test_a_missing_stretch_is_bridged_on_the_surface_with_its_tangents() -> None:
+    curve = circle(n=400)
+    sent = np.roll(curve, -30, axis=0)[40:]  # 10 % removed: points 30..69 of the circle
+    path = plan_toolpath(plane_model(), sent, CELL)
+    s = path.summary
+    assert len(s["bridged_gaps"]) == 1
+    gap = s["bridged_gaps"][0]
+    assert gap["chord_mm"] == pytest.approx(np.linalg.norm(curve[70] - curve[29]), abs=1e-3)
+    bridged = path.loop_points[path.fit.loop_bridged]
+    assert len(bridged) > 10
+    # the Hermite bridge with the line's tangents follows the circle closely
+    radius = np.linalg.norm(bridged[:, :2], axis=1)
+    assert np.abs(radius - 15.0).max() < 0.3
+    assert np.isnan(path.fit.loop_deviation_mm[path.fit.loop_bridged]).all()
+
+
+def test_tool_directions_given_per_point_are_the_axes() -> None:
+    curve = circle()
+    lean = np.deg2rad(10.0)
+    dirs = np.column_stack(
+        [
+            np.sin(lean) * curve[:, 0] / 15.0,
+            np.sin(lean) * curve[:, 1] / 15.0,
+            np.full(400, np.cos(lean)),
+        ]
+    )
+    path = plan_toolpath(plane_model(), curve, CELL, directions=-dirs)  # given into the work
+    cut = [k for k, kind in enumerate(path.kinds) if kind == "cut"]
+    assert path.summary["n_given_directions"] == path.summary["n_loop_points"]
+    assert path.tilt_deg[cut] == pytest.approx(10.0, abs=0.2)  # out of the surface, as given
+    assert path.axes[cut, 2].min() > 0.9
+    with pytest.raises(AlignerInputError, match="directions have shape"):
+        plan_toolpath(plane_model(), curve, CELL, directions=dirs[:10])

@@ -96,7 +96,7 @@ def test_path_on_real_scan(planned: list[tuple[DentalCase, Surface, PathResult]]
     assert np.rad2deg((read.inv() * plan).magnitude()).max() <= 0.01
 
     # Each cutting robtarget is at the configured offset from its point on the trim line, and
-    # that point is on the input trim line within the reported smoothing deviation.
+    # that point is on the input trim line within the reported deviation.
     p = CELL.process
     lateral = np.cross(path.normals[k], np.gradient(path.curve_points[k], axis=0))
     lateral /= np.linalg.norm(lateral, axis=1, keepdims=True)
@@ -104,8 +104,12 @@ def test_path_on_real_scan(planned: list[tuple[DentalCase, Surface, PathResult]]
     assert np.linalg.norm(foot - path.curve_points[k], axis=1).max() <= 0.001
     dense = cKDTree(resample_closed(case.curve_on_model, 0.05))
     dist = dense.query(path.curve_points[k])[0]
-    assert dist.max() <= result.summary["max_smoothing_deviation_mm"] + 0.05
-    assert result.summary["max_smoothing_deviation_mm"] <= CONFIG.max_curve_deviation_mm
+    # the loop is as far from the design as the summary says, and the generated (smooth)
+    # lines are cut within the tolerance: an ok path
+    assert dist.max() <= CONFIG.design_tolerance_mm + 0.05
+    assert result.summary["deviation_max_mm"] <= CONFIG.design_tolerance_mm
+    assert result.summary["deviation_p95_mm"] <= 0.06  # 1 mm scallops, 0.5 mm chords
+    assert result.status == "ok" and result.reasons == ()
 
 
 @pytest.mark.parametrize("scan", ["iosseg_010_lower", "iosseg_064_upper"])

@@ -1,0 +1,516 @@
+"""From the trim line as designed (the points a factory sends) to the loop the cutter follows.
+
+``fit_loop(surface, points, config)``:
+
+1. **Off the model**: a point farther than ``on_surface_tolerance_mm`` from the surface is an
+   outlier (a cut point must lie on the model).
+2. **Stray points, by statistics**: each remaining point is predicted from its neighbours three
+   ways — the chord of its two neighbours, the ray continuing the two points before it, the
+   ray continuing the two after it — and its residual is the smallest of the three. A smooth
+   stretch, the flank of a scallop and the tip of a V-shaped scallop each have one predictor
+   that passes through the point (the tip lies on the continuation of either flank), so a
+   genuine scallop leaves a residual of the order of the export noise; a lone point that left
+   the line has none. The noise scale is read from the data (1.4826 × the median residual,
+   MAD); a point is dropped when its residual is a local peak beyond ``outlier_mad_factor``
+   times that scale and beyond ``outlier_floor_mm`` (0.5 mm: a point that close to its
+   neighbours' prediction may be the design, and following it costs at most that much).
+   Repeated, so a dropped point's neighbours are judged again.
+3. **Gaps**: a step longer than ``gap_mm`` between consecutive kept points is a missing
+   stretch. Up to ``max_bridge_fraction`` of the loop is bridged by a cubic Hermite curve that
+   meets both ends with the line's own tangents, put on the surface; the bridged points are
+   marked. A larger gap is a line open at the scan border: refused with one line.
+4. **Corners kept, noise removed**: corners (turn above ``corner_angle_deg`` over
+   ``corner_scale_mm`` either side: scallop tips, cusps) are found and pinned; the stretches
+   between them are smoothed by a Gaussian as wide as the noise read from the line asks,
+   put back on the surface, and resampled at ``spacing_mm`` or closer so every corner is a
+   loop point. The cutter centre follows the line; the controller's corner zone rounds what
+   the robot cannot turn sharply (within its zone radius).
+5. **Where the line turns tighter than the cutter allows**: with a lateral offset y of the
+   tool centre from the line (the cutter's side on the line), a stretch whose radius of
+   curvature is below |y| has no offset curve the tool centre can follow; there the line is
+   rounded (curvature-limited smoothing, only at those points) until its radius is |y|, and
+   the tool centre follows that envelope.
+6. **Deviation from the design**: for every designed point (outliers excluded), the distance
+   to the loop; for every loop point the distance to the designed line (bridged stretches
+   have none). Reported as max, p95 and the spots beyond the tolerance.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+from scipy.spatial import cKDTree
+
+from aligner_engine.errors import AlignerInputError
+from aligner_engine.toolpath.smoothing import closed_arc_length, resample_closed
+
+
+class _Projects(Protocol):
+    def project(self, points: np.ndarray) -> Any: ...
+
+
+@dataclass(frozen=True)
+class DesignConfig:
+    """Tunables of ``fit_loop`` (see the module docstring for what each step does).
+
+    spacing_mm : step of the loop between corners (0.5 mm).
+    on_surface_tolerance_mm : a point farther than this from the model is off the model.
+    max_outlier_fraction : more outliers than this share and the line is not usable.
+    outlier_mad_factor / outlier_floor_mm / outlier_passes : the stray-point test.
+    gap_mm : a step longer than this between kept points is a missing stretch (factory exports
+        space points up to ~5.5 mm apart on straight stretches).
+    max_bridge_fraction : the largest share of the loop that may be bridged (default 25 %).
+    corner_angle_deg / corner_scale_mm : what counts as a corner to keep.
+    curve_smoothing_sigma_mm / smoothing_per_noise : Gaussian (arc length) against export
+        jitter, between corners: ``smoothing_per_noise`` × the noise read from the line, at
+        least 0.1 mm, at most ``curve_smoothing_sigma_mm`` (a clean line is barely touched).
+    min_turn_radius_mm : tightest radius the tool centre may follow; None: |lateral offset|.
+    """
+
+    spacing_mm: float = 0.5
+    on_surface_tolerance_mm: float = 0.5
+    max_outlier_fraction: float = 0.1
+    outlier_mad_factor: float = 8.0
+    outlier_floor_mm: float = 0.5
+    outlier_passes: int = 6
+    gap_mm: float = 6.0
+    max_bridge_fraction: float = 0.25
+    corner_angle_deg: float = 40.0
+    corner_scale_mm: float = 1.0
+    curve_smoothing_sigma_mm: float = 0.3
+    smoothing_per_noise: float = 3.0
+    min_turn_radius_mm: float | None = None
+
+
+@dataclass(frozen=True)
+class Gap:
+    """A bridged missing stretch: between input points ``after`` and ``before`` (indices of
+    the sent curve), straight distance ``chord_mm``, bridge length ``length_mm``."""
+
+    after: int
+    before: int
+    chord_mm: float
+    length_mm: float
+
+
+@dataclass(frozen=True)
+class LoopFit:
+    """The loop and how it relates to the design.
+
+    loop : (n, 3) float64 on the surface. loop_bridged : (n,) bool, on a bridge.
+    loop_deviation_mm : (n,) distance of each loop point to the designed line (NaN on bridges).
+    loop_source : (n,) int, nearest designed point (input index) of each loop point.
+    design_deviation_mm : (m,) per sent point, distance to the loop (NaN for outliers).
+    off_surface : (m,) bool; stray : (m,) bool (the outliers, by cause).
+    input_distance_mm : (m,) distance of each sent point to the surface.
+    gaps : the bridged stretches. noise_mm : robust noise scale of the sent line.
+    min_turn_radius_mm : the radius limit applied (0: none). n_corners : corners kept.
+    """
+
+    loop: np.ndarray
+    loop_bridged: np.ndarray
+    loop_deviation_mm: np.ndarray
+    loop_source: np.ndarray
+    design_deviation_mm: np.ndarray
+    off_surface: np.ndarray
+    stray: np.ndarray
+    input_distance_mm: np.ndarray
+    gaps: tuple[Gap, ...]
+    noise_mm: float
+    min_turn_radius_mm: float
+    n_corners: int
+
+    @property
+    def outliers(self) -> np.ndarray:
+        return np.asarray(self.off_surface | self.stray)
+
+    @property
+    def bridged_length_mm(self) -> float:
+        return float(sum(g.length_mm for g in self.gaps))
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.asarray(v / np.maximum(n, 1e-12))
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
+    return np.asarray(np.linalg.norm(p - (a + np.clip(t, 0.0, 1.0)[:, None] * ab), axis=1))
+
+
+def _ray_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of p from the ray that starts at b and continues the step a -> b for two more
+    such steps or 1 mm, whichever is longer (a line goes on about as it came, and a scallop
+    tip lies within a step or so of the last point of its flank)."""
+    d = b - a
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-12)
+    t = np.einsum("ij,ij->i", p - b, d) / dd
+    reach = np.maximum(2.0, 1.0 / np.sqrt(dd))
+    return np.asarray(np.linalg.norm(p - (b + np.clip(t, 0.0, reach)[:, None] * d), axis=1))
+
+
+def line_residuals(points: np.ndarray) -> np.ndarray:
+    """(n,) smallest distance of each point of a closed polyline (n, 3) from its three
+    neighbour predictions: the chord of its neighbours, the ray continuing the two points
+    before it, the ray continuing the two after it."""
+    prev1, prev2 = np.roll(points, 1, axis=0), np.roll(points, 2, axis=0)
+    next1, next2 = np.roll(points, -1, axis=0), np.roll(points, -2, axis=0)
+    chord = _segment_distance(points, prev1, next1)
+    left = _ray_distance(points, prev2, prev1)
+    right = _ray_distance(points, next2, next1)
+    return np.asarray(np.minimum(chord, np.minimum(left, right)))
+
+
+def _residuals_against(points: np.ndarray, at: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """Residual (k,) of each point ``at`` (indices) against its nearest kept neighbours (two
+    before, two after, cyclically; ``kept`` sorted indices, not containing ``at``)."""
+    pos = np.searchsorted(kept, at)
+    m = len(kept)
+    prev1, prev2 = kept[(pos - 1) % m], kept[(pos - 2) % m]
+    next1, next2 = kept[pos % m], kept[(pos + 1) % m]
+    p = points[at]
+    chord = _segment_distance(p, points[prev1], points[next1])
+    left = _ray_distance(p, points[prev2], points[prev1])
+    right = _ray_distance(p, points[next2], points[next1])
+    return np.asarray(np.minimum(chord, np.minimum(left, right)))
+
+
+def _stray_points(points: np.ndarray, cfg: DesignConfig) -> tuple[np.ndarray, float]:
+    """(n,) bool stray points of the closed polyline and the noise scale (mm) read from it.
+
+    Each pass drops every point beyond the limit, then gives back those that sit on the line
+    of the points kept (a good point next to an outlier looks bad only through it)."""
+    keep = np.ones(len(points), bool)
+    noise = 1.4826 * float(np.median(line_residuals(points)))
+    limit = max(cfg.outlier_floor_mm, cfg.outlier_mad_factor * noise)
+    for _ in range(cfg.outlier_passes):
+        idx = np.flatnonzero(keep)
+        if len(idx) < 8:
+            break
+        bad = line_residuals(points[idx]) > limit
+        if not bad.any():
+            break
+        keep[idx[bad]] = False
+        for _ in range(3):
+            dropped, kept = np.flatnonzero(~keep), np.flatnonzero(keep)
+            back = dropped[_residuals_against(points, dropped, kept) <= limit]
+            if len(back) == 0:
+                break
+            keep[back] = True
+    return ~keep, noise
+
+
+def _tangent_at(points: np.ndarray, i: int, direction: int, reach_mm: float = 2.0) -> np.ndarray:
+    """Unit tangent of the closed polyline at point i, from the points up to reach_mm before
+    it (direction -1: the line arriving at i) or after it (+1: the line leaving i)."""
+    n = len(points)
+    j, length = i, 0.0
+    for _ in range(n - 1):
+        nxt = (j + direction) % n
+        length += float(np.linalg.norm(points[nxt] - points[j]))
+        j = nxt
+        if length >= reach_mm:
+            break
+    t = points[i] - points[j] if direction < 0 else points[j] - points[i]
+    return _unit(t)
+
+
+def _bridge(
+    surface: _Projects, a: np.ndarray, ta: np.ndarray, b: np.ndarray, tb: np.ndarray, step: float
+) -> np.ndarray:
+    """Interior points (k, 3) of a smooth bridge on the surface from a to b, leaving a along ta
+    and arriving at b along tb (cubic Hermite, tangent length = chord), projected on the
+    surface, then relaxed on it once to take out the projection's kinks."""
+    chord = float(np.linalg.norm(b - a))
+    k = max(int(np.ceil(1.3 * chord / step)), 2)
+    t = np.linspace(0.0, 1.0, k + 2)[1:-1, None]
+    h00, h10 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t
+    h01, h11 = -2 * t**3 + 3 * t**2, t**3 - t**2
+    curve = h00 * a + h10 * chord * ta + h01 * b + h11 * chord * tb
+    pts = surface.project(curve).points
+    for _ in range(2):
+        full = np.vstack([a, pts, b])
+        relaxed = 0.5 * full[1:-1] + 0.25 * (full[:-2] + full[2:])
+        pts = surface.project(relaxed).points
+    return np.asarray(pts)
+
+
+def _corners(dense: np.ndarray, step: float, cfg: DesignConfig) -> np.ndarray:
+    """Indices of corner points of the closed, evenly spaced (step mm) polyline dense."""
+    w = max(1, round(cfg.corner_scale_mm / step))
+    a = dense - np.roll(dense, w, axis=0)
+    b = np.roll(dense, -w, axis=0) - dense
+    cos = np.einsum("ij,ij->i", _unit(a), _unit(b))
+    turn = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    cand = turn > cfg.corner_angle_deg
+    if not cand.any():
+        return np.zeros(0, np.int64)
+    from scipy.ndimage import maximum_filter1d
+
+    peak = cand & (turn >= maximum_filter1d(turn, size=2 * w + 1, mode="wrap"))
+    idx = np.flatnonzero(peak)
+    # one corner per plateau
+    if len(idx) > 1:
+        keep = np.r_[True, np.diff(idx) > w]
+        idx = idx[keep]
+    return idx
+
+
+def _smooth_piece(piece: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian smoothing of an open piece (k, 3) with both ends held (point-symmetric
+    extension at the ends keeps them and any straight run in place)."""
+    k = len(piece)
+    if k < 3 or sigma <= 0:
+        return piece.copy()
+    w = min(k - 1, int(np.ceil(4 * sigma)))
+    head = 2 * piece[0] - piece[w:0:-1]
+    tail = 2 * piece[-1] - piece[-2 : -w - 2 : -1]
+    ext = np.vstack([head, piece, tail])
+    out = gaussian_filter1d(ext, sigma, axis=0, mode="nearest")[w : w + k]
+    out[0], out[-1] = piece[0], piece[-1]
+    return np.asarray(out)
+
+
+def _resample_pieces(
+    dense: np.ndarray, flags: np.ndarray, corners: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (n, 3) along the closed polyline ``dense`` with every corner (indices) among them
+    and, between corners, even steps of about ``spacing`` (arc length; the planner's axis
+    smoothing counts in steps, so they stay close to even); and the flag of the nearest dense
+    point of each."""
+    s = closed_arc_length(dense)
+    total = s[-1]
+    marks = np.sort(corners) if len(corners) else np.array([0])
+    targets: list[np.ndarray] = []
+    for j, c in enumerate(marks):
+        start = s[c]
+        end = s[marks[j + 1]] if j + 1 < len(marks) else s[marks[0]] + total
+        k = max(1, round((end - start) / spacing))
+        targets.append(start + (end - start) * np.arange(k) / k)
+    t = np.concatenate(targets) % total
+    closed = np.vstack([dense, dense[:1]])
+    pts = np.column_stack([np.interp(t, s, closed[:, d]) for d in range(3)])
+    near = np.clip(np.searchsorted(s, t), 0, len(dense) - 1)
+    return pts, flags[near]
+
+
+def _limit_curvature(
+    surface: _Projects, loop: np.ndarray, radius: float, fixed: np.ndarray, rounds: int = 200
+) -> np.ndarray:
+    """Round the closed loop (n, 3) where its radius of curvature is below ``radius``: only
+    those points (and their neighbours) move, a Laplacian step at a time, back on the surface
+    after each step. ``fixed`` (n,) bool points are not moved (bridge ends)."""
+    pts = loop.copy()
+    for _ in range(rounds):
+        prev, nxt = np.roll(pts, 1, axis=0), np.roll(pts, -1, axis=0)
+        a, b = pts - prev, nxt - pts
+        la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+        cos = np.einsum("ij,ij->i", a, b) / np.maximum(la * lb, 1e-12)
+        turn = np.arccos(np.clip(cos, -1.0, 1.0))
+        kappa = 2 * np.sin(turn / 2) / np.maximum(np.linalg.norm(nxt - prev, axis=1), 1e-12)
+        tight = (kappa * radius > 1.0 + 1e-3) & ~fixed
+        if not tight.any():
+            break
+        move = tight | np.roll(tight, 1) | np.roll(tight, -1)
+        move &= ~fixed
+        target = 0.5 * pts + 0.25 * (prev + nxt)
+        pts[move] = surface.project(target[move]).points
+    return pts
+
+
+def fit_loop(
+    surface: _Projects,
+    points: np.ndarray,
+    config: DesignConfig = DesignConfig(),
+    lateral_offset_mm: float = 0.0,
+) -> LoopFit:
+    """Fit the loop the cutter follows to the designed line ``points`` (m, 3) on the model.
+
+    Raises AlignerInputError (prefixed ``curve``) when the line is not on the model, has more
+    outliers than the allowed share, or is open by more than the share that may be bridged.
+    """
+    m = len(points)
+    proj = surface.project(points)
+    off = np.asarray(proj.distance > config.on_surface_tolerance_mm)
+    if off.mean() > config.max_outlier_fraction:
+        worst = int(np.argmax(proj.distance))
+        raise AlignerInputError(
+            "curve",
+            f"not on the model: {int(off.sum())} of {m} points are more than "
+            f"{config.on_surface_tolerance_mm} mm from the surface (point {worst} is "
+            f"{proj.distance[worst]:.2f} mm away)",
+        )
+    on_idx = np.flatnonzero(~off)
+    stray_on, noise = _stray_points(points[on_idx], config)
+    stray = np.zeros(m, bool)
+    stray[on_idx[stray_on]] = True
+    dropped = int(off.sum() + stray.sum())
+    if dropped > config.max_outlier_fraction * m:
+        raise AlignerInputError(
+            "curve",
+            f"{dropped} of {m} points are off the model ({int(off.sum())}) or stray from the "
+            f"line ({int(stray.sum())}): more than {config.max_outlier_fraction:.0%}, not a "
+            "usable trim line",
+        )
+    kept_idx = np.flatnonzero(~(off | stray))
+    kept = points[kept_idx]
+
+    # Gaps: bridged on the surface up to the allowed share of the loop.
+    seg = np.linalg.norm(np.roll(kept, -1, axis=0) - kept, axis=1)
+    gap_at = np.flatnonzero(seg > config.gap_mm)
+    total = float(seg.sum())
+    pieces: list[np.ndarray] = []
+    flags: list[np.ndarray] = []
+    gaps: list[Gap] = []
+    if len(gap_at):
+        share = seg[gap_at].sum() / total
+        if share > config.max_bridge_fraction:
+            i = int(gap_at[np.argmax(seg[gap_at])])
+            j = (i + 1) % len(kept)
+            raise AlignerInputError(
+                "curve",
+                f"open: gap of {seg[i]:.1f} mm between points {kept_idx[i]} and {kept_idx[j]}"
+                f" ({share:.0%} of the loop missing, at most {config.max_bridge_fraction:.0%}"
+                " is bridged): not a closed trim line",
+            )
+    start = 0
+    for i in gap_at:
+        pieces.append(kept[start : i + 1])
+        flags.append(np.zeros(i + 1 - start, bool))
+        j = (i + 1) % len(kept)
+        ta, tb = _tangent_at(kept, int(i), -1), _tangent_at(kept, j, +1)
+        bridge = _bridge(surface, kept[i], ta, kept[j], tb, 0.25)
+        span = np.vstack([kept[i], bridge, kept[j]])
+        length = float(np.linalg.norm(np.diff(span, axis=0), axis=1).sum())
+        gaps.append(Gap(int(kept_idx[i]), int(kept_idx[j]), float(seg[i]), length))
+        pieces.append(bridge)
+        flags.append(np.ones(len(bridge), bool))
+        start = i + 1
+    if start < len(kept):
+        pieces.append(kept[start:])
+        flags.append(np.zeros(len(kept) - start, bool))
+    design = np.vstack(pieces)
+    design_bridged = np.concatenate(flags)
+
+    # Dense even resampling (corner search, smoothing), corners pinned, back on the surface.
+    step = 0.1
+    dense = resample_closed(design, step)
+    step = closed_arc_length(dense)[-1] / len(dense)
+    near = cKDTree(design).query(dense)[1]
+    dense_bridged = design_bridged[near]
+    corners = _corners(dense, step, config)
+    # bridge ends are kept too, so a bridge never smooths into the designed line
+    ends = np.flatnonzero(dense_bridged != np.roll(dense_bridged, 1))
+    pins = np.unique(np.concatenate([corners, ends])).astype(np.int64)
+    sigma_mm = min(config.curve_smoothing_sigma_mm, max(0.1, config.smoothing_per_noise * noise))
+    sigma = sigma_mm / step
+    if len(pins) == 0:
+        smooth = gaussian_filter1d(dense, sigma, axis=0, mode="wrap")
+    else:
+        smooth = dense.copy()
+        rolled = np.roll(np.arange(len(dense)), -int(pins[0]))
+        local = (pins - pins[0]) % len(dense)
+        bounds = np.r_[local, len(dense)]
+        for a, b in itertools.pairwise(bounds):
+            idx = rolled[np.arange(a, b + 1) % len(dense)]
+            smooth[idx] = _smooth_piece(dense[idx], sigma)
+    smooth = np.asarray(surface.project(smooth).points)
+    loop, loop_bridged = _resample_pieces(smooth, dense_bridged, pins, config.spacing_mm)
+    radius = (
+        config.min_turn_radius_mm
+        if config.min_turn_radius_mm is not None
+        else abs(lateral_offset_mm)
+    )
+    if radius > 0:
+        fixed = loop_bridged != np.roll(loop_bridged, 1)
+        loop = _limit_curvature(surface, loop, radius, fixed)
+
+    # Deviation, both ways.
+    design_dev = np.full(m, np.nan)
+    design_dev[kept_idx] = _distance_to_closed(kept, resample_closed(loop, 0.05))
+    real = ~design_bridged
+    ref = _dense_polyline_without(design, real, 0.02)
+    loop_dev = np.asarray(cKDTree(ref).query(loop)[0])
+    loop_dev[loop_bridged] = np.nan
+    src_tree = cKDTree(kept)
+    loop_source = kept_idx[src_tree.query(loop)[1]]
+    return LoopFit(
+        loop=loop,
+        loop_bridged=loop_bridged,
+        loop_deviation_mm=loop_dev,
+        loop_source=loop_source,
+        design_deviation_mm=design_dev,
+        off_surface=off,
+        stray=stray,
+        input_distance_mm=np.asarray(proj.distance),
+        gaps=tuple(gaps),
+        noise_mm=noise,
+        min_turn_radius_mm=float(radius),
+        n_corners=len(corners),
+    )
+
+
+def _distance_to_closed(query: np.ndarray, dense: np.ndarray) -> np.ndarray:
+    """Exact distance (k,) of query points to the closed polyline ``dense`` (n, 3) whose
+    vertices are close together: the nearest vertex, then its two segments."""
+    j = cKDTree(dense).query(query)[1]
+    prev, nxt = dense[(j - 1) % len(dense)], dense[(j + 1) % len(dense)]
+    return np.asarray(
+        np.minimum(
+            _segment_distance(query, prev, dense[j]), _segment_distance(query, dense[j], nxt)
+        )
+    )
+
+
+def _dense_polyline_without(points: np.ndarray, real: np.ndarray, step: float) -> np.ndarray:
+    """Dense samples (k, 3) of the closed polyline's segments whose both ends are real."""
+    a, b = points, np.roll(points, -1, axis=0)
+    ok = real & np.roll(real, -1)
+    a, b = a[ok], b[ok]
+    length = np.linalg.norm(b - a, axis=1)
+    counts = np.maximum(1, np.ceil(length / step).astype(np.int64))
+    seg = np.repeat(np.arange(len(a)), counts)
+    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    t = (offsets / counts[seg])[:, None]
+    return np.asarray(a[seg] + t * (b[seg] - a[seg]))
+
+
+def deviation_report(fit: LoopFit, points: np.ndarray, tolerance_mm: float) -> dict[str, Any]:
+    """Summary numbers of the deviation of the loop from the design: max, p95, where (the
+    worst point and the runs of points beyond the tolerance, worst first, at most 20)."""
+    dev = fit.design_deviation_mm
+    valid = np.isfinite(dev)
+    worst = int(np.nanargmax(dev))
+    over = valid & (dev > tolerance_mm)
+    spots: list[dict[str, Any]] = []
+    idx = np.flatnonzero(over)
+    if len(idx):
+        runs = np.split(idx, np.flatnonzero(np.diff(idx) > 1) + 1)
+        for run in runs:
+            k = int(run[np.argmax(dev[run])])
+            spots.append(
+                {
+                    "first_index": int(run[0]),
+                    "last_index": int(run[-1]),
+                    "worst_index": k,
+                    "deviation_mm": round(float(dev[k]), 4),
+                    "position_mm": [round(float(v), 3) for v in points[k]],
+                }
+            )
+        spots.sort(key=lambda s: -s["deviation_mm"])
+    return {
+        "deviation_max_mm": float(dev[worst]),
+        "deviation_p95_mm": float(np.percentile(dev[valid], 95)),
+        "deviation_mean_mm": float(dev[valid].mean()),
+        "deviation_worst_index": worst,
+        "deviation_worst_position_mm": [round(float(v), 3) for v in points[worst]],
+        "deviation_tolerance_mm": tolerance_mm,
+        "n_points_beyond_tolerance": int(over.sum()),
+        "deviation_spots": spots[:20],
+    }
