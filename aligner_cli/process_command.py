@@ -32,8 +32,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         description="Registration, tool path and RAPID post in one run. Exit 0 ok, "
         "3 needs_review, 4 failed (registration or path), 2 bad input.",
     )
-    parser.add_argument("model", type=Path, help="model: STL, PLY, OBJ, PCD or XYZ (mm)")
-    parser.add_argument("curve", type=Path, help="trim line: CSV/TXT/XYZ, JSON or PLY (mm)")
+    parser.add_argument("model", type=Path, help="model: STL, PLY, OBJ, PCD, XYZ or 3MF (mm)")
+    parser.add_argument(
+        "curve",
+        type=Path,
+        help="trim line: CSV/TXT/XYZ/PTS, JSON, PLY or OBJ polyline (mm); x,y,z,nx,ny,nz rows "
+        "give a tool direction per point",
+    )
     parser.add_argument(
         "--cell",
         type=Path,
@@ -62,14 +67,25 @@ def cmd_process(args: argparse.Namespace) -> int:
     from aligner_engine.cell import CellProfile, load_cell_profile
     from aligner_engine.config import RegistrationConfig
     from aligner_engine.errors import AlignerError, AlignerInputError, PathPlanningError
-    from aligner_engine.io import read_curve, read_model, sha256_file, write_bytes, write_json
-    from aligner_engine.pipeline import ProgramInfo, plan_and_post, registration_artifacts
+    from aligner_engine.io import (
+        read_curve_directions,
+        read_model,
+        sha256_file,
+        write_bytes,
+        write_json,
+    )
+    from aligner_engine.pipeline import (
+        ProgramInfo,
+        directions_on_model,
+        plan_and_post,
+        registration_artifacts,
+    )
     from aligner_engine.registration import register
 
     try:
         cell = load_cell_profile(args.cell) if args.cell is not None else CellProfile()
         model = read_model(args.model)
-        curve = read_curve(args.curve)
+        sent = read_curve_directions(args.curve)
         config = RegistrationConfig.from_dict({"method": args.method} if args.method else {})
     except AlignerInputError as exc:
         print(f"aligner: error: {exc}", file=sys.stderr)
@@ -82,7 +98,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     info = ProgramInfo(job_id, args.order_id, created_at, hashes, __version__)
 
     try:
-        result = register(model, curve, config)
+        result = register(model, sent.points, config)
     except AlignerInputError as exc:
         print(f"aligner: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -94,7 +110,14 @@ def cmd_process(args: argparse.Namespace) -> int:
         out["path"] = {"error": "registration failed: no program written"}
     else:
         try:
-            path = plan_and_post(model, result.registered_curve, cell, info, registration=result)
+            path = plan_and_post(
+                model,
+                result.registered_curve,
+                cell,
+                info,
+                registration=result,
+                directions=directions_on_model(sent.directions, result),
+            )
         except PathPlanningError as exc:
             print(f"aligner: path planning failed: {exc}", file=sys.stderr)
             out["path"] = {"error": str(exc), "uncleared_points": list(exc.points)}

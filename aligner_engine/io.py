@@ -1,7 +1,9 @@
 """All file input and output of the engine.
 
-Readers turn a model file (STL binary/ASCII, PLY mesh or cloud, OBJ, PCD, XYZ) or a curve file
-(CSV/TXT/XYZ, JSON, PLY) into arrays, and check them: every problem with an input raises
+Readers turn a model file (STL binary/ASCII, PLY mesh or cloud, OBJ, PCD, XYZ, 3MF) or a curve
+file (CSV/TXT/XYZ, PTS, JSON, PLY, OBJ polyline; optionally a tool direction per point) into
+arrays, and check them. Text with decimal commas (``38,22;16,19;2,46``) is read right or, when
+it cannot be told from comma-separated values, refused saying so: every problem with an input raises
 :class:`AlignerInputError` whose message is one line naming the file and the problem. Writers are
 atomic (temporary file, then ``os.replace``) so a crash never leaves a half-written output.
 """
@@ -25,8 +27,8 @@ import numpy as np
 
 from aligner_engine.errors import AlignerInputError
 
-MODEL_EXTENSIONS = (".stl", ".ply", ".obj", ".pcd", ".xyz")
-CURVE_EXTENSIONS = (".csv", ".txt", ".xyz", ".json", ".ply")
+MODEL_EXTENSIONS = (".stl", ".ply", ".obj", ".pcd", ".xyz", ".3mf")
+CURVE_EXTENSIONS = (".csv", ".txt", ".xyz", ".pts", ".json", ".ply", ".obj")
 
 
 @dataclass(frozen=True)
@@ -106,6 +108,15 @@ class DentalLabels:
     gum_tooth_boundary_edges: np.ndarray
     label_colors: dict[int, tuple[int, int, int]]
     source_file: str
+
+
+@dataclass(frozen=True)
+class Curve:
+    """A trim line as read: points (n, 3) float64 mm, in order; directions (n, 3) float64 unit
+    tool direction per point as the design gives it (``x,y,z,nx,ny,nz``), or None."""
+
+    points: np.ndarray
+    directions: np.ndarray | None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -295,7 +306,7 @@ def _decode_text(data: bytes, name: str) -> str:
         raise AlignerInputError(name, "not a text file (not UTF-8)") from None
 
 
-def _read_curve_json(data: bytes, name: str) -> np.ndarray:
+def _read_curve_json(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None]:
     try:
         obj = json.loads(_decode_text(data, name))
     except json.JSONDecodeError as exc:
@@ -307,12 +318,169 @@ def _read_curve_json(data: bytes, name: str) -> np.ndarray:
     except (TypeError, ValueError):
         raise AlignerInputError(name, '"points" must be a list of [x, y, z] numbers') from None
     if pts.size == 0:
-        return np.zeros((0, 3))
+        return np.zeros((0, 3)), None
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise AlignerInputError(
             name, f'"points" must be a list of [x, y, z]; got shape {pts.shape}'
         )
-    return pts
+    if "directions" not in obj:
+        return pts, None
+    try:
+        dirs = np.asarray(obj["directions"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AlignerInputError(name, '"directions" must be a list of [nx, ny, nz]') from None
+    if dirs.shape != pts.shape:
+        raise AlignerInputError(
+            name, f'"directions" has shape {dirs.shape}, "points" {pts.shape}: one per point'
+        )
+    return pts, dirs
+
+
+_DECIMAL_COMMA = re.compile(r"^[-+]?\d+,\d+(?:[eE][-+]?\d+)?$")
+_DATA_LINE = re.compile(r"^\s*[-+]?(?:\d|\.\d)")
+
+
+def _decimal_commas(text: str, name: str, columns: tuple[int, ...]) -> str:
+    """The text with decimal commas turned into points, when that is what it holds.
+
+    ``38,22;16,19;2,46`` and ``38,22 16,19 2,46`` (values separated by semicolons, spaces or
+    tabs, each with one comma between digits) are decimal commas. A file where most lines are
+    like that but some are not (decimal points, other separators) is refused. Lines of values
+    separated by commas only, with no decimal point anywhere, holding twice an expected count
+    of values (``38,22,16,19,2,46``), cannot be told from integer columns: refused too. Anything
+    else is returned unchanged. The first 2,000 data lines decide.
+    """
+    lines = [ln.split("#", 1)[0].strip() for ln in text.splitlines()]
+    data = [(k, ln) for k, ln in enumerate(lines) if ln and _DATA_LINE.match(ln)]
+    if not data or not any("," in ln for _, ln in data[:50]):
+        return text
+    sample = data[:2000]
+    is_comma = [
+        len(t) > 1 and all(_DECIMAL_COMMA.match(f) for f in t)
+        for t in ([f for f in re.split(r"[;\s]+", ln) if f] for _, ln in sample)
+    ]
+    if all(is_comma):
+        if any("." in ln for _, ln in data):
+            k = next(k for k, ln in data if "." in ln)
+            raise AlignerInputError(
+                name,
+                f"line {k + 1}: a decimal point in a file of decimal commas; cannot read the "
+                "numbers safely",
+            )
+        return "\n".join(ln.replace(",", ".") for ln in lines)
+    if sum(is_comma) > len(is_comma) / 2:
+        k = sample[is_comma.index(False)][0]
+        raise AlignerInputError(
+            name,
+            f"line {k + 1} does not use decimal commas like the lines around it; cannot read "
+            "the numbers safely",
+        )
+    first = sample[0][1]
+    if ";" in first or any(c.isspace() for c in first) or "." in text:
+        return text  # commas between values, decimal points: an ordinary CSV
+    widths = sorted({len(ln.split(",")) for _, ln in sample})
+    if any(w == 2 * c for w in widths for c in columns):
+        raise AlignerInputError(
+            name,
+            "values separated by commas and no decimal point: decimal commas "
+            f"({widths[0] // 2} values) or {widths[0]} integer columns? Cannot tell; separate "
+            "the values by ';' or spaces, or use decimal points",
+        )
+    return text
+
+
+def _read_pts(text: str, name: str) -> np.ndarray:
+    """A ``.pts`` curve: one point per line (x y z, or x y z nx ny nz), optionally after header
+    lines (text, ``{``) and a count line (one integer), which must match the points read."""
+    lines = text.splitlines()
+    declared = None
+    body_start = 0
+    for k, raw in enumerate(lines):
+        line = raw.split("#", 1)[0].strip()
+        if not line or line in ("{", "}") or not _DATA_LINE.match(line):
+            if line and not _DATA_LINE.match(line) and any(ch.isdigit() for ch in line):
+                found = re.findall(r"\d+", line)
+                if "point" in line.lower() and len(found) == 1:
+                    declared = int(found[0])  # e.g. "n_points: 826"
+            body_start = k + 1
+            continue
+        fields = [f for f in _SPLIT.split(line) if f]
+        if len(fields) == 1 and fields[0].isdigit():
+            declared = int(fields[0])
+            body_start = k + 1
+        break
+    body = "\n".join(ln for ln in lines[body_start:] if ln.strip() not in ("{", "}"))
+    table = _parse_text_table(_decimal_commas(body, name, (3, 6)), name, (3, 6))
+    if declared is not None and declared != len(table):
+        raise AlignerInputError(
+            name, f"the count line declares {declared} points, the file holds {len(table)}"
+        )
+    return table
+
+
+def _read_obj_polyline(text: str, name: str) -> np.ndarray:
+    """An OBJ polyline: ``v x y z`` vertices and ``l i j ...`` line records (1-based, negative
+    = relative), chained into one polyline in record order; the points (n, 3) in that order.
+    Without ``l`` records the vertices are taken in file order."""
+    verts: list[list[float]] = []
+    chain: list[int] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        parts = raw.split("#", 1)[0].split()
+        if not parts:
+            continue
+        if parts[0] == "v":
+            try:
+                verts.append([float(v) for v in parts[1:4]])
+            except ValueError:
+                raise AlignerInputError(
+                    name, f"line {lineno}: bad vertex '{raw.strip()}'"
+                ) from None
+            if len(verts[-1]) != 3:
+                raise AlignerInputError(name, f"line {lineno}: a vertex needs x y z")
+        elif parts[0] == "l":
+            try:
+                ids = [int(v.split("/")[0]) for v in parts[1:]]
+            except ValueError:
+                raise AlignerInputError(
+                    name, f"line {lineno}: bad line record '{raw.strip()}'"
+                ) from None
+            ids = [i - 1 if i > 0 else len(verts) + i for i in ids]
+            if any(not 0 <= i < len(verts) for i in ids):
+                raise AlignerInputError(
+                    name, f"line {lineno}: refers to a vertex that does not exist"
+                )
+            if chain and ids and ids[0] != chain[-1]:
+                raise AlignerInputError(
+                    name,
+                    f"line {lineno}: the line records are not one polyline (this one starts at "
+                    f"vertex {ids[0] + 1}, the previous one ended at {chain[-1] + 1})",
+                )
+            chain += ids[1:] if chain else ids
+        elif parts[0] == "f":
+            raise AlignerInputError(name, "has faces: a mesh, not a trim line (OBJ 'l' records)")
+    if not verts:
+        return np.zeros((0, 3))
+    pts = np.asarray(verts, dtype=np.float64)
+    return pts[chain] if chain else pts
+
+
+def _read_3mf(data: bytes, name: str) -> tuple[np.ndarray, None, np.ndarray]:
+    """A 3MF model (zip + XML): trimesh's reader, every object merged into one mesh in the
+    build's placement."""
+    import trimesh
+
+    loaded = _parse_with(
+        name, "3MF file", lambda: trimesh.load(io.BytesIO(data), file_type="3mf", process=False)
+    )
+    if isinstance(loaded, trimesh.Scene):
+        if not loaded.geometry:
+            raise AlignerInputError(name, "the 3MF file holds no mesh")
+        loaded = _parse_with(name, "3MF file", loaded.to_geometry)
+    faces = getattr(loaded, "faces", None)
+    if faces is None or len(faces) == 0:
+        raise AlignerInputError(name, "the 3MF file holds no triangles")
+    vertices = getattr(loaded, "vertices", np.zeros((0, 3)))
+    return np.asarray(vertices, np.float64), None, np.asarray(faces, np.int64)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -724,8 +892,11 @@ def read_model(
         points, normals, triangles = _read_obj(data, name)
     elif ext == ".pcd":
         points, normals, triangles = _read_pcd(data, name, p)
+    elif ext == ".3mf":
+        points, normals, triangles = _read_3mf(data, name)
     else:
-        table = _parse_text_table(_decode_text(data, name), name, (3, 6))
+        text = _decimal_commas(_decode_text(data, name), name, (3, 6))
+        table = _parse_text_table(text, name, (3, 6))
         points, normals, triangles = (
             table[:, :3],
             (table[:, 3:6] if table.shape[1] == 6 else None),
@@ -754,25 +925,56 @@ def read_model(
 
 
 def read_curve(path: str | Path, limits: InputLimits = InputLimits()) -> np.ndarray:
-    """Read and check a trim line: an ordered closed polyline, (n, 3) float64 in millimetres.
+    """Read and check a trim line: an ordered closed polyline, (n, 3) float64 in millimetres
+    (any tool directions in the file are checked and left out; see read_curve_directions)."""
+    return read_curve_directions(path, limits).points
 
-    A repeated first point at the end (explicitly closed polyline) is dropped.
+
+def read_curve_directions(path: str | Path, limits: InputLimits = InputLimits()) -> Curve:
+    """Read and check a trim line with its tool direction per point when the file has one
+    (text ``x,y,z,nx,ny,nz``; JSON ``"directions"``; PLY ``nx ny nz``).
+
+    A repeated first point at the end (explicitly closed polyline) is dropped. A direction row
+    of zeros means none for that point; non-finite directions are refused.
     """
     p = _check_file(path, limits, CURVE_EXTENSIONS, "curve")
     name = p.name
     data = _read_bytes(p)
     ext = p.suffix.lower()
+    directions: np.ndarray | None = None
     if ext == ".json":
-        points = _read_curve_json(data, name)
+        points, directions = _read_curve_json(data, name)
     elif ext == ".ply":
-        points = _read_ply(data, name)[0]
+        points, directions, _ = _read_ply(data, name)
+    elif ext == ".obj":
+        points = _read_obj_polyline(_decode_text(data, name), name)
     else:
-        points = _parse_text_table(_decode_text(data, name), name, (3,))
+        text = _decode_text(data, name)
+        if ext == ".pts":
+            table = _read_pts(text, name)
+        else:
+            table = _parse_text_table(_decimal_commas(text, name, (3, 6)), name, (3, 6))
+        points = table[:, :3]
+        directions = table[:, 3:6] if table.shape[1] == 6 else None
     if len(points) > 2 and np.array_equal(points[0], points[-1]) and np.ptp(points, axis=0).any():
         points = points[:-1]
+        directions = directions[:-1] if directions is not None else None
     _check_points(points, name, "curve", limits.min_curve_points, limits)
     _check_curve_shape(points, name, limits)
-    return np.ascontiguousarray(points, dtype=np.float64)
+    if directions is not None:
+        directions = _check_directions(directions, name)
+    return Curve(np.ascontiguousarray(points, dtype=np.float64), directions)
+
+
+def _check_directions(directions: np.ndarray, name: str) -> np.ndarray:
+    d = np.asarray(directions, dtype=np.float64)
+    if not np.isfinite(d).all():
+        first = int(np.flatnonzero(~np.isfinite(d).all(axis=1))[0])
+        raise AlignerInputError(name, f"tool direction of point {first + 1} is NaN or infinite")
+    norm = np.linalg.norm(d, axis=1)
+    if (norm == 0).all():
+        raise AlignerInputError(name, "every tool direction is zero")
+    return np.asarray(d / np.where(norm > 0, norm, 1.0)[:, None])
 
 
 def read_text(

@@ -40,6 +40,7 @@ __all__ = [
     "PathResult",
     "PathStatus",
     "ProgramInfo",
+    "directions_on_model",
     "plan_and_post",
     "registration_artifacts",
 ]
@@ -227,6 +228,18 @@ def _path_tables(toolpath: ToolPath) -> tuple[bytes, dict[str, Any]]:
             }
         )
     return ("\n".join(rows) + "\n").encode("ascii"), {"targets": targets}
+
+
+def directions_on_model(
+    directions: np.ndarray | None, registration: RegistrationResult
+) -> np.ndarray | None:
+    """The design's tool directions (n, 3) (curve frame, one per input point, or None) turned
+    into the model frame by the registration's rotation, row for row with its
+    ``registered_curve``."""
+    if directions is None:
+        return None
+    R = np.asarray(registration.T_model_curve, dtype=np.float64)[:3, :3]
+    return np.asarray(np.asarray(directions, dtype=np.float64) @ R.T)
 
 
 def design_verdict(

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -83,20 +84,20 @@ def _broken_closed(points: np.ndarray, keep: np.ndarray, gap_mm: float) -> np.nd
     return np.asarray(out)
 
 
-def _draw_fit(ax: object, curve: np.ndarray, fit: LoopFit, tolerance_mm: float) -> object:
+def _draw_fit(ax: Any, curve: np.ndarray, fit: LoopFit, tolerance_mm: float) -> Any:
     """The design coloured by deviation, outliers as crosses, the bridged loop stretches."""
     keep = ~fit.outliers
     line = _broken_closed(curve, keep, _GAP_BREAK_MM)
-    ax.plot(line[:, 0], line[:, 1], line[:, 2], color="0.2", lw=0.6)  # type: ignore[attr-defined]
+    ax.plot(line[:, 0], line[:, 1], line[:, 2], color="0.2", lw=0.6)
     dev = fit.design_deviation_mm[keep]
     pts = curve[keep]
-    sc = ax.scatter(  # type: ignore[attr-defined]
+    sc = ax.scatter(
         pts[:, 0], pts[:, 1], pts[:, 2], c=dev, cmap=_DEVIATION_CMAP, vmin=0.0,
         vmax=2 * tolerance_mm, s=4, linewidths=0,
     )  # fmt: skip
     out = curve[fit.outliers]
     if len(out):
-        ax.scatter(out[:, 0], out[:, 1], out[:, 2], marker="x", c="k", s=18, lw=0.8)  # type: ignore[attr-defined]
+        ax.scatter(out[:, 0], out[:, 1], out[:, 2], marker="x", c="k", s=18, lw=0.8)
     return sc
 
 

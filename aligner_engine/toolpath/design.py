@@ -380,11 +380,11 @@ def fit_loop(
                 " is bridged): not a closed trim line",
             )
     start = 0
-    for i in gap_at:
+    for i in (int(g) for g in gap_at):
         pieces.append(kept[start : i + 1])
         flags.append(np.zeros(i + 1 - start, bool))
         j = (i + 1) % len(kept)
-        ta, tb = _tangent_at(kept, int(i), -1), _tangent_at(kept, j, +1)
+        ta, tb = _tangent_at(kept, i, -1), _tangent_at(kept, j, +1)
         bridge = _bridge(surface, kept[i], ta, kept[j], tb, 0.25)
         span = np.vstack([kept[i], bridge, kept[j]])
         length = float(np.linalg.norm(np.diff(span, axis=0), axis=1).sum())

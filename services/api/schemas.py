@@ -51,8 +51,8 @@ class JobSubmission(BaseModel):
         """The OpenAPI schema of the whole multipart body: these fields and the two files."""
         schema = cls.model_json_schema()
         files = {
-            "model": "dental model: .stl .ply .obj .pcd .xyz",
-            "curve": "trim line: .csv .txt .xyz .json .ply",
+            "model": "dental model: .stl .ply .obj .pcd .xyz .3mf",
+            "curve": "trim line: .csv .txt .xyz .pts .json .ply .obj (x,y,z[,nx,ny,nz])",
         }
         schema["properties"] = {
             **{

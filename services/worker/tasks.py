@@ -252,7 +252,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
     from aligner_engine import pipeline, registration
     from aligner_engine.cell import CellProfile, parse_cell_profile
     from aligner_engine.errors import AlignerError, AlignerInputError, PathPlanningError
-    from aligner_engine.io import read_model
+    from aligner_engine.io import read_curve_directions, read_model
 
     claim = _claim(ctx, task, job_id, "plan")
     if claim is None:
@@ -263,7 +263,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
                 job = jobs.require_job(session, job_id)
-                model_path, _ = _input_files(ctx, job, Path(tmp))
+                model_path, curve_path = _input_files(ctx, job, Path(tmp))
                 assert job.registration is not None, "planning without a registration"
                 registered = registration.RegistrationResult.from_dict(job.registration.result)
                 cell_row = cells_repo.get(session, job.cell) if job.cell else None
@@ -280,8 +280,16 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 else CellProfile()
             )
             model = read_model(model_path)
+            # the design's tool directions (if the curve file has them), row for row with the
+            # registered curve, turned into the model frame
+            sent = read_curve_directions(curve_path)
             path = pipeline.plan_and_post(
-                model, registered.registered_curve, cell, info, registration=registered
+                model,
+                registered.registered_curve,
+                cell,
+                info,
+                registration=registered,
+                directions=pipeline.directions_on_model(sent.directions, registered),
             )
         artifacts = [jobs.ArtifactData(a.name, a.media_type, a.data) for a in path.artifacts]
         with ctx.sessions() as session:

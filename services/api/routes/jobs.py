@@ -47,6 +47,8 @@ MEDIA_TYPES = {
     ".csv": "text/csv",
     ".txt": "text/plain",
     ".json": "application/json",
+    ".pts": "text/plain",
+    ".3mf": "model/3mf",
 }
 
 
