@@ -227,7 +227,31 @@ def _path_tables(toolpath: ToolPath) -> tuple[bytes, dict[str, Any]]:
                 "speed_mm_s": round(float(toolpath.speed_mm_s[k]), 3),
             }
         )
-    return ("\n".join(rows) + "\n").encode("ascii"), {"targets": targets}
+    return ("\n".join(rows) + "\n").encode("ascii"), {
+        "targets": targets,
+        "design": _design_table(toolpath),
+    }
+
+
+def _rounded(values: np.ndarray, digits: int) -> list[float | None]:
+    return [None if not np.isfinite(v) else round(float(v), digits) for v in values]
+
+
+def _design_table(toolpath: ToolPath) -> dict[str, Any]:
+    """Per point of the sent (registered) curve: its deviation from the cut (None for an
+    outlier) and whether it is an outlier; per loop point: position, deviation from the design
+    (None on a bridge) and whether it is bridged. What the 3D view colours."""
+    fit = toolpath.fit
+    return {
+        "tolerance_mm": toolpath.summary["deviation_tolerance_mm"],
+        "deviation_mm": _rounded(fit.design_deviation_mm, 4),
+        "outlier": [bool(v) for v in fit.outliers],
+        "loop": {
+            "positions_mm": [[round(float(v), 4) for v in p] for p in fit.loop],
+            "deviation_mm": _rounded(fit.loop_deviation_mm, 4),
+            "bridged": [bool(v) for v in fit.loop_bridged],
+        },
+    }
 
 
 def directions_on_model(

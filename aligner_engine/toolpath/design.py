@@ -188,18 +188,22 @@ def _stray_points(points: np.ndarray, cfg: DesignConfig) -> tuple[np.ndarray, fl
     of the points kept (a good point next to an outlier looks bad only through it)."""
     keep = np.ones(len(points), bool)
     noise = 1.4826 * float(np.median(line_residuals(points)))
-    limit = max(cfg.outlier_floor_mm, cfg.outlier_mad_factor * noise)
+    base = max(cfg.outlier_floor_mm, cfg.outlier_mad_factor * noise)
+    # Between sparse points the line is known less well: half of the longer step to a
+    # neighbour is allowed too (a 5 mm step between two points of a curved stretch).
+    step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
+    allowance = np.maximum(base, 0.5 * np.maximum(step, np.roll(step, 1)))
     for _ in range(cfg.outlier_passes):
         idx = np.flatnonzero(keep)
         if len(idx) < 8:
             break
-        bad = line_residuals(points[idx]) > limit
+        bad = line_residuals(points[idx]) > allowance[idx]
         if not bad.any():
             break
         keep[idx[bad]] = False
         for _ in range(3):
             dropped, kept = np.flatnonzero(~keep), np.flatnonzero(keep)
-            back = dropped[_residuals_against(points, dropped, kept) <= limit]
+            back = dropped[_residuals_against(points, dropped, kept) <= allowance[dropped]]
             if len(back) == 0:
                 break
             keep[back] = True

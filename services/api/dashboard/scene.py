@@ -1,5 +1,11 @@
 """The 3D view's data: the decimated model, the registered trim line and the tool axes.
 
+With the planner's fit to the design (``path.json`` ``design``), the trim line is drawn as
+segments between consecutive kept points coloured by their deviation from the cut (green
+within the tolerance, yellow at it, red at twice it), never across a dropped outlier or a
+missing stretch; the outliers come as separate dots and the bridged loop stretches as their
+own segments.
+
 Built from the job's artifacts on first request (the model file read with the engine's reader,
 decimated with Open3D), then kept in memory keyed by the hashes it came from. Arrays travel as
 base64 little-endian float32 / uint32, about a fifth of the size of JSON numbers.
@@ -125,6 +131,63 @@ def _axis_segments(pos: np.ndarray, axes: np.ndarray, cfg: SceneConfig) -> np.nd
     return np.stack([p, p + axes[::step] * cfg.axis_length_mm], axis=1).reshape(-1, 3)
 
 
+_GAP_MM = 6.0  # consecutive kept points farther apart: a missing stretch, not a segment
+
+
+def deviation_colours(deviation: np.ndarray, tolerance_mm: float) -> np.ndarray:
+    """RGB (n, 3) in 0..1: green at 0, yellow at the tolerance, red at twice it and beyond;
+    grey where there is no deviation (NaN)."""
+    t = np.clip(np.nan_to_num(deviation, nan=0.0) / max(tolerance_mm, 1e-9), 0.0, 2.0)
+    rgb = np.where(
+        (t <= 1.0)[:, None],
+        np.column_stack([t, np.full_like(t, 0.8), np.zeros_like(t)]),
+        np.column_stack([np.ones_like(t), 0.8 * (2.0 - t), np.zeros_like(t)]),
+    )
+    rgb[~np.isfinite(deviation)] = 0.6
+    return np.asarray(rgb)
+
+
+def design_overlay(data: Any, curve: np.ndarray) -> dict[str, Any] | None:
+    """Scene parts from path.json's ``design`` for the registered curve (n, 3), or None when
+    it has none (an older path) or it does not match the curve."""
+    design = data.get("design") if isinstance(data, dict) else None
+    if not isinstance(design, dict):
+        return None
+    try:
+        outlier = np.asarray(design["outlier"], dtype=bool)
+        deviation = np.asarray(
+            [np.nan if v is None else v for v in design["deviation_mm"]], dtype=np.float64
+        )
+        tolerance = float(design["tolerance_mm"])
+        loop = design["loop"]
+        loop_pos = np.asarray(loop["positions_mm"], dtype=np.float64).reshape(-1, 3)
+        bridged = np.asarray(loop["bridged"], dtype=bool)
+    except (KeyError, TypeError, ValueError):
+        return None
+    if len(outlier) != len(curve) or len(deviation) != len(curve) or len(bridged) != len(loop_pos):
+        return None
+    kept = np.flatnonzero(~outlier)
+    a, b = kept, np.roll(kept, -1)
+    joined = np.linalg.norm(curve[b] - curve[a], axis=1) <= _GAP_MM
+    pairs = np.stack([a[joined], b[joined]], axis=1).reshape(-1)
+    colours = deviation_colours(deviation, tolerance)
+    nb = np.flatnonzero(bridged & np.roll(bridged, -1))
+    bridge = np.stack([loop_pos[nb], loop_pos[(nb + 1) % len(loop_pos)]], axis=1).reshape(-1, 3)
+    over = np.isfinite(deviation) & (deviation > tolerance)
+    return {
+        "curve": {
+            "segments": _b64(curve[pairs], "<f4"),
+            "colors": _b64(colours[pairs], "<f4"),
+            "n_segments": len(pairs) // 2,
+            "tolerance_mm": tolerance,
+            "max_deviation_mm": float(np.nanmax(deviation)) if np.isfinite(deviation).any() else 0,
+            "n_beyond_tolerance": int(over.sum()),
+        },
+        "outliers": {"positions": _b64(curve[outlier], "<f4"), "n": int(outlier.sum())},
+        "bridges": {"positions": _b64(bridge, "<f4"), "n": len(nb)},
+    }
+
+
 class SceneError(Exception):
     """The job has no model the view can show (message shown in place of the view)."""
 
@@ -199,14 +262,21 @@ class SceneCache:
         lo = model.points.min(axis=0)
         hi = model.points.max(axis=0)
         scene["bounds"] = {"min": lo.round(3).tolist(), "max": hi.round(3).tolist()}
+        curve = None
         if registered_curve:
             curve = np.asarray(registered_curve, dtype=np.float64).reshape(-1, 3)
             scene["curve"] = {"positions": _b64(curve, "<f4"), "n": len(curve)}
         if path is not None:
             try:
-                parsed = path_axes(json.loads(store.get(path.storage_key)))
+                data = json.loads(store.get(path.storage_key))
+                parsed = path_axes(data)
             except (ValueError, KeyError, TypeError):
-                parsed = None
+                data, parsed = None, None
+            overlay = design_overlay(data, curve) if curve is not None else None
+            if overlay is not None:
+                scene["curve"].update(overlay["curve"])
+                scene["outliers"] = overlay["outliers"]
+                scene["bridges"] = overlay["bridges"]
             if parsed is not None:
                 segments = _axis_segments(*parsed, self.cfg)
                 scene["tool_axes"] = {"positions": _b64(segments, "<f4"), "n": len(segments) // 2}

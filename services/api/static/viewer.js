@@ -1,5 +1,7 @@
 // 3D view of a job: the decimated model, the registered trim line and the tool axes, from the
-// compact scene JSON the server builds (base64 float32 / uint32 arrays).
+// compact scene JSON the server builds (base64 float32 / uint32 arrays). With the path's fit
+// to the design the line is coloured by deviation (segments, never across an outlier or a
+// missing stretch), outliers are dots and bridged stretches blue.
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
 
@@ -34,6 +36,41 @@ function lineObject(positions, color, closed) {
   return line;
 }
 
+function colouredSegments(positions, colors) {
+  const geometry = new THREE.BufferGeometry();
+  geometry.setAttribute("position", new THREE.BufferAttribute(floats(positions), 3));
+  geometry.setAttribute("color", new THREE.BufferAttribute(floats(colors), 3));
+  const material = new THREE.LineBasicMaterial({ vertexColors: true, depthTest: false });
+  const line = new THREE.LineSegments(geometry, material);
+  line.renderOrder = 2;
+  return line;
+}
+
+function dots(positions, color, size) {
+  const geometry = new THREE.BufferGeometry();
+  geometry.setAttribute("position", new THREE.BufferAttribute(floats(positions), 3));
+  const material = new THREE.PointsMaterial({ color, size, depthTest: false });
+  const points = new THREE.Points(geometry, material);
+  points.renderOrder = 3;
+  return points;
+}
+
+function trimLine(scene) {
+  const group = new THREE.Group();
+  if (scene.curve.segments) {
+    group.add(colouredSegments(scene.curve.segments, scene.curve.colors));
+  } else {
+    group.add(lineObject(scene.curve.positions, 0xff3b30, true));
+  }
+  if (scene.outliers && scene.outliers.n) group.add(dots(scene.outliers.positions, 0xff00ff, 1.2));
+  if (scene.bridges && scene.bridges.n) {
+    const bridge = lineObject(scene.bridges.positions, 0x3d7bff, false);
+    bridge.material.linewidth = 2;
+    group.add(bridge);
+  }
+  return group;
+}
+
 async function start(container) {
   const response = await fetch(container.dataset.scene, { credentials: "same-origin" });
   if (!response.ok) {
@@ -62,7 +99,7 @@ async function start(container) {
   const sun = new THREE.DirectionalLight(0xffffff, 1.8);
   world.add(sun);
   world.add(modelObject(scene.model));
-  if (scene.curve) world.add(lineObject(scene.curve.positions, 0xff3b30, true));
+  if (scene.curve) world.add(trimLine(scene));
   if (scene.tool_axes) world.add(lineObject(scene.tool_axes.positions, 0x34c8ff, false));
 
   const lo = new THREE.Vector3(...scene.bounds.min);
@@ -92,6 +129,8 @@ async function start(container) {
   render();
   container.dataset.state = "rendered";
   container.dataset.triangles = String(scene.model.n_triangles || 0);
+  container.dataset.outliers = String((scene.outliers && scene.outliers.n) || 0);
+  container.dataset.bridged = String((scene.bridges && scene.bridges.n) || 0);
 }
 
 const container = document.getElementById("viewer");

@@ -97,3 +97,34 @@ def test_unreadable_model_gives_a_clear_404(dash: Dash) -> None:
     response = dash.client.get(f"/dashboard/jobs/{job_id}/scene.json")
     assert response.status_code == 404
     assert response.json()["detail"].startswith("the model cannot be read: ")
+
+
+def test_design_overlay_from_a_real_plan(dental_dir: Path) -> None:
+    # A planned path with outliers and a missing stretch: the line is drawn as coloured
+    # segments that never join an outlier nor cross the gap; outliers are dots, the bridge
+    # its own segments.
+    from aligner_engine.cell import CellProfile
+    from aligner_engine.pipeline import ProgramInfo, plan_and_post
+    from services.api.dashboard.scene import design_overlay, deviation_colours
+    from tests.factory_lines import FactoryLineSpec, factory_line
+
+    scan = dental_dir / "iosseg_010_lower.ply"
+    fl = factory_line(scan, FactoryLineSpec(outlier_fraction=0.02, missing_fraction=0.08, seed=3))
+    info = ProgramInfo("J1", "O1", "2026-01-01T00:00:00Z")
+    result = plan_and_post(io.read_model(scan), fl.curve_on_model, CellProfile(), info)
+    data = json.loads(next(a.data for a in result.artifacts if a.name == "path.json"))
+    overlay = design_overlay(data, fl.curve_on_model)
+    assert overlay is not None
+    segments = floats(overlay["curve"]["segments"]).reshape(-1, 2, 3)
+    outliers = floats(overlay["outliers"]["positions"])
+    assert overlay["outliers"]["n"] == len(outliers) == int(result.toolpath.fit.outliers.sum()) > 0
+    ends = segments.reshape(-1, 3)
+    # no segment touches an outlier, none is longer than a sent step (no chord across the gap)
+    assert np.min(np.linalg.norm(ends[:, None] - outliers[None], axis=2)) > 0.5
+    assert np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1).max() <= 6.0
+    assert overlay["bridges"]["n"] > 10
+    assert "bridged_gap" in result.reasons
+    colours = floats(overlay["curve"]["colors"])
+    assert len(colours) == len(ends) and (colours >= 0).all() and (colours <= 1).all()
+    # green within the tolerance, red beyond twice it
+    assert np.allclose(deviation_colours(np.array([0.0, 0.7]), 0.3), [[0, 0.8, 0], [1, 0, 0]])
