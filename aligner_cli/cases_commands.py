@@ -36,6 +36,30 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--outliers", type=float, default=0.0, metavar="FRAC", help="outlier fraction, 0..0.5"
     )
     make.add_argument("--offset", type=float, default=None, metavar="MM", help="gum offset, mm")
+    make.add_argument(
+        "--scallop",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="V cusps of this depth towards the teeth between every two teeth (1-2 mm usual)",
+    )
+    make.add_argument(
+        "--jitter", type=float, default=None, metavar="MM", help="export jitter sigma (= --noise)"
+    )
+    make.add_argument(
+        "--uneven",
+        type=float,
+        default=0.0,
+        metavar="FRAC",
+        help="share of points dropped in runs (uneven spacing, steps up to 5.5 mm)",
+    )
+    make.add_argument(
+        "--border-gap",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="remove this much of the line where it is nearest the scan border (open line)",
+    )
     make.add_argument("--curve-points", type=int, default=None, metavar="N")
     make.add_argument("--model-points", type=int, default=None, metavar="N")
     kind = make.add_mutually_exclusive_group()
@@ -84,9 +108,12 @@ def cmd_make(args: argparse.Namespace) -> int:
             n_curve_points=args.curve_points,
             n_model_points=args.model_points,
             gum_offset_mm=args.offset,
-            noise_sigma_mm=args.noise,
+            noise_sigma_mm=args.jitter if args.jitter is not None else args.noise,
             missing_fraction=args.missing,
             outlier_fraction=args.outliers,
+            scallop_depth_mm=args.scallop,
+            uneven_fraction=args.uneven,
+            border_gap_mm=args.border_gap,
         )
         case = make_case(mesh, labels, spec, name=f"{args.scan.stem}-seed{args.seed}")
     except AlignerInputError as exc:

@@ -36,6 +36,13 @@ class CaseSpec:
         placed at random inside the curve's bounding box grown by 5 mm; all at least 1 mm from
         the clean line.
     max_translation_mm : the random translation is uniform in a ball of this radius.
+    scallop_depth_mm : V-shaped cusps of this depth towards the teeth between every two teeth
+        (where the nearest tooth changes along the line), 2.4 mm wide, on the surface: the
+        scalloped designs of aligner CAD (0: none; 1-2 mm is usual).
+    uneven_fraction : share of the points dropped in runs of 1-8 (uneven export spacing; no
+        step longer than 5.5 mm is made).
+    border_gap_mm : a stretch of this length removed where the line is nearest the scan's
+        border (the line open at the border, as a cut-off scan leaves it; 0: none).
     """
 
     seed: int = 0
@@ -46,6 +53,9 @@ class CaseSpec:
     missing_fraction: float = 0.0
     outlier_fraction: float = 0.0
     max_translation_mm: float = 100.0
+    scallop_depth_mm: float = 0.0
+    uneven_fraction: float = 0.0
+    border_gap_mm: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -377,6 +387,45 @@ def _outliers(curve: np.ndarray, start: np.ndarray, rng: np.random.Generator) ->
     return out
 
 
+def _scallops(
+    line: np.ndarray, mesh: Model, labels: DentalLabels, depth_mm: float, half_width_mm: float
+) -> np.ndarray:
+    """The closed line (k, 3) with a V cusp towards the teeth wherever the nearest tooth
+    changes along it, put back on the mesh."""
+    from scipy.spatial import cKDTree
+
+    tooth_v = np.flatnonzero(labels.vertex_labels > 0)
+    tree = cKDTree(mesh.points[tooth_v])
+    near = tree.query(line)[1]
+    tooth = labels.vertex_labels[tooth_v[near]]
+    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))]
+    total = _closed_length(line)
+    towards = mesh.points[tooth_v[near]] - line
+    towards /= np.maximum(np.linalg.norm(towards, axis=1, keepdims=True), 1e-9)
+    out = line.copy()
+    for i in np.flatnonzero(tooth != np.roll(tooth, 1)):
+        d = np.abs(s - s[i])
+        d = np.minimum(d, total - d)
+        w = np.clip(1.0 - d / half_width_mm, 0.0, None)
+        out += (depth_mm * w)[:, None] * towards[i]
+    return _mesh_surface(mesh).match(out).closest
+
+
+def _uneven(points: np.ndarray, fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """(n,) bool points kept after dropping runs of 1-8 points, no step over 5.5 mm."""
+    keep = np.ones(len(points), bool)
+    while (~keep).sum() < round(fraction * len(points)):
+        i = int(rng.integers(1, len(points) - 9))
+        keep[i : i + int(rng.integers(1, 9))] = False
+    while True:
+        kept = np.flatnonzero(keep)
+        step = np.linalg.norm(points[kept[1:]] - points[kept[:-1]], axis=1)
+        if len(step) == 0 or step.max() <= 5.5:
+            return keep
+        for g in np.flatnonzero(step > 5.5):
+            keep[(kept[g] + kept[g + 1]) // 2] = True
+
+
 def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "") -> DentalCase:
     """Build a case from a labelled scan. Independent random streams per aspect, so a noisy
     case and a clean case with the same seed share the trim line and the pose."""
@@ -386,6 +435,12 @@ def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "")
         raise AlignerInputError("CaseSpec.outlier_fraction", "must be within 0..0.5")
     if spec.noise_sigma_mm < 0:
         raise AlignerInputError("CaseSpec.noise_sigma_mm", "must not be negative")
+    if not 0.0 <= spec.scallop_depth_mm <= 3.0:
+        raise AlignerInputError("CaseSpec.scallop_depth_mm", "must be within 0..3 mm")
+    if not 0.0 <= spec.uneven_fraction <= 0.6:
+        raise AlignerInputError("CaseSpec.uneven_fraction", "must be within 0..0.6")
+    if spec.border_gap_mm < 0:
+        raise AlignerInputError("CaseSpec.border_gap_mm", "must not be negative")
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(spec.seed).spawn(6)]
     r_sizes, r_pose, r_noise, r_missing, r_outliers, r_cloud = streams
     n_curve = spec.n_curve_points or int(r_sizes.integers(300, 901))
@@ -395,6 +450,10 @@ def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "")
     )
 
     line = trim_line_on_mesh(mesh, labels, offset, spacing_mm=1.0)
+    if spec.scallop_depth_mm > 0:
+        line = _scallops(
+            _resample_closed(line, 4 * n_curve), mesh, labels, spec.scallop_depth_mm, 1.2
+        )
     curve_on_model = _mesh_surface(mesh).match(_resample_closed(line, n_curve)).closest
 
     damaged = curve_on_model.copy()
@@ -402,6 +461,22 @@ def make_case(mesh: Model, labels: DentalLabels, spec: CaseSpec, name: str = "")
     if n_missing:  # one contiguous stretch removed; the rest stays in order
         start = int(r_missing.integers(n_curve))
         damaged = np.roll(damaged, -(start + n_missing), axis=0)[: n_curve - n_missing]
+    if spec.border_gap_mm > 0:  # open where the line comes nearest the scan border
+        assert mesh.triangles is not None
+        border = mesh.points[_border_vertices(mesh.triangles, len(mesh.points))]
+        from scipy.spatial import cKDTree
+
+        centre = int(np.argmin(cKDTree(border).query(damaged)[0]))
+        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(damaged, axis=0), axis=1))]
+        d = np.abs(s - s[centre])
+        d = np.minimum(d, s[-1] - d)
+        cut = d <= spec.border_gap_mm / 2
+        if cut.all():
+            raise AlignerInputError("CaseSpec.border_gap_mm", "removes the whole line")
+        start = int(np.flatnonzero(~cut & np.roll(cut, 1))[0])  # first point after the gap
+        damaged = np.roll(damaged, -start, axis=0)[~np.roll(cut, -start)]
+    if spec.uneven_fraction > 0:
+        damaged = damaged[_uneven(damaged, spec.uneven_fraction, r_missing)]
     if spec.noise_sigma_mm > 0:
         damaged = damaged + r_noise.normal(0.0, spec.noise_sigma_mm, damaged.shape)
     inlier = np.ones(len(damaged), bool)

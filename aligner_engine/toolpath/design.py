@@ -167,9 +167,12 @@ def line_residuals(points: np.ndarray) -> np.ndarray:
     return np.asarray(np.minimum(chord, np.minimum(left, right)))
 
 
-def _residuals_against(points: np.ndarray, at: np.ndarray, kept: np.ndarray) -> np.ndarray:
+def _residuals_against(
+    points: np.ndarray, at: np.ndarray, kept: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Residual (k,) of each point ``at`` (indices) against its nearest kept neighbours (two
-    before, two after, cyclically; ``kept`` sorted indices, not containing ``at``)."""
+    before, two after, cyclically; ``kept`` sorted indices, not containing ``at``), and the
+    distance (k,) between those two nearest neighbours."""
     pos = np.searchsorted(kept, at)
     m = len(kept)
     prev1, prev2 = kept[(pos - 1) % m], kept[(pos - 2) % m]
@@ -178,7 +181,8 @@ def _residuals_against(points: np.ndarray, at: np.ndarray, kept: np.ndarray) -> 
     chord = _segment_distance(p, points[prev1], points[next1])
     left = _ray_distance(p, points[prev2], points[prev1])
     right = _ray_distance(p, points[next2], points[next1])
-    return np.asarray(np.minimum(chord, np.minimum(left, right)))
+    span = np.linalg.norm(points[next1] - points[prev1], axis=1)
+    return np.asarray(np.minimum(chord, np.minimum(left, right))), np.asarray(span)
 
 
 def _stray_points(points: np.ndarray, cfg: DesignConfig) -> tuple[np.ndarray, float]:
@@ -189,21 +193,26 @@ def _stray_points(points: np.ndarray, cfg: DesignConfig) -> tuple[np.ndarray, fl
     keep = np.ones(len(points), bool)
     noise = 1.4826 * float(np.median(line_residuals(points)))
     base = max(cfg.outlier_floor_mm, cfg.outlier_mad_factor * noise)
-    # Between sparse points the line is known less well: half of the longer step to a
-    # neighbour is allowed too (a 5 mm step between two points of a curved stretch).
-    step = np.linalg.norm(np.roll(points, -1, axis=0) - points, axis=1)
-    allowance = np.maximum(base, 0.5 * np.maximum(step, np.roll(step, 1)))
+
+    def limit(span: np.ndarray) -> np.ndarray:
+        # Between sparse points the line is known less well: a quarter of the distance between
+        # the point's two neighbours is allowed too (two 5 mm steps on a curved stretch).
+        return np.asarray(np.maximum(base, 0.25 * span))
+
     for _ in range(cfg.outlier_passes):
         idx = np.flatnonzero(keep)
         if len(idx) < 8:
             break
-        bad = line_residuals(points[idx]) > allowance[idx]
+        q = points[idx]
+        span = np.linalg.norm(np.roll(q, -1, axis=0) - np.roll(q, 1, axis=0), axis=1)
+        bad = line_residuals(q) > limit(span)
         if not bad.any():
             break
         keep[idx[bad]] = False
         for _ in range(3):
             dropped, kept = np.flatnonzero(~keep), np.flatnonzero(keep)
-            back = dropped[_residuals_against(points, dropped, kept) <= allowance[dropped]]
+            r, gap = _residuals_against(points, dropped, kept)
+            back = dropped[r <= limit(gap)]
             if len(back) == 0:
                 break
             keep[back] = True
@@ -264,6 +273,22 @@ def _corners(dense: np.ndarray, step: float, cfg: DesignConfig) -> np.ndarray:
         keep = np.r_[True, np.diff(idx) > w]
         idx = idx[keep]
     return idx
+
+
+def _merge_close(pins: np.ndarray, n: int, step: float, min_mm: float = 0.4) -> np.ndarray:
+    """Sorted unique pins (indices into a closed polyline of n points spaced step mm) without
+    those closer than min_mm after the previous kept one, so no loop step is a sliver."""
+    if len(pins) == 0:
+        return pins
+    kept: list[int] = []
+    gap = max(1, round(min_mm / step))
+    for p in np.unique(pins):
+        if kept and p - kept[-1] < gap:
+            continue
+        kept.append(int(p))
+    if len(kept) > 1 and kept[0] + n - kept[-1] < gap:
+        kept.pop()
+    return np.asarray(kept, dtype=np.int64)
 
 
 def _smooth_piece(piece: np.ndarray, sigma: float) -> np.ndarray:
@@ -411,7 +436,7 @@ def fit_loop(
     corners = _corners(dense, step, config)
     # bridge ends are kept too, so a bridge never smooths into the designed line
     ends = np.flatnonzero(dense_bridged != np.roll(dense_bridged, 1))
-    pins = np.unique(np.concatenate([corners, ends])).astype(np.int64)
+    pins = _merge_close(np.concatenate([ends, corners]).astype(np.int64), len(dense), step)
     sigma_mm = min(config.curve_smoothing_sigma_mm, max(0.1, config.smoothing_per_noise * noise))
     sigma = sigma_mm / step
     if len(pins) == 0:

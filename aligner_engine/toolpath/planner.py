@@ -334,13 +334,23 @@ def plan_toolpath(
 
     axis_rate = axis_rate_of(axes)
     rate_rounds = 0
+    reach = max(1, round(3.0 / spacing))  # smoothing acts within 3 mm of a too-fast turn
     while (
         axis_rate.max() > config.max_axis_rate_deg_per_mm and rate_rounds < config.max_rate_rounds
     ):
         rate_rounds += 1
-        cand = smooth_directions(axes, 1.0)
-        if check(cand, all_idx)[0].any():
+        fast = axis_rate > config.max_axis_rate_deg_per_mm
+        near = maximum_filter1d(
+            (fast | np.roll(fast, 1)).astype(np.uint8), 2 * reach + 1, mode="wrap"
+        )
+        idx = np.flatnonzero(near)
+        cand = axes.copy()
+        cand[idx] = smooth_directions(axes, 1.0)[idx]
+        # only where the smoother axis stays out of the model
+        hit_near = check(cand[idx], idx)[0]
+        if hit_near.all():
             break  # smoothing further would bring the tool into the model
+        cand[idx[hit_near]] = axes[idx[hit_near]]
         axes = cand
         axis_rate = axis_rate_of(axes)
     if axis_rate.max() > config.max_axis_rate_deg_per_mm:
