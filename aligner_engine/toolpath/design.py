@@ -17,8 +17,9 @@
    Repeated, so a dropped point's neighbours are judged again.
 3. **Gaps**: a step longer than ``gap_mm`` between consecutive kept points is a missing
    stretch. Up to ``max_bridge_fraction`` of the loop is bridged by a cubic Hermite curve that
-   meets both ends with the line's own tangents, put on the surface; the bridged points are
-   marked. A larger gap is a line open at the scan border: refused with one line.
+   meets both ends with the line's direction there (fitted over 6 mm of each side), shaped
+   like the arc the two directions ask, put on the surface; the bridged points are marked.
+   A larger gap is a line open at the scan border: refused with one line.
 4. **Corners kept, noise removed**: corners (turn above ``corner_angle_deg`` over
    ``corner_scale_mm`` either side: scallop tips, cusps) are found and pinned; the stretches
    between them are smoothed by a Gaussian as wide as the noise read from the line asks,
@@ -29,7 +30,9 @@
    tool centre from the line (the cutter's side on the line), a stretch whose radius of
    curvature is below |y| has no offset curve the tool centre can follow; there the line is
    rounded (curvature-limited smoothing, only at those points) until its radius is |y|, and
-   the tool centre follows that envelope.
+   the tool centre follows that envelope. Where the planner finds the tool cannot follow the
+   loop at all (interference no tilt clears, a tool-axis turn too fast for the robot),
+   ``retreat`` smooths the loop there, more each time, and the deviation is measured again.
 6. **Deviation from the design**: for every designed point (outliers excluded), the distance
    to the loop; for every loop point the distance to the designed line (bridged stretches
    have none). Reported as max, p95 and the spots beyond the tolerance.
@@ -37,6 +40,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -109,6 +113,9 @@ class LoopFit:
     input_distance_mm : (m,) distance of each sent point to the surface.
     gaps : the bridged stretches. noise_mm : robust noise scale of the sent line.
     min_turn_radius_mm : the radius limit applied (0: none). n_corners : corners kept.
+    design : (k, 3) the designed line the loop was fitted to (kept points and bridges, in
+    order); design_bridged : (k,) bool, its bridge points. n_retreats : local retreats of the
+    loop where the tool could not follow the design (see ``retreat``).
     """
 
     loop: np.ndarray
@@ -123,6 +130,9 @@ class LoopFit:
     noise_mm: float
     min_turn_radius_mm: float
     n_corners: int
+    design: np.ndarray
+    design_bridged: np.ndarray
+    n_retreats: int = 0
 
     @property
     def outliers(self) -> np.ndarray:
@@ -219,39 +229,82 @@ def _stray_points(points: np.ndarray, cfg: DesignConfig) -> tuple[np.ndarray, fl
     return ~keep, noise
 
 
-def _tangent_at(points: np.ndarray, i: int, direction: int, reach_mm: float = 2.0) -> np.ndarray:
-    """Unit tangent of the closed polyline at point i, from the points up to reach_mm before
-    it (direction -1: the line arriving at i) or after it (+1: the line leaving i)."""
+def _side(
+    points: np.ndarray, i: int, direction: int, reach_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Indices (k ≥ 2,) of the closed polyline walking from point i (included) in
+    ``direction`` for up to reach_mm (at least one step), and their arc distances from i."""
     n = len(points)
-    j, length = i, 0.0
+    idx, dist = [i], [0.0]
+    j = i
     for _ in range(n - 1):
         nxt = (j + direction) % n
-        length += float(np.linalg.norm(points[nxt] - points[j]))
-        j = nxt
-        if length >= reach_mm:
+        d = dist[-1] + float(np.linalg.norm(points[nxt] - points[j]))
+        if d > reach_mm and len(idx) > 1:
             break
-    t = points[i] - points[j] if direction < 0 else points[j] - points[i]
+        idx.append(nxt)
+        dist.append(d)
+        j = nxt
+    return np.asarray(idx), np.asarray(dist)
+
+
+def _end_tangent(kept: np.ndarray, i: int, direction: int, reach_mm: float) -> np.ndarray:
+    """Unit direction of the line at kept point i, towards the gap (direction +1: the line
+    arriving at i, -1: leaving it), from a quadratic in arc length fitted to reach_mm of the line
+    on that side (scallops and jitter average out)."""
+    idx, dist = _side(kept, i, -direction, reach_mm)
+    if len(idx) < 4:
+        t = kept[i] - kept[idx[-1]]
+    else:
+        coef = np.polyfit(dist, kept[idx], 2)
+        t = -coef[1]  # derivative at the end (dist = 0), turned to point towards the gap
     return _unit(t)
 
 
+def _bending(points: np.ndarray) -> float:
+    """Sum of squared turn angles (rad²) along an open polyline (k, 3)."""
+    a, b = np.diff(points[:-1], axis=0), np.diff(points[1:], axis=0)
+    cos = np.einsum("ij,ij->i", _unit(a), _unit(b))
+    return float((np.arccos(np.clip(cos, -1.0, 1.0)) ** 2).sum())
+
+
 def _bridge(
-    surface: _Projects, a: np.ndarray, ta: np.ndarray, b: np.ndarray, tb: np.ndarray, step: float
+    surface: _Projects, kept: np.ndarray, i: int, j: int, step: float, reach_mm: float = 6.0
 ) -> np.ndarray:
-    """Interior points (k, 3) of a smooth bridge on the surface from a to b, leaving a along ta
-    and arriving at b along tb (cubic Hermite, tangent length = chord), projected on the
-    surface, then relaxed on it once to take out the projection's kinks."""
+    """Interior points (k, 3) of a smooth bridge on the surface across the gap from kept point
+    i to kept point j (the next one): a cubic Hermite leaving i and arriving at j along the
+    line's direction there (fitted over 2 mm or reach_mm of each side), put on the surface and
+    relaxed on it. Its tangent length is the chord or that of the circular arc the two
+    directions ask (twice the chord for a U-turn round a last molar). Of these four the one
+    that bends least once on the surface is kept (a projected curve can fold where the
+    surface turns away)."""
+    a, b = kept[i], kept[j]
     chord = float(np.linalg.norm(b - a))
-    k = max(int(np.ceil(1.3 * chord / step)), 2)
-    t = np.linspace(0.0, 1.0, k + 2)[1:-1, None]
-    h00, h10 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t
-    h01, h11 = -2 * t**3 + 3 * t**2, t**3 - t**2
-    curve = h00 * a + h10 * chord * ta + h01 * b + h11 * chord * tb
-    pts = surface.project(curve).points
-    for _ in range(2):
-        full = np.vstack([a, pts, b])
-        relaxed = 0.5 * full[1:-1] + 0.25 * (full[:-2] + full[2:])
-        pts = surface.project(relaxed).points
-    return np.asarray(pts)
+    before, after = kept[(i - 1) % len(kept)], kept[(j + 1) % len(kept)]
+    best: tuple[float, np.ndarray] | None = None
+    candidates = []
+    for reach in (2.0, reach_mm):  # the line's direction right at the end, and averaged
+        ta, tb = _end_tangent(kept, i, +1, reach), -_end_tangent(kept, j, -1, reach)
+        theta = float(np.arccos(np.clip(ta @ tb, -1.0, 1.0)))
+        theta = min(max(theta, 1e-6), 0.95 * np.pi)
+        arc = 4.0 * np.tan(theta / 4.0) * chord / (2.0 * np.sin(theta / 2.0))
+        candidates += [(ta, tb, chord), (ta, tb, arc)]
+    for ta, tb, length in candidates:
+        k = max(int(np.ceil(1.3 * length / step)), 2)
+        t = np.linspace(0.0, 1.0, k + 2)[1:-1, None]
+        h00, h10 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t
+        h01, h11 = -2 * t**3 + 3 * t**2, t**3 - t**2
+        curve = h00 * a + h10 * length * ta + h01 * b + h11 * length * tb
+        pts = surface.project(curve).points
+        for _ in range(2):
+            full = np.vstack([a, pts, b])
+            relaxed = 0.5 * full[1:-1] + 0.25 * (full[:-2] + full[2:])
+            pts = surface.project(relaxed).points
+        bend = _bending(np.vstack([before, a, pts, b, after]))
+        if best is None or bend < best[0]:
+            best = (bend, np.asarray(pts))
+    assert best is not None
+    return best[1]
 
 
 def _corners(dense: np.ndarray, step: float, cfg: DesignConfig) -> np.ndarray:
@@ -397,24 +450,27 @@ def fit_loop(
     pieces: list[np.ndarray] = []
     flags: list[np.ndarray] = []
     gaps: list[Gap] = []
-    if len(gap_at):
+
+    def refuse_open(share: float, i: int, length: float) -> None:
+        j = (i + 1) % len(kept)
+        raise AlignerInputError(
+            "curve",
+            f"open: gap of {length:.1f} mm between points {kept_idx[i]} and {kept_idx[j]}"
+            f" ({share:.0%} of the loop missing, at most {config.max_bridge_fraction:.0%}"
+            " is bridged): not a closed trim line",
+        )
+
+    if len(gap_at):  # first by the straight gaps, then by the bridges actually needed
         share = seg[gap_at].sum() / total
         if share > config.max_bridge_fraction:
             i = int(gap_at[np.argmax(seg[gap_at])])
-            j = (i + 1) % len(kept)
-            raise AlignerInputError(
-                "curve",
-                f"open: gap of {seg[i]:.1f} mm between points {kept_idx[i]} and {kept_idx[j]}"
-                f" ({share:.0%} of the loop missing, at most {config.max_bridge_fraction:.0%}"
-                " is bridged): not a closed trim line",
-            )
+            refuse_open(share, i, float(seg[i]))
     start = 0
     for i in (int(g) for g in gap_at):
         pieces.append(kept[start : i + 1])
         flags.append(np.zeros(i + 1 - start, bool))
         j = (i + 1) % len(kept)
-        ta, tb = _tangent_at(kept, i, -1), _tangent_at(kept, j, +1)
-        bridge = _bridge(surface, kept[i], ta, kept[j], tb, 0.25)
+        bridge = _bridge(surface, kept, i, j, 0.25)
         span = np.vstack([kept[i], bridge, kept[j]])
         length = float(np.linalg.norm(np.diff(span, axis=0), axis=1).sum())
         gaps.append(Gap(int(kept_idx[i]), int(kept_idx[j]), float(seg[i]), length))
@@ -424,6 +480,12 @@ def fit_loop(
     if start < len(kept):
         pieces.append(kept[start:])
         flags.append(np.zeros(len(kept) - start, bool))
+    if gaps:
+        bridged = sum(g.length_mm for g in gaps)
+        share = bridged / (total - seg[gap_at].sum() + bridged)
+        if share > config.max_bridge_fraction:
+            worst = max(range(len(gaps)), key=lambda k: gaps[k].length_mm)
+            refuse_open(share, int(gap_at[worst]), gaps[worst].length_mm)
     design = np.vstack(pieces)
     design_bridged = np.concatenate(flags)
 
@@ -460,15 +522,9 @@ def fit_loop(
         fixed = loop_bridged != np.roll(loop_bridged, 1)
         loop = _limit_curvature(surface, loop, radius, fixed)
 
-    # Deviation, both ways.
-    design_dev = np.full(m, np.nan)
-    design_dev[kept_idx] = _distance_to_closed(kept, resample_closed(loop, 0.05))
-    real = ~design_bridged
-    ref = _dense_polyline_without(design, real, 0.02)
-    loop_dev = np.asarray(cKDTree(ref).query(loop)[0])
-    loop_dev[loop_bridged] = np.nan
-    src_tree = cKDTree(kept)
-    loop_source = kept_idx[src_tree.query(loop)[1]]
+    design_dev, loop_dev, loop_source = _deviations(
+        loop, loop_bridged, points, ~(off | stray), design, design_bridged
+    )
     return LoopFit(
         loop=loop,
         loop_bridged=loop_bridged,
@@ -482,6 +538,59 @@ def fit_loop(
         noise_mm=noise,
         min_turn_radius_mm=float(radius),
         n_corners=len(corners),
+        design=design,
+        design_bridged=design_bridged,
+    )
+
+
+def _deviations(
+    loop: np.ndarray,
+    loop_bridged: np.ndarray,
+    points: np.ndarray,
+    kept: np.ndarray,
+    design: np.ndarray,
+    design_bridged: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per sent point its distance to the loop (NaN for outliers), per loop point its distance
+    to the designed line (NaN on bridges), and per loop point its nearest kept sent point."""
+    kept_idx = np.flatnonzero(kept)
+    design_dev = np.full(len(points), np.nan)
+    design_dev[kept_idx] = _distance_to_closed(points[kept_idx], resample_closed(loop, 0.05))
+    ref = _dense_polyline_without(design, ~design_bridged, 0.02)
+    loop_dev = np.asarray(cKDTree(ref).query(loop)[0])
+    loop_dev[loop_bridged] = np.nan
+    loop_source = kept_idx[cKDTree(points[kept_idx]).query(loop)[1]]
+    return design_dev, loop_dev, loop_source
+
+
+def retreat(
+    surface: _Projects, fit: LoopFit, points: np.ndarray, at: np.ndarray, sigma_mm: float
+) -> LoopFit:
+    """The fit with its loop smoothed (Gaussian, sigma_mm of arc) around the loop points ``at``
+    where the tool cannot follow it (interference that no tilt clears, a turn of the tool
+    axis too fast for the robot): within 2 sigma of them fully, fading out over 2 sigma more,
+    back on the surface. The tool centre then follows the envelope it can reach there; the
+    deviation from the design that costs is measured again (points : the sent curve)."""
+    loop = fit.loop
+    s = closed_arc_length(loop)
+    total, pos = s[-1], s[:-1]
+    step = total / len(loop)
+    d = np.abs(pos[:, None] - pos[np.asarray(at)][None, :])
+    d = np.minimum(d, total - d).min(axis=1)
+    w = np.clip(1.0 - (d - 2 * sigma_mm) / (2 * sigma_mm), 0.0, 1.0)
+    w = 0.5 - 0.5 * np.cos(np.pi * w)
+    smooth = gaussian_filter1d(loop, sigma_mm / step, axis=0, mode="wrap")
+    moved = np.asarray(surface.project(loop + w[:, None] * (smooth - loop)).points)
+    design_dev, loop_dev, loop_source = _deviations(
+        moved, fit.loop_bridged, points, ~fit.outliers, fit.design, fit.design_bridged
+    )
+    return dataclasses.replace(
+        fit,
+        loop=moved,
+        loop_deviation_mm=loop_dev,
+        loop_source=loop_source,
+        design_deviation_mm=design_dev,
+        n_retreats=fit.n_retreats + 1,
     )
 
 

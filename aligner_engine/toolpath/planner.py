@@ -21,7 +21,13 @@ from aligner_engine.cell import CellProfile
 from aligner_engine.errors import AlignerInputError, PathPlanningError
 from aligner_engine.io import Model
 from aligner_engine.toolpath.cycle_time import CycleTime, estimate_cycle_time
-from aligner_engine.toolpath.design import DesignConfig, LoopFit, deviation_report, fit_loop
+from aligner_engine.toolpath.design import (
+    DesignConfig,
+    LoopFit,
+    deviation_report,
+    fit_loop,
+    retreat,
+)
 from aligner_engine.toolpath.frames import (
     axis_angles_deg,
     best_twist_offset,
@@ -54,6 +60,9 @@ class ToolpathConfig:
         by that much anyway; with the 1.5 mm cutter the designed line then stays inside the
         kerf with 0.45 mm to spare for robot path accuracy (~0.1 mm) and registration
         (≤ 0.1 mm); and it is within the ±0.5 mm to which trim lines are drawn on the gum.
+    retreat_sigmas_mm : where the tool cannot follow the loop (interference no tilt clears,
+        a tool-axis turn too fast, an approach into the model), the loop is smoothed there by
+        these widths in turn, each time planned again, before the path fails.
     normal_smoothing_sigma_mm : Gaussian smoothing of the surface normals along the loop.
     max_axis_rate_deg_per_mm : bound on the tool-axis turn per mm of path (12°/mm is 264°/s at
         22 mm/s, within the 500°/s v_ori of the speeddata); max_rate_rounds : passes of
@@ -75,6 +84,7 @@ class ToolpathConfig:
 
     design: DesignConfig = field(default_factory=DesignConfig)
     design_tolerance_mm: float = 0.3
+    retreat_sigmas_mm: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
     normal_smoothing_sigma_mm: float = 3.0
     max_axis_rate_deg_per_mm: float = 12.0
     max_rate_rounds: int = 30
@@ -207,8 +217,30 @@ def plan_toolpath(
         raise AlignerInputError(
             "curve", f"directions have shape {np.shape(directions)}, the points {curve.shape}"
         )
+    fit = fit_loop(surface, curve, config.design, cell.process.offset_lateral_mm)
+    for sigma in (*config.retreat_sigmas_mm, None):
+        try:
+            return _plan_loop(surface, curve, fit, cell, config, directions)
+        except PathPlanningError as exc:
+            if sigma is None or not exc.points:
+                raise
+            # The tool cannot follow the loop there: retreat to what it can reach, measure the
+            # deviation that costs, plan again.
+            fit = retreat(surface, fit, curve, np.asarray(exc.points), sigma)
+    raise AssertionError("unreachable")
+
+
+def _plan_loop(
+    surface: Surface,
+    curve: np.ndarray,
+    fit: LoopFit,
+    cell: CellProfile,
+    config: ToolpathConfig,
+    directions: np.ndarray | None,
+) -> ToolPath:
+    """The targets along the fitted loop; raises PathPlanningError with the loop points where
+    the tool cannot follow it."""
     proc = cell.process
-    fit = fit_loop(surface, curve, config.design, proc.offset_lateral_mm)
     loop = fit.loop
     p = surface.project(loop)
     n = len(loop)
@@ -433,6 +465,7 @@ def plan_toolpath(
         "n_corners_kept": fit.n_corners,
         "min_turn_radius_mm": fit.min_turn_radius_mm,
         "n_given_directions": int(given.sum()),
+        "n_retreats": fit.n_retreats,
         **deviation_report(fit, curve, config.design_tolerance_mm),
         "n_loop_points": n,
         "n_targets": len(li),
