@@ -85,3 +85,15 @@ def test_plot_draws_the_trim_lines_into_a_png(
     rc = main(["cases", "plot", str(tmp_path / "nope.ply"), "--out", str(tmp_path / "x.png")])
     assert rc == 2 and not (tmp_path / "x.png").exists()
     assert capsys.readouterr().err.startswith("aligner: error: nope.ply: ")
+
+
+def test_make_takes_the_realism_knobs(tmp_path: Path, dental_dir: Path) -> None:
+    scan = scan_paths()[1]
+    args = ["cases", "make", str(scan), "--seed", "2", "--scallop", "1.5", "--jitter", "0.04"]
+    args += ["--uneven", "0.2", "--border-gap", "12", "--out", str(tmp_path)]
+    assert main(args) == 0
+    truth = json.loads((tmp_path / "truth.json").read_text())
+    spec = truth["spec"]
+    assert spec["scallop_depth_mm"] == 1.5 and spec["noise_sigma_mm"] == 0.04
+    assert spec["uneven_fraction"] == 0.2 and spec["border_gap_mm"] == 12.0
+    assert len(read_curve(tmp_path / "curve.csv")) == truth["curve_points"]

@@ -290,3 +290,42 @@ def test_the_curve_frame_is_the_inverse_pose(dental_cases: list[DentalCase]) -> 
     case = dental_cases[7]
     T_curve_model = invert_T(case.T_model_curve_true)
     assert np.allclose(apply_T(T_curve_model, case.curve_on_model), case.curve)
+
+
+def test_realism_knobs_scallops_uneven_spacing_and_a_border_gap(make_dental_case: MakeCase) -> None:
+    from aligner_engine.cell import CellProfile
+    from aligner_engine.pipeline import design_verdict
+    from aligner_engine.toolpath import plan_toolpath
+
+    plain = make_dental_case(SCAN_NAMES[2], seed=8, n_model_points=1000, n_curve_points=800)
+    scalloped = make_dental_case(
+        SCAN_NAMES[2], seed=8, n_model_points=1000, n_curve_points=800, scallop_depth_mm=1.5
+    )
+
+    def turns(line: np.ndarray) -> np.ndarray:
+        a, b = line - np.roll(line, 2, axis=0), np.roll(line, -2, axis=0) - line
+        cos = np.einsum("ij,ij->i", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+        return np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+    # cusps between the teeth: many sharp turns the plain line does not have, 1.5 mm deep
+    assert (
+        (turns(scalloped.curve_on_model) > 60).sum() >= 8 > (turns(plain.curve_on_model) > 60).sum()
+    )
+    depth = cKDTree(plain.curve_on_model).query(scalloped.curve_on_model)[0]
+    assert 1.0 < depth.max() < 1.8
+    # the path keeps them: within the tolerance of the scalloped design, corners pinned
+    path = plan_toolpath(scalloped.mesh, scalloped.curve_on_model, CellProfile())
+    assert path.summary["n_corners_kept"] >= 8
+    assert path.summary["n_stray_dropped"] == 0
+
+    uneven = make_dental_case(SCAN_NAMES[2], seed=8, n_model_points=1000, uneven_fraction=0.3)
+    on_model = apply_T(uneven.T_model_curve_true, uneven.curve)
+    step = np.linalg.norm(np.diff(on_model, axis=0), axis=1)
+    assert 2.0 < step.max() <= 5.5 and len(on_model) < 0.75 * len(uneven.curve_on_model)
+
+    gap = make_dental_case(SCAN_NAMES[2], seed=8, n_model_points=1000, border_gap_mm=15.0)
+    on_model = apply_T(gap.T_model_curve_true, gap.curve)
+    path = plan_toolpath(gap.mesh, on_model, CellProfile())
+    assert design_verdict(path.summary)[1] == ("bridged_gap",)
+    with pytest.raises(AlignerInputError, match=r"CaseSpec\.scallop_depth_mm"):
+        make_dental_case(SCAN_NAMES[2], seed=8, scallop_depth_mm=5.0)
