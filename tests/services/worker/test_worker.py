@@ -236,3 +236,37 @@ def test_task_processes_run_niced_so_the_api_keeps_the_cpu(stack: Stack) -> None
     assert [os.getpriority(os.PRIO_PROCESS, pid) - main_nice for pid in children] == [10] * len(
         children
     )
+
+
+def test_a_factory_line_with_tool_directions_and_a_gap_waits_for_review(
+    stack: Stack, dental_dir: Path, tmp_path: Path
+) -> None:
+    # A trim line as dental CAD exports it (dense, scalloped, with a tool direction per point,
+    # in its own frame) with a missing stretch: the worker re-reads the directions from the
+    # store, turns them by the registration, bridges the gap and holds the job for review.
+    import json
+
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from aligner_engine.io import read_model
+    from tests.factory_lines import FactoryLineSpec, factory_line
+
+    scan = dental_dir / "iosseg_001_upper.ply"
+    line = factory_line(scan, FactoryLineSpec(missing_fraction=0.06, seed=11))
+    model = read_model(scan)
+    assert model.normals is not None
+    normals = model.normals[cKDTree(model.points).query(line.curve_on_model)[1]]
+    dirs = normals @ line.T_model_curve[:3, :3]  # into the curve's frame
+    rows = [",".join(f"{v:.6f}" for v in (*p, *d)) for p, d in zip(line.curve, dirs, strict=True)]
+    curve = tmp_path / "line_with_directions.csv"
+    curve.write_text("\n".join(rows) + "\n")
+    job_id = submit(stack, "ORD-FACTORY", model=scan, curve=curve)
+    held = wait_end(stack, [job_id], timeout=120)[job_id]
+    assert held["state"] == "needs_review", (held["error"], held["registration_status"])
+    assert held["registration_status"] != "failed" and held["path_status"] == "needs_review"
+    path_json = next(a for a in held["artifacts"] if a["name"] == "path.json")
+    summary = json.loads(stack.client.get(path_json["url"], headers=stack.headers).text)["summary"]
+    assert summary["reasons"] == ["bridged_gap"]
+    assert summary["n_given_directions"] > 0.8 * summary["n_loop_points"]
+    assert np.isfinite(summary["deviation_max_mm"])
