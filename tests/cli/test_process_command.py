@@ -189,11 +189,13 @@ def test_missing_model_is_bad_input(
     assert not (tmp_path / "o").exists()
 
 
-def test_partial_trim_line_fails_the_path_but_keeps_the_registration(
+def test_trim_line_open_beyond_the_bridge_limit_fails_the_path_but_keeps_the_registration(
     dental_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    # 45 % of the line missing: more than the 25 % that may be bridged (10 % is bridged and
+    # held for review: tests/cli/test_process_factory_lines.py)
     mesh, labels = load_scan(dental_dir / "iosseg_064_upper.ply")
-    case = make_case(mesh, labels, CaseSpec(seed=4, n_model_points=1000, missing_fraction=0.1))
+    case = make_case(mesh, labels, CaseSpec(seed=4, n_model_points=1000, missing_fraction=0.45))
     assert mesh.triangles is not None
     write_mesh_ply(tmp_path / "model.ply", mesh.points, mesh.triangles, mesh.normals)
     write_curve_csv(tmp_path / "partial.csv", case.curve)
@@ -211,8 +213,8 @@ def test_partial_trim_line_fails_the_path_but_keeps_the_registration(
         capsys,
     )
     assert code == EXIT_FAILED
-    assert "gap of" in err
+    assert "open: gap of" in err and len(err.strip().splitlines()) == 1
     assert not list(out.glob("*.mod"))
     result = json.loads((out / "result.json").read_text())
-    assert "gap of" in result["path"]["error"]
+    assert "not a closed trim line" in result["path"]["error"]
     assert (out / "registration.png").exists() and (out / "registered_curve.csv").exists()

@@ -15,15 +15,15 @@ MODULE TRIM_X
     Load \Dynamic,"HOME:/trim/TRIM_X_P01.mod";
     Load \Dynamic,"HOME:/trim/TRIM_X_P02.mod";
     ConfL \Off;
-    MoveL [[2.915,0.000,8.750],[0.000000,0.707107,0.707107,0.000000],[0,0,0,0],
+    MoveL [[2.996,0.000,8.750],[0.000000,0.537300,0.843391,0.000000],[0,0,0,0],
       [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,1;
     WaitTime 2;
-    MoveL [[2.915,0.000,-1.250],[0.000000,0.707107,0.707107,0.000000],[0,0,0,0],
+    MoveL [[2.996,0.000,-1.250],[0.000000,0.537300,0.843391,0.000000],[0,0,0,0],
       [9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
     %"TRIM_X_R01"%;
     %"TRIM_X_R02"%;
-    MoveL [[1.085,2.699,8.750],[0.000000,0.707107,0.707107,0.000000],[0,0,0,0],
+    MoveL [[1.203,2.743,8.750],[0.000000,0.537300,0.843391,0.000000],[0,0,0,0],
       [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,0;
     UnLoad "HOME:/trim/TRIM_X_P01.mod";
