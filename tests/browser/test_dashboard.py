@@ -11,7 +11,8 @@ from typing import Any
 from tests.browser.conftest import CONTROLLER, LiveService, save_screenshot
 
 # Pixels of the 3D canvas that differ from its clear colour (0x1d2330), and pixels of the
-# trim line's red (0xff3b30).
+# trim line, coloured by its deviation from the cut (green, yellow, red: little blue, unlike
+# the beige model and the blue tool axes).
 CANVAS_PIXELS_JS = """() => {
   const src = document.querySelector('#viewer canvas');
   const c = document.createElement('canvas');
@@ -19,12 +20,13 @@ CANVAS_PIXELS_JS = """() => {
   const g = c.getContext('2d');
   g.drawImage(src, 0, 0);
   const d = g.getImageData(0, 0, c.width, c.height).data;
-  let drawn = 0, red = 0;
+  let drawn = 0, line = 0, green = 0;
   for (let i = 0; i < d.length; i += 4) {
     if (Math.abs(d[i] - 0x1d) + Math.abs(d[i + 1] - 0x23) + Math.abs(d[i + 2] - 0x30) > 40) drawn++;
-    if (d[i] > 200 && d[i + 1] < 110 && d[i + 2] < 110) red++;
+    if (d[i + 2] < 80 && (d[i + 1] > 150 || d[i] > 200)) line++;
+    if (d[i + 2] < 80 && d[i + 1] > 150 && d[i] < 120) green++;
   }
-  return {drawn, red, total: d.length / 4};
+  return {drawn, line, green, total: d.length / 4};
 }"""
 
 
@@ -78,12 +80,14 @@ def test_operator_filters_opens_approves_retries_and_signs_out(
     page.reload()
     assert page.locator("#jobs tr[data-job-id]").count() == 2
 
-    # The finished job: the 3D view renders the model and the red trim line.
+    # The finished job: the 3D view renders the model and the trim line coloured by deviation.
     page.goto(f"{live.url}/dashboard/jobs/{ok}")
     page.wait_for_selector("#viewer[data-state=rendered]")
     pixels = page.evaluate(CANVAS_PIXELS_JS)
     assert pixels["drawn"] > 0.05 * pixels["total"], pixels
-    assert pixels["red"] > 50, pixels
+    assert pixels["line"] > 50, pixels
+    assert pixels["green"] > 0.5 * pixels["line"], pixels  # an ok job: within the tolerance
+    assert page.locator("#deviation-legend").is_visible()
     assert page.locator(".rapid-code .r-kw").first.inner_text() == "MODULE"
     save_screenshot(page, "dashboard_job.png", full_page=False)  # status, 3D view, scores
     save_screenshot(page, "dashboard_job_full.png")
