@@ -56,3 +56,24 @@ def test_tool_frames_picture_has_the_three_axis_colours() -> None:
     assert red_pixels(img) > 50
     assert int(((g > 0.4) & (r < 0.3) & (b < 0.3)).sum()) > 50  # green y axes
     assert int(((b > 0.8) & (r < 0.3) & (g < 0.3)).sum()) > 50  # blue z axes
+
+
+def test_registration_picture_with_the_fit_colours_by_deviation_and_marks_outliers() -> None:
+    from aligner_engine.plots import _broken_closed
+
+    curve = circle()
+    curve[5::40, 2] += 3.0  # 10 outliers off the plane
+    sent = np.roll(curve, -30, axis=0)[40:]  # and a missing stretch
+    path = plan_toolpath(plane_model(), sent, CellProfile())
+    fit = path.fit
+    data = registration_png(plane_model(), sent, "fit", fit)
+    img = decode(data)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    assert ((g > 0.45) & (r < 0.3) & (b < 0.3)).sum() > 100  # design within the tolerance: green
+    assert ((b > 0.6) & (r < 0.3) & (g < 0.5)).sum() > 20  # the bridge in blue
+    # the drawn line breaks at the missing stretch and never joins an outlier
+    line = _broken_closed(sent, ~fit.outliers, 6.0)
+    assert np.isnan(line[:, 0]).sum() == 1
+    drawn = line[np.isfinite(line[:, 0])]
+    assert not any(np.all(np.isclose(drawn, o), axis=1).any() for o in sent[fit.outliers])
+    assert tool_frames_png(path, plane_model()) == tool_frames_png(path, plane_model())

@@ -253,3 +253,23 @@ def test_tool_directions_given_per_point_are_the_axes() -> None:
     assert path.axes[cut, 2].min() > 0.9
     with pytest.raises(AlignerInputError, match="directions have shape"):
         plan_toolpath(plane_model(), curve, CELL, directions=dirs[:10])
+
+
+def test_with_a_lateral_offset_the_tool_centre_follows_the_reachable_envelope() -> None:
+    # The cutter's side on the line (lateral offset 0.8 mm): the V tips of the scallops turn
+    # tighter than that, so the loop is rounded there to a radius of 0.8 mm, and what that
+    # costs is measured as deviation from the design.
+    cell = dataclasses.replace(
+        CELL, process=dataclasses.replace(ProcessProfile(), offset_lateral_mm=0.8)
+    )
+    design = scalloped(depth_mm=1.5)
+    path = plan_toolpath(plane_model(), design, cell)
+    loop = path.loop_points
+    prev, nxt = np.roll(loop, 1, axis=0), np.roll(loop, -1, axis=0)
+    a, b = loop - prev, nxt - loop
+    cos = np.einsum("ij,ij->i", a, b) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    kappa = 2 * np.sin(np.arccos(np.clip(cos, -1, 1)) / 2) / np.linalg.norm(nxt - prev, axis=1)
+    assert path.summary["min_turn_radius_mm"] == 0.8
+    assert kappa.max() <= 1 / 0.8 * 1.01
+    sharp = plan_toolpath(plane_model(), design, CELL)  # no offset: the tips are kept
+    assert path.summary["deviation_max_mm"] > sharp.summary["deviation_max_mm"] + 0.05
