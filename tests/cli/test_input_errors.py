@@ -37,6 +37,19 @@ def _nan_curve() -> bytes:
     return _csv(pts)
 
 
+def _integer_commas(n: int) -> bytes:
+    # 38,22,16,19,2,46 with no decimal point anywhere: three decimal-comma values or six
+    # integer columns? Never guessed.
+    pts = np.round(_arch(n) * 10).astype(int)
+    return "".join(",".join(f"{v},{abs(v) % 10}" for v in p) + "\n" for p in pts).encode()
+
+
+def _mixed_decimal_marks() -> bytes:
+    lines = [";".join(f"{v:.3f}".replace(".", ",") for v in p) for p in _arch()]
+    lines[40] = "30.0;1,5;2,0"
+    return ("\n".join(lines) + "\n").encode()
+
+
 def _truncated_ply_model(tmp: Path) -> bytes:
     mesh = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
     write_mesh_ply(tmp / "_full.ply", mesh.vertices, mesh.faces)
@@ -58,6 +71,8 @@ BAD_MODELS: list[tuple[str, Callable[[Path], bytes], str]] = [
     ("few.ply", _small_cloud, "only 999 points"),
     ("metres.stl", lambda t: _sphere_stl(0.02), "units look wrong"),
     ("same.xyz", lambda t: b"1 2 3\n" * 1500, "identical"),
+    ("commas.xyz", lambda t: _integer_commas(2000), "decimal commas (3 values) or 6 integer"),
+    ("broken.3mf", lambda t: b"PK\x03\x04 not a zip", "cannot parse the 3MF file"),
 ]
 
 BAD_CURVES: list[tuple[str, Callable[[Path], bytes], str]] = [
@@ -75,6 +90,15 @@ BAD_CURVES: list[tuple[str, Callable[[Path], bytes], str]] = [
     ("microns.csv", lambda t: _csv(_arch(scale=1000.0)), "units look wrong"),
     ("words.csv", lambda t: b"x,y,z\n1,2,3\n4,five,6\n", "cannot read 'five'"),
     ("bad.json", lambda t: b'{"points": [[1, 2', "invalid JSON"),
+    ("commas.csv", lambda t: _integer_commas(200), "decimal commas (3 values) or 6 integer"),
+    ("mixed.csv", lambda t: _mixed_decimal_marks(), "does not use decimal commas"),
+    ("count.pts", lambda t: b"250\n" + _csv(_arch())[6:].replace(b",", b" "), "declares 250"),
+    ("mesh.obj", lambda t: b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "a mesh, not a trim line"),
+    (
+        "dirs.json",
+        lambda t: json.dumps({"points": _arch().tolist(), "directions": [[0, 0, 1]]}).encode(),
+        '"directions" has shape (1, 3)',
+    ),
 ]
 
 
