@@ -154,6 +154,9 @@ def plan(
     module_name: str = "T1",
     module_text: str | None = None,
     path_json: bytes | None = None,
+    summary: dict[str, Any] | None = None,
+    status: str = "ok",
+    reasons: tuple[str, ...] = (),
 ) -> None:
     claim = _claim(sessions, job_id, "plan")
     text = (
@@ -166,8 +169,8 @@ def plan(
         artifacts.append(jobs.ArtifactData("path.json", "application/json", path_json))
     with sessions() as s:
         jobs.record_toolpath(
-            s, store, claim, {"cycle_time_s": 41.5, "n_points": 812}, [module_name], artifacts,
-            elapsed_s=1.2, dispatch=Sent(),
+            s, store, claim, summary or {"cycle_time_s": 41.5, "n_points": 812}, [module_name],
+            artifacts, elapsed_s=1.2, dispatch=Sent(), status=status, reasons=reasons,
         )  # fmt: skip
 
 

@@ -461,3 +461,28 @@ def test_a_crafted_notice_is_not_shown(dash: Dash) -> None:
     dash.login()
     page = dash.client.get("/dashboard/jobs?notice=Your+key+expired,+paste+it+at+evil.example")
     assert page.status_code == 200 and "evil.example" not in page.text
+
+
+def test_job_page_shows_the_cut_against_the_design(dash: Dash) -> None:
+    dash.login()
+    job_id = seed.submit(dash.sessions, dash.store, order_id="D-1")
+    seed.register(dash.sessions, dash.store, job_id, seed.outcome())
+    review = [
+        {"reason": "bridged_gap", "message": "missing stretch(es) bridged on the surface: 22.4 mm"}
+    ]
+    summary = {
+        "cycle_time_s": 16.0, "n_targets": 640, "status": "needs_review",
+        "deviation_max_mm": 0.1234, "deviation_p95_mm": 0.0456, "deviation_tolerance_mm": 0.3,
+        "n_off_surface_dropped": 4, "n_stray_dropped": 2, "bridged_length_mm": 22.4,
+        "bridged_share": 0.07, "review": review,
+    }  # fmt: skip
+    seed.plan(
+        dash.sessions, dash.store, job_id, summary=summary, status="needs_review",
+        reasons=("bridged_gap",),
+    )  # fmt: skip
+    page = dash.client.get(f"/dashboard/jobs/{job_id}").text
+    assert 'id="design-fit"' in page
+    assert "0.123 / 0.046 mm (tolerance 0.3 mm)" in page
+    assert "4 off the model, 2 stray" in page and "22.4 mm (7 % of the loop)" in page
+    assert "<b>bridged_gap</b>: missing stretch(es) bridged on the surface: 22.4 mm" in page
+    assert 'id="deviation-legend"' in page
