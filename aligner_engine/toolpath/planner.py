@@ -387,11 +387,11 @@ def _plan_loop(
         axis_rate = axis_rate_of(axes)
     if axis_rate.max() > config.max_axis_rate_deg_per_mm:
         i = int(np.argmax(axis_rate))
-        fast = np.flatnonzero(axis_rate > config.max_axis_rate_deg_per_mm)
+        too_fast = np.flatnonzero(axis_rate > config.max_axis_rate_deg_per_mm)
         raise PathPlanningError(
             f"tool axis turns {axis_rate[i]:.1f}°/mm at loop point {i} "
             f"(limit {config.max_axis_rate_deg_per_mm}°/mm)",
-            (i, *(int(k) for k in fast if k != i)),
+            (i, *(int(k) for k in too_fast if k != i)),
         )
 
     # Tool frames.
