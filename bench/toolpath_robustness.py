@@ -118,6 +118,7 @@ def summarise(kind: str, rows: list[dict[str, Any]]) -> str:
     return (
         f"{kind:<25}{len(got)}/{len(rows):<4}{counts['ok']:>4}{counts['needs_review']:>6}"
         f"{counts['failed']:>6}{agg('dev_max', max):>9}{agg('dev_p95', statistics.median):>9}"
+        f"{agg('dev_p95', max):>9}"
         f"{agg('true_max', max):>9}{agg('true_p95', statistics.median):>9}"
         f"{agg('bridge_err', max):>9}{f'{out_f}/{out_s}':>9}{good:>6}"
         f"{sum(bool(r.get('ok_beyond')) for r in rows):>7}"
@@ -174,7 +175,8 @@ def main() -> int:
     print(f"tolerance {ToolpathConfig().design_tolerance_mm} mm; {len(scans)} scans per kind")
     header = (
         f"{'kind':<25}{'path':<6}{'ok':>4}{'review':>6}{'failed':>6}{'dev max':>9}"
-        f"{'dev p95':>9}{'true max':>9}{'true p95':>9}{'bridge':>9}{'outl':>9}{'good-':>6}"
+        f"{'dev p95':>9}{'p95 max':>9}{'true max':>9}{'true p95':>9}{'bridge':>9}{'outl':>9}"
+        f"{'good-':>6}"
         f"{'ok>tol':>7}"
     )
     print(header)
@@ -189,7 +191,8 @@ def main() -> int:
                 )
     print("-" * len(header))
     print(
-        "dev: planner's deviation from the sent points (max over lines, median of the p95s);"
+        "dev: planner's deviation from the sent points (max over lines, median and max of the"
+        " p95s);"
         " true: from the design line before damage; bridge: largest distance of the removed"
         " stretch from the loop; outl: outliers found/sent; good-: good points dropped"
     )
