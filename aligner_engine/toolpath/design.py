@@ -563,6 +563,16 @@ def _deviations(
     return design_dev, loop_dev, loop_source
 
 
+def against_programmed(fit: LoopFit, programmed: np.ndarray, points: np.ndarray) -> LoopFit:
+    """The fit with each sent point's deviation measured against the programmed cut: the
+    closed polyline through the cut points the robot gets (programmed (k, 3), in loop order,
+    after thinning to the controller's spacing), so chord errors count too."""
+    kept = np.flatnonzero(~fit.outliers)
+    design_dev = np.full(len(points), np.nan)
+    design_dev[kept] = _distance_to_closed(points[kept], resample_closed(programmed, 0.05))
+    return dataclasses.replace(fit, design_deviation_mm=design_dev)
+
+
 def retreat(
     surface: _Projects, fit: LoopFit, points: np.ndarray, at: np.ndarray, sigma_mm: float
 ) -> LoopFit:

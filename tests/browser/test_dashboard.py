@@ -10,9 +10,9 @@ from typing import Any
 
 from tests.browser.conftest import CONTROLLER, LiveService, save_screenshot
 
-# Pixels of the 3D canvas that differ from its clear colour (0x1d2330), and pixels of the
-# trim line, coloured by its deviation from the cut (green, yellow, red: little blue, unlike
-# the beige model and the blue tool axes).
+# Pixels of the 3D canvas that differ from its clear colour (0x1d2330), pixels of the trim
+# line, coloured by its deviation from the cut (green, yellow, red: little blue, unlike the
+# beige model and the blue tool axes), and those in the colours within the tolerance.
 CANVAS_PIXELS_JS = """() => {
   const src = document.querySelector('#viewer canvas');
   const c = document.createElement('canvas');
@@ -20,13 +20,13 @@ CANVAS_PIXELS_JS = """() => {
   const g = c.getContext('2d');
   g.drawImage(src, 0, 0);
   const d = g.getImageData(0, 0, c.width, c.height).data;
-  let drawn = 0, line = 0, green = 0;
+  let drawn = 0, line = 0, within = 0;
   for (let i = 0; i < d.length; i += 4) {
     if (Math.abs(d[i] - 0x1d) + Math.abs(d[i + 1] - 0x23) + Math.abs(d[i + 2] - 0x30) > 40) drawn++;
     if (d[i + 2] < 80 && (d[i + 1] > 150 || d[i] > 200)) line++;
-    if (d[i + 2] < 80 && d[i + 1] > 150 && d[i] < 120) green++;
+    if (d[i + 2] < 80 && d[i + 1] > 150) within++;
   }
-  return {drawn, line, green, total: d.length / 4};
+  return {drawn, line, within, total: d.length / 4};
 }"""
 
 
@@ -86,7 +86,8 @@ def test_operator_filters_opens_approves_retries_and_signs_out(
     pixels = page.evaluate(CANVAS_PIXELS_JS)
     assert pixels["drawn"] > 0.05 * pixels["total"], pixels
     assert pixels["line"] > 50, pixels
-    assert pixels["green"] > 0.5 * pixels["line"], pixels  # an ok job: within the tolerance
+    # an ok job: the line in the colours within the tolerance (green to yellow), none red
+    assert pixels["within"] > 0.8 * pixels["line"], pixels
     assert page.locator("#deviation-legend").is_visible()
     assert page.locator(".rapid-code .r-kw").first.inner_text() == "MODULE"
     save_screenshot(page, "dashboard_job.png", full_page=False)  # status, 3D view, scores

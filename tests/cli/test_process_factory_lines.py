@@ -49,7 +49,7 @@ def test_closed_factory_lines_get_a_module(
     assert list((tmp_path / "out").glob("*.mod"))
     # the verdict follows the deviation: ok only within the tolerance
     assert (path["status"] == "ok") == (path["deviation_max_mm"] <= path["deviation_tolerance_mm"])
-    assert path["deviation_p95_mm"] <= 0.15
+    assert path["planned_deviation_p95_mm"] <= 0.15
     # outliers found (most of them: one that lands on the continuation of its neighbours
     # is indistinguishable from a scallop tip), genuine points kept
     found = set(path["outlier_indices"])

@@ -38,7 +38,7 @@ def test_uniform_spacing_and_closed_loop(plane_path: ToolPath) -> None:
     seg = np.diff(closed_arc_length(loop))
     assert seg.min() == pytest.approx(0.5, abs=0.02) and seg.max() == pytest.approx(0.5, abs=0.02)
     assert plane_path.summary["n_loop_points"] == len(loop) == round(2 * np.pi * 15 / 0.5)
-    assert plane_path.summary["deviation_max_mm"] < 0.02
+    assert plane_path.summary["planned_deviation_max_mm"] < 0.02
     assert plane_path.summary["deviation_spots"] == []
 
 
@@ -217,7 +217,7 @@ def test_a_smooth_line_keeps_its_points() -> None:
     for depth in (1.0, 2.0):
         path = plan_toolpath(plane_model(), scalloped(depth_mm=depth), CELL)
         assert path.summary["n_stray_dropped"] == 0
-        assert path.summary["deviation_p95_mm"] <= 0.05
+        assert path.summary["planned_deviation_p95_mm"] <= 0.05
 
 
 def test_a_missing_stretch_is_bridged_on_the_surface_with_its_tangents() -> None:

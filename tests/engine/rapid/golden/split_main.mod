@@ -1,7 +1,7 @@
 MODULE TRIM_X
   ! golden test program
   ! job GOLDEN1, order O-1, created 2026-01-01T00:00:00Z
-  PERS tooldata tSpindle:=[FALSE,[[800.000,0.000,600.000],[0.000000,0.000000,
+  PERS tooldata tSpindle:=[FALSE,[[750.000,0.000,1000.000],[0.000000,0.000000,
     1.000000,0.000000]],[0.5,[0.000,0.000,40.000],[1.000000,0.000000,0.000000,
     0.000000],0,0,0]];
   PERS wobjdata wModel:=[TRUE,TRUE,"",[[0.000,0.000,60.000],[1.000000,0.000000,
@@ -14,16 +14,18 @@ MODULE TRIM_X
   PROC main()
     Load \Dynamic,"HOME:/trim/TRIM_X_P01.mod";
     Load \Dynamic,"HOME:/trim/TRIM_X_P02.mod";
-    ConfL \Off;
-    MoveL [[2.996,0.000,8.750],[0.000000,0.537300,0.843391,0.000000],[0,0,0,0],
+    ConfL \On;
+    MoveAbsJ [[-0.1309,1.2121,7.912,0,-99.1241,145.1309],[9E9,9E9,9E9,9E9,9E9,
+      9E9]],vAir,fine,tSpindle\WObj:=wModel;
+    MoveL [[2.996,0.000,8.750],[0.000000,0.953717,0.300706,0.000000],[-1,0,1,1],
       [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,1;
     WaitTime 2;
-    MoveL [[2.996,0.000,-1.250],[0.000000,0.537300,0.843391,0.000000],[0,0,0,0],
-      [9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
+    MoveL [[2.996,0.000,-1.250],[0.000000,0.953717,0.300706,0.000000],[-1,0,1,
+      1],[9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
     %"TRIM_X_R01"%;
     %"TRIM_X_R02"%;
-    MoveL [[1.203,2.743,8.750],[0.000000,0.537300,0.843391,0.000000],[0,0,0,0],
+    MoveL [[1.203,2.743,8.750],[0.000000,0.953717,0.300706,0.000000],[0,0,1,1],
       [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,0;
     UnLoad "HOME:/trim/TRIM_X_P01.mod";
