@@ -37,10 +37,10 @@ from aligner_engine.cases import CaseSpec, load_scan, make_case  # noqa: E402
 from aligner_engine.cell import CellProfile  # noqa: E402
 from aligner_engine.errors import AlignerError  # noqa: E402
 from aligner_engine.pipeline import ProgramInfo, design_verdict  # noqa: E402
-from aligner_engine.rapid.program import toolpath_modules  # noqa: E402
 from aligner_engine.toolpath import ToolpathConfig, plan_toolpath  # noqa: E402
 from aligner_engine.toolpath.smoothing import resample_closed  # noqa: E402
 from aligner_engine.toolpath.surface import Surface  # noqa: E402
+from bench.toolpath import post  # noqa: E402
 from tests.factory_lines import FactoryLineSpec, factory_line  # noqa: E402
 
 DENTAL = REPO.parent / "shared" / "data" / "dental"
@@ -91,6 +91,8 @@ def run_kind(kind: str, spec: FactoryLineSpec, scans: list[Path], surfaces: dict
             reasons=reasons,
             dev_max=s["deviation_max_mm"],
             dev_p95=s["deviation_p95_mm"],
+            plan_max=s["planned_deviation_max_mm"],
+            plan_p95=s["planned_deviation_p95_mm"],
             true_max=float(true.max()),
             true_p95=float(np.percentile(true, 95)),
             bridge_err=bridge_err,
@@ -118,7 +120,8 @@ def summarise(kind: str, rows: list[dict[str, Any]]) -> str:
     return (
         f"{kind:<25}{len(got)}/{len(rows):<4}{counts['ok']:>4}{counts['needs_review']:>6}"
         f"{counts['failed']:>6}{agg('dev_max', max):>9}{agg('dev_p95', statistics.median):>9}"
-        f"{agg('dev_p95', max):>9}"
+        f"{agg('dev_p95', max):>9}{agg('plan_max', max):>9}{agg('plan_p95', statistics.median):>9}"
+        f"{agg('plan_p95', max):>9}"
         f"{agg('true_max', max):>9}{agg('true_p95', statistics.median):>9}"
         f"{agg('bridge_err', max):>9}{f'{out_f}/{out_s}':>9}{good:>6}"
         f"{sum(bool(r.get('ok_beyond')) for r in rows):>7}"
@@ -142,8 +145,7 @@ def timing(scans: list[Path], surfaces: dict[str, Surface], repeat: int) -> None
             best = float("inf")
             for _ in range(repeat):
                 t0 = time.perf_counter()
-                path = plan_toolpath(surface, curve, cell)
-                toolpath_modules(path, cell, "TRIM_B", ["b"])
+                post(plan_toolpath(surface, curve, cell), cell)
                 best = min(best, time.perf_counter() - t0)
             return best
 
@@ -175,7 +177,8 @@ def main() -> int:
     print(f"tolerance {ToolpathConfig().design_tolerance_mm} mm; {len(scans)} scans per kind")
     header = (
         f"{'kind':<25}{'path':<6}{'ok':>4}{'review':>6}{'failed':>6}{'dev max':>9}"
-        f"{'dev p95':>9}{'p95 max':>9}{'true max':>9}{'true p95':>9}{'bridge':>9}{'outl':>9}"
+        f"{'dev p95':>9}{'p95 max':>9}{'pl max':>9}{'pl p95':>9}{'pl p95 ^':>9}{'true max':>9}"
+        f"{'true p95':>9}{'bridge':>9}{'outl':>9}"
         f"{'good-':>6}"
         f"{'ok>tol':>7}"
     )
@@ -191,8 +194,9 @@ def main() -> int:
                 )
     print("-" * len(header))
     print(
-        "dev: planner's deviation from the sent points (max over lines, median and max of the"
-        " p95s);"
+        "dev: deviation of the sent points from the programmed cut (after thinning to the"
+        " controller's spacing; the verdict's), max over lines, median and max of the p95s;"
+        " pl: the same from the planned loop before thinning;"
         " true: from the design line before damage; bridge: largest distance of the removed"
         " stretch from the loop; outl: outliers found/sent; good-: good points dropped"
     )
