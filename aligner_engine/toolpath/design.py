@@ -115,7 +115,8 @@ class LoopFit:
     min_turn_radius_mm : the radius limit applied (0: none). n_corners : corners kept.
     design : (k, 3) the designed line the loop was fitted to (kept points and bridges, in
     order); design_bridged : (k,) bool, its bridge points. n_retreats : local retreats of the
-    loop where the tool could not follow the design (see ``retreat``).
+    loop where the tool could not follow the design (see ``retreat``). bridge_rank : the
+    bridge shape used (0: the least bending).
     """
 
     loop: np.ndarray
@@ -133,6 +134,7 @@ class LoopFit:
     design: np.ndarray
     design_bridged: np.ndarray
     n_retreats: int = 0
+    bridge_rank: int = 0
 
     @property
     def outliers(self) -> np.ndarray:
@@ -269,7 +271,13 @@ def _bending(points: np.ndarray) -> float:
 
 
 def _bridge(
-    surface: _Projects, kept: np.ndarray, i: int, j: int, step: float, reach_mm: float = 6.0
+    surface: _Projects,
+    kept: np.ndarray,
+    i: int,
+    j: int,
+    step: float,
+    rank: int = 0,
+    reach_mm: float = 6.0,
 ) -> np.ndarray:
     """Interior points (k, 3) of a smooth bridge on the surface across the gap from kept point
     i to kept point j (the next one): a cubic Hermite leaving i and arriving at j along the
@@ -277,11 +285,10 @@ def _bridge(
     relaxed on it. Its tangent length is the chord or that of the circular arc the two
     directions ask (twice the chord for a U-turn round a last molar). Of these four the one
     that bends least once on the surface is kept (a projected curve can fold where the
-    surface turns away)."""
+    surface turns away); ``rank`` 1..3 takes the next ones (when the tool cannot follow it)."""
     a, b = kept[i], kept[j]
     chord = float(np.linalg.norm(b - a))
     before, after = kept[(i - 1) % len(kept)], kept[(j + 1) % len(kept)]
-    best: tuple[float, np.ndarray] | None = None
     candidates = []
     for reach in (2.0, reach_mm):  # the line's direction right at the end, and averaged
         ta, tb = _end_tangent(kept, i, +1, reach), -_end_tangent(kept, j, -1, reach)
@@ -289,6 +296,7 @@ def _bridge(
         theta = min(max(theta, 1e-6), 0.95 * np.pi)
         arc = 4.0 * np.tan(theta / 4.0) * chord / (2.0 * np.sin(theta / 2.0))
         candidates += [(ta, tb, chord), (ta, tb, arc)]
+    shapes: list[tuple[float, np.ndarray]] = []
     for ta, tb, length in candidates:
         k = max(int(np.ceil(1.3 * length / step)), 2)
         t = np.linspace(0.0, 1.0, k + 2)[1:-1, None]
@@ -300,11 +308,9 @@ def _bridge(
             full = np.vstack([a, pts, b])
             relaxed = 0.5 * full[1:-1] + 0.25 * (full[:-2] + full[2:])
             pts = surface.project(relaxed).points
-        bend = _bending(np.vstack([before, a, pts, b, after]))
-        if best is None or bend < best[0]:
-            best = (bend, np.asarray(pts))
-    assert best is not None
-    return best[1]
+        shapes.append((_bending(np.vstack([before, a, pts, b, after])), np.asarray(pts)))
+    shapes.sort(key=lambda bent: bent[0])
+    return shapes[rank % len(shapes)][1]
 
 
 def _corners(dense: np.ndarray, step: float, cfg: DesignConfig) -> np.ndarray:
@@ -411,8 +417,10 @@ def fit_loop(
     points: np.ndarray,
     config: DesignConfig = DesignConfig(),
     lateral_offset_mm: float = 0.0,
+    bridge_rank: int = 0,
 ) -> LoopFit:
     """Fit the loop the cutter follows to the designed line ``points`` (m, 3) on the model.
+    bridge_rank : which of the bridge shapes to use (0: the least bending; see _bridge).
 
     Raises AlignerInputError (prefixed ``curve``) when the line is not on the model, has more
     outliers than the allowed share, or is open by more than the share that may be bridged.
@@ -470,7 +478,7 @@ def fit_loop(
         pieces.append(kept[start : i + 1])
         flags.append(np.zeros(i + 1 - start, bool))
         j = (i + 1) % len(kept)
-        bridge = _bridge(surface, kept, i, j, 0.25)
+        bridge = _bridge(surface, kept, i, j, 0.25, bridge_rank)
         span = np.vstack([kept[i], bridge, kept[j]])
         length = float(np.linalg.norm(np.diff(span, axis=0), axis=1).sum())
         gaps.append(Gap(int(kept_idx[i]), int(kept_idx[j]), float(seg[i]), length))
@@ -540,6 +548,7 @@ def fit_loop(
         n_corners=len(corners),
         design=design,
         design_bridged=design_bridged,
+        bridge_rank=bridge_rank,
     )
 
 

@@ -224,17 +224,25 @@ def plan_toolpath(
         raise AlignerInputError(
             "curve", f"directions have shape {np.shape(directions)}, the points {curve.shape}"
         )
-    fit = fit_loop(surface, curve, config.design, cell.process.offset_lateral_mm)
-    for sigma in (*config.retreat_sigmas_mm, None):
+    lateral = cell.process.offset_lateral_mm
+    fit = fit_loop(surface, curve, config.design, lateral)
+    sigmas = list(config.retreat_sigmas_mm)
+    while True:
         try:
             return _plan_loop(surface, curve, fit, cell, config, directions)
         except PathPlanningError as exc:
-            if sigma is None or not exc.points:
+            at = np.asarray([i for i in exc.points if 0 <= i < len(fit.loop)], dtype=np.int64)
+            if len(at) == 0:
+                raise
+            if fit.loop_bridged[at].any() and fit.bridge_rank < 3 and fit.n_retreats == 0:
+                # The tool cannot follow a bridge: take the next bridge shape.
+                fit = fit_loop(surface, curve, config.design, lateral, fit.bridge_rank + 1)
+                continue
+            if not sigmas:
                 raise
             # The tool cannot follow the loop there: retreat to what it can reach, measure the
             # deviation that costs, plan again.
-            fit = retreat(surface, fit, curve, np.asarray(exc.points), sigma)
-    raise AssertionError("unreachable")
+            fit = retreat(surface, fit, curve, at, sigmas.pop(0))
 
 
 def _plan_loop(
@@ -485,6 +493,7 @@ def _plan_loop(
         "min_turn_radius_mm": fit.min_turn_radius_mm,
         "n_given_directions": int(given.sum()),
         "n_retreats": fit.n_retreats,
+        "bridge_rank": fit.bridge_rank,
         **deviation_report(fit, curve, config.design_tolerance_mm),
         # the planned loop before thinning (what the path stage itself costs)
         "planned_deviation_max_mm": planned["deviation_max_mm"],

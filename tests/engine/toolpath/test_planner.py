@@ -273,3 +273,23 @@ def test_with_a_lateral_offset_the_tool_centre_follows_the_reachable_envelope() 
     assert kappa.max() <= 1 / 0.8 * 1.01
     sharp = plan_toolpath(plane_model(), design, CELL)  # no offset: the tips are kept
     assert path.summary["deviation_max_mm"] > sharp.summary["deviation_max_mm"] + 0.05
+
+
+def test_each_bridge_shape_joins_the_ends_on_the_surface() -> None:
+    # The planner takes the next shape when the tool cannot follow a bridge: every one of them
+    # is a curve on the surface from one end of the gap to the other.
+    from aligner_engine.toolpath.design import fit_loop
+    from aligner_engine.toolpath.surface import Surface
+
+    surface = Surface(plane_model())
+    sent = np.roll(circle(n=400), -30, axis=0)[60:]  # 15 % missing
+    shapes = []
+    for rank in range(4):
+        fit = fit_loop(surface, sent, bridge_rank=rank)
+        assert fit.bridge_rank == rank and len(fit.gaps) == 1
+        bridge = fit.loop[fit.loop_bridged]
+        assert np.abs(bridge[:, 2]).max() < 1e-6  # on the plane
+        steps = np.linalg.norm(np.diff(fit.loop, axis=0), axis=1)
+        assert steps.max() < 0.6  # joined, no jump at the ends
+        shapes.append(bridge)
+    assert len({len(b) for b in shapes}) > 1 or not np.allclose(shapes[0], shapes[1])
