@@ -43,8 +43,8 @@ from services.common.models import (  # noqa: E402
     ToolpathRecord,
     Upload,
 )
-from tests.services.api.dashboard.conftest import csrf_of, router_modules  # noqa: E402
-from tests.services.common.helpers import fresh_postgres_database, upgrade_to_head  # noqa: E402
+from tests.services.api.dashboard.conftest import csrf_of  # noqa: E402
+from tests.support.processes import fresh_postgres_database, upgrade_to_head  # noqa: E402
 
 POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 TARGET_MS = 200.0
@@ -184,7 +184,7 @@ def run(
         seed(url, n_jobs, rng)
         print(f"[{backend}] seeded {n_jobs} jobs in {time.perf_counter() - started:.1f} s")
         settings = ApiSettings(data_dir=Path(data), database_url=url, run_sweeper=False)
-        app = create_app(settings, router_modules=router_modules())
+        app = create_app(settings)
         app.state.dashboard_config = DashboardConfig(counters_ttl_s=counters_ttl_s)
         with make_session_factory(make_engine(url))() as session:
             _, key = keys_service.create_key(session, name="bench", role="operator")

@@ -12,6 +12,9 @@ from pathlib import Path
 
 import pytest
 
+# The shared fixtures (databases, store, recording dispatch, Redis isolation) as a plugin.
+pytest_plugins = ["tests.support.fixtures"]
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DIR = Path(os.environ.get("ALIGNER_SHARED_DIR", REPO_ROOT.parent / "shared"))
 DENTAL_DIR = SHARED_DIR / "data" / "dental"

@@ -1,20 +1,19 @@
 """``create_app(settings)``: the FastAPI application of the job service.
 
-Routers are a tuple (:data:`ROUTER_MODULES`), so the robot gateway (controllers, uploads) and
-the dashboard add theirs without touching this function; a module not built yet is skipped.
+The routers: health, metrics, jobs, keys, cells, controllers (records, uploads, connection
+checks run by the gateway) and the dashboard.
 """
 
 from __future__ import annotations
 
-import importlib
 import logging
 import time
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
 from celery import Celery
-from fastapi import APIRouter, FastAPI
+from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from sqlalchemy import Engine
@@ -22,40 +21,18 @@ from sqlalchemy.exc import OperationalError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import aligner_engine
+from services.api.dashboard import routes as dashboard_routes
 from services.api.deps import ApiContext
 from services.api.problems import install_problem_handlers, problem_openapi
+from services.api.routes import cells, controllers, health, jobs, keys
 from services.api.routes import metrics as metrics_routes
 from services.api.settings import ApiSettings
 from services.common.celery_app import create_celery, make_dispatch
 from services.common.db import make_engine, make_session_factory
 from services.common.storage import LocalArtifactStore
-from services.common.sweeper import Sweeper
+from services.jobs.sweep import Sweeper
 
 log = logging.getLogger(__name__)
-
-ROUTER_MODULES: tuple[str, ...] = (
-    "services.api.routes.health",
-    "services.api.routes.metrics",
-    "services.api.routes.jobs",
-    "services.api.routes.keys",
-    "services.api.routes.cells",
-    "services.api.routes.controllers",  # robot gateway (issue 5)
-    "services.api.dashboard.routes",  # dashboard (issue 6)
-)
-
-
-def _routers(modules: Sequence[str]) -> list[APIRouter]:
-    routers = []
-    for name in modules:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            # Only the router's own module (or its package) missing means "not built yet".
-            if exc.name is None or not (name == exc.name or name.startswith(exc.name + ".")):
-                raise
-            continue
-        routers.append(module.router)
-    return routers
 
 
 def _pool_options(settings: ApiSettings) -> dict[str, int]:
@@ -85,7 +62,6 @@ def create_app(
     settings: ApiSettings,
     *,
     celery: Celery | None = None,
-    router_modules: Sequence[str] = ROUTER_MODULES,
 ) -> FastAPI:
     settings.ensure_dirs()
     engine = make_engine(settings.db_url, **_pool_options(settings))
@@ -128,8 +104,8 @@ def create_app(
     app.state.metrics = metrics_routes.build_registry(context)
     install_problem_handlers(app)
     app.add_middleware(MetricsMiddleware, registry=app.state.metrics)
-    for router in _routers(router_modules):
-        app.include_router(router)
+    for module in (health, metrics_routes, jobs, keys, cells, controllers, dashboard_routes):
+        app.include_router(module.router)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:

@@ -32,6 +32,12 @@ class Principal:
     def actor(self) -> str:
         return f"{self.role}:{self.name}"
 
+    @property
+    def reads_only_own(self) -> str | None:
+        """The submitter whose jobs alone this key may read (an MES key: its own), or None
+        (operators and admins read every job)."""
+        return self.key_id if self.role == "mes" else None
+
 
 def _principal(
     request: Request,

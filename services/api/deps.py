@@ -11,8 +11,8 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.api.settings import ApiSettings
-from services.common.jobs import Dispatch
 from services.common.storage import ArtifactStore
+from services.jobs.messages import Dispatch
 
 
 @dataclass

@@ -7,7 +7,6 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from services.common.jobs import JobState
 from services.common.models import (
     ApiKey,
     Artifact,
@@ -17,6 +16,7 @@ from services.common.models import (
     RegistrationRecord,
     ToolpathRecord,
 )
+from services.jobs.states import JobState
 
 Role = Literal["mes", "operator", "admin"]
 API = "/api/v1"

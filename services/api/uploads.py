@@ -22,8 +22,8 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.requests import Request
 
 from services.api.problems import ProblemError
-from services.common.jobs import InputFile
 from services.common.storage import ArtifactStore, BlobTooLargeError, BlobWriter
+from services.jobs.submission import InputFile
 
 MAX_FIELD_BYTES = 64 * 1024
 MAX_FIELDS = 64

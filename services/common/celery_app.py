@@ -19,8 +19,8 @@ import logging
 from celery import Celery
 from kombu import Queue
 
-from services.common.jobs import COMPUTE_QUEUE, UPLOAD_QUEUE, Dispatch
 from services.common.settings import BaseServiceSettings
+from services.jobs.messages import COMPUTE_QUEUE, QUEUES, UPLOAD_QUEUE, Dispatch
 
 log = logging.getLogger(__name__)
 
@@ -74,15 +74,15 @@ def _transport_options(settings: BaseServiceSettings) -> dict[str, object]:
 
 def make_dispatch(app: Celery) -> Dispatch:
     """A Dispatch that sends tasks by name; a broker outage is logged, not raised (the job is
-    committed already and :func:`services.common.jobs.requeue_stale` sends it again)."""
+    committed already and :func:`services.jobs.sweep.requeue_stale` sends it again)."""
 
-    def dispatch(task_name: str, job_id: str, queue: str, priority: int) -> None:
+    def dispatch(task: str, key: str, queue: str, priority: int, *, countdown: float = 0.0) -> None:
         try:
-            app.send_task(task_name, args=[job_id], queue=queue, priority=priority)
-        except Exception:
-            log.exception(
-                "could not enqueue %s for job %s; the sweep will retry", task_name, job_id
+            app.send_task(
+                task, args=[key], queue=queue, priority=priority, countdown=countdown or None
             )
+        except Exception:
+            log.exception("could not enqueue %s for %s; the sweep will retry", task, key)
 
     return dispatch
 
@@ -93,7 +93,7 @@ def queue_depths(app: Celery) -> dict[str, int]:
     with app.connection_for_write() as conn:
         conn.ensure_connection(max_retries=1, timeout=2)
         channel = conn.default_channel
-        for name in (COMPUTE_QUEUE, UPLOAD_QUEUE):
+        for name in QUEUES:
             declared = channel.queue_declare(queue=name, passive=False, durable=True)
             depths[name] = int(declared.message_count)
     return depths

@@ -21,7 +21,7 @@ def worker_argv(concurrency: int) -> list[str]:
     uploads wait on the network, and each one holds its controller's lock."""
     import sys
 
-    from services.common.jobs import UPLOAD_QUEUE
+    from services.jobs.messages import UPLOAD_QUEUE
 
     return [
         sys.executable, "-m", "celery", "-A", __name__, "worker", "-Q", UPLOAD_QUEUE,

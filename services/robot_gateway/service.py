@@ -17,12 +17,14 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from sqlalchemy.orm import Session
 
-from services.common import jobs
 from services.common.models import Controller, Job, Upload
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import controllers as controllers_repo
 from services.common.repositories import uploads as uploads_repo
 from services.common.storage import ArtifactStore
+from services.jobs import messages, transfers
+from services.jobs import repository as jobs_repo
+from services.jobs.states import InvalidTransitionError, may_reach_robot
 from services.robot_gateway import paths
 from services.robot_gateway.credentials import load_credentials
 from services.robot_gateway.locks import file_controller_lock, redis_controller_lock
@@ -244,7 +246,7 @@ def check_eligible(job: Job) -> None:
     approved; a failed or unreviewed job never reaches a robot."""
     if job.state not in ("ready", "uploading"):
         raise NotEligibleError(f"job {job.id} is {job.state}, not ready")
-    if not jobs.may_reach_robot(job):
+    if not may_reach_robot(job):
         raise NotEligibleError(
             f"job {job.id} registration is {job.registration_status}, path is"
             f" {job.path_status}, and nobody approved it"
@@ -323,18 +325,19 @@ def send_job(
     settings: GatewaySettings,
     job_id: str,
     *,
+    dispatch: messages.Dispatch,
     sleep: Callable[[float], None] | None = None,
 ) -> tuple[str, UploadOutcome | None]:
     """The whole upload of one job; returns (what happened, outcome).
 
     ``"refused"``: not eligible, nothing sent (the job is failed if it was uploading);
-    ``"done"``; ``"retry"``: transient failure, job back to ``ready`` (caller re-sends later);
-    ``"failed"``.
+    ``"done"``; ``"retry"``: transient failure, job back to ``ready`` and its upload sent
+    again through ``dispatch`` after ``settings.requeue_countdown_s``; ``"failed"``.
     """
     import time
 
     with sessions() as session:
-        job = jobs.require_job(session, job_id)
+        job = jobs_repo.require(session, job_id)
         try:
             check_eligible(job)
             controller = require_controller(session, job.controller or "")
@@ -352,13 +355,13 @@ def send_job(
         except (NotEligibleError, ControllerError, ValueError) as exc:
             log.warning("job %s not sent: %s", job_id, exc)
             if job.state == "uploading":
-                jobs.mark_upload_finished(session, job_id, False, str(exc), final=True)
+                transfers.mark_upload_finished(session, job_id, False, str(exc), final=True)
             return "refused", None
         controller_id = controller.id
         cls = transport_class(controller.protocol)
         try:
-            jobs.mark_upload_started(session, job_id)
-        except jobs.InvalidTransitionError as exc:  # changed under us (cancelled, approved...)
+            transfers.mark_upload_started(session, job_id, lease_s=settings.task_hard_time_limit_s)
+        except InvalidTransitionError as exc:  # changed under us (cancelled, approved...)
             log.warning("job %s not sent: %s", job_id, exc)
             return "refused", None
 
@@ -385,16 +388,17 @@ def send_job(
         )
     except paths.UnsafePathError as exc:
         with sessions() as session:
-            jobs.mark_upload_finished(session, job_id, False, str(exc), final=True)
+            transfers.mark_upload_finished(session, job_id, False, str(exc), final=True)
         return "refused", None
     except Exception as exc:
         # A bug or an unmapped library error: never leave the job `uploading`. It goes back to
         # `ready` (or `failed` at the delivery cap) and the traceback is in the log.
         log.exception("upload of job %s crashed", job_id)
         with sessions() as session:
-            job = jobs.mark_upload_finished(
+            job = transfers.mark_upload_finished(
                 session, job_id, False, f"gateway error: {type(exc).__name__}: {exc}",
-                max_attempts=settings.upload_max_attempts,
+                max_attempts=settings.upload_max_attempts, dispatch=dispatch,
+                retry_in_s=settings.requeue_countdown_s,
             )  # fmt: skip
         return ("retry" if job.state == "ready" else "failed"), None
     with sessions() as session:
@@ -402,7 +406,7 @@ def send_job(
             row = controllers_repo.get_by_name(session, target.controller)
             if row is not None:
                 row.last_contact_at = dt.datetime.now(dt.UTC)
-            jobs.mark_upload_finished(session, job_id, True, None)
+            transfers.mark_upload_finished(session, job_id, True, None)
             return "done", outcome
         last = outcome.attempts[-1] if outcome.attempts else None
         transient = (
@@ -411,12 +415,14 @@ def send_job(
             and outcome.error_kind
             in ("unreachable", "timeout", "connection_lost", "busy", "corrupted")
         )
-        job = jobs.mark_upload_finished(
+        job = transfers.mark_upload_finished(
             session,
             job_id,
             False,
             outcome.error,
             final=not transient,
             max_attempts=settings.upload_max_attempts,
+            dispatch=dispatch,
+            retry_in_s=settings.requeue_countdown_s,
         )
         return ("retry" if job.state == "ready" else "failed"), outcome

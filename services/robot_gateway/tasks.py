@@ -1,9 +1,10 @@
 """Celery task ``robot_gateway.upload_job`` (queue ``upload``): thin, id in, idempotent.
 
 The task re-reads the job, refuses anything not eligible (state, registration status,
-approval), uploads through :func:`services.robot_gateway.service.send_job`, and when a transient
-failure sent the job back to ``ready`` it sends itself again after ``requeue_countdown_s``.
-A redelivered message for a job already ``done`` is refused without touching the controller.
+approval) and uploads through :func:`services.robot_gateway.service.send_job`; a transient
+failure sends the job back to ``ready`` and its upload again after ``requeue_countdown_s``
+(through ``Dispatch``, with the job's priority). A redelivered message for a job already
+``done`` is refused without touching the controller.
 """
 
 from __future__ import annotations
@@ -13,9 +14,10 @@ from dataclasses import dataclass
 
 from celery import Celery, Task
 
+from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
-from services.common.jobs import UPLOAD_QUEUE, UPLOAD_TASK
 from services.common.settings import BaseServiceSettings
+from services.jobs import messages
 from services.robot_gateway.settings import GatewaySettings, gateway_settings_from
 
 log = logging.getLogger(__name__)
@@ -31,24 +33,15 @@ class GatewayContext(ServiceContext):
 def run_upload(ctx: GatewayContext, app: Celery, job_id: str) -> str:
     from services.robot_gateway.service import send_job
 
-    result, outcome = send_job(ctx.sessions, ctx.store, ctx.settings, job_id)
+    result, outcome = send_job(
+        ctx.sessions, ctx.store, ctx.settings, job_id, dispatch=make_dispatch(app)
+    )
     log.info(
         "upload of job %s: %s%s",
         job_id,
         result,
         f" ({outcome.error_kind}: {outcome.error})" if outcome and outcome.error else "",
     )
-    if result == "retry":
-        # Job is `ready` again; the database says so, the message is only the reminder.
-        try:
-            app.send_task(
-                UPLOAD_TASK,
-                args=[job_id],
-                queue=UPLOAD_QUEUE,
-                countdown=ctx.settings.requeue_countdown_s,
-            )
-        except Exception:
-            log.exception("could not re-enqueue the upload of job %s", job_id)
     return result
 
 
@@ -57,6 +50,6 @@ def register_tasks(app: Celery, settings: BaseServiceSettings) -> None:
     worker's)."""
     ctx = GatewayContext(gateway_settings_from(settings))
 
-    @app.task(name=UPLOAD_TASK, bind=True)
+    @app.task(name=messages.UPLOAD_TASK, bind=True)
     def upload_job(self: Task, job_id: str) -> str:
         return run_upload(ctx, app, job_id)

@@ -12,6 +12,7 @@ from celery import Celery
 from celery.signals import worker_process_init
 
 from services.common.celery_app import create_celery
+from services.jobs.messages import UPLOAD_QUEUE
 from services.worker.settings import WorkerSettings
 from services.worker.tasks import WorkerContext, register_tasks
 
@@ -24,17 +25,12 @@ def create_worker_app(settings: WorkerSettings) -> Celery:
 
 
 def _include_gateway_tasks(app: Celery, settings: WorkerSettings) -> None:
-    """The embedded default runs the upload queue in the same worker: register the gateway's
-    task when that package provides one (issue 5)."""
-    if "upload" not in settings.queues.split(","):
+    """A worker asked to consume the upload queue too runs the gateway's tasks."""
+    if UPLOAD_QUEUE not in settings.queues.split(","):
         return
-    try:
-        from services.robot_gateway import tasks as gateway_tasks
-    except ImportError:
-        return
-    register = getattr(gateway_tasks, "register_tasks", None)
-    if register is not None:
-        register(app, settings)
+    from services.robot_gateway import tasks as gateway_tasks
+
+    gateway_tasks.register_tasks(app, settings)
 
 
 def lower_cpu_priority(settings: WorkerSettings) -> None:

@@ -18,17 +18,17 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
 
 from celery import Celery, Task
 from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy.exc import OperationalError
 
-from services.common import jobs
 from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
 from services.common.models import Job
 from services.common.repositories import cells as cells_repo
+from services.jobs import messages, stages
+from services.jobs import repository as jobs_repo
 from services.worker.settings import WorkerSettings
 
 log = logging.getLogger(__name__)
@@ -50,7 +50,7 @@ class WorkerContext(ServiceContext):
     app: Celery
 
     @cached_property
-    def dispatch(self) -> jobs.Dispatch:
+    def dispatch(self) -> messages.Dispatch:
         return make_dispatch(self.app)
 
 
@@ -59,7 +59,7 @@ class _Lease:
     """Refreshes the stage lease every lease/3 s while the engine runs."""
 
     ctx: WorkerContext
-    claim: jobs.Claim
+    claim: stages.Claim
     lost: threading.Event = field(default_factory=threading.Event)
     _stop: threading.Event = field(default_factory=threading.Event)
 
@@ -68,7 +68,7 @@ class _Lease:
         while not self._stop.wait(period):
             try:
                 with self.ctx.sessions() as session:
-                    if not jobs.extend_lease(session, self.claim, self.ctx.settings.job_lease_s):
+                    if not stages.extend_lease(session, self.claim, self.ctx.settings.job_lease_s):
                         self.lost.set()
                         return
             except OperationalError:
@@ -86,7 +86,7 @@ class _Lease:
 
 
 def _progress_writer(
-    ctx: WorkerContext, claim: jobs.Claim, lease: _Lease, lo: float, hi: float
+    ctx: WorkerContext, claim: stages.Claim, lease: _Lease, lo: float, hi: float
 ) -> Callable[[str, float], None]:
     last = [0.0]
 
@@ -99,7 +99,7 @@ def _progress_writer(
         last[0] = now
         pct = lo + (hi - lo) * min(max(float(fraction), 0.0), 1.0)
         with ctx.sessions() as session:
-            if not jobs.record_progress(session, claim, stage, pct):
+            if not stages.record_progress(session, claim, stage, pct):
                 lease.lost.set()
                 raise StageAbandonedError(claim.job_id)
 
@@ -125,16 +125,16 @@ def _input_files(ctx: WorkerContext, job: Job, tmp: Path) -> tuple[Path, Path]:
     return paths[0], paths[1]
 
 
-def _claim(ctx: WorkerContext, task: Task, job_id: str, stage: str) -> jobs.Claim | None:
+def _claim(ctx: WorkerContext, task: Task, job_id: str, stage: str) -> stages.Claim | None:
     with ctx.sessions() as session:
-        claim = jobs.claim_stage(
+        claim = stages.claim_stage(
             session,
             job_id,
             stage,
             lease_s=ctx.settings.job_lease_s,
             max_attempts=ctx.settings.job_max_attempts,
         )
-    if isinstance(claim, jobs.ClaimRefused):
+    if isinstance(claim, stages.ClaimRefused):
         if claim.retry_in_s is not None:
             log.info("job %s: %s; retry in %.1fs", job_id, claim.reason, claim.retry_in_s)
             raise task.retry(countdown=claim.retry_in_s, max_retries=None)
@@ -143,20 +143,20 @@ def _claim(ctx: WorkerContext, task: Task, job_id: str, stage: str) -> jobs.Clai
     return claim
 
 
-def _fail(ctx: WorkerContext, claim: jobs.Claim, kind: str, message: str) -> None:
+def _fail(ctx: WorkerContext, claim: stages.Claim, kind: str, message: str) -> None:
     with ctx.sessions() as session:
-        jobs.fail_stage(session, claim, kind=kind, message=message)
+        stages.fail_stage(session, claim, kind=kind, message=message)
 
 
-def _transient(ctx: WorkerContext, task: Task, claim: jobs.Claim, exc: Exception) -> None:
+def _transient(ctx: WorkerContext, task: Task, claim: stages.Claim, exc: Exception) -> None:
     """Give the stage back and retry with backoff (database hiccup), then fail for good."""
     retries = task.request.retries or 0
     try:
         with ctx.sessions() as session:
             if retries >= TRANSIENT_RETRY_LIMIT:
-                jobs.fail_stage(session, claim, kind="transient", message=f"gave up: {exc}")
+                stages.fail_stage(session, claim, kind="transient", message=f"gave up: {exc}")
                 return
-            jobs.release_claim(session, claim)
+            stages.release_claim(session, claim)
     except OperationalError:
         log.exception("could not release job %s", claim.job_id)
     raise task.retry(exc=exc, countdown=min(2**retries, 60), max_retries=None)
@@ -176,7 +176,7 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
     try:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
-                job = jobs.require_job(session, job_id)
+                job = jobs_repo.require(session, job_id)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
             model = read_model(model_path)
             curve = read_curve(curve_path)
@@ -186,13 +186,10 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 RegistrationConfig(),
                 progress=_progress_writer(ctx, claim, lease, 0.0, REGISTER_SHARE),
             )
-            artifacts = [
-                jobs.ArtifactData(a.name, a.media_type, a.data)
-                for a in pipeline.registration_artifacts(model, result)
-            ]
-        outcome = outcome_of(result)
+            artifacts = pipeline.registration_artifacts(model, result)
+        outcome = stages.RegistrationOutcome.from_result(result)
         with ctx.sessions() as session:
-            recorded = jobs.record_registration(
+            recorded = stages.record_registration(
                 session,
                 ctx.store,
                 claim,
@@ -215,38 +212,6 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "retrying"
 
 
-def outcome_of(result: Any) -> jobs.RegistrationOutcome:
-    """The columns of a registration_results row from an engine RegistrationResult."""
-    data = result.to_dict()
-    scores = result.scores
-    trust = data.get("trust") or {}
-    return jobs.RegistrationOutcome(
-        status=str(result.status),
-        reasons=[str(r) for r in (result.reasons or ())],
-        mean_mm=_float(getattr(scores, "mean_mm", None)),
-        max_mm=_float(getattr(scores, "max_mm", None)),
-        p95_mm=_float(getattr(scores, "p95_mm", None)),
-        inlier_fraction=_float(getattr(scores, "inlier_fraction", None)),
-        best_dz_mm=_float(getattr(result, "best_dz_mm", None)),
-        trust=trust if isinstance(trust, dict) else {"value": trust},
-        T_model_curve=[[float(v) for v in row] for row in result.T_model_curve],
-        chosen_state=_as_dict(data.get("chosen_state")),
-        layers=list(data.get("layers") or []),
-        timings_s=_as_dict(data.get("timings_s")),
-        result=data,
-    )
-
-
-def _float(value: Any) -> float | None:
-    return None if value is None else float(value)
-
-
-def _as_dict(value: Any) -> dict[str, Any]:
-    if value is None:
-        return {}
-    return value if isinstance(value, dict) else {"value": value}
-
-
 def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
     import aligner_engine
     from aligner_engine import pipeline, registration
@@ -262,7 +227,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
     try:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
-                job = jobs.require_job(session, job_id)
+                job = jobs_repo.require(session, job_id)
                 model_path, _ = _input_files(ctx, job, Path(tmp))
                 assert job.registration is not None, "planning without a registration"
                 registered = registration.RegistrationResult.from_dict(job.registration.result)
@@ -283,19 +248,14 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
             path = pipeline.plan_and_post(
                 model, registered.registered_curve, cell, info, registration=registered
             )
-        artifacts = [jobs.ArtifactData(a.name, a.media_type, a.data) for a in path.artifacts]
         with ctx.sessions() as session:
-            recorded = jobs.record_toolpath(
+            recorded = stages.record_toolpath(
                 session,
                 ctx.store,
                 claim,
-                _jsonable(path.summary),
-                _module_names(path.modules),
-                artifacts,
+                stages.PathOutcome.from_result(path),
                 elapsed_s=time.monotonic() - started,
                 dispatch=ctx.dispatch,
-                status=path.status,
-                reasons=path.reasons,
             )
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
@@ -318,31 +278,11 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "retrying"
 
 
-def _module_names(modules: Any) -> list[str]:
-    if isinstance(modules, dict):
-        return [str(k) for k in modules]
-    return [str(getattr(m, "name", m)) for m in modules]
-
-
-def _jsonable(value: Any) -> Any:
-    import json
-
-    return json.loads(json.dumps(value, default=_json_default))
-
-
-def _json_default(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    if hasattr(value, "to_dict"):
-        return value.to_dict()
-    return str(value)
-
-
 def register_tasks(app: Celery, ctx: WorkerContext) -> None:
-    @app.task(name=jobs.REGISTER_TASK, bind=True)
+    @app.task(name=messages.REGISTER_TASK, bind=True)
     def register_job(self: Task, job_id: str) -> str:
         return run_register(ctx, self, job_id)
 
-    @app.task(name=jobs.PLAN_TASK, bind=True)
+    @app.task(name=messages.PLAN_TASK, bind=True)
     def plan_job(self: Task, job_id: str) -> str:
         return run_plan(ctx, self, job_id)

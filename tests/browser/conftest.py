@@ -25,7 +25,7 @@ from services.robot_gateway import service as gateway
 from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
 from services.robot_gateway.mock_controller.state import MockController
 from tests.conftest import REPO_ROOT, missing
-from tests.services.common.helpers import (
+from tests.support.processes import (
     PrivateRedis,
     WorkerProcess,
     free_port,
@@ -161,7 +161,7 @@ def live_service(
         port = free_port()
         log = (tmp_path / "api.log").open("wb")
         api_proc = subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "--factory", "tests.browser.app:make_app",
+            [sys.executable, "-m", "uvicorn", "--factory", "services.api.main:app_from_env",
              "--host", "127.0.0.1", "--port", str(port)],
             cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip

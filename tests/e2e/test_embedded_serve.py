@@ -13,7 +13,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.services.common.helpers import REPO_ROOT, free_port, service_env, wait_for, write_case
+from tests.support.processes import REPO_ROOT, free_port, service_env, wait_for, write_case
 
 ALIGNER = [sys.executable, "-m", "aligner_cli"]
 

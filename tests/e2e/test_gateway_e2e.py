@@ -13,7 +13,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import redis
 from fastapi.testclient import TestClient
 
 from services.api.app import create_app
@@ -21,11 +20,9 @@ from services.api.settings import ApiSettings
 from services.common import keys
 from services.common.db import make_engine, make_session_factory
 from tests.conftest import REPO_ROOT, scan_paths
-from tests.services.common.conftest import empty_tables, migrated_postgres  # noqa: F401
-from tests.services.common.helpers import WorkerProcess, service_env, wait_for, write_case
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, Rig, start_rig
+from tests.support.processes import WorkerProcess, service_env, wait_for, write_case
 
-REDIS_DB = 11
 PROTOCOLS = ("ftp", "sftp", "rws1", "rws2")
 
 
@@ -37,35 +34,24 @@ def rigs(tmp_path: Path) -> Iterator[dict[str, Rig]]:
         rig.server.stop()  # type: ignore[attr-defined]
 
 
-@pytest.fixture
-def broker(redis_url: str) -> Iterator[str]:
-    url = redis_url.rsplit("/", 1)[0] + f"/{REDIS_DB}"
-    client = redis.Redis.from_url(url)
-    client.flushdb()
-    yield url
-    client.flushdb()
-    client.close()
-
-
 def test_jobs_end_on_the_mocked_controllers_over_all_four_protocols(
-    migrated_postgres: str,  # noqa: F811
-    broker: str,
+    postgres_db: str,
+    redis_db: str,
     rigs: dict[str, Rig],
     dental_dir: Path,
     tmp_path: Path,
 ) -> None:
-    empty_tables(migrated_postgres)
     data_dir = tmp_path / "data"
     env = service_env(
-        ALIGNER_DATABASE_URL=migrated_postgres, ALIGNER_BROKER_URL=broker,
+        ALIGNER_DATABASE_URL=postgres_db, ALIGNER_BROKER_URL=redis_db,
         ALIGNER_DATA_DIR=str(data_dir), ALIGNER_QUEUES="compute",
         ALIGNER_UPLOAD_BACKOFF_BASE_S="0.2", E2E_ROBOT_USER=USERNAME,
         E2E_ROBOT_PASSWORD=PASSWORD,
     )  # fmt: skip
     settings = ApiSettings(
-        database_url=migrated_postgres, broker_url=broker, data_dir=data_dir, run_sweeper=False
+        database_url=postgres_db, broker_url=redis_db, data_dir=data_dir, run_sweeper=False
     )
-    engine = make_engine(migrated_postgres)
+    engine = make_engine(postgres_db)
     with make_session_factory(engine)() as session:
         _, admin_key = keys.create_key(session, name="admin", role="admin")
         _, op_key = keys.create_key(session, name="op", role="operator")

@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from services.common.db import make_engine, make_session_factory
 from services.common.models import ApiKey, Cell
-from tests.services.common.helpers import REPO_ROOT, service_env
+from tests.support.processes import REPO_ROOT, service_env
 
 DEFAULT_CELL = REPO_ROOT / "examples" / "cells" / "default.toml"
 

@@ -1,9 +1,9 @@
-"""Read queries of the dashboard (the database only, never the broker).
+"""Read models of the dashboard (the database only, never the broker).
 
 The jobs list selects only the columns a row shows (never the registration's stored result,
-which holds the whole curve), keyset-paginated on ``(created_at, id)`` like the REST API
-(``ix_jobs_created_at_id``; with states, ``ix_jobs_state_created_at``). The first page's live
-poll asks for the jobs above its top row on the same keyset, through the same filter.
+which holds the whole curve), through the job repository's filter and keyset pagination, the
+same the REST API uses. The first page's live poll asks for the jobs above its top row on the
+same keyset, through the same filter.
 """
 
 from __future__ import annotations
@@ -12,32 +12,27 @@ import datetime as dt
 import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, TypeAlias, TypeVarTuple
+from typing import Any, TypeAlias
 
-from sqlalchemy import Select, and_, func, or_, select
+from sqlalchemy import Row, Select, func, select
 from sqlalchemy.orm import Session
 
-from services.common.jobs import ACTIVE_STATES, STATES
 from services.common.models import (
-    Artifact,
     Controller,
     Job,
-    JobEvent,
     RegistrationRecord,
     ToolpathRecord,
     Upload,
 )
-from services.common.repositories import jobs as jobs_repo
+from services.jobs import repository as jobs_repo
+from services.jobs.repository import JobFilter
+from services.jobs.states import ACTIVE, STATES
 
-# `Select` is generic over its columns' types. The filters keep them; the wide row selects
-# (more columns than `select()`'s overloads spell out) are selects of any columns.
-_Columns = TypeVarTuple("_Columns")
+# The wide row selects (more columns than `select()`'s overloads spell out) are selects of
+# any columns.
 _AnySelect: TypeAlias = Select[*tuple[Any, ...]]
 
 PAGE_SIZES = (25, 50, 100, 200)
-# States the pages keep polling for: the running ones, and `ready` (a built module waiting for
-# the gateway; without a controller a job goes on to `done` in the same transaction).
-LIVE_STATES = ACTIVE_STATES | {"ready"}
 # Bulk retry acts on at most this many jobs per confirmation (the count is shown first).
 BULK_RETRY_LIMIT = 1000
 RECENT_FAILURES = 5
@@ -46,110 +41,6 @@ RECENT_FAILURES = 5
 NEW_ROWS_LIMIT = 50
 # Median registration time over at most this many of today's registrations.
 MEDIAN_SAMPLE = 2000
-
-
-class FilterError(ValueError):
-    """A filter value the dashboard cannot use (shown to the operator)."""
-
-
-@dataclass(frozen=True)
-class JobListFilter:
-    """What the jobs list shows; every field round-trips through the page URL."""
-
-    states: tuple[str, ...] = ()
-    order_id: str | None = None
-    case_id: str | None = None
-    controller: str | None = None
-    created_from: dt.datetime | None = None
-    created_to: dt.datetime | None = None
-    text: str | None = None
-
-    def query_items(self) -> list[tuple[str, str]]:
-        """The URL query of this filter (datetimes as the form's ``datetime-local`` value)."""
-        items = [("state", s) for s in self.states]
-        for name in ("order_id", "case_id", "controller"):
-            value = getattr(self, name)
-            if value:
-                items.append((name, value))
-        if self.created_from is not None:
-            items.append(("created_from", _local(self.created_from)))
-        if self.created_to is not None:
-            items.append(("created_to", _local(self.created_to)))
-        if self.text:
-            items.append(("q", self.text))
-        return items
-
-
-def _local(when: dt.datetime) -> str:
-    return when.astimezone(dt.UTC).strftime("%Y-%m-%dT%H:%M")
-
-
-def parse_time(value: str | None, name: str) -> dt.datetime | None:
-    """A ``datetime-local`` (or ISO 8601) value, read as UTC when it has no offset."""
-    if value is None or not value.strip():
-        return None
-    try:
-        when = dt.datetime.fromisoformat(value.strip())
-    except ValueError:
-        raise FilterError(f"{name}: {value!r} is not a date and time (YYYY-MM-DDTHH:MM)") from None
-    return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when.astimezone(dt.UTC)
-
-
-def make_filter(
-    states: Sequence[str],
-    order_id: str | None,
-    case_id: str | None,
-    controller: str | None,
-    created_from: str | None,
-    created_to: str | None,
-    text: str | None,
-) -> JobListFilter:
-    """Raises FilterError naming the bad value."""
-    unknown = [s for s in states if s not in STATES]
-    if unknown:
-        raise FilterError(f"unknown state {unknown[0]!r} (one of {', '.join(STATES)})")
-
-    def clean(value: str | None) -> str | None:
-        return value.strip() or None if value is not None else None
-
-    flt = JobListFilter(
-        states=tuple(dict.fromkeys(states)),
-        order_id=clean(order_id),
-        case_id=clean(case_id),
-        controller=clean(controller),
-        created_from=parse_time(created_from, "from"),
-        created_to=parse_time(created_to, "to"),
-        text=clean(text),
-    )
-    if flt.created_from and flt.created_to and flt.created_from >= flt.created_to:
-        raise FilterError("the 'from' time must be before the 'to' time")
-    return flt
-
-
-def _where(stmt: Select[*_Columns], flt: JobListFilter) -> Select[*_Columns]:
-    if flt.states:
-        stmt = stmt.where(Job.state.in_(flt.states))
-    if flt.order_id:
-        stmt = stmt.where(Job.order_id == flt.order_id)
-    if flt.case_id:
-        stmt = stmt.where(Job.case_id == flt.case_id)
-    if flt.controller:
-        stmt = stmt.where(Job.controller == flt.controller)
-    if flt.created_from:
-        stmt = stmt.where(Job.created_at >= flt.created_from)
-    if flt.created_to:
-        stmt = stmt.where(Job.created_at < flt.created_to)
-    if flt.text:
-        # Free text: a substring of the ids, the controller or the failure reason.
-        stmt = stmt.where(
-            or_(
-                *(
-                    column.icontains(flt.text, autoescape=True)
-                    for column in (Job.id, Job.order_id, Job.case_id, Job.controller, Job.error)
-                )
-            )
-        )
-    return stmt
 
 
 @dataclass(frozen=True)
@@ -175,7 +66,11 @@ class JobRow:
 
     @property
     def active(self) -> bool:
-        return self.state in LIVE_STATES
+        return self.state in ACTIVE
+
+    @classmethod
+    def of(cls, row: Row[Any]) -> JobRow:
+        return cls(*row)  # type: ignore[call-arg]  # the columns of ROW_COLUMNS, in order
 
 
 ROW_COLUMNS = (
@@ -217,14 +112,10 @@ class JobPage:
     failed: int  # failed jobs within the filter (what "retry all failed" would retry)
 
 
-def _newest_first(stmt: Select[*_Columns], limit: int) -> Select[*_Columns]:
-    return stmt.order_by(Job.created_at.desc(), Job.id.desc()).limit(limit)
-
-
-def _totals(session: Session, flt: JobListFilter) -> tuple[int, int]:
+def _totals(session: Session, flt: JobFilter) -> tuple[int, int]:
     """Jobs within the filter, and the failed ones among them."""
     total, failed = session.execute(
-        _where(
+        jobs_repo.where(
             select(func.count(), func.count().filter(Job.state == "failed")).select_from(Job), flt
         )
     ).one()
@@ -232,21 +123,14 @@ def _totals(session: Session, flt: JobListFilter) -> tuple[int, int]:
 
 
 def list_jobs(
-    session: Session, flt: JobListFilter, *, limit: int, cursor: str | None = None
+    session: Session, flt: JobFilter, *, limit: int, cursor: str | None = None
 ) -> JobPage:
     """Newest first. Raises ValueError for a cursor this service did not make."""
-    stmt = _where(_rows_select(), flt)
-    if cursor:
-        when, job_id = jobs_repo.decode_cursor(cursor)
-        stmt = stmt.where(or_(Job.created_at < when, and_(Job.created_at == when, Job.id < job_id)))
-    rows = [JobRow(*r) for r in session.execute(_newest_first(stmt, limit + 1))]
-    next_cursor = jobs_repo.encode_cursor(rows[limit - 1]) if len(rows) > limit else None
+    rows, next_cursor = jobs_repo.keyset_page(
+        session, jobs_repo.where(_rows_select(), flt), JobRow.of, limit=limit, cursor=cursor
+    )
     total, failed = _totals(session, flt)
-    return JobPage(rows=rows[:limit], next_cursor=next_cursor, total=total, failed=failed)
-
-
-def count_jobs(session: Session, flt: JobListFilter) -> int:
-    return _totals(session, flt)[0]
+    return JobPage(rows=rows, next_cursor=next_cursor, total=total, failed=failed)
 
 
 @dataclass(frozen=True)
@@ -276,20 +160,19 @@ class NewJobs:
         return self.count > len(self.rows)
 
 
-def new_jobs(session: Session, flt: JobListFilter, *, since: str, room: int) -> NewJobs:
+def new_jobs(session: Session, flt: JobFilter, *, since: str, room: int) -> NewJobs:
     """Jobs within the filter above `since` on the list's keyset, newest first: all of them
     when there are at most `room`, else none, only their count (the page says "reload"
     instead of growing by hundreds of rows). Raises ValueError for a position this service did
     not make."""
-    when, job_id = jobs_repo.decode_cursor(since)
+    newer = jobs_repo.newer_than(since)
     room = max(room, 0)
-    newer = or_(Job.created_at > when, and_(Job.created_at == when, Job.id > job_id))
-    stmt = _newest_first(_where(_rows_select(), flt).where(newer), room + 1)
-    rows = [JobRow(*r) for r in session.execute(stmt)]
+    stmt = jobs_repo.newest_first(jobs_repo.where(_rows_select(), flt).where(newer), room + 1)
+    rows = [JobRow.of(r) for r in session.execute(stmt)]
     if len(rows) <= room:
         since = jobs_repo.encode_cursor(rows[0]) if rows else since
         return NewJobs(rows=rows, count=len(rows), since=since)
-    count = session.scalar(_where(select(func.count()).select_from(Job), flt).where(newer))
+    count = session.scalar(jobs_repo.where(select(func.count()).select_from(Job), flt).where(newer))
     return NewJobs(rows=[], count=int(count or 0), since=since)
 
 
@@ -297,18 +180,13 @@ def job_rows(session: Session, job_ids: Sequence[str]) -> list[JobRow]:
     """The rows of these jobs (live updates of the list)."""
     if not job_ids:
         return []
-    return [JobRow(*r) for r in session.execute(_rows_select().where(Job.id.in_(job_ids)))]
+    return [JobRow.of(r) for r in session.execute(_rows_select().where(Job.id.in_(job_ids)))]
 
 
-def failed_ids(session: Session, flt: JobListFilter, limit: int = BULK_RETRY_LIMIT) -> list[str]:
+def failed_ids(session: Session, flt: JobFilter, limit: int = BULK_RETRY_LIMIT) -> list[str]:
     """Failed jobs within the filter, oldest first."""
-    stmt = _where(select(Job.id), flt).where(Job.state == "failed")
+    stmt = jobs_repo.where(select(Job.id), flt).where(Job.state == "failed")
     return list(session.scalars(stmt.order_by(Job.created_at, Job.id).limit(limit)))
-
-
-def count_failed(session: Session, flt: JobListFilter) -> int:
-    stmt = _where(select(func.count()).select_from(Job), flt).where(Job.state == "failed")
-    return int(session.scalar(stmt) or 0)
 
 
 @dataclass(frozen=True)
@@ -416,18 +294,6 @@ def _uploads_select() -> _AnySelect:
 def job_uploads(session: Session, job_id: str) -> list[UploadRow]:
     return _upload_rows(
         session, _uploads_select().where(Upload.job_id == job_id).order_by(Upload.id)
-    )
-
-
-def job_events(session: Session, job_id: str) -> list[JobEvent]:
-    return list(
-        session.scalars(select(JobEvent).where(JobEvent.job_id == job_id).order_by(JobEvent.id))
-    )
-
-
-def job_artifacts(session: Session, job_id: str) -> list[Artifact]:
-    return list(
-        session.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.id))
     )
 
 

@@ -1,8 +1,8 @@
 """The dashboard's pages and the small JSON/HTML endpoints its scripts poll.
 
 Pages are Jinja2 templates rendered here; scripts only fetch fragments the same templates
-render, so a row looks the same when first served and when updated. Operator actions go through
-``services.common.jobs`` (state machine, events with the actor). Not part of the MES contract:
+render, so a row looks the same when first served and when updated. Operator actions are the
+table of ``services.jobs.actions`` (the REST API's too). Not part of the MES contract:
 excluded from the OpenAPI document.
 """
 
@@ -12,7 +12,6 @@ import datetime as dt
 import secrets
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -45,10 +44,21 @@ from services.api.dashboard.session import (
     sign_notice,
 )
 from services.api.deps import ApiContext, get_context, get_session
-from services.common import jobs as jobs_service
 from services.common.models import Job
-from services.common.repositories import jobs as jobs_repo
+from services.common.repositories import artifacts as artifacts_repo
+from services.common.repositories import events as events_repo
 from services.common.storage import ArtifactNotFoundError
+from services.jobs import actions
+from services.jobs import repository as jobs_repo
+from services.jobs.repository import FilterError, JobFilter
+from services.jobs.states import (
+    ACTIVE,
+    STATES,
+    InvalidTransitionError,
+    JobNotFoundError,
+    JobServiceError,
+    allowed_actions,
+)
 
 API_DIR = Path(__file__).resolve().parents[1]
 # Autoescaping on: every job field (ids, errors, controller answers) is escaped in the HTML.
@@ -62,13 +72,7 @@ User = Annotated[DashboardUser, Depends(current_user)]
 Db = Annotated[Session, Depends(get_session)]
 Ctx = Annotated[ApiContext, Depends(get_context)]
 
-ACTIONS = ("approve", "retry", "cancel", "reupload")
-ACTION_LABELS = {
-    "approve": "Approve and send to the robot",
-    "retry": "Retry",
-    "cancel": "Cancel",
-    "reupload": "Upload again",
-}
+ACTION_LABELS = {name: action.label for name, action in actions.ACTIONS.items()}
 
 
 @dataclass(frozen=True)
@@ -138,22 +142,7 @@ def _seconds(value: float | None) -> str:
 
 
 templates.env.filters.update(utc=_utc, mm=_mm, seconds=_seconds)
-templates.env.globals.update(LIVE_STATES=queries.LIVE_STATES, STATES=jobs_service.STATES, age=_age)
-
-
-def _actions(job: Job) -> list[str]:
-    """The operator actions the state machine allows now."""
-    allowed = jobs_service.TRANSITIONS.get(job.state, frozenset())
-    out = []
-    if job.state == "needs_review":
-        out.append("approve")
-    if "queued" in allowed:
-        out.append("retry")
-    if "cancelled" in allowed:
-        out.append("cancel")
-    if job.state == "done" and job.controller:
-        out.append("reupload")
-    return out
+templates.env.globals.update(ACTIVE=ACTIVE, STATES=STATES, age=_age)
 
 
 def _render(
@@ -256,17 +245,27 @@ def logout(
 # --- jobs list ---------------------------------------------------------------------------
 
 
-def _filter_from_query(request: Request) -> queries.JobListFilter:
-    q = request.query_params
-    return queries.make_filter(
-        q.getlist("state"),
-        q.get("order_id"),
-        q.get("case_id"),
-        q.get("controller"),
-        q.get("created_from"),
-        q.get("created_to"),
-        q.get("q"),
+def _filter_of(values: Any) -> JobFilter:
+    """The list's filter from its URL query or the bulk form. Raises FilterError."""
+
+    def value(name: str) -> str | None:
+        return str(values.get(name) or "") or None
+
+    return JobFilter.of(
+        [str(v) for v in values.getlist("state")],
+        order_id=value("order_id"),
+        case_id=value("case_id"),
+        controller=value("controller"),
+        created_from=value("created_from"),
+        created_to=value("created_to"),
+        text=value("q"),
+        from_name="from",
+        to_name="to",
     )
+
+
+def _filter_from_query(request: Request) -> JobFilter:
+    return _filter_of(request.query_params)
 
 
 def _page_size(value: int | None, ctx: ApiContext) -> int:
@@ -291,9 +290,9 @@ def jobs_page(
     try:
         flt = _filter_from_query(request)
         page = queries.list_jobs(session, flt, limit=size, cursor=cursor)
-    except (queries.FilterError, ValueError) as exc:
+    except ValueError as exc:  # FilterError, or a foreign cursor
         error = str(exc)
-        flt = queries.JobListFilter()
+        flt = JobFilter()
         page = queries.JobPage(rows=[], next_cursor=None, total=0, failed=0)
     query = flt.query_items()
     first_page = cursor is None and error is None
@@ -328,12 +327,12 @@ def _new_rows(request: Request, session: Session, since: str, added: int) -> dic
     try:
         flt = _filter_from_query(request)
         new = queries.new_jobs(session, flt, since=since, room=queries.NEW_ROWS_LIMIT - added)
-    except (queries.FilterError, ValueError) as exc:
+    except ValueError as exc:  # FilterError, or a foreign position
         raise HTTPException(400, str(exc)) from exc
     notice = None
     if new.too_many:
         notice = f"{new.count} new job{'s' if new.count != 1 else ''} — reload"
-    total = queries.count_jobs(session, flt) if new.count else None
+    total = jobs_repo.count(session, flt) if new.count else None
     return {
         "rows": [_row_json(r) for r in new.rows],
         "since": new.since,
@@ -371,9 +370,9 @@ def jobs_live(
 def bulk_retry_confirm(request: Request, user: User, session: Db) -> Response:
     try:
         flt = _filter_from_query(request)
-    except queries.FilterError as exc:
+    except FilterError as exc:
         raise HTTPException(400, str(exc)) from exc
-    count = queries.count_failed(session, flt)
+    count = jobs_repo.count(session, flt, state="failed")
     context = {
         "flt": flt,
         "count": count,
@@ -389,27 +388,16 @@ async def bulk_retry(request: Request, user: User, session: Db, ctx: Ctx) -> Res
     form = await request.form()
     check_csrf(request, user, str(form.get(CSRF_FIELD) or "") or None)
 
-    def form_value(name: str) -> str | None:
-        return str(form.get(name) or "") or None
-
     try:
-        flt = queries.make_filter(
-            [str(v) for v in form.getlist("state")],
-            form_value("order_id"),
-            form_value("case_id"),
-            form_value("controller"),
-            form_value("created_from"),
-            form_value("created_to"),
-            form_value("q"),
-        )
-    except queries.FilterError as exc:
+        flt = _filter_of(form)
+    except FilterError as exc:
         raise HTTPException(400, str(exc)) from exc
     retried = 0
     for job_id in queries.failed_ids(session, flt):
         try:
-            jobs_service.retry_job(session, job_id, actor=user.actor, dispatch=ctx.dispatch)
+            actions.perform(session, "retry", job_id, actor=user.actor, dispatch=ctx.dispatch)
             retried += 1
-        except jobs_service.JobServiceError:
+        except JobServiceError:
             # Retried or changed by someone else meanwhile: nothing to do for that one.
             session.rollback()
     notice = f"{retried} failed job{'s' if retried != 1 else ''} queued again"
@@ -475,9 +463,9 @@ def _modules(ctx: ApiContext, artifacts: list[Any]) -> list[dict[str, Any]]:
 def _live_context(session: Session, job: Job) -> dict[str, Any]:
     return {
         "job": job,
-        "events": queries.job_events(session, job.id),
+        "events": events_repo.for_job(session, job.id),
         "uploads": queries.job_uploads(session, job.id),
-        "actions": _actions(job),
+        "actions": allowed_actions(job),
         "action_labels": ACTION_LABELS,
     }
 
@@ -496,7 +484,7 @@ def job_page(
     if job is None:
         context = {"title": "No such job", "message": f"There is no job {job_id}."}
         return _render(request, "error.html", context, status_code=404, user=user)
-    artifacts = queries.job_artifacts(session, job.id)
+    artifacts = artifacts_repo.for_job(session, job.id)
     reg = job.registration
     context = {
         **_live_context(session, job),
@@ -522,7 +510,7 @@ def job_live(job_id: str, user: User, session: Db) -> JSONResponse:
     return JSONResponse(
         {
             "state": job.state,
-            "active": job.state in queries.LIVE_STATES,
+            "active": job.state in ACTIVE,
             "progress_pct": job.progress_pct,
             "progress_stage": job.progress_stage,
             "updated_at": job.updated_at.isoformat(),
@@ -546,7 +534,7 @@ def _scenes(request: Request) -> SceneCache:
 @router.get("/dashboard/jobs/{job_id}/scene.json")
 def job_scene(request: Request, job_id: str, user: User, session: Db, ctx: Ctx) -> Response:
     job = _job_or_404(session, job_id)
-    artifacts = queries.job_artifacts(session, job.id)
+    artifacts = artifacts_repo.for_job(session, job.id)
     reg = job.registration
     curve = reg.result.get("registered_curve") if reg is not None else None
     reg_key = f"{reg.id}:{reg.created_at.isoformat()}" if reg is not None else ""
@@ -562,7 +550,7 @@ def job_artifact(
     job_id: str, name: str, user: User, session: Db, ctx: Ctx, download: bool = False
 ) -> Response:
     job = _job_or_404(session, job_id)
-    row = next((a for a in queries.job_artifacts(session, job.id) if a.name == name), None)
+    row = next((a for a in artifacts_repo.for_job(session, job.id) if a.name == name), None)
     if row is None:
         raise HTTPException(404, f"job {job_id} has no artifact {name!r}")
     try:
@@ -581,24 +569,6 @@ def job_artifact(
     )
 
 
-def _service_call(action: str, ctx: ApiContext, user: DashboardUser) -> Callable[..., Job]:
-    def approve(session: Session, job_id: str) -> Job:
-        return jobs_service.approve_job(session, job_id, actor=user.actor, dispatch=ctx.dispatch)
-
-    def retry(session: Session, job_id: str) -> Job:
-        return jobs_service.retry_job(session, job_id, actor=user.actor, dispatch=ctx.dispatch)
-
-    def cancel(session: Session, job_id: str) -> Job:
-        return jobs_service.cancel_job(
-            session, job_id, actor=user.actor, reason="cancelled by operator"
-        )
-
-    def reupload(session: Session, job_id: str) -> Job:
-        return jobs_service.reupload_job(session, job_id, actor=user.actor, dispatch=ctx.dispatch)
-
-    return {"approve": approve, "retry": retry, "cancel": cancel, "reupload": reupload}[action]
-
-
 @router.post("/dashboard/jobs/{job_id}/actions/{action}")
 def job_action(
     request: Request,
@@ -610,13 +580,13 @@ def job_action(
     csrf_token: Annotated[str | None, Form()] = None,
 ) -> Response:
     check_csrf(request, user, csrf_token)
-    if action not in ACTIONS:
+    if action not in actions.ACTIONS:
         raise HTTPException(404, f"no action {action!r}")
     try:
-        job = _service_call(action, ctx, user)(session, job_id)
-    except jobs_service.JobNotFoundError as exc:
+        job = actions.perform(session, action, job_id, actor=user.actor, dispatch=ctx.dispatch)
+    except JobNotFoundError as exc:
         raise HTTPException(404, str(exc)) from exc
-    except jobs_service.InvalidTransitionError as exc:
+    except InvalidTransitionError as exc:
         session.rollback()
         if _wants_json(request):
             return JSONResponse({"error": str(exc)}, status_code=409)

@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 from services.api.auth import Principal, require_role
 from services.api.deps import get_session
 from services.api.problems import ProblemError, problem_responses
+from services.api.routes.jobs import visible_job
 from services.common.models import Controller, Upload
 from services.common.repositories import uploads as uploads_repo
 from services.robot_gateway import service
@@ -185,12 +186,7 @@ def job_uploads(
     principal: Annotated[Principal, Depends(reader)],
     session: Annotated[Session, Depends(get_session)],
 ) -> list[UploadOut]:
-    from services.common.models import Job
-
-    job = session.get(Job, job_id)
-    # An MES key sees only its own jobs, like the job routes.
-    if job is None or (principal.role == "mes" and job.submitted_by != principal.key_id):
-        raise ProblemError(404, "job-not-found", f"no job {job_id}")
+    visible_job(session, job_id, principal)
     names = {c.id: c.name for c in _controllers(session)}
     return [
         UploadOut.of(u, names.get(u.controller_id, "?"))

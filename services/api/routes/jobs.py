@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import datetime as dt
-from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
@@ -18,12 +16,13 @@ from services.api.deps import ApiContext, get_context, get_session
 from services.api.problems import ProblemError, problem_responses
 from services.api.schemas import EventOut, JobOut, JobPage, JobState, JobSubmission
 from services.api.uploads import FileCheck, ReceivedForm, receive_form
-from services.common import jobs as jobs_service
 from services.common.models import Job
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import events as events_repo
-from services.common.repositories import jobs as jobs_repo
 from services.common.storage import ArtifactNotFoundError
+from services.jobs import actions, submission
+from services.jobs import repository as jobs_repo
+from services.jobs.states import InvalidTransitionError, JobNotFoundError
 
 router = APIRouter(prefix="/api/v1/jobs", tags=["jobs"])
 
@@ -70,9 +69,10 @@ _model_check = _file_check(MODEL_EXTENSIONS)
 _curve_check = _file_check(CURVE_EXTENSIONS)
 
 
-def _visible_job(session: Session, job_id: str, principal: Principal) -> Job:
-    job = jobs_repo.get(session, job_id)
-    if job is None or (principal.role == "mes" and job.submitted_by != principal.key_id):
+def visible_job(session: Session, job_id: str, principal: Principal) -> Job:
+    """The job, or 404 when it does not exist or the key may not see it."""
+    job = jobs_repo.visible(session, job_id, principal.reads_only_own)
+    if job is None:
         raise ProblemError(404, "job-not-found", f"no job {job_id}")
     return job
 
@@ -118,12 +118,12 @@ async def submit_job(
     )
     try:
         fields = _validated(form)
-        submission = jobs_service.Submission(
+        sub = submission.Submission(
             **fields.model_dump(), model=form.files["model"], curve=form.files["curve"]
         )
         # Every database call (and JobOut's relationship loads) off the event loop.
         job, created = await run_in_threadpool(
-            _submit, session, submission, principal, idempotency_key, ctx
+            _submit, session, sub, principal, idempotency_key, ctx
         )
     finally:
         form.discard()
@@ -151,24 +151,24 @@ def _validated(form: ReceivedForm) -> JobSubmission:
 
 def _submit(
     session: Session,
-    submission: jobs_service.Submission,
+    sub: submission.Submission,
     principal: Principal,
     idempotency_key: str | None,
     ctx: ApiContext,
 ) -> tuple[JobOut, bool]:
     try:
-        job, created = jobs_service.submit_job(
+        job, created = submission.submit_job(
             session,
-            submission,
+            sub,
             submitted_by=principal.key_id,
             actor=principal.actor,
             idempotency_key=idempotency_key,
             dispatch=ctx.dispatch,
         )
         return JobOut.of(job), created
-    except jobs_service.IdempotencyConflictError as exc:
+    except submission.IdempotencyConflictError as exc:
         raise ProblemError(422, "idempotency-key-reused", str(exc)) from exc
-    except jobs_service.UnknownReferenceError as exc:
+    except submission.UnknownReferenceError as exc:
         raise ProblemError(422, "unknown-reference", str(exc)) from exc
 
 
@@ -186,15 +186,18 @@ def list_jobs(
     cursor: Annotated[str | None, Query(max_length=512)] = None,
     limit: Annotated[int | None, Query(ge=1, le=500)] = None,
 ) -> JobPage:
-    flt = jobs_repo.JobFilter(
-        states=tuple(state or ()),
-        order_id=order_id,
-        case_id=case_id,
-        controller=controller,
-        created_from=_utc(created_from, "created_from"),
-        created_to=_utc(created_to, "created_to"),
-        submitted_by=principal.key_id if principal.role == "mes" else None,
-    )
+    try:
+        flt = jobs_repo.JobFilter.of(
+            state or (),
+            order_id=order_id,
+            case_id=case_id,
+            controller=controller,
+            created_from=created_from,
+            created_to=created_to,
+            submitted_by=principal.reads_only_own,
+        )
+    except jobs_repo.FilterError as exc:
+        raise ProblemError(422, "invalid-request", str(exc)) from exc
     try:
         rows, next_cursor = jobs_repo.list_page(
             session, flt, limit=limit or ctx.settings.default_page_size, cursor=cursor
@@ -204,24 +207,13 @@ def list_jobs(
     return JobPage(items=[JobOut.of(j, detail=False) for j in rows], next_cursor=next_cursor)
 
 
-def _utc(value: str | None, name: str) -> dt.datetime | None:
-    """An RFC 3339 time; no offset means UTC."""
-    if value is None:
-        return None
-    try:
-        when = dt.datetime.fromisoformat(value)
-    except ValueError as exc:
-        raise ProblemError(422, "invalid-request", f"{name}: not a valid date-time") from exc
-    return when.replace(tzinfo=dt.UTC) if when.tzinfo is None else when
-
-
 @router.get("/{job_id}", response_model=JobOut, responses=problem_responses(401, 403, 404))
 def get_job(
     job_id: str,
     principal: Annotated[Principal, Depends(any_role)],
     session: Annotated[Session, Depends(get_session)],
 ) -> JobOut:
-    return JobOut.of(_visible_job(session, job_id, principal))
+    return JobOut.of(visible_job(session, job_id, principal))
 
 
 @router.get(
@@ -232,7 +224,7 @@ def job_events(
     principal: Annotated[Principal, Depends(any_role)],
     session: Annotated[Session, Depends(get_session)],
 ) -> list[EventOut]:
-    job = _visible_job(session, job_id, principal)
+    job = visible_job(session, job_id, principal)
     return [EventOut.of(e) for e in events_repo.for_job(session, job.id)]
 
 
@@ -256,7 +248,7 @@ def get_artifact(
     ctx: Annotated[ApiContext, Depends(get_context)],
     if_none_match: Annotated[str | None, Header(alias="If-None-Match")] = None,
 ) -> Response:
-    job = _visible_job(session, job_id, principal)
+    job = visible_job(session, job_id, principal)
     row = artifacts_repo.get(session, job.id, name)
     if row is None:
         raise ProblemError(404, "artifact-not-found", f"job {job_id} has no artifact {name!r}")
@@ -277,58 +269,36 @@ def get_artifact(
 ACTION_RESPONSES = problem_responses(401, 403, 404, 409)
 
 
-def _act(session: Session, job_id: str, action: Callable[[], Job]) -> Job:
-    try:
-        return action()
-    except jobs_service.JobNotFoundError as exc:
-        raise ProblemError(404, "job-not-found", str(exc)) from exc
-    except jobs_service.InvalidTransitionError as exc:
-        raise ProblemError(409, "invalid-state", str(exc)) from exc
+def _action_route(name: str) -> None:
+    """``POST /api/v1/jobs/{job_id}/{name}``: one operator action of the table."""
+    action = actions.ACTIONS[name]
 
+    def act(
+        job_id: str,
+        principal: Annotated[Principal, Depends(operator)],
+        session: Annotated[Session, Depends(get_session)],
+        ctx: Annotated[ApiContext, Depends(get_context)],
+    ) -> JobOut:
+        try:
+            job = actions.perform(
+                session, name, job_id, actor=principal.actor, dispatch=ctx.dispatch
+            )
+        except JobNotFoundError as exc:
+            raise ProblemError(404, "job-not-found", str(exc)) from exc
+        except InvalidTransitionError as exc:
+            raise ProblemError(409, "invalid-state", str(exc)) from exc
+        return JobOut.of(job)
 
-@router.post("/{job_id}/cancel", response_model=JobOut, responses=ACTION_RESPONSES)
-def cancel_job(
-    job_id: str,
-    principal: Annotated[Principal, Depends(operator)],
-    session: Annotated[Session, Depends(get_session)],
-) -> JobOut:
-    job = _act(
-        session,
-        job_id,
-        lambda: jobs_service.cancel_job(session, job_id, actor=principal.actor),
+    router.add_api_route(
+        f"/{{job_id}}/{name}",
+        act,
+        methods=["POST"],
+        name=f"{name}_job",
+        summary=action.summary,
+        response_model=JobOut,
+        responses=ACTION_RESPONSES,
     )
-    return JobOut.of(job)
 
 
-@router.post("/{job_id}/retry", response_model=JobOut, responses=ACTION_RESPONSES)
-def retry_job(
-    job_id: str,
-    principal: Annotated[Principal, Depends(operator)],
-    session: Annotated[Session, Depends(get_session)],
-    ctx: Annotated[ApiContext, Depends(get_context)],
-) -> JobOut:
-    job = _act(
-        session,
-        job_id,
-        lambda: jobs_service.retry_job(
-            session, job_id, actor=principal.actor, dispatch=ctx.dispatch
-        ),
-    )
-    return JobOut.of(job)
-
-
-@router.post("/{job_id}/approve", response_model=JobOut, responses=ACTION_RESPONSES)
-def approve_job(
-    job_id: str,
-    principal: Annotated[Principal, Depends(operator)],
-    session: Annotated[Session, Depends(get_session)],
-    ctx: Annotated[ApiContext, Depends(get_context)],
-) -> JobOut:
-    job = _act(
-        session,
-        job_id,
-        lambda: jobs_service.approve_job(
-            session, job_id, actor=principal.actor, dispatch=ctx.dispatch
-        ),
-    )
-    return JobOut.of(job)
+for _name in actions.ACTIONS:
+    _action_route(_name)

@@ -21,9 +21,9 @@ from sqlalchemy import select
 from services.api.auth import Principal, require_role
 from services.api.problems import problem_responses
 from services.common.celery_app import queue_depths
-from services.common.jobs import STATES
 from services.common.models import Job
-from services.common.repositories import jobs as jobs_repo
+from services.jobs import repository as jobs_repo
+from services.jobs.states import STATES
 
 router = APIRouter(tags=["metrics"])
 RECENT_JOBS = 1000

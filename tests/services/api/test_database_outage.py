@@ -13,15 +13,14 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import redis
 from sqlalchemy import func, select
 
 from services.common.db import make_engine, make_session_factory
 from services.common.models import Artifact, Job
 from tests.conftest import missing
-from tests.services.api.conftest import make_api
 from tests.services.api.test_jobs_api import FIELDS, assert_problem, files
-from tests.services.common.helpers import free_port, upgrade_to_head
+from tests.support.api import make_api
+from tests.support.processes import free_port, upgrade_to_head
 
 PG_BIN = sorted(Path("/usr/lib/postgresql").glob("*/bin"))
 
@@ -88,12 +87,10 @@ def rows(url: str) -> tuple[int, int]:
 
 
 def test_database_outage_gives_503_and_no_half_written_job(
-    private_postgres: PrivatePostgres, redis_url: str, tmp_path: Path
+    private_postgres: PrivatePostgres, redis_db: str, tmp_path: Path
 ) -> None:
     upgrade_to_head(private_postgres.url)
-    broker = redis_url.rsplit("/", 1)[0] + "/15"
-    redis.Redis.from_url(broker).flushdb()
-    for api in make_api(private_postgres.url, broker, tmp_path / "data"):
+    for api in make_api(private_postgres.url, redis_db, tmp_path / "data"):
         assert api.client.get("/readyz").status_code == 200
         private_postgres.stop()
         try:
@@ -109,4 +106,3 @@ def test_database_outage_gives_503_and_no_half_written_job(
         again = api.client.post("/api/v1/jobs", data=FIELDS, files=files(), headers=api.mes)
         assert again.status_code == 202, again.text
         assert rows(private_postgres.url) == (1, 2)
-    redis.Redis.from_url(broker).flushdb()

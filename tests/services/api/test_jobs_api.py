@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from sqlalchemy import func, select
 
-from services.common import jobs
 from services.common.celery_app import create_celery, queue_depths
 from services.common.db import make_engine, make_session_factory
 from services.common.models import Controller, Job
-from tests.services.api.conftest import Api
+from services.jobs import messages
+from tests.support.api import Api
 
 FIELDS = {"order_id": "ORD-7", "case_id": "CASE-7", "arch": "lower", "stage": "2"}
 
@@ -44,7 +44,7 @@ def job_count(api: Api) -> int:
 
 def compute_queue_length(api: Api) -> int:
     """Messages waiting on Redis over every priority list of the compute queue."""
-    return queue_depths(create_celery(api.settings))[jobs.COMPUTE_QUEUE]
+    return queue_depths(create_celery(api.settings))[messages.COMPUTE_QUEUE]
 
 
 def test_submit_returns_202_location_and_enqueues_on_redis(api: Api) -> None:
@@ -219,4 +219,45 @@ def test_submission_naming_a_registered_controller_is_accepted(api: Api) -> None
     engine.dispose()
     response = post(api, controller="cell-a")
     assert response.status_code == 202 and response.json()["controller"] == "cell-a"
-    assert jobs.UPLOAD_QUEUE == "upload"
+    assert messages.UPLOAD_QUEUE == "upload"
+
+
+def test_rest_has_every_operator_action_of_the_table_including_reupload(api: Api) -> None:
+    from services.jobs.actions import ACTIONS
+
+    paths = api.client.get("/openapi.json").json()["paths"]
+    for name in ACTIONS:
+        assert f"/api/v1/jobs/{{job_id}}/{name}" in paths
+    job_id = api.client.post("/api/v1/jobs", data=FIELDS, files=files(), headers=api.mes).json()[
+        "id"
+    ]
+    # A queued job cannot be approved or uploaded again: the table's rule, 409 naming it.
+    for name in ("approve", "reupload"):
+        refused = api.client.post(f"/api/v1/jobs/{job_id}/{name}", headers=api.operator)
+        assert_problem(refused, 409, "cannot go from queued")
+    assert api.client.post(f"/api/v1/jobs/{job_id}/reupload", headers=api.mes).status_code == 403
+
+
+def test_rest_reupload_of_a_done_job_queues_its_upload_with_the_job_priority(api: Api) -> None:
+    from services.common.db import make_engine, make_session_factory
+    from services.common.storage import LocalArtifactStore
+    from services.jobs import transfers
+    from tests.support import jobs as factory
+
+    engine = make_engine(api.settings.db_url)
+    sessions = make_session_factory(engine)
+    store = LocalArtifactStore(api.settings.artifacts_path)
+    factory.add_controller(sessions, "cell1")
+    job = factory.built(sessions, store, controller="cell1")
+    with sessions() as session:
+        transfers.mark_upload_started(session, job.id, lease_s=60)
+        transfers.mark_upload_finished(session, job.id, True, None)
+    engine.dispose()
+    again = api.client.post(f"/api/v1/jobs/{job.id}/reupload", headers=api.operator)
+    assert again.status_code == 200, again.text
+    assert again.json()["state"] == "ready"
+    depths = queue_depths(create_celery(api.settings))
+    assert depths[messages.UPLOAD_QUEUE] == 1
+    events = api.client.get(f"/api/v1/jobs/{job.id}/events", headers=api.operator).json()
+    assert events[-1]["reason"] == "re-upload requested"
+    assert events[-1]["actor"] == "operator:op"

@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from tests.services.api.conftest import Api, make_api
 from tests.services.api.test_jobs_api import assert_problem, post
+from tests.support.api import Api, make_api
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_CELL = REPO_ROOT / "examples" / "cells" / "default.toml"
@@ -76,11 +76,9 @@ def test_health_and_readiness(api: Api) -> None:
     }  # fmt: skip
 
 
-def test_readiness_is_503_when_the_broker_is_unreachable(
-    migrated_postgres: str, tmp_path: Path
-) -> None:
+def test_readiness_is_503_when_the_broker_is_unreachable(postgres_db: str, tmp_path: Path) -> None:
     dead_broker = "redis://127.0.0.1:1/0"
-    for api in make_api(migrated_postgres, dead_broker, tmp_path):
+    for api in make_api(postgres_db, dead_broker, tmp_path):
         assert_problem(api.client.get("/readyz"), 503, "broker unreachable")
 
 

@@ -10,7 +10,6 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import redis
 import schemathesis
 import uvicorn
 from hypothesis import HealthCheck, Phase, settings
@@ -20,8 +19,8 @@ from services.api.app import create_app
 from services.api.settings import ApiSettings
 from services.common import keys
 from services.common.db import make_engine, make_session_factory
-from tests.services.common.conftest import empty_tables
-from tests.services.common.helpers import free_port, wait_for
+from tests.support.fixtures import empty_tables, isolated_redis
+from tests.support.processes import free_port, wait_for
 
 
 def _spec() -> dict[str, object]:
@@ -44,30 +43,28 @@ def served(
     migrated_postgres: str, redis_url: str, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Served]:
     empty_tables(migrated_postgres)
-    broker = redis_url.rsplit("/", 1)[0] + "/14"
-    redis.Redis.from_url(broker).flushdb()
-    engine = make_engine(migrated_postgres)
-    with make_session_factory(engine)() as session:
-        _, key = keys.create_key(session, name="contract", role="admin")
-    engine.dispose()
-    settings_ = ApiSettings(
-        database_url=migrated_postgres,
-        broker_url=broker,
-        data_dir=tmp_path_factory.mktemp("contract"),
-        run_sweeper=False,
-        max_upload_bytes=200_000,
-    )
-    port = free_port()
-    server = uvicorn.Server(
-        uvicorn.Config(create_app(settings_), host="127.0.0.1", port=port, log_level="warning")
-    )
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    wait_for(lambda: server.started, 20, "uvicorn")
-    yield Served(f"http://127.0.0.1:{port}", {"Authorization": f"Bearer {key}"})
-    server.should_exit = True
-    thread.join(timeout=10)
-    redis.Redis.from_url(broker).flushdb()
+    with isolated_redis(redis_url, slot=1) as broker:
+        engine = make_engine(migrated_postgres)
+        with make_session_factory(engine)() as session:
+            _, key = keys.create_key(session, name="contract", role="admin")
+        engine.dispose()
+        settings_ = ApiSettings(
+            database_url=migrated_postgres,
+            broker_url=broker,
+            data_dir=tmp_path_factory.mktemp("contract"),
+            run_sweeper=False,
+            max_upload_bytes=200_000,
+        )
+        port = free_port()
+        server = uvicorn.Server(
+            uvicorn.Config(create_app(settings_), host="127.0.0.1", port=port, log_level="warning")
+        )
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        wait_for(lambda: server.started, 20, "uvicorn")
+        yield Served(f"http://127.0.0.1:{port}", {"Authorization": f"Bearer {key}"})
+        server.should_exit = True
+        thread.join(timeout=10)
 
 
 @schema.parametrize()

@@ -15,9 +15,9 @@ import pytest
 import uvicorn
 
 from services.api.app import create_app
-from tests.services.api.conftest import Api
 from tests.services.api.test_jobs_api import FIELDS, assert_problem, job_count
-from tests.services.common.helpers import free_port, wait_for
+from tests.support.api import Api
+from tests.support.processes import free_port, wait_for
 
 BOUNDARY = "test-boundary-7f3a"
 CONTENT_TYPE = f"multipart/form-data; boundary={BOUNDARY}"

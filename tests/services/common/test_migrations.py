@@ -10,7 +10,7 @@ from sqlalchemy import inspect
 
 from services.common.db import make_engine
 from services.common.models import Base
-from tests.services.common.helpers import fresh_postgres_database, upgrade_to_head
+from tests.support.processes import fresh_postgres_database, upgrade_to_head
 
 
 def assert_matches_models(url: str) -> None:

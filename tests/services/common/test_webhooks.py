@@ -12,12 +12,13 @@ import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common import jobs, webhooks
+from services.common import webhooks
 from services.common.models import WebhookDelivery, utcnow
 from services.common.settings import BaseServiceSettings
 from services.common.storage import LocalArtifactStore
-from tests.services.common.conftest import Sent
-from tests.services.common.test_jobs import submit
+from services.jobs import actions, stages
+from tests.services.jobs.test_jobs import submit
+from tests.support.fixtures import Sent
 
 SECRET = "test-secret"
 
@@ -77,11 +78,13 @@ def test_signed_delivery_retried_until_the_receiver_accepts(
 ) -> None:
     job = submit(sessions, store, sent, callback_url=receiver.url)
     with sessions() as session:
-        jobs.cancel_job(session, job.id, actor="operator:ann")  # not a webhook state
-        jobs.retry_job(session, job.id, actor="operator:ann", dispatch=sent)
-        claim = jobs.claim_stage(session, job.id, "register", lease_s=30, max_attempts=3)
-        assert isinstance(claim, jobs.Claim)
-        jobs.fail_stage(session, claim, kind="input", message="model.ply: not a PLY file")
+        actions.perform(
+            session, "cancel", job.id, actor="operator:ann", dispatch=sent
+        )  # not a webhook state
+        actions.perform(session, "retry", job.id, actor="operator:ann", dispatch=sent)
+        claim = stages.claim_stage(session, job.id, "register", lease_s=30, max_attempts=3)
+        assert isinstance(claim, stages.Claim)
+        stages.fail_stage(session, claim, kind="input", message="model.ply: not a PLY file")
     settings = BaseServiceSettings(webhook_secret=SECRET, webhook_backoff_s=0.01)
     rows = deliver_until_settled(sessions, settings, rounds=4)
     assert [(r.event, r.state, r.attempts, r.last_status_code) for r in rows] == [
@@ -102,9 +105,9 @@ def test_backoff_grows_and_delivery_fails_after_the_cap(
     try:
         job = submit(sessions, store, sent, callback_url=r.url)
         with sessions() as session:
-            claim = jobs.claim_stage(session, job.id, "register", lease_s=30, max_attempts=3)
-            assert isinstance(claim, jobs.Claim)
-            jobs.fail_stage(session, claim, kind="input", message="bad")
+            claim = stages.claim_stage(session, job.id, "register", lease_s=30, max_attempts=3)
+            assert isinstance(claim, stages.Claim)
+            stages.fail_stage(session, claim, kind="input", message="bad")
         settings = BaseServiceSettings(
             webhook_secret=SECRET, webhook_backoff_s=10, webhook_max_attempts=3
         )

@@ -12,7 +12,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
+from sqlalchemy.orm import Session, sessionmaker
 
+from services.robot_gateway import service
 from services.robot_gateway.ftp import FtpTransport
 from services.robot_gateway.mock_controller import MockController
 from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
@@ -146,3 +148,9 @@ def closed_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+def add_gateway_controller(sessions: sessionmaker[Session], **fields: object) -> None:
+    """A controller record as an admin registers it (validated like the API's)."""
+    with sessions() as session:
+        service.add_controller(session, service.ControllerSpec(**fields))  # type: ignore[arg-type]

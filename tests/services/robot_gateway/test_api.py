@@ -11,10 +11,10 @@ from services.common.db import make_engine, make_session_factory
 from services.common.storage import LocalArtifactStore
 from services.robot_gateway import service
 from services.robot_gateway.settings import GatewaySettings
-from tests.services.api.conftest import Api, api, broker_url  # noqa: F401
-from tests.services.common.conftest import migrated_postgres  # noqa: F401
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, VALID_MODULE, Rig, start_rig
-from tests.services.robot_gateway.jobflow import make_job
+from tests.support import jobs as factory
+from tests.support.api import Api
+from tests.support.fixtures import Sent
 
 
 @pytest.fixture
@@ -34,7 +34,7 @@ def body(rig: Rig, **extra: object) -> dict[str, object]:
     }  # fmt: skip
 
 
-def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> None:  # noqa: F811
+def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> None:
     created = api.client.post("/api/v1/controllers", json=body(rws1), headers=api.admin)
     assert created.status_code == 201, created.text
     assert created.json()["load_after_upload"] is True
@@ -55,7 +55,7 @@ def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> No
         assert PASSWORD not in response.text
 
 
-def test_only_admins_write_and_bad_records_are_422(api: Api, rws1: Rig) -> None:  # noqa: F811
+def test_only_admins_write_and_bad_records_are_422(api: Api, rws1: Rig) -> None:
     for headers in (api.operator, api.mes):
         assert (
             api.client.post("/api/v1/controllers", json=body(rws1), headers=headers).status_code
@@ -82,7 +82,7 @@ def test_only_admins_write_and_bad_records_are_422(api: Api, rws1: Rig) -> None:
 
 
 def test_uploads_are_visible_for_the_job_and_the_controller(
-    api: Api,  # noqa: F811
+    api: Api,
     rws1: Rig,
     tmp_path: Path,
 ) -> None:
@@ -93,12 +93,14 @@ def test_uploads_are_visible_for_the_job_and_the_controller(
     engine = make_engine(api.settings.db_url)
     sessions = make_session_factory(engine)
     store = LocalArtifactStore(api.settings.artifacts_path)
-    job = make_job(sessions, store, controller="cell-a", modules={"JOB42": VALID_MODULE})
+    job = factory.built(sessions, store, controller="cell-a", modules={"JOB42": VALID_MODULE})
     rws1.controller.faults.refuse_connections = 1
     settings = GatewaySettings(
         data_dir=tmp_path / "gw", database_url=api.settings.db_url, upload_backoff_base_s=0.0
     )
-    result, _ = service.send_job(sessions, store, settings, job.id, sleep=lambda s: None)
+    result, _ = service.send_job(
+        sessions, store, settings, job.id, dispatch=Sent(), sleep=lambda s: None
+    )
     engine.dispose()
     assert result == "done"
     for_job = api.client.get(f"/api/v1/jobs/{job.id}/uploads", headers=api.operator)

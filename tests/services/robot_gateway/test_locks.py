@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from contextlib import AbstractContextManager
 from pathlib import Path
 
@@ -17,17 +17,10 @@ from services.robot_gateway.transport import Busy
 from services.robot_gateway.uploader import upload_module
 from tests.services.robot_gateway.conftest import FAST_RETRY, Rig, start_rig
 
-REDIS_DB = 10
-
 
 @pytest.fixture
-def lock_url(redis_url: str) -> Iterator[str]:
-    url = redis_url.rsplit("/", 1)[0] + f"/{REDIS_DB}"
-    client = redis.Redis.from_url(url)
-    client.flushdb()
-    yield url
-    client.flushdb()
-    client.close()
+def lock_url(redis_db: str) -> str:
+    return redis_db
 
 
 def module(name: str) -> str:

@@ -10,34 +10,30 @@ from pathlib import Path
 import pytest
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common import jobs
 from services.common.repositories import uploads as uploads_repo
 from services.common.storage import LocalArtifactStore
+from services.jobs import actions
+from services.jobs import repository as jobs_repo
 from services.robot_gateway import service
 from services.robot_gateway.settings import GatewaySettings
-from tests.services.common.conftest import (  # noqa: F401
-    db_url,
-    empty_tables,
-    migrated_postgres,
-    sessions,
-    store,
-)
 from tests.services.robot_gateway.conftest import (
     BROKEN_MODULE,
     PASSWORD,
     USERNAME,
     VALID_MODULE,
     Rig,
+    add_gateway_controller,
     job_module,
     start_rig,
 )
-from tests.services.robot_gateway.jobflow import add_controller, make_job
+from tests.support import jobs as factory
+from tests.support.fixtures import Sent
 
 MODULES = {"JOB42": VALID_MODULE}
 
 
 @pytest.fixture
-def gateway_settings(tmp_path: Path, db_url: str) -> GatewaySettings:  # noqa: F811
+def gateway_settings(tmp_path: Path, db_url: str) -> GatewaySettings:
     return GatewaySettings(
         data_dir=tmp_path / "gw",
         database_url=db_url,
@@ -60,29 +56,31 @@ def cell(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
     rig.server.stop()  # type: ignore[attr-defined]
 
 
-def register(sessions: sessionmaker[Session], rig: Rig, **extra: object) -> None:  # noqa: F811
+def register(sessions: sessionmaker[Session], rig: Rig, **extra: object) -> None:
     if rig.endpoint.tls.fingerprint_sha256:  # the mocks' self-signed certificates are pinned
         extra.setdefault("tls_fingerprint_sha256", rig.endpoint.tls.fingerprint_sha256)
-    add_controller(
+    add_gateway_controller(
         sessions, name="cell-a", protocol=rig.protocol, host=rig.endpoint.host,
         port=rig.endpoint.port, remote_dir=rig.remote_dir, username_env="TEST_ROBOT_USER",
         password_env="TEST_ROBOT_PASSWORD", **extra,
     )  # fmt: skip
 
 
-def send(sessions, store, settings, job_id):  # type: ignore[no-untyped-def]  # noqa: F811
-    return service.send_job(sessions, store, settings, job_id, sleep=lambda s: None)
+def send(sessions, store, settings, job_id):  # type: ignore[no-untyped-def]
+    return service.send_job(
+        sessions, store, settings, job_id, dispatch=Sent(), sleep=lambda s: None
+    )
 
 
 def test_ok_job_ends_on_the_controller_with_its_upload_record(
-    sessions: sessionmaker[Session],  # noqa: F811
-    store: LocalArtifactStore,  # noqa: F811
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
     gateway_settings: GatewaySettings,
     cell: Rig,
     creds: None,
 ) -> None:
     register(sessions, cell)
-    job = make_job(sessions, store, controller="cell-a", modules=MODULES)
+    job = factory.built(sessions, store, controller="cell-a", modules=MODULES)
     assert job.state == "ready"
     result, outcome = send(sessions, store, gateway_settings, job.id)
     assert result == "done" and outcome is not None and outcome.ok
@@ -90,7 +88,7 @@ def test_ok_job_ends_on_the_controller_with_its_upload_record(
     if cell.protocol == "rws1":
         assert "JOB42" in cell.controller.modules["T_ROB1"]
     with sessions() as session:
-        assert jobs.require_job(session, job.id).state == "done"
+        assert jobs_repo.require(session, job.id).state == "done"
         [row] = uploads_repo.for_job(session, job.id)
         assert (row.result, row.protocol, row.attempt) == ("ok", cell.protocol, 1)
         assert row.remote_path == f"{cell.remote_dir}/JOB42.mod"
@@ -102,8 +100,8 @@ def test_ok_job_ends_on_the_controller_with_its_upload_record(
 
 
 def test_jobs_in_a_row_replace_each_other_in_the_task(
-    sessions: sessionmaker[Session],  # noqa: F811
-    store: LocalArtifactStore,  # noqa: F811
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
     gateway_settings: GatewaySettings,
     tmp_path: Path,
     creds: None,
@@ -114,10 +112,10 @@ def test_jobs_in_a_row_replace_each_other_in_the_task(
     try:
         register(sessions, rig)
         rig.controller.preload("T_ROB1", job_module("TRIM_TOOLS", "trim_tool"))
-        first = make_job(sessions, store, controller="cell-a",
+        first = factory.built(sessions, store, controller="cell-a",
                          modules={"TRIM_A": job_module("TRIM_A")}, order_id="ORD-A")  # fmt: skip
         assert send(sessions, store, gateway_settings, first.id)[0] == "done"
-        second = make_job(sessions, store, controller="cell-a",
+        second = factory.built(sessions, store, controller="cell-a",
                           modules={"TRIM_B": job_module("TRIM_B")}, order_id="ORD-B")  # fmt: skip
         assert send(sessions, store, gateway_settings, second.id)[0] == "done"
         assert set(rig.controller.modules["T_ROB1"]) == {"TRIM_TOOLS", "TRIM_B"}
@@ -129,7 +127,7 @@ def test_jobs_in_a_row_replace_each_other_in_the_task(
 
         # With no prefix the gateway unloads nothing: the controller refuses the clash.
         no_unload = gateway_settings.model_copy(update={"owned_module_prefix": ""})
-        third = make_job(sessions, store, controller="cell-a",
+        third = factory.built(sessions, store, controller="cell-a",
                          modules={"TRIM_C": job_module("TRIM_C")}, order_id="ORD-C")  # fmt: skip
         assert send(sessions, store, no_unload, third.id)[0] == "failed"
         assert set(rig.controller.modules["T_ROB1"]) == {"TRIM_TOOLS", "TRIM_B"}
@@ -143,16 +141,16 @@ def test_jobs_in_a_row_replace_each_other_in_the_task(
 
 
 def test_unreviewed_and_failed_jobs_never_reach_the_robot(
-    sessions: sessionmaker[Session],  # noqa: F811
-    store: LocalArtifactStore,  # noqa: F811
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
     gateway_settings: GatewaySettings,
     cell: Rig,
     creds: None,
 ) -> None:
     register(sessions, cell)
-    review = make_job(sessions, store, controller="cell-a", status="needs_review",
+    review = factory.built(sessions, store, controller="cell-a", status="needs_review",
                       modules=MODULES, order_id="ORD-R")  # fmt: skip
-    failed = make_job(sessions, store, controller="cell-a", status="failed",
+    failed = factory.built(sessions, store, controller="cell-a", status="failed",
                       modules=MODULES, order_id="ORD-F")  # fmt: skip
     assert (review.state, failed.state) == ("needs_review", "failed")
     for job in (review, failed):
@@ -162,14 +160,14 @@ def test_unreviewed_and_failed_jobs_never_reach_the_robot(
     with sessions() as session:
         assert uploads_repo.for_job(session, review.id) == []
         # approval releases it
-        jobs.approve_job(session, review.id, actor="operator:op", dispatch=lambda *a: None)
+        actions.perform(session, "approve", review.id, actor="operator:op", dispatch=Sent())
     assert send(sessions, store, gateway_settings, review.id)[0] == "done"
     assert (cell.home_subdir / "JOB42.mod").exists()
 
 
 def test_broken_module_fails_the_job_with_the_controllers_message(
-    sessions: sessionmaker[Session],  # noqa: F811
-    store: LocalArtifactStore,  # noqa: F811
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
     gateway_settings: GatewaySettings,
     tmp_path: Path,
     creds: None,
@@ -177,21 +175,21 @@ def test_broken_module_fails_the_job_with_the_controllers_message(
     rig = start_rig("rws2", tmp_path / "c2")
     try:
         register(sessions, rig, tls_fingerprint_sha256=rig.endpoint.tls.fingerprint_sha256)
-        job = make_job(sessions, store, controller="cell-a", modules={"JOB42": BROKEN_MODULE})
+        job = factory.built(sessions, store, controller="cell-a", modules={"JOB42": BROKEN_MODULE})
         result, _ = send(sessions, store, gateway_settings, job.id)
     finally:
         rig.server.stop()  # type: ignore[attr-defined]
     assert result == "failed"
     with sessions() as session:
-        failed = jobs.require_job(session, job.id)
+        failed = jobs_repo.require(session, job.id)
         assert failed.state == "failed" and "no ENDPROC" in (failed.error or "")
         [row] = uploads_repo.for_job(session, job.id)
         assert row.result == "failed" and row.error_kind == "rejected"
 
 
 def test_busy_controller_sends_the_job_back_to_ready(
-    sessions: sessionmaker[Session],  # noqa: F811
-    store: LocalArtifactStore,  # noqa: F811
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
     gateway_settings: GatewaySettings,
     tmp_path: Path,
     creds: None,
@@ -200,11 +198,11 @@ def test_busy_controller_sends_the_job_back_to_ready(
     rig.controller.execution_state = "running"
     try:
         register(sessions, rig)
-        job = make_job(sessions, store, controller="cell-a", modules=MODULES)
+        job = factory.built(sessions, store, controller="cell-a", modules=MODULES)
         result, _ = send(sessions, store, gateway_settings, job.id)
         assert result == "retry"
         with sessions() as session:
-            assert jobs.require_job(session, job.id).state == "ready"
+            assert jobs_repo.require(session, job.id).state == "ready"
             rows = uploads_repo.for_job(session, job.id)
             assert [(r.attempt, r.result, r.error_kind) for r in rows] == [
                 (1, "retrying", "busy"), (2, "failed", "busy"),
@@ -218,8 +216,8 @@ def test_busy_controller_sends_the_job_back_to_ready(
 
 
 def test_a_crashing_transport_never_leaves_the_job_uploading(
-    sessions: sessionmaker[Session],  # noqa: F811
-    store: LocalArtifactStore,  # noqa: F811
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
     gateway_settings: GatewaySettings,
     cell: Rig,
     creds: None,
@@ -230,17 +228,17 @@ def test_a_crashing_transport_never_leaves_the_job_uploading(
             raise RuntimeError("bug in a transport")
 
     register(sessions, cell)
-    job = make_job(sessions, store, controller="cell-a", modules=MODULES)
+    job = factory.built(sessions, store, controller="cell-a", modules=MODULES)
     monkeypatch.setattr(service, "transport_class", lambda protocol: Broken)
     assert send(sessions, store, gateway_settings, job.id) == ("retry", None)
     with sessions() as session:
-        again = jobs.require_job(session, job.id)
+        again = jobs_repo.require(session, job.id)
         assert again.state == "ready" and again.upload_state == "retrying"
 
 
 def test_credentials_stay_out_of_records_and_logs(
-    sessions: sessionmaker[Session],  # noqa: F811
-    store: LocalArtifactStore,  # noqa: F811
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
     gateway_settings: GatewaySettings,
     cell: Rig,
     creds: None,
@@ -249,13 +247,13 @@ def test_credentials_stay_out_of_records_and_logs(
     caplog.set_level(logging.DEBUG)
     register(sessions, cell)
     cell.controller.faults.auth_failure = True
-    job = make_job(sessions, store, controller="cell-a", modules=MODULES)
+    job = factory.built(sessions, store, controller="cell-a", modules=MODULES)
     assert send(sessions, store, gateway_settings, job.id)[0] == "failed"
     with sessions() as session:
         rows = uploads_repo.for_job(session, job.id)
         assert [r.error_kind for r in rows] == ["auth_failed"]
         stored = " ".join(str(getattr(r, c.name)) for r in rows for c in r.__table__.columns) + str(
-            jobs.require_job(session, job.id).error
+            jobs_repo.require(session, job.id).error
         )
         controller = service.require_controller(session, "cell-a")
         stored += " ".join(str(getattr(controller, c.name)) for c in controller.__table__.columns)
@@ -265,8 +263,8 @@ def test_credentials_stay_out_of_records_and_logs(
 
 
 def test_missing_credentials_refuse_without_contacting(
-    sessions: sessionmaker[Session],  # noqa: F811
-    store: LocalArtifactStore,  # noqa: F811
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
     gateway_settings: GatewaySettings,
     cell: Rig,
     monkeypatch: pytest.MonkeyPatch,
@@ -274,7 +272,7 @@ def test_missing_credentials_refuse_without_contacting(
     monkeypatch.setenv("TEST_ROBOT_USER", USERNAME)
     monkeypatch.delenv("TEST_ROBOT_PASSWORD", raising=False)
     register(sessions, cell)
-    job = make_job(sessions, store, controller="cell-a", modules=MODULES)
+    job = factory.built(sessions, store, controller="cell-a", modules=MODULES)
     assert send(sessions, store, gateway_settings, job.id) == ("refused", None)
     assert cell.controller.events == []
     check_session = sessions()
@@ -287,7 +285,7 @@ def test_missing_credentials_refuse_without_contacting(
 
 
 def test_controller_check_lists_and_reports_state(
-    sessions: sessionmaker[Session],  # noqa: F811
+    sessions: sessionmaker[Session],
     cell: Rig,
     creds: None,
 ) -> None:

@@ -15,8 +15,7 @@ from services.api.app import create_app
 from services.api.settings import ApiSettings
 from services.common import keys
 from services.common.db import make_engine, make_session_factory
-from tests.services.common.conftest import empty_tables, migrated_postgres  # noqa: F401
-from tests.services.common.helpers import PrivateRedis, WorkerProcess, service_env, write_case
+from tests.support.processes import PrivateRedis, WorkerProcess, service_env, write_case
 
 LEASE_S = 3.0
 
@@ -38,12 +37,11 @@ def case_files(dental_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tu
 
 @pytest.fixture
 def stack(
-    migrated_postgres: str,  # noqa: F811
+    postgres_db: str,
     redis_url: str,
     case_files: tuple[Path, Path],
     tmp_path: Path,
 ) -> Iterator[Stack]:
-    empty_tables(migrated_postgres)
     redis = PrivateRedis(tmp_path)
     redis.start()
     data_dir = tmp_path / "data"
@@ -53,20 +51,20 @@ def stack(
         "ALIGNER_SWEEP_INTERVAL_S": "0.5",
     }
     env = service_env(
-        ALIGNER_DATABASE_URL=migrated_postgres,
+        ALIGNER_DATABASE_URL=postgres_db,
         ALIGNER_BROKER_URL=redis.url,
         ALIGNER_DATA_DIR=str(data_dir),
         **tuning,
     )
     settings = ApiSettings(
-        database_url=migrated_postgres,
+        database_url=postgres_db,
         broker_url=redis.url,
         data_dir=data_dir,
         job_lease_s=LEASE_S,
         requeue_after_s=3,
         sweep_interval_s=0.5,
     )
-    engine = make_engine(migrated_postgres)
+    engine = make_engine(postgres_db)
     sessions = make_session_factory(engine)
     with sessions() as session:
         _, key = keys.create_key(session, name="line-1", role="operator")

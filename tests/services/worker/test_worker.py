@@ -9,8 +9,8 @@ from pathlib import Path
 from sqlalchemy import func, select
 
 from services.common.models import Artifact, JobEvent, RegistrationRecord, ToolpathRecord
-from tests.services.common.helpers import wait_for
 from tests.services.worker.conftest import Stack
+from tests.support.processes import wait_for
 
 END_STATES = {"done", "failed", "needs_review", "cancelled"}
 
@@ -194,7 +194,7 @@ def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> 
 def test_an_untrusted_registration_waits_for_review_with_its_path_then_approval_finishes_it(
     stack: Stack, dental_dir: Path, tmp_path: Path
 ) -> None:
-    from tests.services.common.helpers import write_case
+    from tests.support.processes import write_case
 
     # 8 % outliers on the trim line: the engine's trust check asks for a review.
     model, curve = write_case(dental_dir / "iosseg_001_upper.ply", tmp_path, outlier_fraction=0.08)
@@ -215,7 +215,7 @@ def test_an_untrusted_registration_waits_for_review_with_its_path_then_approval_
 def test_a_registration_that_finds_no_fit_ends_failed_with_the_reason(
     stack: Stack, dental_dir: Path, tmp_path: Path
 ) -> None:
-    from tests.services.common.helpers import write_case
+    from tests.support.processes import write_case
 
     model, curve = write_case(
         dental_dir / "iosseg_001_upper.ply", tmp_path, noise_sigma_mm=0.6, outlier_fraction=0.4

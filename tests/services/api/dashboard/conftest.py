@@ -1,5 +1,5 @@
 """The dashboard against a real database (SQLite embedded and PostgreSQL), through the app the
-API builds, with the dashboard router included."""
+API builds."""
 
 from __future__ import annotations
 
@@ -11,53 +11,14 @@ from pathlib import Path
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
-from sqlalchemy import delete
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.api.app import ROUTER_MODULES, create_app
+from services.api.app import create_app
 from services.api.dashboard.routes import DashboardConfig
 from services.api.settings import ApiSettings
 from services.common import keys as keys_service
-from services.common.db import make_engine
-from services.common.models import Base
 from services.common.storage import ArtifactStore
-from tests.services.api.dashboard.seed import Sent
-from tests.services.common.helpers import fresh_postgres_database, upgrade_to_head
-
-DASHBOARD_ROUTER = "services.api.dashboard.routes"
-
-
-def router_modules() -> tuple[str, ...]:
-    """The API's routers plus the dashboard's (until create_app lists it itself)."""
-    if DASHBOARD_ROUTER in ROUTER_MODULES:
-        return ROUTER_MODULES
-    return (*ROUTER_MODULES, DASHBOARD_ROUTER)
-
-
-@pytest.fixture(scope="session")
-def dashboard_sqlite_url(tmp_path_factory: pytest.TempPathFactory) -> str:
-    url = f"sqlite:///{tmp_path_factory.mktemp('dash-db') / 'aligner.db'}"
-    upgrade_to_head(url)
-    return url
-
-
-@pytest.fixture(scope="session")
-def dashboard_postgres_url(postgres_url: str) -> Iterator[str]:
-    with fresh_postgres_database(postgres_url) as url:
-        upgrade_to_head(url)
-        yield url
-
-
-@pytest.fixture(params=["sqlite", "postgres"])
-def db_url(request: pytest.FixtureRequest) -> str:
-    """An empty database at head."""
-    url: str = request.getfixturevalue(f"dashboard_{request.param}_url")
-    engine = make_engine(url)
-    with engine.begin() as conn:
-        for table in reversed(Base.metadata.sorted_tables):
-            conn.execute(delete(table))
-    engine.dispose()
-    return url
+from tests.support.fixtures import Sent
 
 
 @dataclass
@@ -94,7 +55,7 @@ def csrf_of(html: str) -> str:
 @pytest.fixture
 def dash(db_url: str, tmp_path: Path) -> Iterator[Dash]:
     settings = ApiSettings(data_dir=tmp_path / "data", database_url=db_url, run_sweeper=False)
-    app = create_app(settings, router_modules=router_modules())
+    app = create_app(settings)
     sent = Sent()
     # Server-side tests consume nothing from the broker: record what the actions enqueue.
     app.state.context.dispatch = sent

@@ -13,11 +13,11 @@ from markupsafe import escape
 from sqlalchemy import select, update
 
 from services.api.dashboard import queries
-from services.common.jobs import REGISTER_TASK, UPLOAD_QUEUE, UPLOAD_TASK
 from services.common.models import Job, JobEvent
-from tests.services.api.dashboard import seed
+from services.jobs.messages import REGISTER_TASK, UPLOAD_QUEUE, UPLOAD_TASK
 from tests.services.api.dashboard.conftest import Dash
-from tests.services.common.helpers import free_port
+from tests.support import jobs as seed
+from tests.support.processes import free_port
 
 
 def row_ids(page_html: str) -> list[str]:

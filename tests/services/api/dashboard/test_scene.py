@@ -12,8 +12,8 @@ import numpy as np
 
 from aligner_engine import io
 from services.api.dashboard.scene import SceneConfig, _decimate, path_axes
-from tests.services.api.dashboard import seed
 from tests.services.api.dashboard.conftest import Dash
+from tests.support import jobs as seed
 
 
 def floats(b64: str) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""Helpers for the job-service tests: fresh databases, a private Redis, real worker processes,
-and a realistic case made from a real scan with the engine's case generator."""
+"""Real processes and databases for the service tests: fresh databases, a private Redis, real
+worker processes, and a realistic case made from a real scan with the engine's case generator."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from alembic import command
 from alembic.config import Config
 from sqlalchemy.engine import make_url
 
-REPO_ROOT = Path(__file__).resolve().parents[3]
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def free_port() -> int:

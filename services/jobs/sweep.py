@@ -1,11 +1,20 @@
-"""The periodic sweep: webhook deliveries that are due, and jobs whose message was lost.
+"""The periodic sweep: jobs whose message the broker lost, and webhook deliveries that are due.
 
-Runs as a daemon thread in the API process (it never forks, unlike a prefork worker). Several
-API processes may each run one: deliveries and stages are claimed in the database first.
+The database is the history and Redis here keeps nothing on disk, so a message can be lost
+(broker restart, a worker killed with its message in hand). :func:`requeue_stale` re-sends
+the next step of every such job through ``messages`` (the job's priority, its queue):
+
+- ``queued``, or ``ready`` waiting for an upload, long after the last enqueue;
+- ``registering`` / ``planning`` / ``uploading`` as soon as the holder's lease expired (its
+  worker died), so the next live worker takes the job.
+
+Duplicates are harmless: every task claims its step in the database first. The sweep runs as
+a daemon thread in the API process (it never forks); several API processes may each run one.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import logging
 import threading
 
@@ -13,21 +22,40 @@ import httpx
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common import jobs, webhooks
+from services.common import webhooks
+from services.common.models import utcnow
 from services.common.settings import BaseServiceSettings
+from services.jobs import messages
+from services.jobs import repository as jobs_repo
 
 log = logging.getLogger(__name__)
+
+
+def requeue_stale(
+    session: Session, *, requeue_after_s: float, dispatch: messages.Dispatch
+) -> list[str]:
+    """Re-send the step of every job whose message may be lost; the ids re-sent."""
+    now = utcnow()
+    stale = jobs_repo.stale(
+        session, now=now, enqueued_before=now - dt.timedelta(seconds=requeue_after_s)
+    )
+    for job in stale:
+        job.enqueued_at = now
+    session.commit()
+    for job in stale:
+        messages.send_stage(dispatch, job)
+    return [job.id for job in stale]
 
 
 def sweep_once(
     factory: sessionmaker[Session],
     settings: BaseServiceSettings,
-    dispatch: jobs.Dispatch,
+    dispatch: messages.Dispatch,
     client: httpx.Client,
 ) -> tuple[list[str], int]:
     """(job ids enqueued again, webhook deliveries attempted)."""
     with factory() as session:
-        requeued = jobs.requeue_stale(
+        requeued = requeue_stale(
             session, requeue_after_s=settings.requeue_after_s, dispatch=dispatch
         )
     delivered = webhooks.deliver_due(factory, settings, client)
@@ -39,7 +67,7 @@ class Sweeper:
         self,
         factory: sessionmaker[Session],
         settings: BaseServiceSettings,
-        dispatch: jobs.Dispatch,
+        dispatch: messages.Dispatch,
     ) -> None:
         self._factory = factory
         self._settings = settings
