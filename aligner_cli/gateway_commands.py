@@ -58,7 +58,7 @@ def cmd_controllers_add(args: argparse.Namespace) -> int:
     _apply_data_dir(args)
     from pydantic import ValidationError
 
-    from services.robot_gateway import service
+    from services.common import controllers
 
     fields: dict[str, object] = {
         "name": args.name, "protocol": args.protocol, "host": args.host, "port": args.port,
@@ -74,7 +74,7 @@ def cmd_controllers_add(args: argparse.Namespace) -> int:
     if args.tls_fingerprint:
         fields["tls_fingerprint_sha256"] = args.tls_fingerprint
     try:
-        spec = service.ControllerSpec(**fields)  # type: ignore[arg-type]
+        spec = controllers.ControllerSpec(**fields)  # type: ignore[arg-type]
     except ValidationError as exc:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in e['loc']) or 'controller'}: "
@@ -84,8 +84,8 @@ def cmd_controllers_add(args: argparse.Namespace) -> int:
         return _error(problems)
     with _sessions()() as session:
         try:
-            row = service.add_controller(session, spec)
-        except service.ControllerError as exc:
+            row = controllers.add_controller(session, spec)
+        except controllers.ControllerError as exc:
             return _error(str(exc))
         print(
             f"added controller {row.name}: {row.protocol}://{row.host}:{row.port} "
@@ -97,10 +97,10 @@ def cmd_controllers_add(args: argparse.Namespace) -> int:
 
 def cmd_controllers_list(args: argparse.Namespace) -> int:
     _apply_data_dir(args)
-    from services.common.repositories import controllers as controllers_repo
+    from services.common import controllers
 
     with _sessions()() as session:
-        rows = controllers_repo.all_controllers(session)
+        rows = controllers.all_controllers(session)
         print(f"{'name':<20} {'protocol':<8} {'address':<28} {'remote dir':<20} task   load")
         for row in rows:
             address = f"{row.host}:{row.port}"
@@ -113,12 +113,13 @@ def cmd_controllers_list(args: argparse.Namespace) -> int:
 
 def cmd_controllers_test(args: argparse.Namespace) -> int:
     _apply_data_dir(args)
+    from services.common.controllers import ControllerError
     from services.robot_gateway import service
 
     with _sessions()() as session:
         try:
             check = service.check_controller(session, args.name)
-        except service.ControllerError as exc:
+        except ControllerError as exc:
             return _error(str(exc))
     if not check.ok:
         return _error(f"controller {args.name}: {check.error_kind}: {check.error}", EXIT_FAILED)

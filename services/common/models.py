@@ -259,8 +259,12 @@ class Cell(Base):
 
 
 class Controller(Base):
-    """An ABB controller the gateway uploads to (issue 5). Credentials are never stored here:
-    ``username_env``/``password_env`` name environment variables, ``secrets_file`` a file."""
+    """An ABB controller the gateway uploads to. Credentials are never stored here:
+    ``username_env``/``password_env`` name environment variables, ``secrets_file`` a file.
+
+    The last connection test (run by the gateway, asked for by the API or the dashboard):
+    ``check_state`` pending | ok | failed, when it was asked for and done, and what it found
+    (``check_result``: controller and RAPID state, remote directory entries, or the error)."""
 
     __tablename__ = "controllers"
 
@@ -281,6 +285,10 @@ class Controller(Base):
     io_timeout_s: Mapped[float] = mapped_column(Float, default=30.0)
     last_contact_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    check_state: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    check_requested_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    checked_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    check_result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
 
 class Upload(Base):

@@ -1,31 +1,31 @@
-"""The gateway's service layer: controller records, connecting to one, sending a job.
+"""The gateway's service layer: connecting to a controller (its test) and sending a job.
 
-Routes, CLI commands and the Celery task call these; repositories query, this module commits.
+Only the gateway runs this: it reaches the cell network and reads robot credentials. The
+controller records themselves are ``services.common.controllers``. The Celery tasks and the
+gateway's CLI commands call these; repositories query, this module commits.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import logging
-import re
 from collections.abc import Callable
 from contextlib import AbstractContextManager
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from sqlalchemy.orm import Session
 
+from services.common import controllers, paths
+from services.common.controllers import ControllerError, require_controller
 from services.common.models import Controller, Job, Upload
 from services.common.repositories import artifacts as artifacts_repo
-from services.common.repositories import controllers as controllers_repo
 from services.common.repositories import uploads as uploads_repo
 from services.common.storage import ArtifactStore
 from services.jobs import messages, transfers
 from services.jobs import repository as jobs_repo
 from services.jobs.states import InvalidTransitionError, may_reach_robot
-from services.robot_gateway import paths
 from services.robot_gateway.credentials import load_credentials
 from services.robot_gateway.locks import file_controller_lock, redis_controller_lock
 from services.robot_gateway.settings import GatewaySettings
@@ -45,116 +45,6 @@ from services.robot_gateway.uploader import (
 )
 
 log = logging.getLogger(__name__)
-
-PROTOCOLS = ("ftp", "ftps", "sftp", "rws1", "rws2")  # ftps: explicit FTPS (FTP transport)
-DEFAULT_REMOTE_DIRS = {
-    "ftp": "/HOME/trim",
-    "ftps": "/HOME/trim",
-    "sftp": "/HOME/trim",
-    "rws1": "$home/trim",
-    "rws2": "$home/trim",
-}
-_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}\Z")
-_HOST = re.compile(r"[A-Za-z0-9_.:\[\]-]{1,255}\Z")
-_ENV_VAR = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,127}\Z")
-
-
-class ControllerError(ValueError):
-    """A controller request that cannot be done (unknown name, duplicate, bad record)."""
-
-
-class ControllerSpec(BaseModel):
-    """A controller record as an admin gives it (API body, ``aligner controllers add``)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    name: str
-    protocol: Literal["ftp", "ftps", "sftp", "rws1", "rws2"]
-    host: str
-    port: int = Field(ge=1, le=65535)
-    remote_dir: str | None = None  # default per protocol
-    rapid_task: str = "T_ROB1"
-    load_after_upload: bool | None = None  # default: True for RWS, False for FTP/SFTP
-    tls_verify: Literal["verify", "insecure", "pinned"] = "verify"
-    tls_fingerprint_sha256: str | None = None
-    username_env: str | None = None
-    password_env: str | None = None
-    secrets_file: str | None = None
-    connect_timeout_s: float = Field(default=5.0, gt=0, le=120)
-    io_timeout_s: float = Field(default=30.0, gt=0, le=600)
-
-    @field_validator("name")
-    @classmethod
-    def _name(cls, value: str) -> str:
-        if not _NAME.match(value):
-            raise ValueError("name: letters, digits, '.', '_' or '-', at most 64")
-        return value
-
-    @field_validator("host")
-    @classmethod
-    def _host(cls, value: str) -> str:
-        if not _HOST.match(value):
-            raise ValueError("host: a host name or IP address")
-        return value
-
-    @field_validator("rapid_task")
-    @classmethod
-    def _task(cls, value: str) -> str:
-        try:
-            return paths.check_rapid_identifier(value, what="RAPID task")
-        except paths.UnsafePathError as exc:
-            raise ValueError(str(exc)) from exc
-
-    @field_validator("username_env", "password_env")
-    @classmethod
-    def _env(cls, value: str | None) -> str | None:
-        if value is not None and not _ENV_VAR.match(value):
-            raise ValueError(f"{value!r} is not an environment variable name")
-        return value
-
-    @field_validator("tls_fingerprint_sha256")
-    @classmethod
-    def _fingerprint(cls, value: str | None) -> str | None:
-        if value is None:
-            return None
-        hex_digits = value.replace(":", "").strip().lower()
-        if not re.fullmatch(r"[0-9a-f]{64}", hex_digits):
-            raise ValueError("tls_fingerprint_sha256: 64 hex digits (SHA-256), ':' allowed")
-        return hex_digits
-
-    @model_validator(mode="after")
-    def _defaults(self) -> ControllerSpec:
-        if self.remote_dir is None:
-            self.remote_dir = DEFAULT_REMOTE_DIRS[self.protocol]
-        try:
-            self.remote_dir = paths.check_remote_dir(self.remote_dir)
-        except paths.UnsafePathError as exc:
-            raise ValueError(str(exc)) from exc
-        if self.load_after_upload is None:
-            self.load_after_upload = self.protocol in ("rws1", "rws2")
-        if self.load_after_upload and self.protocol not in ("rws1", "rws2"):
-            raise ValueError(f"{self.protocol} cannot load modules; use --no-load")
-        if self.tls_verify == "pinned" and not self.tls_fingerprint_sha256:
-            raise ValueError("tls_verify 'pinned' needs tls_fingerprint_sha256")
-        if self.tls_fingerprint_sha256 and self.tls_verify != "pinned":
-            self.tls_verify = "pinned"
-        return self
-
-
-def add_controller(session: Session, spec: ControllerSpec) -> Controller:
-    if controllers_repo.get_by_name(session, spec.name) is not None:
-        raise ControllerError(f"controller {spec.name!r} exists already")
-    row = Controller(**spec.model_dump())
-    session.add(row)
-    session.commit()
-    return row
-
-
-def require_controller(session: Session, name: str) -> Controller:
-    row = controllers_repo.get_by_name(session, name)
-    if row is None:
-        raise ControllerError(f"no controller named {name!r}")
-    return row
 
 
 def endpoint_of(row: Controller) -> Endpoint:
@@ -202,7 +92,7 @@ def transport_class(protocol: str) -> type[ControllerTransport]:
 
 @dataclass(frozen=True)
 class ControllerCheck:
-    """What ``controllers test`` reports."""
+    """What a connection test found (stored on the controller row as ``check_result``)."""
 
     ok: bool
     status: ControllerStatus | None
@@ -210,9 +100,22 @@ class ControllerCheck:
     error_kind: str | None = None
     error: str | None = None
 
+    def to_json(self) -> dict[str, Any]:
+        status = self.status
+        return {
+            "ok": self.ok,
+            "controller_state": status.controller_state if status else None,
+            "execution_state": status.execution_state if status else None,
+            "operation_mode": status.operation_mode if status else None,
+            "entries": [asdict(e) for e in self.entries],
+            "error_kind": self.error_kind,
+            "error": self.error,
+        }
+
 
 def check_controller(session: Session, name: str) -> ControllerCheck:
-    """Connect, list the remote directory, read the controller state."""
+    """Connect, read the controller state, list the remote directory; the result is stored on
+    the controller row. Raises ControllerError for an unknown name."""
     from services.robot_gateway.credentials import CredentialsError
     from services.robot_gateway.transport import TransportError
 
@@ -225,13 +128,13 @@ def check_controller(session: Session, name: str) -> ControllerCheck:
                 entries = transport.list_dir(row.remote_dir)
             except TransportError:
                 entries = []  # the directory is made on the first upload
+        check = ControllerCheck(True, status, entries)
     except CredentialsError as exc:
-        return ControllerCheck(False, None, [], "credentials", str(exc))
+        check = ControllerCheck(False, None, [], "credentials", str(exc))
     except TransportError as exc:
-        return ControllerCheck(False, None, [], exc.kind, str(exc))
-    row.last_contact_at = dt.datetime.now(dt.UTC)
-    session.commit()
-    return ControllerCheck(True, status, entries)
+        check = ControllerCheck(False, None, [], exc.kind, str(exc))
+    controllers.record_check(session, name, ok=check.ok, result=check.to_json())
+    return check
 
 
 # --- sending a job --------------------------------------------------------------------------
@@ -403,7 +306,7 @@ def send_job(
         return ("retry" if job.state == "ready" else "failed"), None
     with sessions() as session:
         if outcome.ok:
-            row = controllers_repo.get_by_name(session, target.controller)
+            row = controllers.get_by_name(session, target.controller)
             if row is not None:
                 row.last_contact_at = dt.datetime.now(dt.UTC)
             transfers.mark_upload_finished(session, job_id, True, None)

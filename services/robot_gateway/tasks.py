@@ -1,10 +1,14 @@
-"""Celery task ``robot_gateway.upload_job`` (queue ``upload``): thin, id in, idempotent.
+"""The gateway's Celery tasks (queue ``upload``): thin, id in, idempotent.
 
-The task re-reads the job, refuses anything not eligible (state, registration status,
+``robot_gateway.upload_job``:
+the task re-reads the job, refuses anything not eligible (state, registration status,
 approval) and uploads through :func:`services.robot_gateway.service.send_job`; a transient
 failure sends the job back to ``ready`` and its upload again after ``requeue_countdown_s``
 (through ``Dispatch``, with the job's priority). A redelivered message for a job already
 ``done`` is refused without touching the controller.
+
+``robot_gateway.check_controller``: the connection test an admin asked for through the API or
+the dashboard; its result is stored on the controller row (the API never connects).
 """
 
 from __future__ import annotations
@@ -45,11 +49,30 @@ def run_upload(ctx: GatewayContext, app: Celery, job_id: str) -> str:
     return result
 
 
+def run_check(ctx: GatewayContext, name: str) -> str:
+    """Test the controller ``name`` and store the result on its row: "ok", "failed", or
+    "unknown" (deleted since it was asked for)."""
+    from services.common.controllers import ControllerError
+    from services.robot_gateway.service import check_controller
+
+    with ctx.sessions() as session:
+        try:
+            check = check_controller(session, name)
+        except ControllerError:
+            log.warning("controller %s to test is not registered", name)
+            return "unknown"
+    log.info("controller %s test: %s", name, "ok" if check.ok else f"{check.error_kind}")
+    return "ok" if check.ok else "failed"
+
+
 def register_tasks(app: Celery, settings: BaseServiceSettings) -> None:
-    """Register ``robot_gateway.upload_job`` on ``app`` (the gateway's, or the embedded
-    worker's)."""
+    """Register the gateway's tasks on ``app`` (the gateway's, or the embedded worker's)."""
     ctx = GatewayContext(gateway_settings_from(settings))
 
     @app.task(name=messages.UPLOAD_TASK, bind=True)
     def upload_job(self: Task, job_id: str) -> str:
         return run_upload(ctx, app, job_id)
+
+    @app.task(name=messages.CHECK_CONTROLLER_TASK)
+    def check_controller(name: str) -> str:
+        return run_check(ctx, name)

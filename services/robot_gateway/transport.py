@@ -148,7 +148,7 @@ class ControllerTransport(abc.ABC):
     """One connection to one controller. Use as a context manager: ``with t: t.put_file(...)``.
 
     Paths are in the transport's own namespace (an FTP path, an RWS file-service path such as
-    ``$home/trim/JOB42.mod``), built by :mod:`services.robot_gateway.paths`.
+    ``$home/trim/JOB42.mod``), built by :mod:`services.common.paths`.
     """
 
     protocol: ClassVar[str]

@@ -30,7 +30,7 @@ from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.robot_gateway import paths
+from services.common import paths
 from services.robot_gateway.transport import (
     AuthFailed,
     Busy,

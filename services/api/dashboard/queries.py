@@ -310,6 +310,9 @@ class ControllerView:
     rapid_task: str
     load_after_upload: bool
     last_contact_at: dt.datetime | None
+    check_state: str | None  # the last connection test: pending | ok | failed
+    checked_at: dt.datetime | None
+    check_summary: str | None
     current: list[UploadRow] = field(default_factory=list)
     recent_failures: list[UploadRow] = field(default_factory=list)
     jobs_waiting: int = 0
@@ -329,6 +332,11 @@ def controllers_overview(session: Session) -> list[ControllerView]:
                 rapid_task=c.rapid_task,
                 load_after_upload=c.load_after_upload,
                 last_contact_at=c.last_contact_at,
+                check_state=c.check_state,
+                checked_at=c.checked_at,
+                check_summary=check_summary(c.check_result)
+                if c.check_state in ("ok", "failed")
+                else None,
                 current=_upload_rows(
                     session, base.where(Upload.finished_at.is_(None)).order_by(Upload.id.desc())
                 ),
@@ -349,3 +357,20 @@ def controllers_overview(session: Session) -> list[ControllerView]:
             )
         )
     return views
+
+
+def check_summary(found: dict[str, Any] | None) -> str:
+    """One line of what the gateway's connection test found."""
+    found = found or {}
+    if not found.get("ok"):
+        return f"not reachable ({found.get('error_kind')}): {found.get('error')}"
+    parts = ["connected"]
+    for key, label in (
+        ("controller_state", "controller"),
+        ("execution_state", "RAPID"),
+        ("operation_mode", "mode"),
+    ):
+        if found.get(key):
+            parts.append(f"{label} {found[key]}")
+    parts.append(f"{len(found.get('entries') or [])} entries in the remote directory")
+    return ", ".join(parts)

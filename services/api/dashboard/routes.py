@@ -44,6 +44,7 @@ from services.api.dashboard.session import (
     sign_notice,
 )
 from services.api.deps import ApiContext, get_context, get_session
+from services.common import controllers
 from services.common.models import Job
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import events as events_repo
@@ -616,37 +617,22 @@ def controllers_page(
     return _render(request, "controllers.html", context, user=user)
 
 
-def _check_summary(name: str, check: Any) -> str:
-    if not check.ok:
-        return f"{name}: not reachable ({check.error_kind}): {check.error}"
-    status = check.status
-    parts = [f"{name}: connected"]
-    if status is not None and status.controller_state:
-        parts.append(f"controller {status.controller_state}")
-    if status is not None and status.execution_state:
-        parts.append(f"RAPID {status.execution_state}")
-    if status is not None and status.operation_mode:
-        parts.append(f"mode {status.operation_mode}")
-    parts.append(f"{len(check.entries)} entries in the remote directory")
-    return ", ".join(parts)
-
-
 @router.post("/dashboard/controllers/{name}/test")
 def controller_test(
     request: Request,
     name: str,
     user: User,
     session: Db,
+    ctx: Ctx,
     csrf_token: Annotated[str | None, Form()] = None,
 ) -> Response:
-    """Connect, list the remote directory and read the controller state (the gateway's
-    check, which also records the contact time)."""
-    from services.robot_gateway import service as gateway
-
+    """Ask the gateway to connect, list the remote directory and read the controller state;
+    the page shows the result once the gateway has stored it."""
     check_csrf(request, user, csrf_token)
     try:
-        check = gateway.check_controller(session, name)
-    except gateway.ControllerError as exc:
+        controllers.request_check(session, name, dispatch=ctx.dispatch)
+    except controllers.ControllerError as exc:
         raise HTTPException(404, str(exc)) from exc
-    query = urlencode({"notice": sign_notice(request, _check_summary(name, check))})
+    notice = f"{name}: connection test requested; the gateway's result appears below"
+    query = urlencode({"notice": sign_notice(request, notice)})
     return RedirectResponse(f"/dashboard/controllers?{query}", status_code=303)

@@ -1,32 +1,67 @@
-"""Controller records and upload history (robot gateway, issue 5).
+"""Controller records, their connection tests, and upload history.
 
-Admins register and test controllers; operators and admins read them; the MES reads a job's
-uploads. Credentials never appear here: a record names environment variables or a secrets
-file, and the answers show only those names.
+Admins register controllers and ask for a connection test; operators and admins read them; the
+MES reads a job's uploads. The API never connects to a controller: a test is a gateway task
+(``robot_gateway.check_controller``) whose result lands on the controller row, shown here
+under ``check``. Credentials never appear here: a record names environment variables or a
+secrets file, and the answers show only those names.
 """
 
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path, Query
 from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
 from services.api.auth import Principal, require_role
-from services.api.deps import get_session
+from services.api.deps import ApiContext, get_context, get_session
 from services.api.problems import ProblemError, problem_responses
 from services.api.routes.jobs import visible_job
+from services.common import controllers
 from services.common.models import Controller, Upload
 from services.common.repositories import uploads as uploads_repo
-from services.robot_gateway import service
 
 router = APIRouter(tags=["controllers"])
 admin = require_role("admin")
 staff = require_role("operator", "admin")
 reader = require_role("mes", "operator", "admin")
 ControllerName = Annotated[str, Path(min_length=1, max_length=64)]
+
+
+class RemoteEntryOut(BaseModel):
+    name: str
+    size: int
+    is_dir: bool
+
+
+class ControllerCheckOut(BaseModel):
+    """The last connection test: ``pending`` until the gateway has run it."""
+
+    state: str  # pending | ok | failed
+    requested_at: dt.datetime | None
+    checked_at: dt.datetime | None
+    controller_state: str | None = None
+    execution_state: str | None = None
+    operation_mode: str | None = None
+    entries: list[RemoteEntryOut] = []
+    error_kind: str | None = None
+    error: str | None = None
+
+    @classmethod
+    def of(cls, row: Controller) -> ControllerCheckOut | None:
+        if row.check_state is None:
+            return None
+        found: dict[str, Any] = dict(row.check_result or {}) if row.check_state != "pending" else {}
+        found.pop("ok", None)
+        return cls(
+            state=row.check_state,
+            requested_at=row.check_requested_at,
+            checked_at=row.checked_at,
+            **found,
+        )
 
 
 class ControllerOut(BaseModel):
@@ -46,10 +81,12 @@ class ControllerOut(BaseModel):
     io_timeout_s: float
     last_contact_at: dt.datetime | None
     created_at: dt.datetime
+    check: ControllerCheckOut | None = None
 
     @classmethod
     def of(cls, row: Controller) -> ControllerOut:
-        return cls.model_validate(row, from_attributes=True)
+        fields = {name: getattr(row, name) for name in cls.model_fields if name != "check"}
+        return cls(check=ControllerCheckOut.of(row), **fields)
 
 
 class UploadOut(BaseModel):
@@ -75,25 +112,10 @@ class UploadOut(BaseModel):
         return cls(controller=controller_name, **fields)
 
 
-class RemoteEntryOut(BaseModel):
-    name: str
-    size: int
-    is_dir: bool
-
-
-class ControllerTestOut(BaseModel):
-    ok: bool
-    controller_state: str | None = None
-    execution_state: str | None = None
-    entries: list[RemoteEntryOut] = []
-    error_kind: str | None = None
-    error: str | None = None
-
-
 def _require(session: Session, name: str) -> Controller:
     try:
-        return service.require_controller(session, name)
-    except service.ControllerError as exc:
+        return controllers.require_controller(session, name)
+    except controllers.ControllerError as exc:
         raise ProblemError(404, "controller-not-found", str(exc)) from exc
 
 
@@ -104,13 +126,13 @@ def _require(session: Session, name: str) -> Controller:
     responses=problem_responses(401, 403, 409, 422),
 )
 def add_controller(
-    body: service.ControllerSpec,
+    body: controllers.ControllerSpec,
     _: Annotated[Principal, Depends(admin)],
     session: Annotated[Session, Depends(get_session)],
 ) -> ControllerOut:
     try:
-        return ControllerOut.of(service.add_controller(session, body))
-    except service.ControllerError as exc:
+        return ControllerOut.of(controllers.add_controller(session, body))
+    except controllers.ControllerError as exc:
         raise ProblemError(409, "controller-exists", str(exc)) from exc
 
 
@@ -121,9 +143,7 @@ def list_controllers(
     _: Annotated[Principal, Depends(staff)],
     session: Annotated[Session, Depends(get_session)],
 ) -> list[ControllerOut]:
-    from services.common.repositories import controllers as controllers_repo
-
-    return [ControllerOut.of(row) for row in controllers_repo.all_controllers(session)]
+    return [ControllerOut.of(row) for row in controllers.all_controllers(session)]
 
 
 @router.get(
@@ -156,24 +176,19 @@ def controller_uploads(
 
 @router.post(
     "/api/v1/controllers/{name}/test",
-    response_model=ControllerTestOut,
+    status_code=202,
+    response_model=ControllerOut,
     responses=problem_responses(401, 403, 404),
+    summary="Ask the gateway to test the connection; the result appears under `check`",
 )
 def test_controller(
     name: ControllerName,
     _: Annotated[Principal, Depends(admin)],
     session: Annotated[Session, Depends(get_session)],
-) -> ControllerTestOut:
+    ctx: Annotated[ApiContext, Depends(get_context)],
+) -> ControllerOut:
     _require(session, name)
-    check = service.check_controller(session, name)
-    return ControllerTestOut(
-        ok=check.ok,
-        controller_state=check.status.controller_state if check.status else None,
-        execution_state=check.status.execution_state if check.status else None,
-        entries=[RemoteEntryOut(name=e.name, size=e.size, is_dir=e.is_dir) for e in check.entries],
-        error_kind=check.error_kind,
-        error=check.error,
-    )
+    return ControllerOut.of(controllers.request_check(session, name, dispatch=ctx.dispatch))
 
 
 @router.get(
@@ -187,14 +202,8 @@ def job_uploads(
     session: Annotated[Session, Depends(get_session)],
 ) -> list[UploadOut]:
     visible_job(session, job_id, principal)
-    names = {c.id: c.name for c in _controllers(session)}
+    names = {c.id: c.name for c in controllers.all_controllers(session)}
     return [
         UploadOut.of(u, names.get(u.controller_id, "?"))
         for u in uploads_repo.for_job(session, job_id)
     ]
-
-
-def _controllers(session: Session) -> list[Controller]:
-    from services.common.repositories import controllers as controllers_repo
-
-    return controllers_repo.all_controllers(session)

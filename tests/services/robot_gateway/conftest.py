@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.robot_gateway import service
+from services.common import controllers
 from services.robot_gateway.ftp import FtpTransport
 from services.robot_gateway.mock_controller import MockController
 from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
@@ -153,4 +153,4 @@ def closed_port() -> int:
 def add_gateway_controller(sessions: sessionmaker[Session], **fields: object) -> None:
     """A controller record as an admin registers it (validated like the API's)."""
     with sessions() as session:
-        service.add_controller(session, service.ControllerSpec(**fields))  # type: ignore[arg-type]
+        controllers.add_controller(session, controllers.ControllerSpec(**fields))  # type: ignore[arg-type]

@@ -9,8 +9,10 @@ import pytest
 
 from services.common.db import make_engine, make_session_factory
 from services.common.storage import LocalArtifactStore
+from services.jobs import messages
 from services.robot_gateway import service
 from services.robot_gateway.settings import GatewaySettings
+from services.robot_gateway.tasks import GatewayContext, run_check
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, VALID_MODULE, Rig, start_rig
 from tests.support import jobs as factory
 from tests.support.api import Api
@@ -46,13 +48,43 @@ def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> No
     assert api.client.get("/api/v1/controllers/nope", headers=api.operator).status_code == 404
     listed = api.client.get("/api/v1/controllers", headers=api.operator)
     assert [c["name"] for c in listed.json()] == ["cell-a"]
+    # The API only asks: the test is a gateway task, its result lands on the row.
     tested = api.client.post("/api/v1/controllers/cell-a/test", headers=api.admin)
-    assert tested.status_code == 200 and tested.json()["ok"] is True
-    assert tested.json()["execution_state"] == "stopped"
+    assert tested.status_code == 202 and tested.json()["check"]["state"] == "pending"
+    [name] = gateway_consumes_checks(api)
+    assert run_check(GatewayContext(GatewaySettings(**shared_settings(api))), name) == "ok"
+    shown = api.client.get("/api/v1/controllers/cell-a", headers=api.operator).json()["check"]
+    assert (shown["state"], shown["execution_state"]) == ("ok", "stopped")
+    assert shown["checked_at"] >= shown["requested_at"]
     missing = api.client.post("/api/v1/controllers/nope/test", headers=api.admin)
     assert missing.status_code == 404
     for response in (created, listed, tested):
         assert PASSWORD not in response.text
+
+
+def shared_settings(api: Api) -> dict[str, object]:
+    return {
+        "database_url": api.settings.db_url,
+        "broker_url": api.settings.broker,
+        "data_dir": api.settings.data_dir,
+    }
+
+
+def gateway_consumes_checks(api: Api) -> list[str]:
+    """Take the controller-check messages off the upload queue, as the gateway would."""
+    import base64
+    import json
+
+    import redis
+
+    client = redis.Redis.from_url(api.settings.broker)
+    names = []
+    while (raw := client.lpop(messages.UPLOAD_QUEUE)) is not None:
+        message = json.loads(raw)
+        assert message["headers"]["task"] == messages.CHECK_CONTROLLER_TASK
+        names.append(json.loads(base64.b64decode(message["body"]))[0][0])
+    client.close()
+    return names
 
 
 def test_only_admins_write_and_bad_records_are_422(api: Api, rws1: Rig) -> None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from services.robot_gateway.paths import UnsafePathError
+from services.common.paths import UnsafePathError
 from services.robot_gateway.transport import (
     AuthFailed,
     ConnectionLost,

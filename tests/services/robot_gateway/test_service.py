@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy.orm import Session, sessionmaker
 
+from services.common import controllers
 from services.common.repositories import uploads as uploads_repo
 from services.common.storage import LocalArtifactStore
 from services.jobs import actions
@@ -255,7 +256,7 @@ def test_credentials_stay_out_of_records_and_logs(
         stored = " ".join(str(getattr(r, c.name)) for r in rows for c in r.__table__.columns) + str(
             jobs_repo.require(session, job.id).error
         )
-        controller = service.require_controller(session, "cell-a")
+        controller = controllers.require_controller(session, "cell-a")
         stored += " ".join(str(getattr(controller, c.name)) for c in controller.__table__.columns)
     assert PASSWORD not in stored
     assert PASSWORD not in caplog.text
@@ -295,7 +296,7 @@ def test_controller_check_lists_and_reports_state(
         assert check.ok, check.error
         if cell.protocol == "rws1":
             assert check.status is not None and check.status.execution_state == "stopped"
-        assert service.require_controller(session, "cell-a").last_contact_at is not None
+        assert controllers.require_controller(session, "cell-a").last_contact_at is not None
 
 
 @pytest.mark.parametrize(
@@ -314,15 +315,15 @@ def test_controller_check_lists_and_reports_state(
 def test_bad_controller_records_are_refused(fields: dict[str, object], message: str) -> None:
     base: dict[str, object] = {"name": "c", "protocol": "rws2", "host": "10.0.0.5", "port": 443}
     with pytest.raises(ValueError, match=message):
-        service.ControllerSpec(**{**base, **fields})
+        controllers.ControllerSpec(**{**base, **fields})
 
 
 def test_controller_defaults_per_protocol() -> None:
-    rws = service.ControllerSpec(name="a", protocol="rws1", host="h", port=80)
-    ftp = service.ControllerSpec(name="b", protocol="ftp", host="h", port=21)
+    rws = controllers.ControllerSpec(name="a", protocol="rws1", host="h", port=80)
+    ftp = controllers.ControllerSpec(name="b", protocol="ftp", host="h", port=21)
     assert (rws.remote_dir, rws.load_after_upload) == ("$home/trim", True)
     assert (ftp.remote_dir, ftp.load_after_upload) == ("/HOME/trim", False)
-    pinned = service.ControllerSpec(
+    pinned = controllers.ControllerSpec(
         name="c", protocol="rws2", host="h", port=443, tls_fingerprint_sha256="AB:" * 31 + "AB"
     )
     assert pinned.tls_verify == "pinned" and pinned.tls_fingerprint_sha256 == "ab" * 32

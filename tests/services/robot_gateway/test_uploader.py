@@ -6,7 +6,7 @@ import random
 
 import pytest
 
-from services.robot_gateway.paths import UnsafePathError
+from services.common.paths import UnsafePathError
 from services.robot_gateway.uploader import RetryPolicy, UploadTarget, prepare
 
 

@@ -28,6 +28,7 @@ class Dash:
     sessions: sessionmaker[Session]
     store: ArtifactStore
     sent: Sent
+    db_url: str
 
     def key(self, role: str = "operator", name: str = "ann") -> str:
         with self.sessions() as s:
@@ -62,4 +63,4 @@ def dash(db_url: str, tmp_path: Path) -> Iterator[Dash]:
     # Counters fresh on every request: the tests change the data between two pages.
     app.state.dashboard_config = DashboardConfig(counters_ttl_s=0)
     with TestClient(app) as client:
-        yield Dash(app, client, app.state.context.sessions, app.state.context.store, sent)
+        yield Dash(app, client, app.state.context.sessions, app.state.context.store, sent, db_url)

@@ -412,8 +412,11 @@ def test_test_connection_against_the_mocked_ftp_controller(
     dash: Dash, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from services.common.models import Controller
+    from services.jobs.messages import CHECK_CONTROLLER_TASK
     from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
     from services.robot_gateway.mock_controller.state import MockController
+    from services.robot_gateway.settings import GatewaySettings
+    from services.robot_gateway.tasks import GatewayContext, run_check
 
     csrf = dash.login()
     mock = MockController(tmp_path / "controller", username="robot", password="s3cret")
@@ -431,14 +434,28 @@ def test_test_connection_against_the_mocked_ftp_controller(
                                  password_env="DASH_FTP_PASS", connect_timeout_s=2.0))  # fmt: skip
             s.commit()
         assert dash.client.post("/dashboard/controllers/mock-ftp/test").status_code == 403
-        ok = dash.client.post("/dashboard/controllers/mock-ftp/test", data={"csrf_token": csrf})
-        assert "mock-ftp: connected" in ok.text and "1 entries in the remote directory" in ok.text
-        assert "s3cret" not in ok.text
+        for name in ("mock-ftp", "dead-ftp"):
+            asked = dash.client.post(
+                f"/dashboard/controllers/{name}/test", data={"csrf_token": csrf}
+            )
+            assert f"{name}: connection test requested" in asked.text
+            assert "requested, waiting for the gateway" in asked.text
+        # The dashboard only asked; the gateway runs the test and stores what it found.
+        assert dash.sent == [
+            (CHECK_CONTROLLER_TASK, "mock-ftp", UPLOAD_QUEUE),
+            (CHECK_CONTROLLER_TASK, "dead-ftp", UPLOAD_QUEUE),
+        ]
+        gateway = GatewayContext(
+            GatewaySettings(database_url=dash.db_url, data_dir=tmp_path / "gw")
+        )
+        assert [run_check(gateway, name) for _, name, _ in dash.sent] == ["ok", "failed"]
+        page = dash.client.get("/dashboard/controllers").text
+        assert "connected" in page and "1 entries in the remote directory" in page
+        assert "not reachable (unreachable)" in page
+        assert "s3cret" not in page
         with dash.sessions() as s:
             row = s.scalars(select(Controller).where(Controller.name == "mock-ftp")).one()
             assert row.last_contact_at is not None
-        dead = dash.client.post("/dashboard/controllers/dead-ftp/test", data={"csrf_token": csrf})
-        assert "dead-ftp: not reachable (unreachable)" in dead.text
         missing = dash.client.post("/dashboard/controllers/nope/test", data={"csrf_token": csrf})
         assert missing.status_code == 404
     finally:

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from services.robot_gateway import paths
-from services.robot_gateway.paths import UnsafePathError
+from services.common import paths
+from services.common.paths import UnsafePathError
 
 
 @pytest.mark.parametrize(
