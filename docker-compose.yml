@@ -130,6 +130,12 @@ services:
 
   mock_controller:
     <<: *aligner-image
+    image: aligner-cam-dev:latest
+    build:
+      context: .
+      dockerfile: Dockerfile
+      args:
+        EXTRAS: "[mock-controller]"
     profiles: ["dev"]
     command: ["aligner", "mock-controller", "--protocols", "ftp,rws1,rws2,sftp",
               "--host", "0.0.0.0", "--base-port", "2121", "--home", "/data/mock-controller"]

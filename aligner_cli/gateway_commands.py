@@ -139,8 +139,14 @@ def cmd_controllers_test(args: argparse.Namespace) -> int:
 def cmd_mock_controller(args: argparse.Namespace) -> int:
     import tempfile
 
-    from services.robot_gateway.mock_controller import MockController
-    from services.robot_gateway.mock_controller.run import start_servers
+    try:
+        from mock_controller import MockController
+        from mock_controller.run import start_servers
+    except ModuleNotFoundError as exc:
+        return _error(
+            f"the mocked controller needs its optional dependencies ({exc.name} is missing): "
+            "pip install -e '.[mock-controller]'"
+        )
 
     wanted = [p.strip() for p in args.protocols.split(",") if p.strip()]
     unknown = sorted(set(wanted) - {"ftp", "sftp", "rws1", "rws2"})

@@ -9,17 +9,14 @@ imported here; the service code is imported inside the handlers.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import importlib.util
 import os
 import signal
-import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 WORKER_APP = "services.worker.main"
-GATEWAY_APP = "services.robot_gateway.main"
 
 
 def _add_data_dir(parser: argparse.ArgumentParser) -> None:
@@ -150,31 +147,47 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    """API + dashboard + a real Celery worker (and the gateway worker when it exists)."""
+    """API + dashboard + a compute worker + a gateway worker, the workers supervised."""
     _apply_data_dir(args)
+    import logging
+
     import uvicorn
 
+    from aligner_cli.supervisor import Child, Supervisor
     from services.api.app import create_app
     from services.api.settings import ApiSettings
+    from services.jobs.messages import COMPUTE_QUEUE, UPLOAD_QUEUE
+    from services.robot_gateway.main import worker_argv
 
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     settings = ApiSettings(host=args.host, port=args.port)
     settings.ensure_dirs()
     migrate_to_head()
-    workers: list[subprocess.Popen[bytes]] = []
-    compute_queues = "compute" if _gateway_available() else "compute,upload"
-    env = {**os.environ, "ALIGNER_QUEUES": compute_queues}
-    commands = [(worker_command(compute_queues, args.concurrency), env)]
-    if _gateway_available():
-        from services.robot_gateway.main import worker_argv
-
-        commands.append((worker_argv(1), os.environ.copy()))
+    children = [
+        Child(
+            "compute worker",
+            worker_command(COMPUTE_QUEUE, args.concurrency),
+            {**os.environ, "ALIGNER_QUEUES": COMPUTE_QUEUE},
+            (COMPUTE_QUEUE,),
+            watch_progress=True,
+        ),
+        Child("gateway worker", worker_argv(1), os.environ.copy(), (UPLOAD_QUEUE,)),
+    ]
+    supervisor = Supervisor(
+        children,
+        backoff_s=settings.supervisor_backoff_s,
+        backoff_max_s=settings.supervisor_backoff_max_s,
+        stall_after_s=settings.stall_after_s,
+        stalled=_stall_probe(settings),
+        on_exit=lambda child: _give_back_messages(settings, child.queues),
+    )
     # uvicorn re-raises SIGTERM after its graceful shutdown; turn it into SystemExit so the
     # workers below are always stopped.
     signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
-        for cmd, cmd_env in commands:
-            # Each worker in a session of its own: stopping its group reaches its pool too.
-            workers.append(subprocess.Popen(cmd, env=cmd_env, start_new_session=True))
+        supervisor.start()
         print(
             f"aligner service on http://{settings.host}:{settings.port} "
             f"(data in {settings.data_dir}); OpenAPI at /docs",
@@ -182,37 +195,53 @@ def cmd_serve(args: argparse.Namespace) -> int:
         )
         uvicorn.run(create_app(settings), host=settings.host, port=settings.port)
     finally:
-        _stop_workers(workers)
+        supervisor.stop()
     return 0
+
+
+def _stall_probe(settings: object) -> Callable[[], bool]:
+    """True while jobs have waited ``stall_after_s`` for a compute worker and none runs."""
+    import datetime as dt
+
+    from services.api.settings import ApiSettings
+    from services.common.db import make_engine, make_session_factory
+    from services.common.models import utcnow
+    from services.jobs import repository
+
+    assert isinstance(settings, ApiSettings)
+    sessions = make_session_factory(make_engine(settings.db_url))
+
+    def stalled() -> bool:
+        now = utcnow()
+        with sessions() as session:
+            return repository.idle_with_backlog(
+                session, now=now, waiting_since=now - dt.timedelta(seconds=settings.stall_after_s)
+            )
+
+    return stalled
+
+
+def _give_back_messages(settings: object, queues: tuple[str, ...]) -> None:
+    from services.common.celery_app import restore_unacked
+    from services.common.settings import BaseServiceSettings
+
+    assert isinstance(settings, BaseServiceSettings)
+    restored = restore_unacked(settings, queues)
+    if restored:
+        print(
+            f"aligner: {restored} message(s) the dead worker held are handed out again",
+            file=sys.stderr,
+        )
 
 
 def _exit_on_signal(signum: int, _frame: object) -> None:
     raise SystemExit(128 + signum)
 
 
-def _stop_workers(workers: list[subprocess.Popen[bytes]], grace_s: float = 20.0) -> None:
-    """SIGTERM each worker's process group (warm shutdown), SIGKILL what is left after grace."""
-    for proc in workers:
-        if proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGTERM)
-    for proc in workers:
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout=grace_s)
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)  # the pool processes too
-        proc.wait()
-
-
-def _gateway_available() -> bool:
-    try:
-        return importlib.util.find_spec(GATEWAY_APP) is not None
-    except ModuleNotFoundError:
-        return False
-
-
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    serve = subparsers.add_parser("serve", help="run the API, the dashboard and a worker")
+    serve = subparsers.add_parser(
+        "serve", help="run the API, the dashboard and the workers (supervised)"
+    )
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--concurrency", type=int, default=1, help="compute worker processes")

@@ -53,7 +53,7 @@ class PaperConfig:
     # Acceptance limits of a state's best layer; when they fail, fall back to the next state.
     accept_max_mm: float = 1.0
     accept_mean_mm: float = 0.2
-    # Refine the best layer against the model surface (issue 2, section 3.5).
+    # Refine the best layer against the model surface (the paper's section 3.5).
     refine_on_surface: bool = True
 
 

@@ -35,7 +35,7 @@ class InputLimits:
 
     max_file_bytes : files above this size are refused before reading (200 MB: a 210k-point
         ASCII cloud is about 10 MB, a 1M-triangle binary STL 50 MB).
-    min_curve_points / min_model_points : fewest points accepted (issue 2 section 2).
+    min_curve_points / min_model_points : fewest points accepted.
     min_extent_mm / max_extent_mm : the largest bounding-box side must lie in this range; a dental
         arch is 50-90 mm, so values outside it mean the file is not in millimetres.
     min_axis_variance_ratio : a curve whose second principal variance is below this fraction

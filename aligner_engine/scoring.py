@@ -146,6 +146,6 @@ def decide_status(
 
 
 def pose_is_right(error: PoseError, noise_sigma_mm: float) -> bool:
-    """Issue 2's success criterion against ground truth: rotation < 0.5° and max curve-point
+    """The success criterion against ground truth: rotation < 0.5° and max curve-point
     error < 0.2 mm + 3 sigma (sigma: the noise put on the curve)."""
     return error.rotation_deg < 0.5 and error.max_point_error_mm < 0.2 + 3.0 * noise_sigma_mm

@@ -1,4 +1,4 @@
-"""Registration speed and memory (issue 2 section 7): the robust default, the paper mode, and
+"""Registration speed and memory: the robust default, the paper mode, and
 the paper's method done the naive way (Open3D ``registration_icp`` per layer), in one run.
 
 For the paper's two case sizes (152,888 model / 307 curve points and 209,705 / 826) on real

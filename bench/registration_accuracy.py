@@ -1,4 +1,4 @@
-"""Registration accuracy on the real scans with ground truth (issue 2 section 6).
+"""Registration accuracy on the real scans with ground truth.
 
 Cases from ``aligner_engine.cases`` over all 8 scans at the paper's sizes (150k-210k model
 points, 300-900 curve points): clean, noisy (sigma 0.02-0.05 mm) and damaged (a missing

@@ -21,7 +21,7 @@ One warm-up submission per API process is sent first and not counted.
 
     .venv/bin/python bench/service_load.py [--jobs 200] [--clients 20] [--workers 2]
 
-Targets (issue 4): POST p99 < 300 ms; service throughput within 20 % of the engine alone.
+Targets: POST p99 < 300 ms; service throughput within 20 % of the engine alone.
 """
 
 from __future__ import annotations

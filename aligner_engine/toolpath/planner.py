@@ -1,6 +1,6 @@
 """From a trim line on the model to tool poses: ``plan_toolpath``.
 
-Steps (issue 3, paper "Tool path generation"): check the curve lies on the model; resample at
+Steps (the paper's "Tool path generation"): check the curve lies on the model; resample at
 uniform arc length; smooth it while staying on the surface; surface normals (smoothed) as tool
 axes; TCP p_t = p_h + x·n + y·m; interference of cutter and holder with the model grown by the
 sheet thickness, cleared by the smallest tilt within the cone, spread along the loop and checked
@@ -47,7 +47,7 @@ from aligner_engine.toolpath.surface import Surface
 class ToolpathConfig:
     """Tunables of the path planner (cell-independent).
 
-    spacing_mm : arc-length step of the resampled loop (issue 3: 0.5 mm).
+    spacing_mm : arc-length step of the resampled loop (0.5 mm).
     on_surface_tolerance_mm : a curve point farther than this from the model is off the model.
     max_off_surface_fraction : up to this fraction of off-model points (outliers) are dropped
         and counted in the summary; more and the curve is rejected as not on the model.

@@ -15,10 +15,12 @@ priorities: there the queues are first come, first served.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 
 from celery import Celery
 from kombu import Queue
 
+from services.common import heartbeats
 from services.common.settings import BaseServiceSettings
 from services.jobs.messages import COMPUTE_QUEUE, QUEUES, UPLOAD_QUEUE, Dispatch
 
@@ -56,6 +58,7 @@ def create_celery(settings: BaseServiceSettings) -> Celery:
         worker_cancel_long_running_tasks_on_connection_loss=False,
         worker_hijack_root_logger=False,
     )
+    heartbeats.install(app, settings)
     return app
 
 
@@ -97,3 +100,37 @@ def queue_depths(app: Celery) -> dict[str, int]:
             declared = channel.queue_declare(queue=name, passive=False, durable=True)
             depths[name] = int(declared.message_count)
     return depths
+
+
+def restore_unacked(settings: BaseServiceSettings, queues: Sequence[str]) -> int:
+    """Embedded broker only: hand out again the messages of ``queues`` that a consumer took
+    and never acknowledged. Call it only when no consumer of those queues is alive (``aligner
+    serve`` after its one worker of them died): kombu's SQLAlchemy transport keeps such
+    messages hidden for ever, where Redis would restore them after its visibility timeout.
+    Returns how many came back."""
+    if not settings.is_embedded_broker:
+        return 0
+    from sqlalchemy import text
+    from sqlalchemy.exc import OperationalError
+
+    from services.common.db import make_engine
+
+    engine = make_engine(settings.broker.removeprefix("sqla+"))
+    try:
+        with engine.begin() as conn:
+            if not conn.dialect.has_table(conn, "kombu_message"):
+                return 0  # no worker ever connected
+            names = ", ".join(f":q{i}" for i in range(len(queues)))
+            result = conn.execute(
+                text(
+                    "UPDATE kombu_message SET visible = 1 WHERE visible = 0 AND queue_id IN "
+                    f"(SELECT id FROM kombu_queue WHERE name IN ({names}))"
+                ),
+                {f"q{i}": q for i, q in enumerate(queues)},
+            )
+            return int(result.rowcount or 0)
+    except OperationalError:
+        log.exception("could not restore the unacknowledged messages of %s", ", ".join(queues))
+        return 0
+    finally:
+        engine.dispose()

@@ -313,3 +313,15 @@ class Upload(Base):
     error_kind: Mapped[str | None] = mapped_column(String(32), nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     controller_answer: Mapped[str | None] = mapped_column(Text, nullable=True)
+
+
+class WorkerHeartbeat(Base):
+    """A worker process that consumes: written every few seconds by the worker while its
+    consumer and pool are up (``services.common.heartbeats``); /readyz reads it."""
+
+    __tablename__ = "worker_heartbeats"
+
+    name: Mapped[str] = mapped_column(String(255), primary_key=True)  # celery hostname
+    queues: Mapped[str] = mapped_column(String(255))  # comma-separated
+    pid: Mapped[int] = mapped_column(Integer)
+    seen_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)

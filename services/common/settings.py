@@ -67,6 +67,10 @@ class BaseServiceSettings(BaseSettings):
     # have lost the message, e.g. a Redis restart without persistence).
     requeue_after_s: float = Field(default=300.0, gt=0)
     sweep_interval_s: float = Field(default=2.0, gt=0)
+    # Workers write a heartbeat this often; /readyz wants one younger than heartbeat_max_age_s
+    # for each queue.
+    heartbeat_interval_s: float = Field(default=2.0, gt=0)
+    heartbeat_max_age_s: float = Field(default=10.0, gt=0)
 
     @model_validator(mode="after")
     def _fill_embedded_defaults(self) -> BaseServiceSettings:

@@ -352,3 +352,24 @@ def require(session: Session, job_id: str, *, for_update: bool = False) -> Job:
     if job is None:
         raise JobNotFoundError(f"no job {job_id}")
     return job
+
+
+def idle_with_backlog(session: Session, *, now: dt.datetime, waiting_since: dt.datetime) -> bool:
+    """Jobs have waited for a compute worker since before ``waiting_since`` and no compute
+    stage holds a live lease: the compute workers run nothing though there is work."""
+    waiting = session.scalar(
+        select(Job.id)
+        .where(
+            or_(Job.state == "queued", and_(Job.state == "planning", Job.claim_token.is_(None))),
+            Job.updated_at < waiting_since,
+        )
+        .limit(1)
+    )
+    if waiting is None:
+        return False
+    running = session.scalar(
+        select(Job.id)
+        .where(Job.state.in_(["registering", "planning"]), Job.lease_expires_at > now)
+        .limit(1)
+    )
+    return running is None

@@ -19,11 +19,11 @@ import httpx
 import numpy as np
 import pytest
 
+from mock_controller.ftp_server import MockFtpServer
+from mock_controller.state import MockController
 from services.common import keys as keys_service
 from services.common.db import make_engine, make_session_factory
 from services.robot_gateway import service as gateway
-from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
-from services.robot_gateway.mock_controller.state import MockController
 from tests.conftest import REPO_ROOT, missing
 from tests.support.processes import (
     PrivateRedis,

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import httpx
 
+from tests.support.chaos import processes_using
 from tests.support.processes import REPO_ROOT, free_port, service_env, wait_for, write_case
 
 ALIGNER = [sys.executable, "-m", "aligner_cli"]
@@ -80,20 +81,3 @@ def test_serve_embedded_from_post_to_the_module(dental_dir: Path, tmp_path: Path
                 os.kill(pid, signal.SIGKILL)
     # SIGTERM stops the service and every worker it started.
     assert leftovers == [], f"processes left running: {leftovers}"
-
-
-def processes_using(data_dir: Path) -> list[int]:
-    """Live processes whose environment names this data dir (the workers serve started)."""
-    marker = f"ALIGNER_DATA_DIR={data_dir.resolve()}".encode()
-    found = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            if marker in (proc / "environ").read_bytes().split(b"\0"):
-                status = (proc / "status").read_text()
-                if "State:\tZ" not in status:
-                    found.append(int(proc.name))
-        except OSError:
-            continue
-    return found

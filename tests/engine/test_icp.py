@@ -60,7 +60,7 @@ def test_point_to_point_and_point_to_plane_pull_a_small_offset_back() -> None:
     curve = apply_T(np.linalg.inv(T_true), curve_model)
     start_error = pose_error(np.eye(4), T_true, curve).max_point_error_mm
     p2p = icp_point_to_point(target, curve, np.eye(4), 60, 1e-7)
-    # Point-to-point snaps to samples: better than the start, not exact (issue 2 section 4).
+    # Point-to-point snaps to samples: better than the start, not exact.
     assert pose_error(p2p.T_model_curve, T_true, curve).max_point_error_mm < start_error / 2
     trimmed = icp_trimmed(target, curve, np.eye(4), 20, 3.0, 1.0, 1e-6)
     plane = icp_point_to_plane(target, curve, trimmed.T_model_curve, 20, 1.0, 0.1, 1e-7)

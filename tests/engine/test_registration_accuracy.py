@@ -1,4 +1,4 @@
-"""Issue 2 section 6 on the real scans: success rates of the robust method, and no wrong `ok`.
+"""Registration accuracy on the real scans: success rates of the robust method, and no wrong `ok`.
 
 Over all 8 scans: 104 clean and noisy cases (target >= 99 % right) and 40 cases with a missing
 stretch and 2 % outliers (target >= 95 %). A pose is right when rotation < 0.5° and the max

@@ -1,4 +1,5 @@
-"""Health checks (no auth): /healthz = process up, /readyz = database and broker reachable."""
+"""Health checks (no auth): /healthz = process up; /readyz = database and broker reachable and
+a worker consuming each queue (compute, upload), else 503 naming what is missing."""
 
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ from sqlalchemy import text
 from services.api.deps import ApiContext, get_context
 from services.api.problems import ProblemError, problem_responses
 from services.api.schemas import Health, Readiness
+from services.common import heartbeats
 from services.common.celery_app import queue_depths
+from services.jobs.messages import QUEUES
 
 router = APIRouter(tags=["health"])
 
@@ -35,4 +38,13 @@ def readyz(ctx: Annotated[ApiContext, Depends(get_context)]) -> Readiness:
         raise ProblemError(
             503, "broker-unavailable", f"broker unreachable ({type(exc).__name__})"
         ) from exc
+    with ctx.sessions() as session:
+        consumed = heartbeats.consumed_queues(session, max_age_s=ctx.settings.heartbeat_max_age_s)
+    missing = [queue for queue in QUEUES if queue not in consumed]
+    if missing:
+        raise ProblemError(
+            503,
+            "no-worker",
+            f"no worker consumes the {' and '.join(missing)} queue" + "s" * (len(missing) > 1),
+        )
     return Readiness(status="ready", database="ok", broker="ok")

@@ -1,4 +1,4 @@
-"""Acceptance on every real scan (issue 3): the generated trim line of each of the 8 scans
+"""Acceptance on every real scan: the generated trim line of each of the 8 scans
 gives an interference-free path within the orientation-rate limit, modules that pass the
 checker, a 10-20 s cycle with the default cell, and robtargets that read back as planned and
 sit at the configured offset from the trim line."""

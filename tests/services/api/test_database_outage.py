@@ -19,6 +19,7 @@ from services.common.db import make_engine, make_session_factory
 from services.common.models import Artifact, Job
 from tests.conftest import missing
 from tests.services.api.test_jobs_api import FIELDS, assert_problem, files
+from tests.services.api.test_keys_cells_health_api import workers_beat
 from tests.support.api import make_api
 from tests.support.processes import free_port, upgrade_to_head
 
@@ -91,6 +92,7 @@ def test_database_outage_gives_503_and_no_half_written_job(
 ) -> None:
     upgrade_to_head(private_postgres.url)
     for api in make_api(private_postgres.url, redis_db, tmp_path / "data"):
+        workers_beat(private_postgres.url, ("compute@t", ["compute"]), ("gw@t", ["upload"]))
         assert api.client.get("/readyz").status_code == 200
         private_postgres.stop()
         try:
@@ -102,6 +104,7 @@ def test_database_outage_gives_503_and_no_half_written_job(
         finally:
             private_postgres.start()
         assert rows(private_postgres.url) == (0, 0)
+        workers_beat(private_postgres.url, ("compute@t", ["compute"]), ("gw@t", ["upload"]))
         assert api.client.get("/readyz").status_code == 200
         again = api.client.post("/api/v1/jobs", data=FIELDS, files=files(), headers=api.mes)
         assert again.status_code == 202, again.text

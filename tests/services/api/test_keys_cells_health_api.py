@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+from services.common import heartbeats
+from services.common.db import make_engine, make_session_factory
 from tests.services.api.test_jobs_api import assert_problem, post
 from tests.support.api import Api, make_api
 
@@ -68,12 +70,28 @@ def test_cells_are_validated_by_the_engine(api: Api) -> None:
     assert post(api, cell="cell-1").status_code == 202
 
 
-def test_health_and_readiness(api: Api) -> None:
+def test_health_and_readiness_follow_the_workers_heartbeats(api: Api) -> None:
     assert api.client.get("/healthz").json() == {"status": "ok"}
+    assert_problem(api.client.get("/readyz"), 503, "no worker consumes the compute and upload")
+    workers_beat(api.settings.db_url, ("compute@t", ["compute"]))
+    assert_problem(api.client.get("/readyz"), 503, "no worker consumes the upload queue")
+    workers_beat(api.settings.db_url, ("gateway@t", ["upload"]))
     ready = api.client.get("/readyz")
     assert ready.status_code == 200 and ready.json() == {
         "status": "ready", "database": "ok", "broker": "ok"
     }  # fmt: skip
+    with make_session_factory(make_engine(api.settings.db_url))() as session:
+        heartbeats.forget(session, "compute@t")  # the compute worker stopped
+    assert_problem(api.client.get("/readyz"), 503, "no worker consumes the compute queue")
+
+
+def workers_beat(db_url: str, *workers: tuple[str, list[str]]) -> None:
+    """The heartbeats workers write while they consume."""
+    engine = make_engine(db_url)
+    with make_session_factory(engine)() as session:
+        for name, queues in workers:
+            heartbeats.beat(session, name, queues, pid=1)
+    engine.dispose()
 
 
 def test_readiness_is_503_when_the_broker_is_unreachable(postgres_db: str, tmp_path: Path) -> None:

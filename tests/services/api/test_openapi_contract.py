@@ -19,6 +19,7 @@ from services.api.app import create_app
 from services.api.settings import ApiSettings
 from services.common import keys
 from services.common.db import make_engine, make_session_factory
+from tests.services.api.test_keys_cells_health_api import workers_beat
 from tests.support.fixtures import empty_tables, isolated_redis
 from tests.support.processes import free_port, wait_for
 
@@ -54,7 +55,9 @@ def served(
             data_dir=tmp_path_factory.mktemp("contract"),
             run_sweeper=False,
             max_upload_bytes=200_000,
+            heartbeat_max_age_s=3600,  # the heartbeats below stand for workers all run long
         )
+        workers_beat(migrated_postgres, ("compute@t", ["compute"]), ("gw@t", ["upload"]))
         port = free_port()
         server = uvicorn.Server(
             uvicorn.Config(create_app(settings_), host="127.0.0.1", port=port, log_level="warning")

@@ -14,12 +14,12 @@ from pathlib import Path
 import pytest
 from sqlalchemy.orm import Session, sessionmaker
 
+from mock_controller import MockController
+from mock_controller.ftp_server import MockFtpServer
+from mock_controller.rws_server import MockRwsServer
+from mock_controller.sftp_server import MockSftpServer
 from services.common import controllers
 from services.robot_gateway.ftp import FtpTransport
-from services.robot_gateway.mock_controller import MockController
-from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
-from services.robot_gateway.mock_controller.rws_server import MockRwsServer
-from services.robot_gateway.mock_controller.sftp_server import MockSftpServer
 from services.robot_gateway.rws1 import Rws1Transport
 from services.robot_gateway.rws2 import Rws2Transport
 from services.robot_gateway.sftp import SftpTransport, host_key_fingerprint

@@ -411,10 +411,10 @@ def test_bulk_retry_respects_a_state_filter_without_failed(dash: Dash) -> None:
 def test_test_connection_against_the_mocked_ftp_controller(
     dash: Dash, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    from mock_controller.ftp_server import MockFtpServer
+    from mock_controller.state import MockController
     from services.common.models import Controller
     from services.jobs.messages import CHECK_CONTROLLER_TASK
-    from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
-    from services.robot_gateway.mock_controller.state import MockController
     from services.robot_gateway.settings import GatewaySettings
     from services.robot_gateway.tasks import GatewayContext, run_check
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import socket
@@ -13,7 +14,7 @@ import paramiko
 from paramiko import SFTPAttributes, SFTPHandle, SFTPServer, SFTPServerInterface
 from paramiko.sftp import SFTP_FAILURE, SFTP_NO_SUCH_FILE, SFTP_OK, SFTP_PERMISSION_DENIED
 
-from services.robot_gateway.mock_controller.state import MockController, MockRejection
+from mock_controller.state import MockController, MockRejection
 
 # paramiko's server side logs a reset client at ERROR; without a handler Python prints it.
 logging.getLogger("paramiko").addHandler(logging.NullHandler())
@@ -183,6 +184,11 @@ class MockSftpServer:
         self._thread: threading.Thread | None = None
         self._transports: list[paramiko.Transport] = []
         self.host_key = host_key()
+
+    @property
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of the host key, what a client pins."""
+        return hashlib.sha256(self.host_key.asbytes()).hexdigest()
 
     def start(self) -> MockSftpServer:
         self._thread = threading.Thread(target=self._serve, name="mock-sftp", daemon=True)

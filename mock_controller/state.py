@@ -165,7 +165,7 @@ class MockController:
     def load_module(self, client: str, module_path: str, task: str, replace: bool) -> str:
         """``loadmod``: mastership held, program stopped, file there, RAPID checker passes, no
         global name that another module of the task declares."""
-        # The project's checker (issue 3); no stand-in: without it loadmod cannot work.
+        # The engine's RAPID checker; no stand-in: without it loadmod cannot work.
         from aligner_engine.rapid.checker import RapidSyntaxError
 
         with self.lock:

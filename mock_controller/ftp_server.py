@@ -16,7 +16,7 @@ from pyftpdlib.filesystems import AbstractedFS
 from pyftpdlib.handlers import DTPHandler, FTPHandler
 from pyftpdlib.servers import ThreadedFTPServer
 
-from services.robot_gateway.mock_controller.state import MockController
+from mock_controller.state import MockController
 
 # pyftpdlib logs every command at INFO; the mock's events list is the record tests read.
 # A handler of our own also stops pyftpdlib from configuring stderr logging at start.
@@ -134,7 +134,7 @@ class MockFtpServer:
         if tls:
             from pyftpdlib.handlers import TLS_DTPHandler, TLS_FTPHandler
 
-            from services.robot_gateway.mock_controller.certs import make_self_signed
+            from mock_controller.certs import make_self_signed
 
             cert_dir = cert_dir or Path(tempfile.mkdtemp(prefix="mock-ftps-"))
             cert, key, self.fingerprint = make_self_signed(cert_dir, "mock-ftps")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from services.robot_gateway.mock_controller.state import MockController
+from mock_controller.state import MockController
 
 PORT_OFFSETS = {"ftp": 0, "sftp": 1, "rws1": 2, "rws2": 3}
 
@@ -18,8 +18,6 @@ class RunningServers:
         return int(self.servers[protocol].port)  # type: ignore[attr-defined]
 
     def describe(self) -> list[str]:
-        from services.robot_gateway.sftp import host_key_fingerprint
-
         lines = []
         for protocol, server in self.servers.items():
             host, port = server.host, server.port  # type: ignore[attr-defined]
@@ -27,7 +25,7 @@ class RunningServers:
             if protocol == "rws2":
                 extra = f"  certificate SHA-256 {server.fingerprint}"  # type: ignore[attr-defined]
             elif protocol == "sftp":
-                extra = f"  host key SHA-256 {host_key_fingerprint(server.host_key)}"  # type: ignore[attr-defined]
+                extra = f"  host key SHA-256 {server.fingerprint}"  # type: ignore[attr-defined]
             scheme = {"rws1": "http", "rws2": "https"}.get(protocol, protocol)
             lines.append(f"{protocol:<5} {scheme}://{host}:{port}{extra}")
         return lines
@@ -40,9 +38,9 @@ class RunningServers:
 def start_servers(
     controller: MockController, protocols: list[str], host: str = "127.0.0.1", base_port: int = 0
 ) -> RunningServers:
-    from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
-    from services.robot_gateway.mock_controller.rws_server import MockRwsServer
-    from services.robot_gateway.mock_controller.sftp_server import MockSftpServer
+    from mock_controller.ftp_server import MockFtpServer
+    from mock_controller.rws_server import MockRwsServer
+    from mock_controller.sftp_server import MockSftpServer
 
     running = RunningServers(controller)
     for protocol in protocols:

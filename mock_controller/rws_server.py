@@ -27,8 +27,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, unquote, urlsplit
 
-from services.robot_gateway.mock_controller.certs import make_self_signed
-from services.robot_gateway.mock_controller.state import MockController, MockRejection
+from mock_controller.certs import make_self_signed
+from mock_controller.state import MockController, MockRejection
 
 REALM = "validusers@robapi.abb"
 SESSION_COOKIE = "-http-session-"
