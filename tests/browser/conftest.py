@@ -21,9 +21,9 @@ import pytest
 
 from mock_controller.ftp_server import MockFtpServer
 from mock_controller.state import MockController
+from services.common import controllers
 from services.common import keys as keys_service
 from services.common.db import make_engine, make_session_factory
-from services.robot_gateway import service as gateway
 from tests.conftest import REPO_ROOT, missing
 from tests.support.processes import (
     PrivateRedis,
@@ -138,9 +138,9 @@ def live_service(
         engine = make_engine(db_url)
         with make_session_factory(engine)() as session:
             _, key = keys_service.create_key(session, name="ann", role="operator")
-            gateway.add_controller(
+            controllers.add_controller(
                 session,
-                gateway.ControllerSpec(
+                controllers.ControllerSpec(
                     name=CONTROLLER, protocol="ftp", host="127.0.0.1", port=ftp.port,
                     remote_dir="/trim", username_env="MOCK_FTP_USER",
                     password_env="MOCK_FTP_PASSWORD", connect_timeout_s=3, io_timeout_s=10,
