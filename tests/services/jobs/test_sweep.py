@@ -76,16 +76,26 @@ def sweep_now(sessions: sessionmaker[Session], dispatch: messages.Dispatch) -> l
         return sweep.requeue_stale(s, requeue_after_s=60, dispatch=dispatch)
 
 
+def ready_for_upload(
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
+    dispatch: messages.Dispatch | None = None,
+) -> str:
+    """A job built for controller ``cell1``, its upload sent through ``dispatch``."""
+    factory.add_controller(sessions, "cell1")
+    job_id = factory.submit(sessions, store, controller="cell1", priority=PRIORITY)
+    factory.register(sessions, store, job_id)
+    factory.plan(sessions, store, job_id, dispatch=dispatch)
+    return job_id
+
+
 def test_a_lost_upload_message_of_a_ready_job_is_sent_again(
     sessions: sessionmaker[Session],
     store: LocalArtifactStore,
     broker: tuple[messages.Dispatch, redis.Redis],
 ) -> None:
     dispatch, client = broker
-    factory.add_controller(sessions, "cell1")
-    job_id = factory.submit(sessions, store, controller="cell1", priority=PRIORITY)
-    factory.register(sessions, store, job_id)
-    factory.plan(sessions, store, job_id, dispatch=dispatch)
+    job_id = ready_for_upload(sessions, store, dispatch)
     assert queued(client, messages.UPLOAD_QUEUE) == [(messages.UPLOAD_TASK, job_id)]
     client.delete(f"{messages.UPLOAD_QUEUE}:{PRIORITY}")  # the broker loses it
 
@@ -102,10 +112,7 @@ def test_an_upload_whose_gateway_died_is_sent_again_when_its_lease_expires(
     broker: tuple[messages.Dispatch, redis.Redis],
 ) -> None:
     dispatch, client = broker
-    factory.add_controller(sessions, "cell1")
-    job_id = factory.submit(sessions, store, controller="cell1", priority=PRIORITY)
-    factory.register(sessions, store, job_id)
-    factory.plan(sessions, store, job_id)
+    job_id = ready_for_upload(sessions, store)
     with sessions() as s:
         # The gateway took the job, then died with the message in hand.
         transfers.mark_upload_started(s, job_id, lease_s=0.2)
