@@ -30,11 +30,15 @@ def main() -> int:
     parser.add_argument("--postgres-url", help="a migrated, empty database (else embedded)")
     parser.add_argument("--redis-url", help="a Redis database of the run's own")
     args = parser.parse_args()
-    env = {"ALIGNER_REQUEUE_AFTER_S": "10"}
+    env = {}
     if args.postgres_url:
         env["ALIGNER_DATABASE_URL"] = args.postgres_url
     if args.redis_url:
         env["ALIGNER_BROKER_URL"] = args.redis_url
+        # Redis restores a killed worker's reserved messages only after its visibility
+        # timeout; the sweep re-sends those queued jobs sooner (embedded: the supervisor
+        # hands them out again at once).
+        env["ALIGNER_REQUEUE_AFTER_S"] = "10"
     with tempfile.TemporaryDirectory(prefix="aligner-chaos-") as tmp:
         case = write_case(DENTAL_DIR / "iosseg_003_upper.ply", Path(tmp) / "case", seed=3)
         with running_service(Path(tmp), max_attempts=args.max_attempts, **env) as service:

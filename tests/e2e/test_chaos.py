@@ -24,10 +24,14 @@ def case(dental_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Pa
 def test_repeated_sigkills_of_pool_and_main_worker_processes_leave_no_job_stuck(
     backend: str, case: tuple[Path, Path], tmp_path: Path, request: pytest.FixtureRequest
 ) -> None:
-    env = {"ALIGNER_REQUEUE_AFTER_S": "10"}
+    env = {}
     if backend != "embedded":
         env["ALIGNER_DATABASE_URL"] = request.getfixturevalue("postgres_db")
         env["ALIGNER_BROKER_URL"] = request.getfixturevalue("redis_db")
+        # Redis gives a killed worker's reserved messages back only after its visibility
+        # timeout (the hard time limit + 5 min): the sweep re-sends those queued jobs sooner.
+        # Embedded, the supervisor hands them out again at once.
+        env["ALIGNER_REQUEUE_AFTER_S"] = "10"
     with running_service(tmp_path, max_attempts=MAX_ATTEMPTS, **env) as service:
         report = run_chaos(service, *case, jobs=6, kills=6, every_s=1.0, main_every=3, settle_s=150)
         problems = check_report(report, max_attempts=MAX_ATTEMPTS)

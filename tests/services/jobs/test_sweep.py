@@ -145,3 +145,24 @@ def test_a_stage_whose_worker_died_is_sent_again_at_once_on_its_queue(
     assert sweep_now(sessions, dispatch) == [job_id]
     assert queued(client, messages.COMPUTE_QUEUE) == [(messages.REGISTER_TASK, job_id)]
     assert sweep_now(sessions, dispatch) == []
+
+
+def test_a_backlog_with_nothing_running_is_what_a_stalled_worker_looks_like(
+    sessions: sessionmaker[Session], store: LocalArtifactStore
+) -> None:
+    waiting = factory.submit(sessions, store)
+    factory.register(sessions, store, factory.submit(sessions, store, order_id="ORD-2"))
+
+    def stalled(after_s: float) -> bool:
+        now = utcnow()
+        with sessions() as s:
+            return jobs_repo.idle_with_backlog(
+                s, now=now, waiting_since=now - dt.timedelta(seconds=after_s)
+            )
+
+    assert not stalled(60)  # nobody waited that long yet
+    assert stalled(0)  # a queued and an unclaimed planning job, nothing running
+    factory.claim(sessions, waiting, "register")  # a worker runs one (live lease)
+    assert not stalled(0)
+    expire_lease(sessions, waiting)  # ... and died
+    assert stalled(0)
