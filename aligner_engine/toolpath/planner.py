@@ -1,6 +1,6 @@
 """From a trim line on the model to tool poses: ``plan_toolpath``.
 
-Steps (issue 3, paper "Tool path generation"): check the curve lies on the model; resample at
+Steps (the paper's "Tool path generation"): check the curve lies on the model; resample at
 uniform arc length; smooth it while staying on the surface; surface normals (smoothed) as tool
 axes; TCP p_t = p_h + x·n + y·m; interference of cutter and holder with the model grown by the
 sheet thickness, cleared by the smallest tilt within the cone, spread along the loop and checked

@@ -259,8 +259,12 @@ class Cell(Base):
 
 
 class Controller(Base):
-    """An ABB controller the gateway uploads to (issue 5). Credentials are never stored here:
-    ``username_env``/``password_env`` name environment variables, ``secrets_file`` a file."""
+    """An ABB controller the gateway uploads to. Credentials are never stored here:
+    ``username_env``/``password_env`` name environment variables, ``secrets_file`` a file.
+
+    The last connection test (run by the gateway, asked for by the API or the dashboard):
+    ``check_state`` pending | ok | failed, when it was asked for and done, and what it found
+    (``check_result``: controller and RAPID state, remote directory entries, or the error)."""
 
     __tablename__ = "controllers"
 
@@ -281,6 +285,10 @@ class Controller(Base):
     io_timeout_s: Mapped[float] = mapped_column(Float, default=30.0)
     last_contact_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    check_state: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    check_requested_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    checked_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    check_result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
 
 class Upload(Base):
@@ -305,3 +313,15 @@ class Upload(Base):
     error_kind: Mapped[str | None] = mapped_column(String(32), nullable=True)
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     controller_answer: Mapped[str | None] = mapped_column(Text, nullable=True)
+
+
+class WorkerHeartbeat(Base):
+    """A worker process that consumes: written every few seconds by the worker while its
+    consumer and pool are up (``services.common.heartbeats``); /readyz reads it."""
+
+    __tablename__ = "worker_heartbeats"
+
+    name: Mapped[str] = mapped_column(String(255), primary_key=True)  # celery hostname
+    queues: Mapped[str] = mapped_column(String(255))  # comma-separated
+    pid: Mapped[int] = mapped_column(Integer)
+    seen_at: Mapped[dt.datetime] = mapped_column(default=utcnow, index=True)

@@ -13,15 +13,15 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import redis
 from sqlalchemy import func, select
 
 from services.common.db import make_engine, make_session_factory
 from services.common.models import Artifact, Job
 from tests.conftest import missing
-from tests.services.api.conftest import make_api
 from tests.services.api.test_jobs_api import FIELDS, assert_problem, files
-from tests.services.common.helpers import free_port, upgrade_to_head
+from tests.services.api.test_keys_cells_health_api import workers_beat
+from tests.support.api import make_api
+from tests.support.processes import free_port, upgrade_to_head
 
 PG_BIN = sorted(Path("/usr/lib/postgresql").glob("*/bin"))
 
@@ -88,12 +88,11 @@ def rows(url: str) -> tuple[int, int]:
 
 
 def test_database_outage_gives_503_and_no_half_written_job(
-    private_postgres: PrivatePostgres, redis_url: str, tmp_path: Path
+    private_postgres: PrivatePostgres, redis_db: str, tmp_path: Path
 ) -> None:
     upgrade_to_head(private_postgres.url)
-    broker = redis_url.rsplit("/", 1)[0] + "/15"
-    redis.Redis.from_url(broker).flushdb()
-    for api in make_api(private_postgres.url, broker, tmp_path / "data"):
+    for api in make_api(private_postgres.url, redis_db, tmp_path / "data"):
+        workers_beat(private_postgres.url, ("compute@t", ["compute"]), ("gw@t", ["upload"]))
         assert api.client.get("/readyz").status_code == 200
         private_postgres.stop()
         try:
@@ -105,8 +104,8 @@ def test_database_outage_gives_503_and_no_half_written_job(
         finally:
             private_postgres.start()
         assert rows(private_postgres.url) == (0, 0)
+        workers_beat(private_postgres.url, ("compute@t", ["compute"]), ("gw@t", ["upload"]))
         assert api.client.get("/readyz").status_code == 200
         again = api.client.post("/api/v1/jobs", data=FIELDS, files=files(), headers=api.mes)
         assert again.status_code == 202, again.text
         assert rows(private_postgres.url) == (1, 2)
-    redis.Redis.from_url(broker).flushdb()

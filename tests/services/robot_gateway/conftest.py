@@ -12,12 +12,14 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
+from sqlalchemy.orm import Session, sessionmaker
 
+from mock_controller import MockController
+from mock_controller.ftp_server import MockFtpServer
+from mock_controller.rws_server import MockRwsServer
+from mock_controller.sftp_server import MockSftpServer
+from services.common import controllers
 from services.robot_gateway.ftp import FtpTransport
-from services.robot_gateway.mock_controller import MockController
-from services.robot_gateway.mock_controller.ftp_server import MockFtpServer
-from services.robot_gateway.mock_controller.rws_server import MockRwsServer
-from services.robot_gateway.mock_controller.sftp_server import MockSftpServer
 from services.robot_gateway.rws1 import Rws1Transport
 from services.robot_gateway.rws2 import Rws2Transport
 from services.robot_gateway.sftp import SftpTransport, host_key_fingerprint
@@ -146,3 +148,9 @@ def closed_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+def add_gateway_controller(sessions: sessionmaker[Session], **fields: object) -> None:
+    """A controller record as an admin registers it (validated like the API's)."""
+    with sessions() as session:
+        controllers.add_controller(session, controllers.ControllerSpec(**fields))  # type: ignore[arg-type]

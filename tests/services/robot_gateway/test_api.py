@@ -9,12 +9,14 @@ import pytest
 
 from services.common.db import make_engine, make_session_factory
 from services.common.storage import LocalArtifactStore
+from services.jobs import messages
 from services.robot_gateway import service
 from services.robot_gateway.settings import GatewaySettings
-from tests.services.api.conftest import Api, api, broker_url  # noqa: F401
-from tests.services.common.conftest import migrated_postgres  # noqa: F401
+from services.robot_gateway.tasks import GatewayContext, run_check
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, VALID_MODULE, Rig, start_rig
-from tests.services.robot_gateway.jobflow import make_job
+from tests.support import jobs as factory
+from tests.support.api import Api
+from tests.support.fixtures import Sent
 
 
 @pytest.fixture
@@ -34,7 +36,7 @@ def body(rig: Rig, **extra: object) -> dict[str, object]:
     }  # fmt: skip
 
 
-def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> None:  # noqa: F811
+def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> None:
     created = api.client.post("/api/v1/controllers", json=body(rws1), headers=api.admin)
     assert created.status_code == 201, created.text
     assert created.json()["load_after_upload"] is True
@@ -46,16 +48,46 @@ def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> No
     assert api.client.get("/api/v1/controllers/nope", headers=api.operator).status_code == 404
     listed = api.client.get("/api/v1/controllers", headers=api.operator)
     assert [c["name"] for c in listed.json()] == ["cell-a"]
+    # The API only asks: the test is a gateway task, its result lands on the row.
     tested = api.client.post("/api/v1/controllers/cell-a/test", headers=api.admin)
-    assert tested.status_code == 200 and tested.json()["ok"] is True
-    assert tested.json()["execution_state"] == "stopped"
+    assert tested.status_code == 202 and tested.json()["check"]["state"] == "pending"
+    [name] = gateway_consumes_checks(api)
+    assert run_check(GatewayContext(GatewaySettings(**shared_settings(api))), name) == "ok"
+    shown = api.client.get("/api/v1/controllers/cell-a", headers=api.operator).json()["check"]
+    assert (shown["state"], shown["execution_state"]) == ("ok", "stopped")
+    assert shown["checked_at"] >= shown["requested_at"]
     missing = api.client.post("/api/v1/controllers/nope/test", headers=api.admin)
     assert missing.status_code == 404
     for response in (created, listed, tested):
         assert PASSWORD not in response.text
 
 
-def test_only_admins_write_and_bad_records_are_422(api: Api, rws1: Rig) -> None:  # noqa: F811
+def shared_settings(api: Api) -> dict[str, object]:
+    return {
+        "database_url": api.settings.db_url,
+        "broker_url": api.settings.broker,
+        "data_dir": api.settings.data_dir,
+    }
+
+
+def gateway_consumes_checks(api: Api) -> list[str]:
+    """Take the controller-check messages off the upload queue, as the gateway would."""
+    import base64
+    import json
+
+    import redis
+
+    client = redis.Redis.from_url(api.settings.broker)
+    names = []
+    while (raw := client.lpop(messages.UPLOAD_QUEUE)) is not None:
+        message = json.loads(raw)
+        assert message["headers"]["task"] == messages.CHECK_CONTROLLER_TASK
+        names.append(json.loads(base64.b64decode(message["body"]))[0][0])
+    client.close()
+    return names
+
+
+def test_only_admins_write_and_bad_records_are_422(api: Api, rws1: Rig) -> None:
     for headers in (api.operator, api.mes):
         assert (
             api.client.post("/api/v1/controllers", json=body(rws1), headers=headers).status_code
@@ -82,7 +114,7 @@ def test_only_admins_write_and_bad_records_are_422(api: Api, rws1: Rig) -> None:
 
 
 def test_uploads_are_visible_for_the_job_and_the_controller(
-    api: Api,  # noqa: F811
+    api: Api,
     rws1: Rig,
     tmp_path: Path,
 ) -> None:
@@ -93,12 +125,14 @@ def test_uploads_are_visible_for_the_job_and_the_controller(
     engine = make_engine(api.settings.db_url)
     sessions = make_session_factory(engine)
     store = LocalArtifactStore(api.settings.artifacts_path)
-    job = make_job(sessions, store, controller="cell-a", modules={"JOB42": VALID_MODULE})
+    job = factory.built(sessions, store, controller="cell-a", modules={"JOB42": VALID_MODULE})
     rws1.controller.faults.refuse_connections = 1
     settings = GatewaySettings(
         data_dir=tmp_path / "gw", database_url=api.settings.db_url, upload_backoff_base_s=0.0
     )
-    result, _ = service.send_job(sessions, store, settings, job.id, sleep=lambda s: None)
+    result, _ = service.send_job(
+        sessions, store, settings, job.id, dispatch=Sent(), sleep=lambda s: None
+    )
     engine.dispose()
     assert result == "done"
     for_job = api.client.get(f"/api/v1/jobs/{job.id}/uploads", headers=api.operator)
