@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import socket
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -61,3 +62,49 @@ def redis_url() -> str:
     if not port_open("127.0.0.1", 6379):
         missing("Redis is not reachable on 127.0.0.1:6379")
     return REDIS_URL
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A real S3 API server process on loopback (moto's standalone server), spoken to over
+    HTTP by the same boto3 code as production. Credentials go through the standard AWS
+    variables, as in production (moto accepts any)."""
+    import subprocess
+    import sys
+    import time
+
+    server = Path(sys.executable).with_name("moto_server")
+    if not server.exists():
+        missing(f"{server} is not installed (the dev dependencies include moto[server])")
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = int(sock.getsockname()[1])
+    log = (tmp_path_factory.mktemp("s3") / "moto.log").open("wb")
+    proc = subprocess.Popen(
+        [str(server), "-H", "127.0.0.1", "-p", str(port)], stdout=log, stderr=subprocess.STDOUT
+    )
+    deadline = time.monotonic() + 30
+    while not port_open("127.0.0.1", port, timeout=0.2):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            pytest.fail(f"the S3 server did not start (log: {log.name})", pytrace=False)
+        time.sleep(0.1)
+    for name, value in S3_TEST_ENV.items():
+        os.environ.setdefault(name, value)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+
+
+# What a test process and the service processes it starts need to reach the S3 test server.
+S3_TEST_ENV = {
+    "AWS_ACCESS_KEY_ID": "aligner-test",
+    "AWS_SECRET_ACCESS_KEY": "aligner-test-secret",
+    "AWS_DEFAULT_REGION": "us-east-1",
+}

@@ -28,7 +28,7 @@ from services.api.routes import metrics as metrics_routes
 from services.api.settings import ApiSettings
 from services.common.celery_app import create_celery, make_dispatch
 from services.common.db import make_engine, make_session_factory
-from services.common.storage import LocalArtifactStore
+from services.common.storage import open_store
 from services.common.sweeper import Sweeper
 
 log = logging.getLogger(__name__)
@@ -94,7 +94,7 @@ def create_app(
         settings=settings,
         engine=engine,
         sessions=make_session_factory(engine),
-        store=LocalArtifactStore(settings.artifacts_path),
+        store=open_store(settings),
         celery=celery_app,
         dispatch=make_dispatch(celery_app),
     )

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 from python_multipart.exceptions import FormParserError
 from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
 from services.api.problems import ProblemError
@@ -202,7 +203,10 @@ async def receive_form(
     )
     try:
         async for chunk in request.stream():
-            parser.write(chunk)
+            if store.remote:  # a part going up to S3 must not stall the event loop
+                await run_in_threadpool(parser.write, chunk)
+            else:
+                parser.write(chunk)
         if not receiver.ended:
             raise ProblemError(
                 400, "malformed-multipart", "the body ended before the closing multipart boundary"

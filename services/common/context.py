@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from services.common.db import make_engine, make_session_factory
 from services.common.settings import BaseServiceSettings
-from services.common.storage import LocalArtifactStore
+from services.common.storage import ArtifactStore, open_store
 
 
 @dataclass
@@ -28,5 +28,5 @@ class ServiceContext:
         return make_session_factory(self.engine)
 
     @cached_property
-    def store(self) -> LocalArtifactStore:
-        return LocalArtifactStore(self.settings.artifacts_path)
+    def store(self) -> ArtifactStore:
+        return open_store(self.settings)

@@ -48,6 +48,14 @@ class BaseServiceSettings(BaseSettings):
     database_url: str | None = None
     broker_url: str | None = None
     artifact_dir: Path | None = None
+    # Where artifacts live when several hosts share them: ``s3://bucket/prefix`` (an
+    # S3-compatible server; credentials from the standard AWS variables or a profile, never
+    # here). None: the local ``artifact_dir``.
+    artifact_store: str | None = Field(
+        default=None, pattern=r"^s3://[a-z0-9][a-z0-9.\-]{1,61}[a-z0-9](/.*)?$"
+    )
+    s3_endpoint_url: str | None = None  # MinIO / Ceph / another S3-compatible server
+    s3_region: str | None = None
 
     # Signing key for webhook bodies (HMAC-SHA256). No default in production.
     webhook_secret: SecretStr | None = None

@@ -1,27 +1,33 @@
 """Content-addressed artifact store: bytes are kept under their SHA-256.
 
-One small interface (:class:`ArtifactStore`) with a local-directory implementation. Bytes
+One small interface (:class:`ArtifactStore`) with two implementations: a local directory
+(:class:`LocalArtifactStore`, one machine) and an S3-compatible bucket
+(:class:`S3ArtifactStore`, workers on several machines; AWS S3, MinIO, Ceph RGW...). Bytes
 arrive either whole (``put``) or streamed (``writer``: chunks are hashed as they are written, so
 a 10 MB upload is read once, hashed once and written once). A blob becomes visible under its
 hash only when it is complete and durable (``BlobWriter.commit``); until then it is a staged
-temporary that ``discard`` removes.
-
-For workers on several machines, an S3-compatible store implements the same interface:
-``writer`` = a multipart upload (``CreateMultipartUpload``/``UploadPart`` under a temporary
-key, hashing as it goes), ``commit`` = ``CompleteMultipartUpload`` then ``CopyObject`` to the
-hash key (skipped when ``HeadObject`` finds it), ``discard`` = ``AbortMultipartUpload``;
-``get`` = ``GetObject``, ``exists`` = ``HeadObject``, ``local_path`` downloads to a cache
-directory. The database rows (``artifacts.storage_key``) do not change.
+temporary that ``discard`` removes. Keys are the same in both (``artifacts.storage_key``), so
+the database does not care which store holds the bytes. ``open_store(settings)`` picks one.
 """
 
 from __future__ import annotations
 
+import base64
 import hashlib
 import os
 import tempfile
+import uuid
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Any, Protocol
+from urllib.parse import urlparse
+
+if TYPE_CHECKING:
+    from services.common.settings import BaseServiceSettings
+
+# Reads are streamed in pieces of this size (an artifact served by the API, a download).
+CHUNK_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,10 @@ class BlobWriter(Protocol):
 
 
 class ArtifactStore(Protocol):
+    # True when writes and reads go over the network (S3): an async caller must not run them
+    # on its event loop.
+    remote: bool
+
     def writer(self, max_bytes: int | None = None) -> BlobWriter:
         """A new streamed blob, refused past ``max_bytes``."""
         ...
@@ -80,11 +90,28 @@ class ArtifactStore(Protocol):
 
     def get(self, key: str) -> bytes: ...
 
+    def chunks(self, key: str) -> Iterator[bytes]:
+        """The bytes in pieces of at most CHUNK_BYTES (a large artifact is never held whole).
+        Raises ArtifactNotFoundError before the first piece when the key is unknown."""
+        ...
+
     def exists(self, key: str) -> bool: ...
 
     def local_path(self, key: str) -> Path:
         """A local file holding the bytes (the engine reads files)."""
         ...
+
+
+def is_blob_key(key: str) -> bool:
+    """A SHA-256 hex digest: the only keys either store accepts (no path games)."""
+    return len(key) == 64 and all(c in "0123456789abcdef" for c in key)
+
+
+def blob_relpath(key: str) -> str:
+    """``ab/cd/<key>``: where a blob lives under a store's root (both stores)."""
+    if not is_blob_key(key):
+        raise ArtifactNotFoundError(key)
+    return f"{key[:2]}/{key[2:4]}/{key}"
 
 
 class LocalBlobWriter:
@@ -160,13 +187,13 @@ class LocalArtifactStore:
     """Blobs under ``root/ab/cd/<sha256>``; written to a temporary file, made durable, then
     renamed, so a reader never sees a half-written blob and a committed one survives a crash."""
 
+    remote = False
+
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
 
     def _path(self, key: str) -> Path:
-        if len(key) != 64 or any(c not in "0123456789abcdef" for c in key):
-            raise ArtifactNotFoundError(key)
-        return self.root / key[:2] / key[2:4] / key
+        return self.root / blob_relpath(key)
 
     def writer(self, max_bytes: int | None = None) -> LocalBlobWriter:
         return LocalBlobWriter(self, max_bytes)
@@ -185,6 +212,13 @@ class LocalArtifactStore:
         except FileNotFoundError as exc:
             raise ArtifactNotFoundError(key) from exc
 
+    def chunks(self, key: str) -> Iterator[bytes]:
+        try:
+            handle = self._path(key).open("rb")
+        except FileNotFoundError as exc:
+            raise ArtifactNotFoundError(key) from exc
+        return _read_chunks(handle)
+
     def exists(self, key: str) -> bool:
         try:
             return self._path(key).is_file()
@@ -198,6 +232,12 @@ class LocalArtifactStore:
         return path
 
 
+def _read_chunks(handle: Any) -> Iterator[bytes]:
+    with handle:
+        while piece := handle.read(CHUNK_BYTES):
+            yield piece
+
+
 def _fsync_dir(directory: Path) -> None:
     """Persist a rename: the directory entry must reach the disk too."""
     fd = os.open(directory, os.O_RDONLY)
@@ -205,3 +245,264 @@ def _fsync_dir(directory: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+# --- S3-compatible ---------------------------------------------------------------------------
+
+# S3 refuses parts under 5 MiB (but the last); 8 MiB is boto3's own default part size. A writer
+# holds at most one part in memory.
+S3_PART_BYTES = 8 * 1024 * 1024
+
+
+class S3BlobWriter:
+    """A blob streamed into S3 while it arrives.
+
+    Until a whole part has arrived the bytes stay in memory; a blob that ends within one part
+    (most trim lines and modules) is stored by one PutObject straight under its hash, or not at
+    all when that key already exists. A larger blob becomes a multipart upload under a staging
+    key (``<prefix>.incoming/<uuid>``): ``commit`` completes it, copies it to the hash key on
+    the server (unless the hash is already stored) and deletes the staging object; ``discard``
+    (or any failure) aborts the multipart upload, so an interrupted upload leaves no object.
+    """
+
+    def __init__(self, store: S3ArtifactStore, max_bytes: int | None) -> None:
+        self._store = store
+        self._max_bytes = max_bytes
+        self._hash = hashlib.sha256()
+        self._size = 0
+        self._buffer = bytearray()
+        self._staging_key: str | None = None
+        self._upload_id: str | None = None
+        self._parts: list[dict[str, Any]] = []
+        self._closed = False
+        self._committed: StoredBlob | None = None
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    @property
+    def sha256(self) -> str:
+        return self._hash.hexdigest()
+
+    def write(self, chunk: bytes | memoryview) -> None:
+        if self._closed:
+            raise ValueError("this blob is closed")
+        if self._max_bytes is not None and self._size + len(chunk) > self._max_bytes:
+            self.discard()
+            raise BlobTooLargeError(self._max_bytes)
+        self._hash.update(chunk)
+        self._size += len(chunk)
+        self._buffer += chunk
+        part = self._store.part_bytes
+        try:
+            while len(self._buffer) >= part:
+                self._upload_part(bytes(self._buffer[:part]))
+                del self._buffer[:part]
+        except BaseException:
+            self.discard()
+            raise
+
+    def _upload_part(self, data: bytes) -> None:
+        client, bucket = self._store.client, self._store.bucket
+        if self._upload_id is None:
+            self._staging_key = f"{self._store.prefix}.incoming/{uuid.uuid4().hex}"
+            created = client.create_multipart_upload(Bucket=bucket, Key=self._staging_key)
+            self._upload_id = created["UploadId"]
+        number = len(self._parts) + 1
+        answer = client.upload_part(
+            Bucket=bucket,
+            Key=self._staging_key,
+            UploadId=self._upload_id,
+            PartNumber=number,
+            Body=data,
+        )
+        self._parts.append({"ETag": answer["ETag"], "PartNumber": number})
+
+    def commit(self) -> StoredBlob:
+        if self._committed is not None:
+            return self._committed
+        if self._closed:
+            raise ValueError("this blob was discarded")
+        digest = self.sha256
+        key = self._store.object_key(digest)
+        client, bucket = self._store.client, self._store.bucket
+        try:
+            if self._upload_id is None:
+                if not self._store.exists(digest):
+                    client.put_object(
+                        Bucket=bucket,
+                        Key=key,
+                        Body=bytes(self._buffer),
+                        ChecksumSHA256=base64.b64encode(bytes.fromhex(digest)).decode("ascii"),
+                    )
+            elif self._store.exists(digest):
+                # Same bytes stored before (content addressing): nothing new becomes visible.
+                self.discard()
+            else:
+                if self._buffer:
+                    self._upload_part(bytes(self._buffer))
+                client.complete_multipart_upload(
+                    Bucket=bucket,
+                    Key=self._staging_key,
+                    UploadId=self._upload_id,
+                    MultipartUpload={"Parts": self._parts},
+                )
+                self._upload_id = None
+                try:
+                    client.copy_object(
+                        Bucket=bucket,
+                        Key=key,
+                        CopySource={"Bucket": bucket, "Key": self._staging_key},
+                    )
+                finally:
+                    client.delete_object(Bucket=bucket, Key=self._staging_key)
+        except BaseException:
+            self.discard()
+            raise
+        self._closed = True
+        self._buffer = bytearray()
+        self._committed = StoredBlob(key=digest, sha256=digest, size=self._size)
+        return self._committed
+
+    def discard(self) -> None:
+        if self._committed is not None:
+            return
+        self._closed = True
+        self._buffer = bytearray()
+        if self._upload_id is not None:
+            upload_id, self._upload_id = self._upload_id, None
+            self._store.client.abort_multipart_upload(
+                Bucket=self._store.bucket, Key=self._staging_key, UploadId=upload_id
+            )
+
+
+class S3ArtifactStore:
+    """Blobs under ``s3://bucket/<prefix>ab/cd/<sha256>``, the local store's layout.
+
+    client : a boto3 S3 client (thread-safe; one per process). Credentials come from boto3's
+    own chain (the standard AWS environment variables, a profile, an instance role), never
+    from the database. ``local_path`` downloads into ``cache_dir`` (content-addressed, so a
+    cached file never goes stale), written to a temporary name, checked against its hash and
+    renamed, so a reader never sees half a file.
+    """
+
+    remote = True
+
+    def __init__(
+        self,
+        client: Any,
+        bucket: str,
+        prefix: str = "",
+        *,
+        cache_dir: Path,
+        part_bytes: int = S3_PART_BYTES,
+    ) -> None:
+        if part_bytes < 5 * 1024 * 1024:
+            raise ValueError("S3 multipart parts must be at least 5 MiB")
+        self.client = client
+        self.bucket = bucket
+        self.prefix = prefix.strip("/") + "/" if prefix.strip("/") else ""
+        self.cache_dir = Path(cache_dir)
+        self.part_bytes = part_bytes
+
+    def object_key(self, key: str) -> str:
+        return self.prefix + blob_relpath(key)
+
+    def writer(self, max_bytes: int | None = None) -> S3BlobWriter:
+        return S3BlobWriter(self, max_bytes)
+
+    def put(self, data: bytes) -> StoredBlob:
+        blob = self.writer()
+        try:
+            blob.write(data)
+            return blob.commit()
+        finally:
+            blob.discard()
+
+    def _get_object(self, key: str) -> Any:
+        object_key = self.object_key(key)
+        try:
+            return self.client.get_object(Bucket=self.bucket, Key=object_key)
+        except self.client.exceptions.NoSuchKey as exc:
+            raise ArtifactNotFoundError(key) from exc
+
+    def get(self, key: str) -> bytes:
+        body = self._get_object(key)["Body"]
+        with body:
+            data: bytes = body.read()
+        return data
+
+    def chunks(self, key: str) -> Iterator[bytes]:
+        return _read_chunks(self._get_object(key)["Body"])
+
+    def exists(self, key: str) -> bool:
+        if not is_blob_key(key):
+            return False
+        from botocore.exceptions import ClientError
+
+        try:
+            self.client.head_object(Bucket=self.bucket, Key=self.object_key(key))
+        except ClientError as exc:
+            if exc.response.get("Error", {}).get("Code") in ("404", "NoSuchKey", "NotFound"):
+                return False
+            raise
+        return True
+
+    def local_path(self, key: str) -> Path:
+        path = self.cache_dir / blob_relpath(key)
+        if path.is_file():
+            return path
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        digest = hashlib.sha256()
+        try:
+            with os.fdopen(fd, "wb") as out:
+                for piece in self.chunks(key):
+                    digest.update(piece)
+                    out.write(piece)
+            if digest.hexdigest() != key:
+                raise OSError(
+                    f"s3://{self.bucket}/{self.object_key(key)}: content does not hash to its key"
+                )
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+
+def s3_client(endpoint_url: str | None = None, region: str | None = None) -> Any:
+    """A boto3 S3 client. ``endpoint_url`` points at MinIO/Ceph/another S3-compatible server;
+    path-style addressing works with all of them. Retries in boto3's standard mode."""
+    import boto3
+    from botocore.config import Config
+
+    config = Config(
+        s3={"addressing_style": "path"},
+        retries={"mode": "standard", "max_attempts": 5},
+        # Only when the server asks: MinIO and older S3-compatible servers reject the newer
+        # default CRC checksums on every request.
+        request_checksum_calculation="when_required",
+        response_checksum_validation="when_required",
+    )
+    return boto3.client("s3", endpoint_url=endpoint_url, region_name=region, config=config)
+
+
+def parse_store_url(url: str) -> tuple[str, str]:
+    """``s3://bucket/prefix`` -> (bucket, prefix); ValueError naming what is wrong."""
+    parsed = urlparse(url)
+    if parsed.scheme != "s3" or not parsed.netloc:
+        raise ValueError(f"artifact store {url!r}: expected s3://BUCKET[/PREFIX]")
+    return parsed.netloc, parsed.path.lstrip("/")
+
+
+def open_store(settings: BaseServiceSettings) -> LocalArtifactStore | S3ArtifactStore:
+    """The store the settings name: ``artifact_store = s3://bucket/prefix`` or the local
+    ``artifact_dir`` (default: ``data_dir/artifacts``)."""
+    url = settings.artifact_store
+    if url is None:
+        return LocalArtifactStore(settings.artifacts_path)
+    bucket, prefix = parse_store_url(url)
+    client = s3_client(settings.s3_endpoint_url, settings.s3_region)
+    return S3ArtifactStore(client, bucket, prefix, cache_dir=settings.data_dir / "s3-cache")

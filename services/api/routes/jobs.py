@@ -8,6 +8,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Depends, Header, Query, Request, Response
 from fastapi.exceptions import RequestValidationError
+from fastapi.responses import StreamingResponse
 from pydantic import ValidationError
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
@@ -265,13 +266,15 @@ def get_artifact(
     if if_none_match is not None and etag in [t.strip() for t in if_none_match.split(",")]:
         return Response(status_code=304, headers=headers)
     try:
-        data = ctx.store.get(row.storage_key)
+        chunks = ctx.store.chunks(row.storage_key)
     except ArtifactNotFoundError as exc:
         raise ProblemError(
             404, "artifact-missing", f"the bytes of {name!r} are missing from the store"
         ) from exc
     headers["Content-Disposition"] = f'attachment; filename="{job.id}_{name}"'
-    return Response(content=data, media_type=row.media_type, headers=headers)
+    headers["Content-Length"] = str(row.size)
+    # Streamed from the store (local file or S3 object): a large model is never held whole.
+    return StreamingResponse(chunks, media_type=row.media_type, headers=headers)
 
 
 ACTION_RESPONSES = problem_responses(401, 403, 404, 409)

@@ -1,69 +1,166 @@
+"""One contract for every artifact store: the local directory and S3 (a real S3 API server on
+loopback, spoken to over HTTP by the production client code)."""
+
 from __future__ import annotations
 
 import hashlib
+import uuid
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from services.common.storage import ArtifactNotFoundError, BlobTooLargeError, LocalArtifactStore
+from services.common.storage import (
+    CHUNK_BYTES,
+    ArtifactNotFoundError,
+    ArtifactStore,
+    BlobTooLargeError,
+    LocalArtifactStore,
+    S3ArtifactStore,
+    s3_client,
+)
+
+PART = 5 * 1024 * 1024  # the smallest part S3 takes: multipart paths run on small data
 
 
-def test_put_is_content_addressed_and_idempotent(tmp_path: Path) -> None:
-    store = LocalArtifactStore(tmp_path)
+@pytest.fixture
+def s3_store(s3_endpoint: str, tmp_path: Path) -> S3ArtifactStore:
+    client = s3_client(s3_endpoint)
+    bucket = f"aligner-{uuid.uuid4().hex[:12]}"
+    client.create_bucket(Bucket=bucket)
+    return S3ArtifactStore(client, bucket, "jobs/", cache_dir=tmp_path / "cache", part_bytes=PART)
+
+
+@pytest.fixture(params=["local", "s3"])
+def store(request: pytest.FixtureRequest, tmp_path: Path) -> ArtifactStore:
+    if request.param == "local":
+        return LocalArtifactStore(tmp_path / "store")
+    s3: S3ArtifactStore = request.getfixturevalue("s3_store")
+    return s3
+
+
+def stored_files(store: ArtifactStore) -> list[str]:
+    """Everything the store holds, staging included (a left-over temporary shows here)."""
+    if isinstance(store, LocalArtifactStore):
+        return sorted(str(p.relative_to(store.root)) for p in store.root.rglob("*") if p.is_file())
+    assert isinstance(store, S3ArtifactStore)
+    listed = store.client.list_objects_v2(Bucket=store.bucket)
+    return sorted(o["Key"].removeprefix(store.prefix) for o in listed.get("Contents", []))
+
+
+def open_uploads(store: ArtifactStore) -> list[Any]:
+    if isinstance(store, LocalArtifactStore):
+        incoming = store.root / ".incoming"
+        return list(incoming.iterdir()) if incoming.exists() else []
+    assert isinstance(store, S3ArtifactStore)
+    return list(store.client.list_multipart_uploads(Bucket=store.bucket).get("Uploads", []))
+
+
+def relpath(key: str) -> str:
+    return f"{key[:2]}/{key[2:4]}/{key}"
+
+
+def test_put_is_content_addressed_and_idempotent(store: ArtifactStore) -> None:
     blob = store.put(b"MODULE T1\nENDMODULE\n")
     assert blob.key == blob.sha256 == hashlib.sha256(b"MODULE T1\nENDMODULE\n").hexdigest()
     assert store.put(b"MODULE T1\nENDMODULE\n") == blob
     assert store.get(blob.key) == b"MODULE T1\nENDMODULE\n"
     assert store.local_path(blob.key).read_bytes() == b"MODULE T1\nENDMODULE\n"
-    assert not [p for p in tmp_path.rglob(".tmp-*")]  # no temporary file left behind
+    assert stored_files(store) == [relpath(blob.key)]  # one copy, no temporary left behind
+    assert open_uploads(store) == []
 
 
 @pytest.mark.parametrize("key", ["0" * 64, "../../etc/passwd", "ABC", ""])
-def test_missing_or_malformed_keys_raise_not_found(tmp_path: Path, key: str) -> None:
-    store = LocalArtifactStore(tmp_path)
+def test_missing_or_malformed_keys_raise_not_found(store: ArtifactStore, key: str) -> None:
     assert not store.exists(key)
     with pytest.raises(ArtifactNotFoundError):
         store.get(key)
+    with pytest.raises(ArtifactNotFoundError):
+        store.chunks(key)
+    with pytest.raises(ArtifactNotFoundError):
+        store.local_path(key)
 
 
+@pytest.mark.parametrize("size", [256_000, 2 * PART + 12_345], ids=["one-part", "multipart"])
 def test_a_streamed_blob_is_hashed_as_written_and_visible_only_after_commit(
-    tmp_path: Path,
+    store: ArtifactStore, size: int
 ) -> None:
-    store = LocalArtifactStore(tmp_path)
-    data = bytes(range(256)) * 1000
+    data = (bytes(range(256)) * (size // 256 + 1))[:size]
     blob = store.writer()
-    for start in range(0, len(data), 4096):
-        blob.write(memoryview(data)[start : start + 4096])
+    for start in range(0, len(data), 65536):
+        blob.write(memoryview(data)[start : start + 65536])
     assert blob.size == len(data) and blob.sha256 == hashlib.sha256(data).hexdigest()
     assert not store.exists(blob.sha256)  # staged, not yet stored
     stored = blob.commit()
     assert blob.commit() == stored  # idempotent
     assert store.get(stored.key) == data
+    pieces = list(store.chunks(stored.key))
+    assert b"".join(pieces) == data and max(len(p) for p in pieces) <= CHUNK_BYTES
     blob.discard()  # after commit: a no-op, the blob stays
     assert store.exists(stored.key)
-    assert list((tmp_path / ".incoming").iterdir()) == []
+    assert stored_files(store) == [relpath(stored.key)]
+    assert open_uploads(store) == []
+    assert hashlib.sha256(store.local_path(stored.key).read_bytes()).hexdigest() == stored.key
 
 
-def test_a_discarded_or_oversize_blob_leaves_nothing(tmp_path: Path) -> None:
-    store = LocalArtifactStore(tmp_path)
+@pytest.mark.parametrize("size", [3, PART + 7], ids=["one-part", "multipart"])
+def test_a_discarded_or_oversize_blob_leaves_nothing(store: ArtifactStore, size: int) -> None:
     blob = store.writer()
-    blob.write(b"abc")
+    blob.write(b"a" * size)
     blob.discard()
     with pytest.raises(ValueError, match="discarded"):
         blob.commit()
-    limited = store.writer(max_bytes=10)
-    limited.write(b"0123456789")
-    with pytest.raises(BlobTooLargeError, match="larger than the limit of 10 bytes"):
+    limited = store.writer(max_bytes=size)
+    limited.write(b"b" * size)
+    with pytest.raises(BlobTooLargeError, match=f"larger than the limit of {size} bytes"):
         limited.write(b"x")
-    assert list((tmp_path / ".incoming").iterdir()) == []
-    assert [p for p in tmp_path.rglob("*") if p.is_file()] == []
+    assert open_uploads(store) == []
+    assert stored_files(store) == []
 
 
-def test_committing_bytes_already_stored_keeps_one_copy(tmp_path: Path) -> None:
-    store = LocalArtifactStore(tmp_path)
-    first = store.put(b"same bytes")
-    again = store.writer()
-    again.write(b"same bytes")
-    assert again.commit() == first
-    files = [p for p in tmp_path.rglob("*") if p.is_file()]
-    assert files == [store.local_path(first.key)]
+def test_committing_bytes_already_stored_keeps_one_copy(store: ArtifactStore) -> None:
+    big = b"z" * (PART + 99)
+    first, first_big = store.put(b"same bytes"), store.put(big)
+    for data in (b"same bytes", big):
+        again = store.writer()
+        again.write(data)
+        assert again.commit() in (first, first_big)
+    assert stored_files(store) == sorted([relpath(first.key), relpath(first_big.key)])
+    assert open_uploads(store) == []
+
+
+def test_a_part_that_fails_to_upload_aborts_the_multipart_upload(
+    s3_store: S3ArtifactStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The connection drops while the second part goes up: the caller sees the error, nothing
+    is visible under any key and no multipart upload is left open on the server."""
+    store = s3_store
+    real = store.client.upload_part
+    calls = {"n": 0}
+
+    def fail_second_part(**kwargs: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise ConnectionResetError("connection reset by peer")
+        return real(**kwargs)
+
+    monkeypatch.setattr(store.client, "upload_part", fail_second_part)
+    blob = store.writer()
+    with pytest.raises(ConnectionResetError):
+        for _ in range(3):
+            blob.write(b"q" * PART)
+    with pytest.raises(ValueError, match=r"closed|discarded"):
+        blob.commit()
+    assert stored_files(store) == []
+    assert open_uploads(store) == []
+
+
+def test_a_download_that_does_not_match_its_hash_is_refused(s3_store: S3ArtifactStore) -> None:
+    store = s3_store
+    key = hashlib.sha256(b"real").hexdigest()
+    store.client.put_object(Bucket=store.bucket, Key=store.object_key(key), Body=b"forged")
+    with pytest.raises(OSError, match="does not hash to its key"):
+        store.local_path(key)
+    assert (
+        not list(store.cache_dir.rglob("*.tmp-*")) and not (store.cache_dir / relpath(key)).exists()
+    )
