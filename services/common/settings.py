@@ -51,9 +51,7 @@ class BaseServiceSettings(BaseSettings):
     # Where artifacts live when several hosts share them: ``s3://bucket/prefix`` (an
     # S3-compatible server; credentials from the standard AWS variables or a profile, never
     # here). None: the local ``artifact_dir``.
-    artifact_store: str | None = Field(
-        default=None, pattern=r"^s3://[a-z0-9][a-z0-9.\-]{1,61}[a-z0-9](/.*)?$"
-    )
+    artifact_store: str | None = None
     s3_endpoint_url: str | None = None  # MinIO / Ceph / another S3-compatible server
     s3_region: str | None = None
 
@@ -86,6 +84,13 @@ class BaseServiceSettings(BaseSettings):
             self.broker_url = f"sqla+sqlite:///{data_dir / 'broker.db'}"
         if self.artifact_dir is None:
             self.artifact_dir = data_dir / "artifacts"
+        if self.artifact_store is not None:
+            from services.common.storage import parse_store_url
+
+            try:
+                parse_store_url(self.artifact_store)
+            except ValueError as exc:
+                raise SettingsError(f"ALIGNER_ARTIFACT_STORE: {exc}") from None
         self.webhook_secret = secret_or_dev_default(
             self.webhook_secret,
             mode=self.mode,

@@ -15,6 +15,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import os
+import re
 import tempfile
 import uuid
 from collections.abc import Iterator
@@ -248,6 +249,8 @@ def _fsync_dir(directory: Path) -> None:
 
 
 # --- S3-compatible ---------------------------------------------------------------------------
+
+_BUCKET = re.compile(r"[a-z0-9][a-z0-9.\-]{1,61}[a-z0-9]")
 
 # S3 refuses parts under 5 MiB (but the last); 8 MiB is boto3's own default part size. A writer
 # holds at most one part in memory.
@@ -492,8 +495,12 @@ def s3_client(endpoint_url: str | None = None, region: str | None = None) -> Any
 def parse_store_url(url: str) -> tuple[str, str]:
     """``s3://bucket/prefix`` -> (bucket, prefix); ValueError naming what is wrong."""
     parsed = urlparse(url)
-    if parsed.scheme != "s3" or not parsed.netloc:
-        raise ValueError(f"artifact store {url!r}: expected s3://BUCKET[/PREFIX]")
+    if parsed.scheme != "s3" or not _BUCKET.fullmatch(parsed.netloc):
+        raise ValueError(
+            f"{url!r} is not s3://BUCKET[/PREFIX] (a bucket name: 3-63 of a-z 0-9 . -)"
+        )
+    if parsed.query or parsed.fragment or parsed.params:
+        raise ValueError(f"{url!r}: no query or fragment in an artifact store URL")
     return parsed.netloc, parsed.path.lstrip("/")
 
 

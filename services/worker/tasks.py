@@ -110,8 +110,9 @@ _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 
 
 def _input_files(ctx: WorkerContext, job: Job, tmp: Path) -> tuple[Path, Path]:
-    """Copy the inputs next to each other under their submitted names (the engine reads files
-    and names them in its messages)."""
+    """The inputs next to each other under their submitted names (the engine reads files and
+    names them in its messages): links to the store's local file (an S3 store downloads it
+    once into its cache, so the next stage of the job reads it from there)."""
     paths = []
     for role, filename, digest in (
         ("model", job.model_filename, job.model_sha256),
@@ -120,7 +121,7 @@ def _input_files(ctx: WorkerContext, job: Job, tmp: Path) -> tuple[Path, Path]:
         safe = _SAFE_NAME.sub("_", Path(filename).name) or f"{role}.bin"
         target = tmp / role / safe
         target.parent.mkdir()
-        target.write_bytes(ctx.store.get(digest))
+        target.symlink_to(ctx.store.local_path(digest))
         paths.append(target)
     return paths[0], paths[1]
 

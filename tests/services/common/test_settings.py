@@ -44,3 +44,31 @@ def test_production_refuses_the_default_or_a_missing_secret(
 def test_hard_time_limit_must_exceed_the_soft_one() -> None:
     with pytest.raises(ValidationError, match="hard"):
         BaseServiceSettings(task_soft_time_limit_s=100, task_hard_time_limit_s=100)
+
+
+def test_the_artifact_store_is_local_by_default_and_s3_by_url(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from services.common.storage import LocalArtifactStore, S3ArtifactStore, open_store
+
+    monkeypatch.delenv("ALIGNER_ARTIFACT_STORE", raising=False)
+    assert isinstance(open_store(BaseServiceSettings(data_dir=tmp_path)), LocalArtifactStore)
+    monkeypatch.setenv("ALIGNER_ARTIFACT_STORE", "s3://aligner-artifacts/factory-1/")
+    monkeypatch.setenv("ALIGNER_S3_ENDPOINT_URL", "http://minio:9000")
+    monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
+    store = open_store(BaseServiceSettings(data_dir=tmp_path))
+    assert isinstance(store, S3ArtifactStore)
+    assert (store.bucket, store.prefix) == ("aligner-artifacts", "factory-1/")
+    assert store.client.meta.endpoint_url == "http://minio:9000"
+    assert store.object_key("ab" * 32) == f"factory-1/ab/ab/{'ab' * 32}"
+
+
+@pytest.mark.parametrize(
+    "url",
+    ["s3://", "s3://Bad_Bucket/x", "https://bucket/x", "s3://bucket/x?versionId=1", "bucket"],
+)
+def test_an_unusable_artifact_store_url_is_refused_naming_the_variable(url: str) -> None:
+    with pytest.raises(
+        ValidationError, match=r"ALIGNER_ARTIFACT_STORE: .* is not s3://BUCKET|no query"
+    ):
+        BaseServiceSettings(artifact_store=url)
