@@ -324,3 +324,4 @@ class Readiness(BaseModel):
     status: Literal["ready"]
     database: Literal["ok"]
     broker: Literal["ok"]
+    artifact_store: Literal["ok"]

@@ -98,6 +98,10 @@ class ArtifactStore(Protocol):
 
     def exists(self, key: str) -> bool: ...
 
+    def check(self) -> None:
+        """Raise OSError (or the client's error) when the store cannot be used (readiness)."""
+        ...
+
     def local_path(self, key: str) -> Path:
         """A local file holding the bytes (the engine reads files)."""
         ...
@@ -225,6 +229,11 @@ class LocalArtifactStore:
             return self._path(key).is_file()
         except ArtifactNotFoundError:
             return False
+
+    def check(self) -> None:
+        self.root.mkdir(parents=True, exist_ok=True)
+        if not os.access(self.root, os.W_OK):
+            raise PermissionError(f"{self.root} is not writable")
 
     def local_path(self, key: str) -> Path:
         path = self._path(key)
@@ -451,6 +460,9 @@ class S3ArtifactStore:
                 return False
             raise
         return True
+
+    def check(self) -> None:
+        self.client.head_bucket(Bucket=self.bucket)
 
     def local_path(self, key: str) -> Path:
         path = self.cache_dir / blob_relpath(key)

@@ -1,4 +1,5 @@
-"""Health checks (no auth): /healthz = process up, /readyz = database and broker reachable."""
+"""Health checks (no auth): /healthz = process up, /readyz = database, broker and artifact
+store reachable."""
 
 from __future__ import annotations
 
@@ -35,4 +36,10 @@ def readyz(ctx: Annotated[ApiContext, Depends(get_context)]) -> Readiness:
         raise ProblemError(
             503, "broker-unavailable", f"broker unreachable ({type(exc).__name__})"
         ) from exc
-    return Readiness(status="ready", database="ok", broker="ok")
+    try:
+        ctx.store.check()
+    except Exception as exc:
+        raise ProblemError(
+            503, "artifact-store-unavailable", f"artifact store unusable ({type(exc).__name__})"
+        ) from exc
+    return Readiness(status="ready", database="ok", broker="ok", artifact_store="ok")

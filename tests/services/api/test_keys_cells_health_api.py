@@ -72,7 +72,7 @@ def test_health_and_readiness(api: Api) -> None:
     assert api.client.get("/healthz").json() == {"status": "ok"}
     ready = api.client.get("/readyz")
     assert ready.status_code == 200 and ready.json() == {
-        "status": "ready", "database": "ok", "broker": "ok"
+        "status": "ready", "database": "ok", "broker": "ok", "artifact_store": "ok"
     }  # fmt: skip
 
 

@@ -1,0 +1,104 @@
+"""The API on an S3 artifact store (a real S3 API server on loopback): submissions stream into
+the bucket under their hashes, artifacts are served from it, a refused upload leaves no object
+and no job, and readiness fails while the bucket cannot be used."""
+
+from __future__ import annotations
+
+import hashlib
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from services.common.storage import s3_client
+from tests.services.api.conftest import Api, make_api
+from tests.services.api.test_jobs_api import FIELDS, assert_problem, job_count
+from tests.services.common.conftest import empty_tables, migrated_postgres  # noqa: F401
+
+
+@pytest.fixture
+def bucket(s3_endpoint: str) -> str:
+    name = f"aligner-api-{uuid.uuid4().hex[:8]}"
+    s3_client(s3_endpoint).create_bucket(Bucket=name)
+    return name
+
+
+@pytest.fixture
+def s3_api(
+    migrated_postgres: str,  # noqa: F811
+    broker_url: str,
+    tmp_path: Path,
+    s3_endpoint: str,
+    bucket: str,
+) -> Iterator[Api]:
+    empty_tables(migrated_postgres)
+    yield from make_api(
+        migrated_postgres,
+        broker_url,
+        tmp_path / "data",
+        max_upload_bytes=8_000_000,
+        artifact_store=f"s3://{bucket}/factory-1",
+        s3_endpoint_url=s3_endpoint,
+    )
+
+
+def objects(endpoint: str, bucket: str) -> list[str]:
+    listed = s3_client(endpoint).list_objects_v2(Bucket=bucket)
+    return sorted(o["Key"] for o in listed.get("Contents", []))
+
+
+def test_submissions_land_in_the_bucket_and_are_served_from_it(
+    s3_api: Api, s3_endpoint: str, bucket: str
+) -> None:
+    model = b"ply\n" + bytes(range(256)) * 24_000  # ~6 MB: a multipart upload of 2 parts
+    curve = b"1.0,2.0,3.0\n4.0,5.0,6.0\n"
+    response = s3_api.client.post(
+        "/api/v1/jobs",
+        data=FIELDS,
+        files={"model": ("m.ply", model, "application/octet-stream"), "curve": ("c.csv", curve)},
+        headers=s3_api.mes,
+    )
+    assert response.status_code == 202, response.text
+    job = response.json()
+    keys = {hashlib.sha256(b).hexdigest() for b in (model, curve)}
+    assert objects(s3_endpoint, bucket) == sorted(f"factory-1/{k[:2]}/{k[2:4]}/{k}" for k in keys)
+    assert s3_client(s3_endpoint).list_multipart_uploads(Bucket=bucket).get("Uploads", []) == []
+    got = s3_api.client.get(
+        f"/api/v1/jobs/{job['id']}/artifacts/input_model.ply", headers=s3_api.mes
+    )
+    assert got.status_code == 200 and got.content == model
+    assert got.headers["content-length"] == str(len(model))
+    assert s3_api.client.get("/readyz").json()["artifact_store"] == "ok"
+
+
+def test_an_oversize_upload_leaves_no_object_and_no_job(
+    s3_api: Api, s3_endpoint: str, bucket: str
+) -> None:
+    too_big = b"ply\n" + b"x" * 8_000_001
+    response = s3_api.client.post(
+        "/api/v1/jobs",
+        data=FIELDS,
+        files={"model": ("m.ply", too_big), "curve": ("c.csv", b"1,2,3\n")},
+        headers=s3_api.mes,
+    )
+    assert_problem(response, 413, "limit")
+    assert job_count(s3_api) == 0
+    assert objects(s3_endpoint, bucket) == []
+    assert s3_client(s3_endpoint).list_multipart_uploads(Bucket=bucket).get("Uploads", []) == []
+
+
+def test_readiness_is_503_while_the_bucket_cannot_be_used(
+    migrated_postgres: str,  # noqa: F811
+    broker_url: str,
+    tmp_path: Path,
+    s3_endpoint: str,
+) -> None:
+    for api in make_api(
+        migrated_postgres,
+        broker_url,
+        tmp_path / "data",
+        artifact_store="s3://no-such-bucket-here/x",
+        s3_endpoint_url=s3_endpoint,
+    ):
+        assert_problem(api.client.get("/readyz"), 503, "artifact store unusable")
