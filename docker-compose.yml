@@ -1,17 +1,25 @@
-# Production-like deployment of the job service: PostgreSQL, Redis, a one-shot migration, the
-# API, compute workers (scale with `docker compose up --scale worker=4`), the robot gateway, and
-# a mocked ABB controller in the `dev` profile. Every setting is an ALIGNER_* variable of the
-# settings classes (services/common/settings.py and one subclass per service).
+# Production-like deployment of the job service: PostgreSQL, Redis, MinIO (the S3-compatible
+# artifact store every host shares), a one-shot migration and bucket creation, the API, compute
+# workers (scale with `docker compose up --scale worker=4`, or run them on other hosts: they
+# share only PostgreSQL, Redis and the bucket), the robot gateway, and a mocked ABB controller
+# in the `dev` profile. Every setting is an ALIGNER_* variable of the settings classes
+# (services/common/settings.py and one subclass per service); the S3 credentials are the
+# standard AWS variables. docs/deployment.md: sizing and adding a host.
 #
-#   POSTGRES_PASSWORD=... ALIGNER_WEBHOOK_SECRET=... ALIGNER_SESSION_SECRET=... docker compose up -d
+#   POSTGRES_PASSWORD=... S3_ACCESS_KEY=... S3_SECRET_KEY=... ALIGNER_WEBHOOK_SECRET=... \
+#     ALIGNER_SESSION_SECRET=... docker compose up -d
 #   docker compose run --rm api aligner keys create --role admin --name ops
 
 x-aligner-env: &aligner-env
   ALIGNER_MODE: production
   ALIGNER_DATABASE_URL: postgresql+psycopg://aligner:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/aligner
   ALIGNER_BROKER_URL: redis://redis:6379/0
-  ALIGNER_DATA_DIR: /data
-  ALIGNER_ARTIFACT_DIR: /data/artifacts
+  ALIGNER_DATA_DIR: /data   # per container: the S3 store's download cache
+  ALIGNER_ARTIFACT_STORE: s3://aligner-artifacts/jobs
+  ALIGNER_S3_ENDPOINT_URL: http://minio:9000
+  ALIGNER_S3_REGION: us-east-1
+  AWS_ACCESS_KEY_ID: ${S3_ACCESS_KEY:?set S3_ACCESS_KEY}
+  AWS_SECRET_ACCESS_KEY: ${S3_SECRET_KEY:?set S3_SECRET_KEY}
   ALIGNER_WEBHOOK_SECRET: ${ALIGNER_WEBHOOK_SECRET:?set ALIGNER_WEBHOOK_SECRET}
 
 x-aligner-image: &aligner-image
@@ -19,8 +27,14 @@ x-aligner-image: &aligner-image
   build:
     context: .
     dockerfile: Dockerfile
-  volumes:
-    - artifacts:/data   # the content-addressed artifact store, shared by api/worker/gateway
+
+x-needs-store: &needs-store
+  migrate:
+    condition: service_completed_successfully
+  redis:
+    condition: service_healthy
+  create_bucket:
+    condition: service_completed_successfully
 
 services:
   postgres:
@@ -49,6 +63,41 @@ services:
       retries: 20
     restart: unless-stopped
 
+  minio:
+    image: minio/minio:RELEASE.2025-09-07T16-13-09Z
+    command: ["server", "/data", "--console-address", ":9001"]
+    environment:
+      MINIO_ROOT_USER: ${S3_ACCESS_KEY:?set S3_ACCESS_KEY}
+      MINIO_ROOT_PASSWORD: ${S3_SECRET_KEY:?set S3_SECRET_KEY}
+    volumes:
+      - objects:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 5s
+      timeout: 5s
+      retries: 20
+    restart: unless-stopped
+
+  create_bucket:
+    image: minio/mc:RELEASE.2025-08-13T08-35-41Z
+    depends_on:
+      minio:
+        condition: service_healthy
+    environment:
+      S3_ACCESS_KEY: ${S3_ACCESS_KEY:?set S3_ACCESS_KEY}
+      S3_SECRET_KEY: ${S3_SECRET_KEY:?set S3_SECRET_KEY}
+    # Idempotent; the staging prefix of multipart uploads is cleaned after a day whatever a
+    # crashed process left there.
+    entrypoint:
+      - /bin/sh
+      - -c
+      - >-
+        mc alias set store http://minio:9000 "$$S3_ACCESS_KEY" "$$S3_SECRET_KEY" &&
+        mc mb --ignore-existing store/aligner-artifacts &&
+        (mc ilm rule add --prefix jobs/.incoming/ --expire-days 1 store/aligner-artifacts ||
+        echo "warning: no lifecycle rule on jobs/.incoming/ (clean it by hand)")
+    restart: "no"
+
   migrate:
     <<: *aligner-image
     command: ["aligner", "migrate"]
@@ -73,11 +122,7 @@ services:
       ALIGNER_SESSION_SECRET: ${ALIGNER_SESSION_SECRET:?set ALIGNER_SESSION_SECRET}
     ports:
       - "8000:8000"
-    depends_on:
-      migrate:
-        condition: service_completed_successfully
-      redis:
-        condition: service_healthy
+    depends_on: *needs-store
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
       interval: 10s
@@ -97,11 +142,7 @@ services:
       ALIGNER_CPU_NICE: "10"   # registrations yield the CPU to the API and the uploads
       ALIGNER_TASK_SOFT_TIME_LIMIT_S: "600"
       ALIGNER_TASK_HARD_TIME_LIMIT_S: "660"
-    depends_on:
-      migrate:
-        condition: service_completed_successfully
-      redis:
-        condition: service_healthy
+    depends_on: *needs-store
     healthcheck:
       test: ["CMD-SHELL", "celery -A services.worker.main inspect ping -d celery@$$HOSTNAME --timeout 5 || exit 1"]
       interval: 30s
@@ -116,11 +157,7 @@ services:
     environment:
       <<: *aligner-env
       ALIGNER_CONCURRENCY: "4"
-    depends_on:
-      migrate:
-        condition: service_completed_successfully
-      redis:
-        condition: service_healthy
+    depends_on: *needs-store
     healthcheck:
       test: ["CMD-SHELL", "celery -A services.robot_gateway.main inspect ping --timeout 5 || exit 1"]
       interval: 30s
@@ -138,4 +175,4 @@ services:
 
 volumes:
   pgdata:
-  artifacts:
+  objects:   # MinIO's disks: the artifact store

@@ -29,7 +29,8 @@ SETTINGS = {
 
 def test_the_services_of_the_design_are_there() -> None:
     assert set(SERVICES) == {
-        "postgres", "redis", "migrate", "api", "worker", "robot_gateway", "mock_controller"
+        "postgres", "redis", "minio", "create_bucket", "migrate", "api", "worker",
+        "robot_gateway", "mock_controller",
     }  # fmt: skip
     assert SERVICES["mock_controller"]["profiles"] == ["dev"]
 
@@ -63,18 +64,39 @@ def test_commands_match_the_entry_points() -> None:
 
 
 def test_health_checks_and_start_order() -> None:
-    for name in ("postgres", "redis", "api", "worker", "robot_gateway"):
+    for name in ("postgres", "redis", "minio", "api", "worker", "robot_gateway"):
         assert SERVICES[name]["healthcheck"]["test"], name
     assert "/readyz" in " ".join(SERVICES["api"]["healthcheck"]["test"])
     for name in ("api", "worker", "robot_gateway"):
         depends = SERVICES[name]["depends_on"]
         assert depends["migrate"]["condition"] == "service_completed_successfully"
         assert depends["redis"]["condition"] == "service_healthy"
+        assert depends["create_bucket"]["condition"] == "service_completed_successfully"
     assert SERVICES["migrate"]["depends_on"]["postgres"]["condition"] == "service_healthy"
+    assert SERVICES["create_bucket"]["depends_on"]["minio"]["condition"] == "service_healthy"
+    assert SERVICES["create_bucket"]["restart"] == "no"
 
 
-def test_the_artifact_store_is_shared() -> None:
+def test_every_host_shares_the_s3_store_and_nothing_else() -> None:
+    """API, workers and gateway share the bucket (and PostgreSQL and Redis), no volume: a worker
+    on another host sees the same artifacts."""
+    bucket_script = " ".join(SERVICES["create_bucket"]["entrypoint"])
     for name in ("api", "worker", "robot_gateway"):
-        assert "artifacts:/data" in SERVICES[name]["volumes"]
-        assert SERVICES[name]["environment"]["ALIGNER_ARTIFACT_DIR"] == "/data/artifacts"
+        env = SERVICES[name]["environment"]
+        settings = SETTINGS[name](
+            **{k.removeprefix("ALIGNER_").lower(): v for k, v in env.items()
+               if k in ("ALIGNER_ARTIFACT_STORE", "ALIGNER_S3_ENDPOINT_URL")},
+            webhook_secret="x",
+        )  # fmt: skip
+        assert settings.artifact_store == "s3://aligner-artifacts/jobs"
+        assert env["ALIGNER_S3_ENDPOINT_URL"] == "http://minio:9000"
+        assert "volumes" not in SERVICES[name], name
+        # credentials from the deployment's environment, never a default in the file
+        assert env["AWS_ACCESS_KEY_ID"].startswith("${S3_ACCESS_KEY:?")
+        assert env["AWS_SECRET_ACCESS_KEY"].startswith("${S3_SECRET_KEY:?")
+    assert "mb --ignore-existing store/aligner-artifacts" in bucket_script
+    assert SERVICES["minio"]["environment"]["MINIO_ROOT_PASSWORD"].startswith("${S3_SECRET_KEY:?")
+    assert "objects:/data" in SERVICES["minio"]["volumes"]
+    for name in ("minio", "create_bucket"):
+        assert ":RELEASE." in SERVICES[name]["image"], f"{name}: pin the image"
     assert (REPO_ROOT / "Dockerfile").exists()
