@@ -121,6 +121,8 @@ class BaseServiceSettings(BaseSettings):
         return self.broker.startswith("sqla+")
 
     def ensure_dirs(self) -> None:
-        """Create data_dir and artifact_dir (embedded SQLite files live there)."""
+        """Create data_dir (embedded SQLite files live there) and the local artifact_dir
+        unless the artifacts live in S3."""
         self.data_dir.mkdir(parents=True, exist_ok=True)
-        self.artifacts_path.mkdir(parents=True, exist_ok=True)
+        if self.artifact_store is None:
+            self.artifacts_path.mkdir(parents=True, exist_ok=True)

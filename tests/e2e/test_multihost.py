@@ -1,0 +1,241 @@
+"""A rehearsal of the multi-host layout: the API, two compute workers and the robot gateway as
+separate processes, each with its own data directory, sharing only PostgreSQL, Redis and an
+S3 API server (moto's, on loopback, spoken to over HTTP by the production client). 50 jobs are
+submitted over HTTP; one worker is killed with SIGKILL while it holds a job. Every job ends
+once, the killed worker's job completes on the other, artifacts come from the bucket, and
+every module reaches the mocked controller through the gateway."""
+
+from __future__ import annotations
+
+import contextlib
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+import redis
+from sqlalchemy import func, select
+
+from services.common import keys
+from services.common.db import make_engine, make_session_factory
+from services.common.models import JobEvent, RegistrationRecord, ToolpathRecord, Upload
+from services.common.storage import s3_client
+from tests.conftest import REPO_ROOT, S3_TEST_ENV, scan_paths
+from tests.services.common.conftest import empty_tables, migrated_postgres  # noqa: F401
+from tests.services.common.helpers import (
+    WorkerProcess,
+    free_port,
+    service_env,
+    wait_for,
+    write_case,
+)
+from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, Rig, start_rig
+
+REDIS_DB = 14
+N_JOBS = 50
+ACTIVE = ("registering", "planning")
+ENDED = ("done", "failed", "cancelled")
+
+
+@pytest.fixture
+def broker(redis_url: str) -> Iterator[str]:
+    url = redis_url.rsplit("/", 1)[0] + f"/{REDIS_DB}"
+    client = redis.Redis.from_url(url)
+    client.flushdb()
+    yield url
+    client.flushdb()
+    client.close()
+
+
+@pytest.fixture
+def controller(tmp_path: Path) -> Iterator[Rig]:
+    rig = start_rig("ftp", tmp_path / "controller")
+    yield rig
+    rig.server.stop()  # type: ignore[attr-defined]
+
+
+class Process:
+    """A service process of its own (its own data directory and log)."""
+
+    def __init__(self, name: str, cmd: list[str], env: dict[str, str], log: Path) -> None:
+        self.name, self.log_path = name, log
+        with log.open("ab") as out:
+            self.proc = subprocess.Popen(
+                cmd, cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT
+            )
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+    def log(self) -> str:
+        return f"--- {self.name}\n" + self.log_path.read_text(errors="replace")[-3000:]
+
+
+def test_api_two_workers_and_the_gateway_on_separate_hosts_share_only_db_broker_and_s3(
+    migrated_postgres: str,  # noqa: F811
+    broker: str,
+    s3_endpoint: str,
+    controller: Rig,
+    dental_dir: Path,
+    tmp_path: Path,
+) -> None:
+    empty_tables(migrated_postgres)
+    bucket = f"aligner-hosts-{uuid.uuid4().hex[:8]}"
+    s3 = s3_client(s3_endpoint)
+    s3.create_bucket(Bucket=bucket)
+
+    def host_env(name: str, **extra: str) -> dict[str, str]:
+        data_dir = tmp_path / name
+        data_dir.mkdir()
+        return service_env(
+            ALIGNER_DATABASE_URL=migrated_postgres,
+            ALIGNER_BROKER_URL=broker,
+            ALIGNER_DATA_DIR=str(data_dir),
+            ALIGNER_ARTIFACT_STORE=f"s3://{bucket}/factory",
+            ALIGNER_S3_ENDPOINT_URL=s3_endpoint,
+            # a dead worker's stage is taken over after its lease; short for the rehearsal
+            ALIGNER_JOB_LEASE_S="6",
+            ALIGNER_SWEEP_INTERVAL_S="1",
+            ALIGNER_UPLOAD_BACKOFF_BASE_S="0.2",
+            E2E_ROBOT_USER=USERNAME,
+            E2E_ROBOT_PASSWORD=PASSWORD,
+            **S3_TEST_ENV,
+            **extra,
+        )
+
+    engine = make_engine(migrated_postgres)
+    sessions = make_session_factory(engine)
+    with sessions() as session:
+        _, admin_key = keys.create_key(session, name="admin", role="admin")
+        _, op_key = keys.create_key(session, name="op", role="operator")
+        _, mes_key = keys.create_key(session, name="mes", role="mes")
+    admin = {"Authorization": f"Bearer {admin_key}"}
+    operator = {"Authorization": f"Bearer {op_key}"}
+    mes = {"Authorization": f"Bearer {mes_key}"}
+    model_path, curve_path = write_case(scan_paths()[0], tmp_path / "case")
+    model, curve = model_path.read_bytes(), curve_path.read_bytes()
+
+    port = free_port()
+    started: list[Process] = []
+    workers: list[WorkerProcess] = []
+    try:
+        api = Process(
+            "api",
+            [sys.executable, "-m", "uvicorn", "--factory", "services.api.main:app_from_env",
+             "--host", "127.0.0.1", "--port", str(port)],
+            host_env("api-host", ALIGNER_RUN_SWEEPER="true"),
+            tmp_path / "api.log",
+        )  # fmt: skip
+        started.append(api)
+        for name in ("worker-a", "worker-b"):
+            worker = WorkerProcess(
+                host_env(name, ALIGNER_QUEUES="compute"), tmp_path / f"{name}.log"
+            )
+            worker.start()
+            workers.append(worker)
+        gateway = Process(
+            "gateway",
+            [sys.executable, "-m", "aligner_cli", "gateway", "--concurrency", "2"],
+            host_env("gateway-host"),
+            tmp_path / "gateway.log",
+        )
+        started.append(gateway)
+        wait_for(lambda: b"ready." in gateway.log_path.read_bytes(), 60, "gateway worker ready")
+        client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
+
+        def ready() -> bool:
+            with contextlib.suppress(httpx.TransportError):
+                return client.get("/readyz").status_code == 200
+            return False
+
+        wait_for(ready, 60, "API ready")
+        record = {
+            "name": "cell-1", "protocol": "ftp", "host": controller.endpoint.host,
+            "port": controller.endpoint.port, "remote_dir": controller.remote_dir,
+            "username_env": "E2E_ROBOT_USER", "password_env": "E2E_ROBOT_PASSWORD",
+        }  # fmt: skip
+        assert client.post("/api/v1/controllers", json=record, headers=admin).status_code == 201
+
+        job_ids = []
+        for k in range(N_JOBS):
+            response = client.post(
+                "/api/v1/jobs",
+                data={"order_id": f"MH-{k:03d}", "case_id": "CASE-MH", "arch": "upper",
+                      "stage": "1", "controller": "cell-1"},
+                files={"model": ("model.ply", model, "application/octet-stream"),
+                       "curve": ("curve.csv", curve, "text/csv")},
+                headers=mes,
+            )  # fmt: skip
+            assert response.status_code == 202, response.text
+            job_ids.append(response.json()["id"])
+
+        def states() -> dict[str, str]:
+            page = client.get("/api/v1/jobs", params={"limit": 200}, headers=operator).json()
+            return {j["id"]: j["state"] for j in page["items"]}
+
+        # Kill worker A while both workers hold a job: the one A held must finish on B.
+        wait_for(lambda: sum(s in ACTIVE for s in states().values()) >= 2, 120, "both busy")
+        workers[0].kill()
+        killed_at = time.monotonic()
+
+        deadline = time.monotonic() + 900
+        while time.monotonic() < deadline:
+            now = states()
+            for job_id, state in now.items():
+                if state == "needs_review":  # the operator looks and releases it
+                    client.post(f"/api/v1/jobs/{job_id}/approve", headers=operator)
+            if len(now) == N_JOBS and all(s in ENDED for s in now.values()):
+                break
+            time.sleep(1.0)
+        logs = "\n".join([p.log() for p in started] + [w.log() for w in workers[1:]])
+        assert sorted(now.values()) == ["done"] * N_JOBS, (now, logs)
+        assert time.monotonic() - killed_at < 900
+
+        with sessions() as session:
+            # each job once: one registration, one path, one successful upload
+            for model_cls in (RegistrationRecord, ToolpathRecord):
+                per_job = session.execute(
+                    select(model_cls.job_id, func.count()).group_by(model_cls.job_id)
+                ).all()
+                assert sorted(n for _, n in per_job) == [1] * N_JOBS, model_cls.__name__
+            ok_uploads = session.execute(
+                select(Upload.job_id, func.count())
+                .where(Upload.result == "ok")
+                .group_by(Upload.job_id)
+            ).all()
+            assert sorted(n for _, n in ok_uploads) == [1] * N_JOBS
+            taken_over = session.scalars(
+                select(JobEvent.job_id).where(JobEvent.reason.startswith("redelivered"))
+            ).all()
+        assert taken_over, "no job was taken over from the killed worker"
+
+        names_on_controller = {p.name for p in controller.home_subdir.glob("*.mod")}
+        objects = {o["Key"] for o in s3.list_objects_v2(Bucket=bucket, MaxKeys=1000)["Contents"]}
+        for job_id in job_ids:
+            job = client.get(f"/api/v1/jobs/{job_id}", headers=mes).json()
+            module = next(a for a in job["artifacts"] if a["name"].endswith(".mod"))
+            served = client.get(f"/api/v1/jobs/{job_id}/artifacts/{module['name']}", headers=mes)
+            assert served.status_code == 200
+            key = module["sha256"]
+            assert f"factory/{key[:2]}/{key[2:4]}/{key}" in objects  # it lives in the bucket
+            assert module["name"] in names_on_controller
+            assert (controller.home_subdir / module["name"]).read_bytes() == served.content
+        # No host kept artifacts of its own: the bucket is the one store.
+        for host in ("api-host", "worker-a", "worker-b", "gateway-host"):
+            assert not (tmp_path / host / "artifacts").exists(), host
+        assert s3.list_multipart_uploads(Bucket=bucket).get("Uploads", []) == []
+    finally:
+        for proc in started:
+            proc.stop()
+        for worker in workers:
+            worker.stop()
+        engine.dispose()
