@@ -1,0 +1,260 @@
+"""Scale-out capacity: jobs per minute with 1 and 2 worker processes, local store vs S3.
+
+For each store (the local directory; an S3 API server on loopback, moto's, spoken to over
+HTTP by the production client) and each worker count, a fresh stack on this machine: a fresh
+PostgreSQL database on the local server, a private Redis, the API under uvicorn and one Celery
+worker with W prefork processes (with S3 the API and the worker have data directories of their
+own, as on separate hosts). J jobs (meshes made from 4 real scans by the engine's case
+generator, no controller) are submitted at once; the figure is J / (last job done - first
+POST). The median compute time of one job (its registration + planning stages) is printed
+too: docs/deployment.md sizes a factory from these figures.
+
+    .venv/bin/python bench/scaleout.py [--jobs 24] [--workers 1,2]
+
+Target: the S3 store within 10 % of the local one at the same worker count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import secrets
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT))
+
+import httpx  # noqa: E402
+import psycopg  # noqa: E402
+from sqlalchemy import select  # noqa: E402
+from sqlalchemy.engine import make_url  # noqa: E402
+
+from services.common import keys  # noqa: E402
+from services.common.db import make_engine, make_session_factory  # noqa: E402
+from services.common.models import Job  # noqa: E402
+
+DENTAL = REPO_ROOT.parent / "shared" / "data" / "dental"
+SCANS = ("iosseg_001_upper", "iosseg_010_lower", "iosseg_042_lower", "iosseg_064_upper")
+PG = os.environ.get(
+    "ALIGNER_TEST_POSTGRES_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+)
+S3_ENV = {
+    "AWS_ACCESS_KEY_ID": "bench",
+    "AWS_SECRET_ACCESS_KEY": "bench-secret",
+    "AWS_DEFAULT_REGION": "us-east-1",
+}
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def wait_port(port: int, timeout: float) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
+            return
+        time.sleep(0.1)
+    raise SystemExit(f"nothing listens on port {port} after {timeout} s")
+
+
+class Stack:
+    """Processes started for one run, stopped together."""
+
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start(self, name: str, cmd: list[str], env: dict[str, str]) -> None:
+        with (self.tmp / f"{name}.log").open("ab") as out:
+            self.procs.append(subprocess.Popen(cmd, env=env, cwd=REPO_ROOT, stdout=out, stderr=out))
+
+    def stop(self) -> None:
+        for proc in reversed(self.procs):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs:
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        self.procs = []
+
+
+@contextlib.contextmanager
+def fresh_database() -> Iterator[str]:
+    url = make_url(PG)
+    admin = url.set(drivername="postgresql").render_as_string(hide_password=False)
+    name = "aligner_scale_" + secrets.token_hex(4)
+    with psycopg.connect(admin, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    try:
+        yield url.set(database=name).render_as_string(hide_password=False)
+    finally:
+        with psycopg.connect(admin, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+def make_cases(out: Path) -> list[tuple[bytes, bytes]]:
+    from aligner_engine import cases, io
+
+    made = []
+    for scan in SCANS:
+        mesh, labels = cases.load_scan(DENTAL / f"{scan}.ply")
+        case = cases.make_case(mesh, labels, cases.CaseSpec(seed=7), name=scan)
+        model, curve = out / f"{scan}.ply", out / f"{scan}.csv"
+        io.write_mesh_ply(model, case.mesh.points, case.mesh.triangles, case.mesh.normals)
+        io.write_curve_csv(curve, case.curve)
+        made.append((model.read_bytes(), curve.read_bytes()))
+    return made
+
+
+def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes]],
+        s3_endpoint: str | None, tmp: Path) -> dict[str, float]:  # fmt: skip
+    stack = Stack(tmp)
+    base_env = {k: v for k, v in os.environ.items() if not k.startswith("ALIGNER_")}
+    with fresh_database() as db_url:
+        redis_port = free_port()
+        redis_cmd = ["redis-server", "--port", str(redis_port), "--bind", "127.0.0.1",
+                     "--save", "", "--appendonly", "no", "--dir", str(tmp)]  # fmt: skip
+        stack.start("redis", redis_cmd, base_env)
+        wait_port(redis_port, 10)
+        env = {
+            **base_env,
+            "ALIGNER_DATABASE_URL": db_url,
+            "ALIGNER_BROKER_URL": f"redis://127.0.0.1:{redis_port}/0",
+            "ALIGNER_DATA_DIR": str(tmp / "shared-host"),
+            "ALIGNER_REQUEUE_AFTER_S": "3600",
+            "PYTHONPATH": str(REPO_ROOT),
+        }
+        api_env, worker_env = dict(env), dict(env)
+        if store == "s3":
+            from services.common.storage import s3_client
+
+            assert s3_endpoint is not None
+            bucket = f"scale-{uuid.uuid4().hex[:8]}"
+            s3_client(s3_endpoint).create_bucket(Bucket=bucket)
+            s3 = {"ALIGNER_ARTIFACT_STORE": f"s3://{bucket}/jobs",
+                  "ALIGNER_S3_ENDPOINT_URL": s3_endpoint, **S3_ENV}  # fmt: skip
+            api_env.update(s3, ALIGNER_DATA_DIR=str(tmp / "api-host"))
+            worker_env.update(s3, ALIGNER_DATA_DIR=str(tmp / "worker-host"))
+        subprocess.run([sys.executable, "-m", "aligner_cli", "migrate"], env=env, check=True,
+                       cwd=REPO_ROOT, capture_output=True)  # fmt: skip
+        engine = make_engine(db_url)
+        sessions = make_session_factory(engine)
+        with sessions() as session:
+            _, key = keys.create_key(session, name="bench", role="mes")
+        api_port = free_port()
+        stack.start("api", [sys.executable, "-m", "uvicorn", "--host", "127.0.0.1", "--port",
+                            str(api_port), "--log-level", "warning", "--factory",
+                            "services.api.main:app_from_env"], api_env)  # fmt: skip
+        try:
+            wait_port(api_port, 60)
+            stack.start("worker", [sys.executable, "-m", "celery", "-A", "services.worker.main",
+                                   "worker", "-Q", "compute", "-c", str(workers), "--pool",
+                                   "prefork", "--without-gossip", "--without-mingle",
+                                   "--loglevel", "WARNING"], worker_env)  # fmt: skip
+            time.sleep(3.0)  # the worker's start-up is not part of the throughput
+            with httpx.Client(base_url=f"http://127.0.0.1:{api_port}", timeout=60,
+                              headers={"Authorization": f"Bearer {key}"}) as http:  # fmt: skip
+                started = time.perf_counter()
+                for k in range(n_jobs):
+                    model, curve = payloads[k % len(payloads)]
+                    response = http.post(
+                        "/api/v1/jobs",
+                        data={"order_id": f"S-{k}", "case_id": "C", "arch": "upper", "stage": "1"},
+                        files={"model": ("model.ply", model), "curve": ("curve.csv", curve)},
+                    )
+                    if response.status_code != 202:
+                        raise SystemExit(f"submission refused: {response.text}")
+                deadline = time.monotonic() + 1800
+                while True:
+                    with sessions() as session:
+                        rows = session.execute(
+                            select(Job.state, Job.started_at, Job.finished_at)
+                        ).all()
+                    if all(r.state in ("done", "failed", "needs_review") for r in rows):
+                        break
+                    if time.monotonic() > deadline:
+                        raise SystemExit("jobs did not end in 30 min")
+                    time.sleep(0.2)
+                wall = time.perf_counter() - started
+            # compute time of one job: its registration and planning stages
+            job_s = [sum(float(v) for v in (r.timings_s or {}).values()) for r in rows]
+            ended_badly = sum(r.state == "failed" for r in rows)
+            if ended_badly:
+                raise SystemExit(f"{ended_badly} jobs failed; see {tmp}")
+        finally:
+            stack.stop()
+            engine.dispose()
+    return {"wall_s": wall, "jobs_per_min": n_jobs / wall * 60, "job_s": statistics.median(job_s)}
+
+
+@contextlib.contextmanager
+def s3_server(tmp: Path) -> Iterator[str]:
+    port = free_port()
+    server = Path(sys.executable).with_name("moto_server")
+    with (tmp / "moto.log").open("ab") as log:
+        proc = subprocess.Popen([str(server), "-H", "127.0.0.1", "-p", str(port)], stdout=log,
+                                stderr=log)  # fmt: skip
+    try:
+        wait_port(port, 30)
+        os.environ.update(S3_ENV)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--jobs", type=int, default=24)
+    parser.add_argument("--workers", default="1,2", help="worker process counts to run")
+    args = parser.parse_args()
+    counts = [int(w) for w in args.workers.split(",")]
+    tmp = Path(tempfile.mkdtemp(prefix="aligner-scaleout-"))
+    print(
+        f"load before: {os.getloadavg()[0]:.2f}; making cases from the real scans ...", flush=True
+    )
+    payloads = make_cases(tmp)
+    results: dict[tuple[str, int], dict[str, float]] = {}
+    with s3_server(tmp) as endpoint:
+        # Interleaved (local, s3) per worker count, so a change of machine load hits both.
+        for workers in counts:
+            for store in ("local", "s3"):
+                run_dir = tmp / f"{store}-{workers}"
+                run_dir.mkdir()
+                results[(store, workers)] = run(
+                    store, workers, args.jobs, payloads, endpoint, run_dir
+                )
+                r = results[(store, workers)]
+                print(
+                    f"  {store:5s} {workers} workers: {r['jobs_per_min']:.1f} jobs/min", flush=True
+                )
+    print(f"\n{args.jobs} jobs per run, load after: {os.getloadavg()[0]:.2f}\n")
+    print("| store | workers | wall s | jobs/min | median job compute s | S3 / local |")
+    print("|---|---|---|---|---|---|")
+    for workers in counts:
+        local = results[("local", workers)]
+        for store in ("local", "s3"):
+            r = results[(store, workers)]
+            ratio = f"{r['jobs_per_min'] / local['jobs_per_min']:.3f}" if store == "s3" else ""
+            print(f"| {store} | {workers} | {r['wall_s']:.1f} | {r['jobs_per_min']:.1f} |"
+                  f" {r['job_s']:.2f} | {ratio} |")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
