@@ -1,0 +1,83 @@
+"""Forward and inverse kinematics of the catalogue arms, and ABB's confdata.
+
+Both directions are py-opw-kinematics (the Rust OPW solver): ``Robot.batch_forward`` and
+``Robot.reach``, which returns all eight branches of every pose at once (the tool-rotation
+search asks for 36 rotations × every target of the thinned program, ~5,000 poses).
+
+Branch slots follow the library: ``s = 4·wrist_flip + 2·shoulder + elbow``. Joint angles are
+degrees, wrapped to [-180, 180]; J4/J6 turns beyond that are chosen by the redundancy search.
+Poses are flange (tool0) frames in the robot base frame, (n, 4, 4), mm.
+
+confdata (ABB RAPID reference, data type confdata; see ../shared/docs/abb_controller_interface.md
+§5): cf1, cf4, cf6 are the quadrants of J1, J4, J6 — the quarter revolution the angle lies in,
+floor(q / 90°), so 0..90° → 0, 90..180° → 1, -90..0° → -1, 360..450° → 4; cfx is the arm
+configuration 0..7 = 4·(wrist centre behind axis 1) + 2·(wrist centre behind the lower arm) +
+(J5 negative), the same encoding RoboDK's ABB post uses.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+from py_opw_kinematics import KinematicModel, Robot
+
+from aligner_engine.robot.catalogue import RobotModel
+
+N_BRANCHES = 8
+
+
+@lru_cache(maxsize=16)
+def library_robot(model: RobotModel) -> Robot:
+    """The py-opw-kinematics robot of a catalogue arm (degrees, mm)."""
+    p = model.opw
+    km = KinematicModel(
+        a1=p.a1, a2=p.a2, b=p.b, c1=p.c1, c2=p.c2, c3=p.c3, c4=p.c4, offsets=p.offsets_deg
+    )
+    return Robot(km, degrees=True)
+
+
+def forward(model: RobotModel, joints_deg: np.ndarray) -> np.ndarray:
+    """Flange poses (n, 4, 4) in the base frame of joints (n, 6) in degrees."""
+    q = np.ascontiguousarray(np.asarray(joints_deg, dtype=np.float64).reshape(-1, 6))
+    return np.asarray(library_robot(model).batch_forward(q).as_matrix()).reshape(-1, 4, 4)
+
+
+def wrap_deg(angles: np.ndarray) -> np.ndarray:
+    """Angles wrapped to [-180, 180] (the nearest value modulo a turn)."""
+    return np.asarray(angles - 360.0 * np.round(angles / 360.0))
+
+
+def inverse_all(model: RobotModel, T_base_flange: np.ndarray) -> np.ndarray:
+    """All eight OPW branches of flange poses (n, 4, 4) -> joints (n, 8, 6) degrees.
+
+    py-opw-kinematics ``Robot.reach``: every branch that exists in a stable slot, no continuity
+    selection and no limit filtering (the redundancy search applies the limits with their
+    margins and the multi-turn ranges itself). A branch that does not exist for a pose (wrist
+    centre out of reach) is NaN.
+    """
+    from scipy.spatial.transform import RigidTransform
+
+    T = np.asarray(T_base_flange, dtype=np.float64).reshape(-1, 4, 4)
+    reach = library_robot(model).reach(RigidTransform.from_matrix(T))
+    J = wrap_deg(np.asarray(reach.joints, dtype=np.float64).reshape(-1, N_BRANCHES, 6))
+    J[np.isnan(J).any(axis=-1)] = np.nan
+    return J
+
+
+def confdata(model: RobotModel, joints_deg: np.ndarray) -> np.ndarray:
+    """ABB confdata (n, 4) int [cf1, cf4, cf6, cfx] of joints (n, 6) degrees (unwrapped)."""
+    q = np.asarray(joints_deg, dtype=np.float64).reshape(-1, 6)
+    p = model.opw
+    raw = np.deg2rad(q - np.asarray(p.offsets_deg))
+    th2, th3 = raw[:, 1], raw[:, 2]
+    # Arm plane after J1: x forward, z up; J2 at (a1, c1); lower arm u, wrist centre w from J2.
+    u = np.stack([np.sin(th2), np.cos(th2)], axis=1)
+    psi3, kk = np.arctan2(p.a2, p.c3), np.hypot(p.a2, p.c3)
+    w = p.c2 * u + kk * np.stack([np.sin(th2 + th3 + psi3), np.cos(th2 + th3 + psi3)], axis=1)
+    behind_axis1 = (p.a1 + w[:, 0]) < 0.0
+    behind_lower_arm = (u[:, 1] * w[:, 0] - u[:, 0] * w[:, 1]) < 0.0
+    flip = q[:, 4] < 0.0
+    cfx = 4 * behind_axis1.astype(int) + 2 * behind_lower_arm.astype(int) + flip.astype(int)
+    quad = np.floor(q[:, [0, 3, 5]] / 90.0 + 1e-9).astype(int)
+    return np.column_stack([quad, cfx])
