@@ -48,6 +48,12 @@ class BaseServiceSettings(BaseSettings):
     database_url: str | None = None
     broker_url: str | None = None
     artifact_dir: Path | None = None
+    # Where artifacts live when several hosts share them: ``s3://bucket/prefix`` (an
+    # S3-compatible server; credentials from the standard AWS variables or a profile, never
+    # here). None: the local ``artifact_dir``.
+    artifact_store: str | None = None
+    s3_endpoint_url: str | None = None  # MinIO / Ceph / another S3-compatible server
+    s3_region: str | None = None
 
     # Signing key for webhook bodies (HMAC-SHA256). No default in production.
     webhook_secret: SecretStr | None = None
@@ -82,6 +88,13 @@ class BaseServiceSettings(BaseSettings):
             self.broker_url = f"sqla+sqlite:///{data_dir / 'broker.db'}"
         if self.artifact_dir is None:
             self.artifact_dir = data_dir / "artifacts"
+        if self.artifact_store is not None:
+            from services.common.storage import parse_store_url
+
+            try:
+                parse_store_url(self.artifact_store)
+            except ValueError as exc:
+                raise SettingsError(f"ALIGNER_ARTIFACT_STORE: {exc}") from None
         self.webhook_secret = secret_or_dev_default(
             self.webhook_secret,
             mode=self.mode,
@@ -112,6 +125,8 @@ class BaseServiceSettings(BaseSettings):
         return self.broker.startswith("sqla+")
 
     def ensure_dirs(self) -> None:
-        """Create data_dir and artifact_dir (embedded SQLite files live there)."""
+        """Create data_dir (embedded SQLite files live there) and the local artifact_dir
+        unless the artifacts live in S3."""
         self.data_dir.mkdir(parents=True, exist_ok=True)
-        self.artifacts_path.mkdir(parents=True, exist_ok=True)
+        if self.artifact_store is None:
+            self.artifacts_path.mkdir(parents=True, exist_ok=True)

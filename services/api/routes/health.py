@@ -1,5 +1,6 @@
-"""Health checks (no auth): /healthz = process up; /readyz = database and broker reachable and
-a worker consuming each queue (compute, upload), else 503 naming what is missing."""
+"""Health checks (no auth): /healthz = process up; /readyz = database and broker reachable,
+the artifact store usable and a worker consuming each queue (compute, upload), else 503 naming
+what is missing."""
 
 from __future__ import annotations
 
@@ -38,6 +39,12 @@ def readyz(ctx: Annotated[ApiContext, Depends(get_context)]) -> Readiness:
         raise ProblemError(
             503, "broker-unavailable", f"broker unreachable ({type(exc).__name__})"
         ) from exc
+    try:
+        ctx.store.check()
+    except Exception as exc:
+        raise ProblemError(
+            503, "artifact-store-unavailable", f"artifact store unusable ({type(exc).__name__})"
+        ) from exc
     with ctx.sessions() as session:
         consumed = heartbeats.consumed_queues(session, max_age_s=ctx.settings.heartbeat_max_age_s)
     missing = [queue for queue in QUEUES if queue not in consumed]
@@ -47,4 +54,4 @@ def readyz(ctx: Annotated[ApiContext, Depends(get_context)]) -> Readiness:
             "no-worker",
             f"no worker consumes the {' and '.join(missing)} queue" + "s" * (len(missing) > 1),
         )
-    return Readiness(status="ready", database="ok", broker="ok")
+    return Readiness(status="ready", database="ok", broker="ok", artifact_store="ok")

@@ -78,7 +78,7 @@ def test_health_and_readiness_follow_the_workers_heartbeats(api: Api) -> None:
     workers_beat(api.settings.db_url, ("gateway@t", ["upload"]))
     ready = api.client.get("/readyz")
     assert ready.status_code == 200 and ready.json() == {
-        "status": "ready", "database": "ok", "broker": "ok"
+        "status": "ready", "database": "ok", "broker": "ok", "artifact_store": "ok"
     }  # fmt: skip
     with make_session_factory(make_engine(api.settings.db_url))() as session:
         heartbeats.forget(session, "compute@t")  # the compute worker stopped
