@@ -1,10 +1,11 @@
 """The model surface: closest point, normal, distance (and face id on a mesh) of query points.
 
-A mesh is answered exactly (Open3D ``RaycastingScene``: closest point on the triangles, the
-face's normal and id, barycentric coordinates for interpolating vertex values). A point cloud
-with normals is answered by the tangent plane of its nearest sample, or by a local surface
-fitted to its k nearest samples (see :meth:`Surface.match`). Also the voxel grid that thins
-point sets (:func:`voxel_downsample`, :func:`voxel_first_points`).
+A mesh is answered exactly, in float64 (libigl's AABB tree: closest point on the triangles,
+the face's normal and id, barycentric coordinates for interpolating vertex values; Open3D's
+``RaycastingScene`` did this before, but importing any part of Open3D costs about 0.9 s).
+A point cloud with normals is answered by the tangent plane of its nearest sample, or by a
+local surface fitted to its k nearest samples (see :meth:`Surface.match`). Also the voxel grid
+that thins point sets (:func:`voxel_downsample`, :func:`voxel_first_points`).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ INVERSE_DISTANCE_SOFTENING_MM = 0.05
 class SurfaceMatch:
     """Closest surface point of each query: closest, normals : (n, 3); distances : (n,).
 
-    On a mesh also face_ids : (n,) int64 (row of the triangles) and uvs : (n, 2) float32, the
+    On a mesh also face_ids : (n,) int64 (row of the triangles) and uvs : (n, 2) float64, the
     barycentric coordinates of the closest point on that face (for :meth:`Surface.interpolate`);
     None on a cloud.
     """
@@ -65,22 +66,18 @@ class Surface:
         self.neighbours = neighbours
         self.fit = fit
         self.weights = weights
-        # Open3D works in float32: centre the coordinates so they keep ~1e-5 mm resolution.
-        self._centre = points.mean(axis=0)
         if triangles is not None:
-            import open3d as o3d  # only meshes need it; a cloud's registration starts faster
+            import igl  # only meshes need it
 
-            tri = np.asarray(triangles, dtype=np.int64)
+            tri = np.ascontiguousarray(triangles, dtype=np.int64)
             p = points[tri]
             n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
             length = np.linalg.norm(n, axis=1, keepdims=True)
             self._triangles = tri
+            self._vertices = np.ascontiguousarray(points, dtype=np.float64)
             self._face_normals = n / np.where(length > 0, length, 1.0)
-            self._scene = o3d.t.geometry.RaycastingScene()
-            self._scene.add_triangles(
-                o3d.core.Tensor.from_numpy((points - self._centre).astype(np.float32)),
-                o3d.core.Tensor.from_numpy(tri.astype(np.uint32)),
-            )
+            self._tree = igl.AABB()
+            self._tree.init(self._vertices, tri)
         else:
             if normals is None:
                 raise ValueError("a point-cloud surface needs normals")
@@ -92,7 +89,6 @@ class Surface:
         surface = object.__new__(cls)
         surface.is_mesh, surface.neighbours, surface.fit = False, 1, "normals"
         surface.weights = "gaussian"
-        surface._centre = target.points.mean(axis=0)
         surface._cloud = target
         return surface
 
@@ -117,19 +113,18 @@ class Surface:
     def match(self, query: np.ndarray) -> SurfaceMatch:
         """Closest surface points of query (n, 3) float64."""
         if self.is_mesh:
-            import open3d as o3d
-
-            local = np.ascontiguousarray(query - self._centre, dtype=np.float32)
-            answer = self._scene.compute_closest_points(o3d.core.Tensor.from_numpy(local))
-            closest = answer["points"].numpy().astype(np.float64) + self._centre
-            face_ids = answer["primitive_ids"].numpy().astype(np.int64)
-            distances = np.linalg.norm(query - closest, axis=1)
+            query = np.ascontiguousarray(query, dtype=np.float64)
+            _, face_ids, closest = self._tree.squared_distance(
+                self._vertices, self._triangles, query
+            )
+            face_ids = np.asarray(face_ids, dtype=np.int64).reshape(-1)
+            closest = np.asarray(closest, dtype=np.float64).reshape(-1, 3)
             return SurfaceMatch(
                 closest,
                 self._face_normals[face_ids],
-                distances,
+                np.linalg.norm(query - closest, axis=1),
                 face_ids,
-                answer["primitive_uvs"].numpy(),
+                _barycentric_uv(closest, self._vertices[self._triangles[face_ids]]),
             )
         if self.neighbours <= 1:
             euclid, indices = self._cloud.nearest(query)
@@ -170,6 +165,21 @@ class Surface:
         # Project onto the local plane, so point-to-plane steps see the plane's foot point.
         foot = query - ((query - closest) * normals).sum(axis=1, keepdims=True) * normals
         return SurfaceMatch(np.where((sideways < 0.5)[:, None], foot, closest), normals, distances)
+
+
+def _barycentric_uv(points: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """(u, v) (n, 2) of points (n, 3) on their triangles corners (n, 3, 3):
+    point = (1 - u - v) a + u b + v c."""
+    e1 = corners[:, 1] - corners[:, 0]
+    e2 = corners[:, 2] - corners[:, 0]
+    r = points - corners[:, 0]
+    d11, d12, d22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    r1, r2 = (r * e1).sum(1), (r * e2).sum(1)
+    det = d11 * d22 - d12 * d12
+    safe = np.where(det > 0, det, 1.0)  # a degenerate face: its first corner
+    u = np.where(det > 0, (d22 * r1 - d12 * r2) / safe, 0.0)
+    v = np.where(det > 0, (d11 * r2 - d12 * r1) / safe, 0.0)
+    return np.column_stack([u, v])
 
 
 def _quadric_foot(

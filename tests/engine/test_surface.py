@@ -73,7 +73,7 @@ def test_quadric_fit_follows_a_curved_surface() -> None:
 
 def test_mesh_match_names_the_face_and_interpolates_vertex_values() -> None:
     points, triangles = _plane_mesh()
-    # Far from the origin: centring keeps float32 Open3D exact to well under a micrometre.
+    # Far from the origin: float64 throughout keeps the answer exact to well under a micrometre.
     offset = np.array([1000.0, -2000.0, 500.0])
     surface = Surface(points + offset, None, triangles)
     query = np.array([[5.3, 4.1, 0.25], [0.2, 9.7, -1.0]]) + offset
