@@ -65,6 +65,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     from aligner_engine.io import read_curve, read_model, sha256_file, write_bytes, write_json
     from aligner_engine.pipeline import ProgramInfo, plan_and_post, registration_artifacts
     from aligner_engine.registration import register
+    from aligner_engine.toolpath.planner import path_surface
 
     try:
         cell = load_cell_profile(args.cell) if args.cell is not None else CellProfile()
@@ -90,11 +91,14 @@ def cmd_process(args: argparse.Namespace) -> int:
     out["job_id"] = job_id
     status, reasons = result.status, list(result.reasons)
     artifacts = []
+    surface = None
     if result.status == "failed":
         out["path"] = {"error": "registration failed: no program written"}
     else:
         try:
-            path = plan_and_post(model, result.registered_curve, cell, info, registration=result)
+            # One surface for the path and the z profile (each would build its own).
+            surface = path_surface(model)
+            path = plan_and_post(surface, result.registered_curve, cell, info, registration=result)
         except PathPlanningError as exc:
             print(f"aligner: path planning failed: {exc}", file=sys.stderr)
             out["path"] = {"error": str(exc), "uncleared_points": list(exc.points)}
@@ -115,8 +119,10 @@ def cmd_process(args: argparse.Namespace) -> int:
     out["job_status"] = status
     out["job_reasons"] = reasons
     code = EXIT_BY_STATUS[status]
-    if not artifacts:  # no path: still the registration's own outputs
-        artifacts = list(registration_artifacts(model, result))
+    # The registration's own outputs, with or without a path.
+    artifacts += registration_artifacts(
+        model, result, surface=None if surface is None else surface.surface
+    )
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         for artifact in artifacts:

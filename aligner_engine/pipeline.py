@@ -1,11 +1,11 @@
 """The job steps after registration, shared by the worker and ``aligner process``.
 
 - ``registration_artifacts(model, registration)``: the registered curve as CSV and the two
-  registration pictures.
+  registration pictures (the caller stores them once: plan_and_post does not repeat them).
 - ``plan_and_post(model, curve_on_model, cell, info, registration=None, config)``: tool path,
   RAPID module(s) (checked by our RAPID checker before they are returned), path CSV/JSON, the
   tool-frame picture; raises PathPlanningError when no safe path exists (never a silent
-  program) and refuses a failed registration.
+  program) and refuses a failed registration. Its ``timings_s`` say where the time went.
 
 Everything is returned as bytes (``Artifact``); writing files is the caller's business.
 Deterministic: the same inputs (including ``ProgramInfo``) give byte-identical artifacts.
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -79,6 +80,8 @@ class PathResult:
     status : the path stage's own verdict. ``needs_review`` (with ``reasons``, e.g.
     ``deviates_from_design``) means a module was built but an operator must look before it
     may reach a robot; a path that cannot be cut at all raises PathPlanningError instead.
+    timings_s : seconds per step: ``path`` (planning), ``post`` (RAPID modules and their
+    check), ``tables`` (path CSV/JSON), ``pictures`` (tool_frames.png).
     """
 
     toolpath: ToolPath
@@ -87,6 +90,7 @@ class PathResult:
     artifacts: tuple[Artifact, ...]
     status: PathStatus = "ok"
     reasons: tuple[str, ...] = ()
+    timings_s: Mapping[str, float] = field(default_factory=dict)
 
 
 def _ascii(text: str) -> str:
@@ -102,37 +106,51 @@ def curve_csv_bytes(points: np.ndarray) -> bytes:
     return buf.getvalue().encode("ascii")
 
 
+Z_PROFILE_POINTS = 256
+
+
 def z_profile(
     model: Model,
     registered_curve: np.ndarray,
     range_mm: float = 7.5,
     step_mm: float = 0.25,
+    surface: ModelSurface | None = None,
 ) -> tuple[LayerScore, ...]:
     """Surface distances of the registered curve shifted by dz along the model's PCA z axis.
 
     The robust method searches without z layers, so this is its Fig. 12: how sharply the
     chosen height is pinned (no ICP per layer; ``iterations`` is 0). registered_curve : (n, 3)
     float64 in the model frame; dz over -range_mm..+range_mm in step_mm steps (the paper's).
+    Scored on Z_PROFILE_POINTS points evenly spread along the curve (a picture's worth: the
+    mean and max of a layer move by a few percent at most), all layers in one query.
+    surface : the model's surface when the caller has built one already.
     """
     z_axis = pca_frame(model.points).axes[:, 2]
-    surface = ModelSurface(model.points, model.normals, model.triangles)
+    if surface is None:
+        surface = ModelSurface(model.points, model.normals, model.triangles)
+    curve = np.asarray(registered_curve, dtype=np.float64)
+    curve = curve[np.linspace(0, len(curve) - 1, min(len(curve), Z_PROFILE_POINTS)).astype(int)]
     offsets = np.linspace(-range_mm, range_mm, round(2 * range_mm / step_mm) + 1)
-    layers = []
-    for dz in offsets:
-        distances = surface.match(registered_curve + dz * z_axis).distances
-        layers.append(LayerScore(float(dz), float(distances.mean()), float(distances.max()), 0))
-    return tuple(layers)
+    shifted = (curve[None, :, :] + offsets[:, None, None] * z_axis).reshape(-1, 3)
+    distances = surface.match(shifted).distances.reshape(len(offsets), len(curve))
+    return tuple(
+        LayerScore(float(dz), float(d.mean()), float(d.max()), 0)
+        for dz, d in zip(offsets, distances, strict=True)
+    )
 
 
-def registration_artifacts(model: Model, registration: RegistrationResult) -> tuple[Artifact, ...]:
+def registration_artifacts(
+    model: Model, registration: RegistrationResult, surface: ModelSurface | None = None
+) -> tuple[Artifact, ...]:
     """``registered_curve.csv``, ``registration.png`` (curve on the model), ``zlayers.png``
-    (the paper's z-layer table, or for the robust method the z profile of its result)."""
+    (the paper's z-layer table, or for the robust method the z profile of its result).
+    surface : the model's surface when the caller has one (spares building another)."""
     s = registration.scores
     title = f"{model.name}: {registration.status}, mean {s.mean_mm:.3f} mm, max {s.max_mm:.3f} mm"
     if registration.layers:
         layers, layers_title = registration.layers, "z-layer scores (paper method, ICP per layer)"
     else:
-        layers = z_profile(model, registration.registered_curve)
+        layers = z_profile(model, registration.registered_curve, surface=surface)
         layers_title = "z profile of the robust result (curve shifted along the model's PCA z)"
     return (
         Artifact(
@@ -237,7 +255,9 @@ def plan_and_post(
         raise AlignerError("registration failed: no program is written for a failed job")
     if not info.job_id.strip():
         raise AlignerInputError("job_id", "must not be empty")
+    started = time.perf_counter()
     toolpath = plan_toolpath(model, curve_on_model, cell, config)
+    planned = time.perf_counter()
     name = module_name_for(info.job_id, cell)
     modules = toolpath_modules(toolpath, cell, name, _header(info, cell, toolpath, registration))
     module_lines = []
@@ -253,6 +273,7 @@ def plan_and_post(
                 f"generated module {module.name} fails the RAPID check: {exc}"
             ) from exc
         module_lines.append(checked.n_lines)
+    posted = time.perf_counter()
     model_obj = model.model if isinstance(model, Surface) else model
     status: PathStatus = "ok"
     reasons: tuple[str, ...] = ()
@@ -278,8 +299,13 @@ def plan_and_post(
             "application/json",
             (json.dumps(path_json, sort_keys=True, indent=1) + "\n").encode("ascii"),
         ),
-        Artifact("tool_frames.png", "image/png", tool_frames_png(toolpath, model_obj)),
     ]
-    if registration is not None:
-        artifacts += registration_artifacts(model_obj, registration)
-    return PathResult(toolpath, modules, summary, tuple(artifacts), status, reasons)
+    tabled = time.perf_counter()
+    artifacts.append(Artifact("tool_frames.png", "image/png", tool_frames_png(toolpath, model_obj)))
+    timings = {
+        "path": planned - started,
+        "post": posted - planned,
+        "tables": tabled - posted,
+        "pictures": time.perf_counter() - tabled,
+    }
+    return PathResult(toolpath, modules, summary, tuple(artifacts), status, reasons, timings)

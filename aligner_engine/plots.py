@@ -1,39 +1,158 @@
-"""Pictures a person would rather look at than read, as PNG bytes (matplotlib, Agg).
+"""Pictures a person would rather look at than read, as PNG bytes.
 
-- ``registration_png``: the registered trim line on the model (top and side views).
+- ``registration_png``: the registered trim line on the model (top and oblique views).
 - ``zlayers_png``: the paper's Fig. 12, mean and max distance per z layer of the search.
 - ``tool_frames_png``: the paper's Fig. 21, tool frames along the path (red x, green y, blue z).
 
-Figures are drawn on their own ``Figure`` (no pyplot global state, safe in worker threads);
-PNG metadata carries no date, so the same input gives the same bytes.
+Drawn with Pillow on numpy rasters: views of 3D data are orthographic projections, the model a
+grey raster of its points. matplotlib drew these before: its import (~0.5 s) and its per-artist
+drawing (0.1-0.3 s a picture) were most of a job's picture time; these take milliseconds.
+Everything is drawn at twice the size and reduced (antialiased lines and text). The PNG carries
+no metadata, so the same input gives the same bytes.
 """
 
 from __future__ import annotations
 
 import io
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
+from PIL import Image, ImageDraw, ImageFont
 
 from aligner_engine.io import Model
 from aligner_engine.search import LayerScore
 from aligner_engine.toolpath.planner import ToolPath
 
-_MAX_MODEL_POINTS = 20_000
+_MAX_MODEL_POINTS = 200_000
+_SCALE = 2  # supersampling factor
+_MODEL_GREY = 0.55  # darkest grey of the model raster (0 black, 1 white)
+_GRID = (225, 225, 225)
+_MEAN_COLOUR = (31, 119, 180)
+_MAX_COLOUR = (255, 127, 14)
+
+RGB = tuple[int, int, int]
 
 
-def _png(fig: Figure) -> bytes:
-    FigureCanvasAgg(fig)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
-    return buf.getvalue()
+@lru_cache(maxsize=8)
+def _font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
+    return ImageFont.load_default(size=size * _SCALE)
 
 
-def _model_sample(model: Model) -> np.ndarray:
-    step = max(1, len(model.points) // _MAX_MODEL_POINTS)
-    return np.asarray(model.points[::step])
+class _Canvas:
+    """A white picture of width x height pixels, drawn on at _SCALE times that size."""
+
+    def __init__(self, width: int, height: int) -> None:
+        self.size = (width, height)
+        self.image = Image.new("RGB", (width * _SCALE, height * _SCALE), "white")
+        self.draw = ImageDraw.Draw(self.image)
+
+    def text(
+        self,
+        xy: tuple[float, float],
+        text: str,
+        size: int = 12,
+        anchor: str = "la",
+        fill: RGB = (0, 0, 0),
+        vertical: bool = False,
+    ) -> None:
+        """Text at xy (final pixels); anchor as Pillow's (e.g. "mm" centred). ``vertical``
+        turns it a quarter left (reads upwards), centred on xy."""
+        x, y = xy[0] * _SCALE, xy[1] * _SCALE
+        if not vertical:
+            self.draw.text((x, y), text, fill=fill, font=_font(size), anchor=anchor)
+            return
+        box = self.draw.textbbox((0, 0), text, font=_font(size), anchor="lt")
+        label = Image.new("RGB", (box[2] + 2, box[3] + 2), "white")
+        ImageDraw.Draw(label).text((1, 1), text, fill=fill, font=_font(size), anchor="lt")
+        label = label.rotate(90, expand=True)
+        self.image.paste(label, (int(x - label.width / 2), int(y - label.height / 2)))
+
+    def lines(self, xy: np.ndarray, fill: RGB, width: float = 1.0) -> None:
+        """A polyline through xy (n, 2) in final pixels."""
+        if len(xy) >= 2:
+            pts = [(float(a) * _SCALE, float(b) * _SCALE) for a, b in xy]
+            self.draw.line(pts, fill=fill, width=max(1, round(width * _SCALE)), joint="curve")
+
+    def segments(self, starts: np.ndarray, ends: np.ndarray, fill: RGB, width: float) -> None:
+        w = max(1, round(width * _SCALE))
+        for (x0, y0), (x1, y1) in zip(starts * _SCALE, ends * _SCALE, strict=True):
+            self.draw.line([(float(x0), float(y0)), (float(x1), float(y1))], fill=fill, width=w)
+
+    def markers(self, xy: np.ndarray, fill: RGB, shape: str, radius: float = 3.0) -> None:
+        r = radius * _SCALE
+        for x, y in xy * _SCALE:
+            box = (float(x - r), float(y - r), float(x + r), float(y + r))
+            if shape == "o":
+                self.draw.ellipse(box, fill=fill)
+            else:
+                self.draw.rectangle(box, fill=fill)
+
+    def rectangle(self, box: tuple[float, float, float, float], outline: RGB) -> None:
+        x0, y0, x1, y1 = (v * _SCALE for v in box)
+        self.draw.rectangle((x0, y0, x1, y1), outline=outline, width=_SCALE)
+
+    def paste(self, grey: np.ndarray, box: tuple[float, float, float, float]) -> None:
+        """A grey raster (rows top to bottom, values 0..1) stretched over box (final px)."""
+        x0, y0, x1, y1 = (round(v * _SCALE) for v in box)
+        tile = Image.fromarray(np.clip(grey * 255, 0, 255).astype(np.uint8), mode="L")
+        tile = tile.resize((x1 - x0, y1 - y0), Image.Resampling.BILINEAR)
+        self.image.paste(tile.convert("RGB"), (x0, y0))
+
+    def png(self) -> bytes:
+        buf = io.BytesIO()
+        # zlib level 1: a fraction of level 6's time for files about 20 % larger.
+        self.image.resize(self.size, Image.Resampling.BOX).save(buf, "PNG", compress_level=1)
+        return buf.getvalue()
+
+
+@dataclass(frozen=True)
+class _Panel:
+    """A data box (x0, x1, y0, y1) shown in a pixel box (left, top, right, bottom)."""
+
+    data: tuple[float, float, float, float]
+    pixels: tuple[float, float, float, float]
+
+    def to_px(self, xy: np.ndarray) -> np.ndarray:
+        x0, x1, y0, y1 = self.data
+        left, top, right, bottom = self.pixels
+        px = left + (xy[:, 0] - x0) / (x1 - x0) * (right - left)
+        py = bottom - (xy[:, 1] - y0) / (y1 - y0) * (bottom - top)
+        return np.column_stack([px, py])
+
+    @property
+    def mm_per_px(self) -> float:
+        return (self.data[1] - self.data[0]) / (self.pixels[2] - self.pixels[0])
+
+
+def _equal_panel(
+    xy: np.ndarray, pixels: tuple[float, float, float, float], pad: float = 0.04
+) -> _Panel:
+    """The panel showing all of xy (n, 2) at one scale on both axes, centred."""
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    left, top, right, bottom = pixels
+    w, h = right - left, bottom - top
+    per_px = max((hi - lo)[0] / w, (hi - lo)[1] / h, 1e-9) * (1 + 2 * pad)
+    cx, cy = (lo + hi) / 2
+    return _Panel(
+        (cx - w / 2 * per_px, cx + w / 2 * per_px, cy - h / 2 * per_px, cy + h / 2 * per_px), pixels
+    )
+
+
+def _model_sample(model: Model) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points (k, 3) to draw the model with and their unit normals (or None): a cloud's
+    points (strided down to _MAX_MODEL_POINTS), a mesh's vertices and face centroids."""
+    points = np.asarray(model.points, dtype=np.float64)
+    normals = None if model.normals is None else np.asarray(model.normals, dtype=np.float64)
+    if model.triangles is not None:
+        tri = np.asarray(model.triangles)
+        points = np.vstack([points, points[tri].mean(axis=1)])
+        if normals is not None:
+            normals = np.vstack([normals, normals[tri].mean(axis=1)])
+    step = max(1, len(points) // _MAX_MODEL_POINTS)
+    return points[::step], None if normals is None else normals[::step]
 
 
 def _view_frame(curve: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -50,82 +169,199 @@ def _view_frame(curve: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return centre, R
 
 
-def _equal_3d(ax: object, pts: np.ndarray) -> None:
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    centre, half = (lo + hi) / 2, (hi - lo).max() / 2
-    for setter, c in zip(("set_xlim", "set_ylim", "set_zlim"), centre, strict=True):
-        getattr(ax, setter)(c - half, c + half)
+def _screen(elev_deg: float, azim_deg: float) -> np.ndarray:
+    """Rows (2, 3): the screen's right and up directions of an orthographic camera at
+    elevation/azimuth (elev 90, azim -90 looks down z with x to the right and y up)."""
+    e, a = math.radians(elev_deg), math.radians(azim_deg)
+    right = [-math.sin(a), math.cos(a), 0.0]
+    up = [-math.sin(e) * math.cos(a), -math.sin(e) * math.sin(a), math.cos(e)]
+    return np.array([right, up])
+
+
+def _draw_model(canvas: _Canvas, panel: _Panel, xy: np.ndarray, facing: np.ndarray | None) -> None:
+    """The model's points (n, 2, in panel data units) as a grey raster: each cell shaded by
+    how much its surface faces the viewer (``facing`` (n,) = |normal . view direction|, or
+    by point density without normals). Cells are sized to the point count so a sparse mesh
+    still reads as a surface."""
+    left, top, right, bottom = panel.pixels
+    cells_x = int(np.clip(0.9 * math.sqrt(len(xy)), 60, (right - left) / 1.5))
+    cells_y = max(1, round(cells_x * (bottom - top) / (right - left)))
+    px = panel.to_px(xy)
+    i = ((px[:, 0] - left) / (right - left) * cells_x).astype(np.int64)
+    j = ((px[:, 1] - top) / (bottom - top) * cells_y).astype(np.int64)
+    inside = (i >= 0) & (i < cells_x) & (j >= 0) & (j < cells_y)
+    cell = j[inside] * cells_x + i[inside]
+    counts = np.bincount(cell, minlength=cells_x * cells_y).astype(np.float64)
+    if facing is None:
+        typical = float(np.median(counts[counts > 0])) if counts.any() else 1.0
+        dark = 1.0 - np.exp(-counts / typical)
+    else:  # Lambert-like: faces towards the viewer light, edge-on dark
+        lit = np.bincount(cell, weights=facing[inside], minlength=len(counts))
+        dark = np.where(counts > 0, 1.0 - 0.6 * lit / np.maximum(counts, 1.0), 0.0)
+    dark, covered = dark.reshape(cells_y, cells_x), (counts > 0).reshape(cells_y, cells_x)
+    # An empty cell inside the surface (3 or 4 of its 4 neighbours covered) takes their mean.
+    pad_dark, pad_cov = np.pad(dark, 1), np.pad(covered, 1).astype(np.float64)
+    near = [(slice(1, -1), slice(2, None)), (slice(1, -1), slice(None, -2))]
+    near += [(slice(2, None), slice(1, -1)), (slice(None, -2), slice(1, -1))]
+    n_cov = sum(pad_cov[k] for k in near)
+    fill = ~covered & (n_cov >= 3)
+    dark = np.where(fill, sum(pad_dark[k] for k in near) / np.maximum(n_cov, 1), dark)
+    canvas.paste(1.0 - _MODEL_GREY * dark, panel.pixels)
+
+
+def _facing(normals: np.ndarray | None, R: np.ndarray, S: np.ndarray) -> np.ndarray | None:
+    """|normal . view direction| (n,) for normals in the model frame, R the view frame rows,
+    S the screen rows (the view direction is their cross product)."""
+    if normals is None:
+        return None
+    view = np.cross(S[0], S[1]) @ R
+    return np.abs(normals @ view)
+
+
+def _scale_bar(canvas: _Canvas, panel: _Panel) -> None:
+    """A 10 mm bar in the lower left corner of the panel."""
+    left, _, _, bottom = panel.pixels
+    length = 10.0 / panel.mm_per_px
+    y = bottom - 12
+    canvas.lines(np.array([[left + 12, y], [left + 12 + length, y]]), (0, 0, 0), 2)
+    canvas.text((left + 12 + length / 2, y - 4), "10 mm", size=10, anchor="md")
 
 
 def registration_png(model: Model, registered_curve: np.ndarray, title: str = "") -> bytes:
     """Model points (grey) and the registered curve (red) seen from two sides.
 
-    registered_curve : (n, 3) float64 in the model frame. The axes u, v, w are the curve's
-    principal axes (w across the arch plane).
+    registered_curve : (n, 3) float64 in the model frame. The views are along the curve's
+    principal axes u, v, w (w across the arch plane): from the top, and oblique.
     """
     curve = np.asarray(registered_curve, dtype=np.float64)
     centre, R = _view_frame(curve)
-    pts = (_model_sample(model) - centre) @ R.T
-    curve = (curve - centre) @ R.T
-    closed = np.vstack([curve, curve[:1]])
-    fig = Figure(figsize=(11, 5.2))
-    for k, (elev, azim, label) in enumerate(((90, -90, "top"), (15, -60, "oblique"))):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.5, c="0.45", alpha=0.3, linewidths=0)
-        ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="red", lw=1.4)
-        ax.view_init(elev=elev, azim=azim)
-        _equal_3d(ax, pts)
-        ax.set_title(label)
-        ax.set_xlabel("u mm")
-        ax.set_ylabel("v mm")
-        ax.set_zlabel("w mm")
-    fig.suptitle(title or f"registered trim line on {model.name}")
-    return _png(fig)
+    sample, sample_normals = _model_sample(model)
+    pts = (sample - centre) @ R.T
+    closed = (np.vstack([curve, curve[:1]]) - centre) @ R.T
+    canvas = _Canvas(1210, 572)
+    canvas.text((605, 14), title or f"registered trim line on {model.name}", 14, "mt")
+    views = ((90.0, -90.0, "top (u right, v up)"), (15.0, -60.0, "oblique (elev 15°, azim -60°)"))
+    for k, (elev, azim, label) in enumerate(views):
+        S = _screen(elev, azim)
+        xy, line = pts @ S.T, closed @ S.T
+        box = (20 + 600 * k, 62, 590 + 600 * k, 560)
+        panel = _equal_panel(np.vstack([xy, line]), box)
+        _draw_model(canvas, panel, xy, _facing(sample_normals, R, S))
+        canvas.lines(panel.to_px(line), (255, 0, 0), 1.6)
+        canvas.rectangle(box, (160, 160, 160))
+        canvas.text(((box[0] + box[2]) / 2, 54), label, 12, "md")
+        _scale_bar(canvas, panel)
+    return canvas.png()
+
+
+def _nice_ticks(lo: float, hi: float, count: int = 7) -> np.ndarray:
+    """Round-numbered ticks (1, 2 or 5 times a power of ten apart) covering lo..hi."""
+    raw = (hi - lo) / max(count - 1, 1)
+    power = 10.0 ** math.floor(math.log10(raw)) if raw > 0 else 1.0
+    step = next(m * power for m in (1, 2, 5, 10) if m * power >= raw)
+    return np.arange(math.ceil(lo / step) * step, hi + 1e-9 * step, step)
+
+
+def _log_ticks(lo: float, hi: float) -> np.ndarray:
+    """Ticks at 1, 2 and 5 times powers of ten within lo..hi (decades only over a wide range)."""
+    first, last = math.floor(math.log10(lo)), math.ceil(math.log10(hi))
+    mantissas = (1.0,) if last - first > 4 else (1.0, 2.0, 5.0)
+    ticks = [m * 10.0**e for e in range(first, last + 1) for m in mantissas]
+    return np.array([t for t in ticks if lo <= t <= hi])
 
 
 def zlayers_png(layers: Sequence[LayerScore], title: str = "") -> bytes:
-    """Mean and max distance (mm) against the z offset of each layer (paper Fig. 12).
+    """Mean and max distance (mm, log scale) against the z offset of each layer (paper Fig. 12).
 
     With no layers the figure says so (callers give the robust method's z profile instead).
     """
-    fig = Figure(figsize=(7, 4.2))
-    ax = fig.add_subplot(1, 1, 1)
-    if layers:
-        dz = np.array([x.dz_mm for x in layers])
-        order = np.argsort(dz, kind="stable")
-        mean = np.array([x.mean_mm for x in layers])[order]
-        mx = np.array([x.max_mm for x in layers])[order]
-        ax.plot(dz[order], mean, "o-", label="mean distance")
-        ax.plot(dz[order], mx, "s-", label="max distance")
-        best = int(np.argmin(mean))
-        ax.axvline(dz[order][best], color="0.5", ls="--", lw=0.8)
-        ax.set_yscale("log")
-        ax.legend()
-    else:
-        ax.text(0.5, 0.5, "no z layers", ha="center", va="center")
-    ax.set_xlabel("z-layer offset dz (mm)")
-    ax.set_ylabel("distance (mm)")
-    ax.set_title(title or "z-layer scores")
-    ax.grid(True, alpha=0.3)
-    return _png(fig)
+    canvas = _Canvas(770, 462)
+    pixels = (78.0, 40.0, 750.0, 400.0)
+    left, top, right, bottom = pixels
+    canvas.text((414, 14), title or "z-layer scores", 13, "mt")
+    canvas.text((414, 448), "z-layer offset dz (mm)", 12, "md")
+    canvas.text((18, 220), "distance (mm)", 12, vertical=True)
+    if not layers:
+        canvas.rectangle(pixels, (0, 0, 0))
+        canvas.text(((left + right) / 2, (top + bottom) / 2), "no z layers", 14, "mm")
+        return canvas.png()
+    dz = np.array([x.dz_mm for x in layers], dtype=np.float64)
+    order = np.argsort(dz, kind="stable")
+    dz = dz[order]
+    mean = np.array([x.mean_mm for x in layers], dtype=np.float64)[order]
+    mx = np.array([x.max_mm for x in layers], dtype=np.float64)[order]
+    values = np.r_[mean, mx]
+    positive = values[values > 0]
+    lo = float(positive.min()) if len(positive) else 1e-3
+    hi = max(float(values.max()), lo * 10)
+    log_lo, log_hi = (
+        math.log10(lo) - 0.05 * math.log10(hi / lo),
+        math.log10(hi) + 0.05 * math.log10(hi / lo),
+    )
+    span = max(float(dz[-1] - dz[0]), 1e-6)
+    x_lo, x_hi = float(dz[0]) - 0.03 * span, float(dz[-1]) + 0.03 * span
+    panel = _Panel((x_lo, x_hi, log_lo, log_hi), pixels)
+
+    def to_px(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return panel.to_px(np.column_stack([x, np.log10(np.maximum(y, 10.0**log_lo))]))
+
+    for t in _nice_ticks(x_lo, x_hi):
+        ((px, _),) = panel.to_px(np.array([[t, log_lo]]))
+        canvas.lines(np.array([[px, top], [px, bottom]]), _GRID, 1)
+        canvas.lines(np.array([[px, bottom], [px, bottom + 5]]), (0, 0, 0), 1)
+        canvas.text((px, bottom + 8), f"{t:g}", 11, "mt")
+    for t in _log_ticks(10.0**log_lo, 10.0**log_hi):
+        ((_, py),) = panel.to_px(np.array([[x_lo, math.log10(t)]]))
+        canvas.lines(np.array([[left, py], [right, py]]), _GRID, 1)
+        canvas.lines(np.array([[left - 5, py], [left, py]]), (0, 0, 0), 1)
+        canvas.text((left - 8, py), f"{t:g}", 11, "rm")
+    best = float(dz[int(np.argmin(mean))])
+    ((bx, _),) = panel.to_px(np.array([[best, log_lo]]))
+    for y0 in np.arange(top, bottom, 10.0):  # dashed
+        canvas.lines(np.array([[bx, y0], [bx, min(y0 + 5, bottom)]]), (128, 128, 128), 1)
+    for series, colour, shape in ((mean, _MEAN_COLOUR, "o"), (mx, _MAX_COLOUR, "s")):
+        xy = to_px(dz, series)
+        canvas.lines(xy, colour, 1.5)
+        canvas.markers(xy, colour, shape, 3.0 if len(xy) <= 80 else 1.5)
+    canvas.rectangle(pixels, (0, 0, 0))
+    legend = (right - 150, bottom - 56, right - 10, bottom - 10)  # V-shaped data: free corner
+    canvas.rectangle(legend, (200, 200, 200))
+    for k, (label, colour, shape) in enumerate(
+        (("mean distance", _MEAN_COLOUR, "o"), ("max distance", _MAX_COLOUR, "s"))
+    ):
+        y = legend[1] + 12 + 22 * k
+        canvas.lines(np.array([[legend[0] + 8, y], [legend[0] + 32, y]]), colour, 1.5)
+        canvas.markers(np.array([[legend[0] + 20, y]]), colour, shape)
+        canvas.text((legend[0] + 40, y), label, 11, "lm")
+    return canvas.png()
 
 
 def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: int = 60) -> bytes:
     """The loop with TCP frames drawn every few points: x red, y green, z blue (paper Fig. 21).
 
-    Arrows are 3 mm long; the tool axis out of the surface is -z. Drawn in the loop's
+    Arrows are 3 mm long; the tool axis out of the surface is -z. Seen obliquely in the loop's
     principal axes u, v, w (w across the arch plane).
     """
-    fig = Figure(figsize=(8, 6.5))
-    ax = fig.add_subplot(1, 1, 1, projection="3d")
     centre, Rv = _view_frame(toolpath.loop_points)
-    loop = (toolpath.loop_points - centre) @ Rv.T
+    S = _screen(35.0, -60.0) @ Rv  # model frame -> screen
+    loop = (np.vstack([toolpath.loop_points, toolpath.loop_points[:1]]) - centre) @ S.T
+    canvas = _Canvas(880, 715)
+    s = toolpath.summary
+    canvas.text(
+        (440, 14),
+        f"tool frames: {len(toolpath)} targets, max tilt {s['max_tilt_deg']:.1f}°, "
+        f"max {s['max_deg_per_mm']:.1f}°/mm",
+        13,
+        "mt",
+    )
+    box = (20.0, 40.0, 860.0, 680.0)
+    panel = _equal_panel(loop, box, pad=0.1)
     if model is not None:
-        pts = (_model_sample(model) - centre) @ Rv.T
-        ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.6, c="0.6", alpha=0.3, linewidths=0)
-    closed = np.vstack([loop, loop[:1]])
-    ax.plot(closed[:, 0], closed[:, 1], closed[:, 2], color="k", lw=0.8)
-    cut = np.array([k for k, kind in enumerate(toolpath.kinds) if kind == "cut"])
+        sample, sample_normals = _model_sample(model)
+        facing = _facing(sample_normals, np.eye(3), S)
+        _draw_model(canvas, panel, (sample - centre) @ S.T, facing)
+    canvas.lines(panel.to_px(loop), (0, 0, 0), 1.0)
+    cut = np.array([k for k, kind in enumerate(toolpath.kinds) if kind == "cut"], dtype=np.int64)
     pick = cut[:: max(1, len(cut) // n_frames)]
     q = toolpath.quaternions[pick]
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
@@ -135,18 +371,12 @@ def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: in
         np.column_stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)]),
         np.column_stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)]),
     )
-    p = (toolpath.positions[pick] - centre) @ Rv.T
-    for col, colour in zip(cols, ("red", "green", "blue"), strict=True):
-        d = col @ Rv.T
-        ax.quiver(p[:, 0], p[:, 1], p[:, 2], *d.T, length=3.0, color=colour, lw=0.8)
-    _equal_3d(ax, loop)
-    ax.view_init(elev=35, azim=-60)
-    ax.set_xlabel("u mm")
-    ax.set_ylabel("v mm")
-    ax.set_zlabel("w mm")
-    s = toolpath.summary
-    ax.set_title(
-        f"tool frames: {len(toolpath)} targets, max tilt {s['max_tilt_deg']:.1f}°, "
-        f"max {s['max_deg_per_mm']:.1f}°/mm"
+    p = (toolpath.positions[pick] - centre) @ S.T
+    for col, colour in zip(cols, ((255, 0, 0), (0, 160, 0), (0, 0, 255)), strict=True):
+        canvas.segments(panel.to_px(p), panel.to_px(p + 3.0 * (col @ S.T)), colour, 2.0)
+    canvas.rectangle(box, (160, 160, 160))
+    canvas.text(
+        (440, 700), "oblique view (elev 35°, azim -60°) in the loop's principal axes", 11, "md"
     )
-    return _png(fig)
+    _scale_bar(canvas, panel)
+    return canvas.png()

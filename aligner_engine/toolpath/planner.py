@@ -173,6 +173,11 @@ def _axes_from_tilts(normals: np.ndarray, W: np.ndarray, cone_rad: float) -> np.
     return np.asarray(Rotation.from_rotvec(Wp).apply(normals))
 
 
+def path_surface(model: Model, config: ToolpathConfig = ToolpathConfig()) -> Surface:
+    """The Surface plan_toolpath builds for the model (build it once to reuse it)."""
+    return Surface(model, config.interference_sample_spacing_mm, config.holder_sample_spacing_mm)
+
+
 def plan_toolpath(
     model: Model | Surface,
     curve_on_model: np.ndarray,
@@ -187,11 +192,7 @@ def plan_toolpath(
     loop indices) when interference cannot be cleared within the cone or the orientation rate
     bound cannot be met. Never returns an unsafe path.
     """
-    surface = (
-        model
-        if isinstance(model, Surface)
-        else Surface(model, config.interference_sample_spacing_mm, config.holder_sample_spacing_mm)
-    )
+    surface = model if isinstance(model, Surface) else path_surface(model, config)
     curve = _check_curve(curve_on_model)
     proj = surface.project(curve)
     off = proj.distance > config.on_surface_tolerance_mm

@@ -69,10 +69,8 @@ def test_registered_curve_to_program(result: PathResult, registration: Registrat
         "path.csv",
         "path.json",
         "tool_frames.png",
-        "registered_curve.csv",
-        "registration.png",
-        "zlayers.png",
-    ]
+    ]  # the registration's own pictures come from registration_artifacts, once
+    assert set(result.timings_s) == {"path", "post", "tables", "pictures"}
     assert set(result.summary) >= SUMMARY_KEYS
     assert result.summary["interference_free"] is True
     text = result.modules[0].text
@@ -105,8 +103,6 @@ def test_path_tables(result: PathResult) -> None:
     assert {"position_mm", "quaternion_wxyz", "normal", "tilt_deg", "speed_mm_s"} <= set(
         doc["targets"][5]
     )
-    reg_csv = by_name["registered_curve.csv"].data.decode().splitlines()
-    assert reg_csv[0] == "x,y,z"
 
 
 def test_same_inputs_give_byte_identical_artifacts(
