@@ -15,6 +15,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -162,7 +163,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
     migrate_to_head()
     workers: list[subprocess.Popen[bytes]] = []
     compute_queues = "compute" if _gateway_available() else "compute,upload"
-    env = {**os.environ, "ALIGNER_QUEUES": compute_queues}
+    ready_file = settings.data_dir / "compute-worker.ready"
+    ready_file.unlink(missing_ok=True)
+    env = {**os.environ, "ALIGNER_QUEUES": compute_queues, "ALIGNER_READY_FILE": str(ready_file)}
     commands = [(worker_command(compute_queues, args.concurrency), env)]
     if _gateway_available():
         from services.robot_gateway.main import worker_argv
@@ -175,6 +178,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         for cmd, cmd_env in commands:
             # Each worker in a session of its own: stopping its group reaches its pool too.
             workers.append(subprocess.Popen(cmd, env=cmd_env, start_new_session=True))
+        _wait_for_worker(workers[0], ready_file)
         print(
             f"aligner service on http://{settings.host}:{settings.port} "
             f"(data in {settings.data_dir}); OpenAPI at /docs",
@@ -184,6 +188,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
     finally:
         _stop_workers(workers)
     return 0
+
+
+def _wait_for_worker(
+    worker: subprocess.Popen[bytes], ready_file: Path, timeout_s: float = 60.0
+) -> None:
+    """Until the compute worker consumes its queue (it writes ready_file): an API that accepts
+    jobs before that makes the first one wait for the worker's start-up. After timeout_s the
+    API opens anyway (jobs queue up); a worker that exited is an error."""
+    deadline = time.monotonic() + timeout_s
+    while not ready_file.exists() and time.monotonic() < deadline:
+        if worker.poll() is not None:
+            raise SystemExit(f"aligner: error: the compute worker exited ({worker.returncode})")
+        time.sleep(0.02)
 
 
 def _exit_on_signal(signum: int, _frame: object) -> None:

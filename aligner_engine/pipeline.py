@@ -106,7 +106,7 @@ def curve_csv_bytes(points: np.ndarray) -> bytes:
     return buf.getvalue().encode("ascii")
 
 
-Z_PROFILE_POINTS = 256
+Z_PROFILE_POINTS = 128
 
 
 def z_profile(

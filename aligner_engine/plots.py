@@ -41,6 +41,13 @@ def _font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
     return ImageFont.load_default(size=size * _SCALE)
 
 
+def warm_up() -> None:
+    """Load the fonts and the PNG encoder once (a long-lived process calls it at start)."""
+    for size in (10, 11, 12, 13, 14):
+        _font(size)
+    zlayers_png([])
+
+
 class _Canvas:
     """A white picture of width x height pixels, drawn on at _SCALE times that size."""
 
@@ -65,7 +72,7 @@ class _Canvas:
             self.draw.text((x, y), text, fill=fill, font=_font(size), anchor=anchor)
             return
         box = self.draw.textbbox((0, 0), text, font=_font(size), anchor="lt")
-        label = Image.new("RGB", (box[2] + 2, box[3] + 2), "white")
+        label = Image.new("RGB", (int(box[2]) + 2, int(box[3]) + 2), "white")
         ImageDraw.Draw(label).text((1, 1), text, fill=fill, font=_font(size), anchor="lt")
         label = label.rotate(90, expand=True)
         self.image.paste(label, (int(x - label.width / 2), int(y - label.height / 2)))

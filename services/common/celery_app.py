@@ -9,7 +9,9 @@ Priorities: every message carries its job's priority (0 the most urgent .. 9 the
 Redis, kombu keeps one list per priority (``compute``, ``compute:1`` .. ``compute:9``) and a
 worker pops the most urgent non-empty list first, so an urgent job overtakes the waiting ones
 (not a running one: prefetch 1). kombu's SQLAlchemy transport (the embedded default) has no
-priorities: there the queues are first come, first served.
+priorities: there the queues are first come, first served. Its worker polls the broker's
+SQLite file every EMBEDDED_POLL_S (kombu's default of 1 s made each of a job's two stages wait
+half a second on average before it started).
 """
 
 from __future__ import annotations
@@ -18,15 +20,32 @@ import logging
 
 from celery import Celery
 from kombu import Queue
+from kombu.transport import sqlalchemy as kombu_sqlalchemy
 
 from services.common.jobs import COMPUTE_QUEUE, UPLOAD_QUEUE, Dispatch
 from services.common.settings import BaseServiceSettings
 
 log = logging.getLogger(__name__)
 
+# Seconds between polls of an idle embedded queue: one indexed SELECT on a small SQLite file,
+# about 0.1 ms of CPU, so 50 ms costs a worker ~0.2 % of a core while waiting.
+EMBEDDED_POLL_S = 0.05
+
+
+class EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
+    """kombu's SQLAlchemy transport, polling every EMBEDDED_POLL_S (its transport options go
+    to create_engine, so the interval cannot be passed as one)."""
+
+    polling_interval = EMBEDDED_POLL_S
+
 
 def create_celery(settings: BaseServiceSettings) -> Celery:
     app = Celery("aligner", broker=settings.broker, set_as_current=False)
+    if settings.is_embedded_broker:
+        # Without the "sqla+" prefix kombu takes the transport class below and hands the
+        # rest of the URL (sqlite:///...) to SQLAlchemy as before.
+        app.conf.broker_url = settings.broker.removeprefix("sqla+")
+        app.conf.broker_transport = f"{__name__}:EmbeddedBrokerTransport"
     app.conf.update(
         task_acks_late=True,
         task_reject_on_worker_lost=True,

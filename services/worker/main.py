@@ -9,11 +9,11 @@ import os
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_process_init
+from celery.signals import worker_process_init, worker_ready
 
 from services.common.celery_app import create_celery
 from services.worker.settings import WorkerSettings
-from services.worker.tasks import WorkerContext, register_tasks
+from services.worker.tasks import WorkerContext, preload_engine, register_tasks
 
 
 def create_worker_app(settings: WorkerSettings) -> Celery:
@@ -45,8 +45,16 @@ def lower_cpu_priority(settings: WorkerSettings) -> None:
 
 settings = WorkerSettings()
 app = create_worker_app(settings)
+# Before the pool forks: every task process starts with the engine imported.
+preload_engine()
 
 
 @worker_process_init.connect
 def _on_process_init(**_: Any) -> None:
     lower_cpu_priority(settings)
+
+
+@worker_ready.connect
+def _on_ready(**_: Any) -> None:
+    if settings.ready_file is not None:
+        settings.ready_file.write_text(f"{os.getpid()}\n")

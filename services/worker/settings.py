@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from pydantic import Field
 
 from services.common.settings import BaseServiceSettings
@@ -17,3 +19,6 @@ class WorkerSettings(BaseServiceSettings):
     # milliseconds, the API's answers to the MES and the robot uploads on the same machine
     # should not (0 leaves the priority unchanged).
     cpu_nice: int = Field(default=10, ge=0, le=19)
+    # Written (with the worker's pid) once the worker consumes its queues: `aligner serve`
+    # opens the API only then, so the first job after start does not wait for the worker.
+    ready_file: Path | None = None

@@ -8,12 +8,14 @@ the service layer, which enqueues the next step after the commit.
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -27,8 +29,9 @@ from sqlalchemy.exc import OperationalError
 from services.common import jobs
 from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
-from services.common.models import Job
+from services.common.models import Job, utcnow
 from services.common.repositories import cells as cells_repo
+from services.common.storage import ArtifactStore, BlobWriter, StoredBlob
 from services.worker.settings import WorkerSettings
 
 log = logging.getLogger(__name__)
@@ -36,6 +39,109 @@ log = logging.getLogger(__name__)
 # Share of the progress bar per stage (registration includes the z-layer search).
 REGISTER_SHARE = 70.0
 TRANSIENT_RETRY_LIMIT = 5
+# Parsed models kept per task process (by content hash): the plan stage of a job that this
+# process registered does not read and check the model again.
+MODEL_CACHE_SIZE = 2
+
+
+def preload_engine() -> None:
+    """Import the engine (numpy, scipy, libigl, Pillow) and load the picture fonts once, in
+    the worker's main process before the pool forks: no task pays for them, and the task
+    processes share the pages."""
+    from sqlalchemy.orm import configure_mappers
+
+    from aligner_engine import pipeline, plots, registration  # noqa: F401
+    from aligner_engine.cell import CellProfile  # noqa: F401
+    from aligner_engine.io import read_model  # noqa: F401
+
+    plots.warm_up()
+    configure_mappers()  # the ORM's one-off set-up, otherwise done by the first job's query
+
+
+class _ModelCache:
+    """The last few models this process read, keyed by (sha256, file name)."""
+
+    def __init__(self, size: int) -> None:
+        self._size = size
+        self._items: OrderedDict[tuple[str, str], Any] = OrderedDict()
+
+    def get(self, key: tuple[str, str]) -> Any | None:
+        model = self._items.get(key)
+        if model is not None:
+            self._items.move_to_end(key)
+        return model
+
+    def put(self, key: tuple[str, str], model: Any) -> None:
+        self._items[key] = model
+        self._items.move_to_end(key)
+        while len(self._items) > self._size:
+            self._items.popitem(last=False)
+
+
+_models = _ModelCache(MODEL_CACHE_SIZE)
+
+
+@dataclass
+class _StageClock:
+    """Seconds per step of a stage, in order, for the job's record and the timing log line."""
+
+    timings: dict[str, float] = field(default_factory=dict)
+    _last: float = field(default_factory=time.perf_counter)
+
+    def lap(self, step: str) -> None:
+        now = time.perf_counter()
+        self.timings[step] = round(self.timings.get(step, 0.0) + now - self._last, 4)
+        self._last = now
+
+    def add(self, steps: Mapping[str, float]) -> None:
+        """Steps timed elsewhere (the engine's own) up to now."""
+        self.timings.update({k: round(float(v), 4) for k, v in steps.items()})
+        self._last = time.perf_counter()
+
+    def split(self, total: str, part: str, part_s: float, rest: str) -> None:
+        """Replace step ``total`` by ``part`` (part_s of it) and ``rest`` (the remainder)."""
+        whole = self.timings.pop(total)
+        self.timings[part] = round(part_s, 4)
+        self.timings[rest] = round(max(whole - part_s, 0.0), 4)
+
+
+@dataclass
+class _TimedStore:
+    """The artifact store, counting the seconds spent writing blobs (the stage's "store")."""
+
+    store: ArtifactStore
+    seconds: float = 0.0
+
+    def writer(self, max_bytes: int | None = None) -> BlobWriter:
+        return self.store.writer(max_bytes)
+
+    def put(self, data: bytes) -> StoredBlob:
+        started = time.perf_counter()
+        try:
+            return self.store.put(data)
+        finally:
+            self.seconds += time.perf_counter() - started
+
+    def get(self, key: str) -> bytes:
+        return self.store.get(key)
+
+    def exists(self, key: str) -> bool:
+        return self.store.exists(key)
+
+    def local_path(self, key: str) -> Path:
+        return self.store.local_path(key)
+
+
+def _queue_wait_s(job: Job) -> float | None:
+    if job.enqueued_at is None:
+        return None
+    return round(max((utcnow() - job.enqueued_at).total_seconds(), 0.0), 4)
+
+
+def _log_timings(job_id: str, stage: str, timings: Mapping[str, float | None]) -> None:
+    # One line per stage, machine-readable (bench/e2e.py reads it); the database holds the
+    # same figures except store+commit, which end after the stage's transaction.
+    log.info("stage timings %s", json.dumps({"job": job_id, "stage": stage, **timings}))
 
 
 class StageAbandonedError(Exception):
@@ -117,12 +223,15 @@ def _input_files(ctx: WorkerContext, job: Job, tmp: Path) -> tuple[Path, Path]:
         ("model", job.model_filename, job.model_sha256),
         ("curve", job.curve_filename, job.curve_sha256),
     ):
-        safe = _SAFE_NAME.sub("_", Path(filename).name) or f"{role}.bin"
-        target = tmp / role / safe
+        target = tmp / role / _safe_name(role, filename)
         target.parent.mkdir()
         target.write_bytes(ctx.store.get(digest))
         paths.append(target)
     return paths[0], paths[1]
+
+
+def _safe_name(role: str, filename: str) -> str:
+    return _SAFE_NAME.sub("_", Path(filename).name) or f"{role}.bin"
 
 
 def _claim(ctx: WorkerContext, task: Task, job_id: str, stage: str) -> jobs.Claim | None:
@@ -173,34 +282,48 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "skipped"
     lease = _Lease(ctx, claim)
     started = time.monotonic()
+    clock = _StageClock()
     try:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
                 job = jobs.require_job(session, job_id)
+                queue_wait = _queue_wait_s(job)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
+                model_key = (job.model_sha256, _safe_name("model", job.model_filename))
             model = read_model(model_path)
             curve = read_curve(curve_path)
+            _models.put(model_key, model)
+            clock.lap("read")
             result = registration.register(
                 model,
                 curve,
                 RegistrationConfig(),
                 progress=_progress_writer(ctx, claim, lease, 0.0, REGISTER_SHARE),
             )
+            clock.lap("register")
             artifacts = [
                 jobs.ArtifactData(a.name, a.media_type, a.data)
                 for a in pipeline.registration_artifacts(model, result)
             ]
+            clock.lap("pictures")
         outcome = outcome_of(result)
+        engine = {k: v for k, v in result.timings_s.items() if k != "total"}
+        # Beside the engine's own steps: the queue wait, reading the inputs, the pictures.
+        outcome.timings_s.update(queue_wait=queue_wait, **clock.timings)
+        store = _TimedStore(ctx.store)
         with ctx.sessions() as session:
             recorded = jobs.record_registration(
                 session,
-                ctx.store,
+                store,
                 claim,
                 outcome,
                 artifacts,
                 elapsed_s=time.monotonic() - started,
                 dispatch=ctx.dispatch,
             )
+        clock.lap("store_commit")
+        clock.split("store_commit", "store", store.seconds, "commit")
+        _log_timings(job_id, "register", {"queue_wait": queue_wait, **clock.timings, **engine})
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
         _fail(ctx, claim, "input" if isinstance(exc, AlignerInputError) else "engine", str(exc))
@@ -259,11 +382,15 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "skipped"
     lease = _Lease(ctx, claim)
     started = time.monotonic()
+    clock = _StageClock()
     try:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
                 job = jobs.require_job(session, job_id)
-                model_path, _ = _input_files(ctx, job, Path(tmp))
+                queue_wait = _queue_wait_s(job)
+                model_key = (job.model_sha256, _safe_name("model", job.model_filename))
+                model = _models.get(model_key)
+                model_path = None if model is not None else _input_files(ctx, job, Path(tmp))[0]
                 assert job.registration is not None, "planning without a registration"
                 registered = registration.RegistrationResult.from_dict(job.registration.result)
                 cell_row = cells_repo.get(session, job.cell) if job.cell else None
@@ -279,17 +406,26 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 if cell_row is not None
                 else CellProfile()
             )
-            model = read_model(model_path)
+            if model is None:  # registered by another process: read it here
+                assert model_path is not None
+                model = read_model(model_path)
+                _models.put(model_key, model)
+            clock.lap("read")
             path = pipeline.plan_and_post(
                 model, registered.registered_curve, cell, info, registration=registered
             )
+            clock.add(path.timings_s)
         artifacts = [jobs.ArtifactData(a.name, a.media_type, a.data) for a in path.artifacts]
+        summary = _jsonable(
+            {**path.summary, "timings_s": {"queue_wait": queue_wait, **clock.timings}}
+        )
+        store = _TimedStore(ctx.store)
         with ctx.sessions() as session:
             recorded = jobs.record_toolpath(
                 session,
-                ctx.store,
+                store,
                 claim,
-                _jsonable(path.summary),
+                summary,
                 _module_names(path.modules),
                 artifacts,
                 elapsed_s=time.monotonic() - started,
@@ -297,6 +433,9 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 status=path.status,
                 reasons=path.reasons,
             )
+        clock.lap("store_commit")
+        clock.split("store_commit", "store", store.seconds, "commit")
+        _log_timings(job_id, "plan", {"queue_wait": queue_wait, **clock.timings})
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
         kind = (
