@@ -59,9 +59,9 @@ class NormalEstimation:
     """How normals are estimated for a point cloud that has none.
 
     knn : neighbours of the PCA normal at each point.
-    orient_sample : points over which the consistent orientation is propagated (open3d's
-        propagation takes about 20 s over 200k points, 0.8 s over 10k; with 10k samples
-        99.9 % of the normals of a 210k-point upsampled scan got the right side, 99.2 % with 5k).
+    orient_sample : points over which the consistent orientation is propagated (over all of a
+        200k-point cloud it takes seconds; with 10k samples 99.9 % of the normals of a
+        210k-point upsampled scan got the right side, 99.2 % with 5k).
     orient_knn : neighbours of the propagation graph.
     """
 
@@ -382,9 +382,12 @@ def _ply_header(data: bytes, name: str) -> tuple[str, list[_PlyElement], int]:
 
 def _read_binary_ply(
     data: bytes, name: str, fmt: str, elements: list[_PlyElement], offset: int
-) -> dict[str, np.ndarray] | None:
-    """Elements of a binary PLY whose lists are all triangles, read with numpy (trimesh's
-    import alone costs about 0.6 s of CLI start-up). None when the layout is not that simple."""
+) -> dict[str, np.ndarray]:
+    """Elements of a binary PLY as numpy structured arrays over the file's bytes (no copy).
+
+    A list property is read as its count then 3 items: a face with another number of corners
+    is refused (the first such face is read at its true offset, so the check is exact).
+    """
     order = "<" if fmt == "binary_little_endian" else ">"
     out: dict[str, np.ndarray] = {}
     for element in elements:
@@ -393,11 +396,13 @@ def _read_binary_ply(
             try:
                 if len(prop) == 2:
                     fields.append((prop[0], order + _PLY_TYPES[prop[1]]))
-                else:  # a list: read as a count then 3 items; checked below
+                else:
                     fields.append(("_n_" + prop[0], order + _PLY_TYPES[prop[1]]))
                     fields.append((prop[0], order + _PLY_TYPES[prop[2]], (3,)))
-            except KeyError:
-                return None  # an unknown type: let trimesh try
+            except KeyError as exc:
+                raise AlignerInputError(
+                    name, f"unknown PLY property type {exc} in element '{element.name}'"
+                ) from None
         dtype = np.dtype(fields)
         size = dtype.itemsize * element.count
         if offset + size > len(data):  # (faces with more corners would need even more)
@@ -410,9 +415,102 @@ def _read_binary_ply(
         table = np.frombuffer(data, dtype=dtype, count=element.count, offset=offset)
         for prop in element.properties:
             if len(prop) == 3 and not (table["_n_" + prop[0]] == 3).all():
-                return None
+                raise _not_triangles(name, element, table["_n_" + prop[0]])
         out[element.name] = table
         offset += size
+    return out
+
+
+def _not_triangles(name: str, element: _PlyElement, counts: np.ndarray) -> AlignerInputError:
+    first = int(np.flatnonzero(counts != 3)[0])
+    return AlignerInputError(
+        name,
+        f"cannot use the PLY faces: only triangles are supported ({element.name} {first + 1} "
+        f"has {int(counts[first])} corners)",
+    )
+
+
+_LOADTXT_ROW = re.compile(r"\brow (\d+)")
+
+
+def _read_ascii_ply(
+    data: bytes, name: str, elements: list[_PlyElement], offset: int
+) -> dict[str, np.ndarray]:
+    """Elements of an ASCII PLY, each row block parsed by numpy's C reader (every row must
+    have the same number of values: a list property must hold 3 items, i.e. triangles)."""
+    header_lines = data[:offset].count(b"\n")
+    text = data[offset:].decode("ascii", errors="replace")
+    lines = [line for line in text.splitlines() if line.strip()]
+    out: dict[str, np.ndarray] = {}
+    pos = 0
+    for element in elements:
+        rows = lines[pos : pos + element.count]
+        if len(rows) < element.count:
+            raise AlignerInputError(
+                name,
+                f"truncated or corrupt ASCII PLY: the header declares {element.count} "
+                f"{element.name} elements, {len(rows)} lines follow",
+            )
+        table = _ascii_rows(name, element, rows, header_lines + pos + 1)
+        out[element.name] = _columns_to_table(name, element, table)
+        pos += element.count
+    return out
+
+
+def _ascii_rows(name: str, element: _PlyElement, rows: list[str], first_line: int) -> np.ndarray:
+    """(count, width) float64 values of an element's rows; the file's line number in errors."""
+    width = sum(1 if len(p) == 2 else 4 for p in element.properties)
+    if not rows:
+        return np.zeros((0, width))
+    try:
+        table = np.loadtxt(rows, dtype=np.float64, ndmin=2, comments=None)
+    except ValueError as exc:
+        problem = str(exc).strip().splitlines()[0] if str(exc).strip() else "bad row"
+        row = _LOADTXT_ROW.search(problem)
+        at: int | None = first_line + int(row.group(1)) - 1 if row else None
+    else:
+        if table.shape[1] == width:
+            return table
+        problem, at = f"{table.shape[1]} values per line, expected {width}", first_line
+    lists = [k for k, p in enumerate(element.properties) if len(p) == 3]
+    if lists and lists[0] == 0:  # e.g. "4 a b c d": polygons
+        counts = np.array([_leading_int(r) for r in rows])
+        if (counts != 3).any():
+            raise _not_triangles(name, element, counts)
+    where = f" at line {at}" if at else ""
+    raise AlignerInputError(
+        name, f"cannot parse the ASCII PLY {element.name} elements{where}: {problem}"
+    )
+
+
+def _leading_int(row: str) -> int:
+    try:
+        return int(float(row.split()[0]))
+    except (ValueError, IndexError):
+        return -1
+
+
+def _columns_to_table(name: str, element: _PlyElement, table: np.ndarray) -> np.ndarray:
+    """(count, width) float64 columns -> a structured array named like the binary reader's."""
+    fields: list[tuple[str, str] | tuple[str, str, tuple[int]]] = []
+    for prop in element.properties:
+        if len(prop) == 2:
+            fields.append((prop[0], "f8"))
+        else:
+            fields += [("_n_" + prop[0], "i8"), (prop[0], "i8", (3,))]
+    out = np.empty(len(table), dtype=fields)
+    column = 0
+    for prop in element.properties:
+        if len(prop) == 2:
+            out[prop[0]] = table[:, column]
+            column += 1
+        else:
+            counts = table[:, column].astype(np.int64)
+            if (counts != 3).any():
+                raise _not_triangles(name, element, counts)
+            out["_n_" + prop[0]] = counts
+            out[prop[0]] = table[:, column + 1 : column + 4].astype(np.int64)
+            column += 4
     return out
 
 
@@ -421,18 +519,15 @@ def _read_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
     fmt, elements, body = _ply_header(data, name)
     counts = {e.name: e.count for e in elements}
     n_faces = counts.get("face", 0)
-    tables = None
-    if fmt.startswith("binary"):
+    if fmt in ("binary_little_endian", "binary_big_endian"):
         tables = _read_binary_ply(data, name, fmt, elements, body)
-    if tables is None:
-        tables = _read_ply_trimesh(data, name, fmt, counts)
+    elif fmt == "ascii":
+        tables = _read_ascii_ply(data, name, elements, body)
+    else:
+        raise AlignerInputError(name, f"unknown PLY format '{fmt or '(none)'}'")
     vertex = tables.get("vertex")
     if vertex is None or not {"x", "y", "z"} <= set(vertex.dtype.names or ()):
         raise AlignerInputError(name, "the PLY file has no vertex x, y, z")
-    if len(vertex) != counts.get("vertex", 0):
-        raise AlignerInputError(
-            name, "truncated or corrupt PLY: fewer vertices than the header declares"
-        )
     names = set(vertex.dtype.names or ())
     points = np.column_stack([vertex[k] for k in ("x", "y", "z")]).astype(np.float64)
     normals = None
@@ -440,58 +535,13 @@ def _read_ply(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
         normals = np.column_stack([vertex[k] for k in ("nx", "ny", "nz")]).astype(np.float64)
     triangles = None
     if n_faces > 0:
-        face = tables.get("face")
-        key = next((k for k in ("vertex_indices", "vertex_index") if face is not None
-                    and k in (face.dtype.names or ())), None)  # fmt: skip
-        if face is None or key is None or len(face) > n_faces:
-            raise AlignerInputError(name, "cannot use the PLY faces: only triangles are supported")
-        if len(face) < n_faces:
-            raise AlignerInputError(
-                name,
-                f"truncated or corrupt PLY: the header declares {n_faces} faces, {len(face)} read",
-            )
+        face = tables["face"]
+        key = next((k for k in ("vertex_indices", "vertex_index")
+                    if k in (face.dtype.names or ())), None)  # fmt: skip
+        if key is None:
+            raise AlignerInputError(name, "the PLY faces have no vertex_indices list")
         triangles = np.asarray(face[key], dtype=np.int64).reshape(-1, 3)
     return points, normals, triangles
-
-
-def _read_ply_trimesh(
-    data: bytes, name: str, fmt: str, counts: dict[str, int]
-) -> dict[str, np.ndarray]:
-    """ASCII PLY and unusual layouts: trimesh's parser."""
-    import trimesh
-
-    n_faces = counts.get("face", 0)
-    try:
-        loaded = trimesh.load(io.BytesIO(data), file_type="ply", process=False)
-    except Exception as exc:  # trimesh raises ValueError, IndexError, KeyError, ...
-        if "length" in str(exc) and fmt.startswith("binary"):
-            raise AlignerInputError(
-                name,
-                f"truncated or corrupt binary PLY: the data does not match the header "
-                f"({counts.get('vertex', 0)} vertices, {n_faces} faces)",
-            ) from None
-        if fmt == "ascii":
-            raise _parse_error(name, "ASCII PLY (truncated or corrupt?)", exc) from None
-        raise _parse_error(name, "PLY file", exc) from None
-    raw = getattr(loaded, "metadata", {}).get("_ply_raw", {})
-    vdata = raw.get("vertex", {}).get("data") if raw else None
-    if isinstance(vdata, dict):  # the ASCII reader keeps columns
-        columns = {k: np.asarray(v) for k, v in vdata.items()}
-        vdata = np.empty(
-            min((len(v) for v in columns.values()), default=0),
-            dtype=[(k, v.dtype, v.shape[1:]) for k, v in columns.items()],
-        )
-        for k, v in columns.items():
-            vdata[k] = v[: len(vdata)]
-    if vdata is None:
-        raise AlignerInputError(name, "truncated or corrupt PLY: no vertices read")
-    tables = {"vertex": vdata}
-    faces = getattr(loaded, "faces", None)
-    if n_faces and faces is not None:
-        tables["face"] = np.rec.fromarrays(
-            [np.asarray(faces, np.int64)], dtype=[("vertex_indices", "i8", (3,))]
-        )
-    return tables
 
 
 def _read_stl(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -511,16 +561,7 @@ def _read_stl(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
     if is_ascii and b"endsolid" not in data[-4096:]:
         raise AlignerInputError(name, "truncated ASCII STL: no 'endsolid' line at the end")
     if is_ascii:
-        import trimesh
-
-        loaded = _parse_with(
-            name,
-            "STL file",
-            lambda: trimesh.load(io.BytesIO(data), file_type="stl", process=False),
-        )
-        if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-            raise AlignerInputError(name, "cannot parse the STL file: no triangles read")
-        corners = np.asarray(loaded.vertices, np.float64)[np.asarray(loaded.faces)]
+        corners = _ascii_stl_corners(data, name)
     else:  # binary: read with numpy (trimesh's import alone is about 0.6 s of start-up)
         record = np.dtype([("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
         n = (binary_size - 84) // 50
@@ -543,6 +584,33 @@ def _read_stl(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np
         & (triangles[:, 0] != triangles[:, 2])
     )
     return vertices, None, triangles[keep]
+
+
+_STL_VERTEX = re.compile(rb"vertex\s+(\S+)\s+(\S+)\s+(\S+)")
+
+
+def _ascii_stl_corners(data: bytes, name: str) -> np.ndarray:
+    """(n, 3, 3) float64 triangle corners of an ASCII STL (every ``vertex x y z`` in order;
+    each ``facet`` must have 3)."""
+    facets = len(re.findall(rb"\bendfacet\b", data))
+    values = _STL_VERTEX.findall(data)
+    if facets == 0 or len(values) == 0:
+        raise AlignerInputError(name, "cannot parse the STL file: no triangles read")
+    if len(values) != 3 * facets:
+        raise AlignerInputError(
+            name,
+            f"cannot parse the ASCII STL: {len(values)} vertex lines for {facets} facets "
+            "(3 each expected)",
+        )
+    try:
+        corners = np.array(values, dtype=np.float64)
+    except ValueError:
+        bad = next(v for row in values for v in row if not _is_number(v.decode("ascii", "replace")))
+        text = bad.decode("ascii", "replace")
+        raise AlignerInputError(
+            name, f"cannot parse the ASCII STL: '{text}' is not a number"
+        ) from None
+    return corners.reshape(-1, 3, 3)
 
 
 def _read_obj(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -678,21 +746,61 @@ def _orient_mesh(
 
 
 def _estimate_normals(points: np.ndarray, config: NormalEstimation) -> np.ndarray:
-    """Normals for a cloud without them: open3d PCA normals, oriented to one consistent side by
-    propagation over an evenly strided sample (see :class:`NormalEstimation`), each point taking
-    the side of its nearest sample point; the side facing away from the centroid is outward."""
-    import open3d as o3d
+    """Normals for a cloud without them: the PCA normal of each point's ``knn`` nearest points,
+    oriented to one consistent side by propagation along a minimum spanning tree (Hoppe et
+    al. 1992, like Open3D's orient_normals_consistent_tangent_plane, with a tangent-plane
+    penalty on the edge cost) over an evenly strided sample (see :class:`NormalEstimation`);
+    each point takes the side of its nearest sample point, and the side facing away from the
+    centroid is outward."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import (
+        breadth_first_order,
+        connected_components,
+        minimum_spanning_tree,
+    )
     from scipy.spatial import cKDTree
 
-    knn = o3d.geometry.KDTreeSearchParamKNN(knn=config.knn)
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_normals(knn)
-    normals = np.asarray(cloud.normals, np.float64).copy()
+    tree = cKDTree(points, balanced_tree=False, compact_nodes=False)
+    k = min(config.knn, len(points))
+    _, idx = tree.query(points, k=k, workers=-1)
+    normals = np.empty_like(points)
+    pairs = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+    chunk = 16384  # bounds the (3, chunk, k) temporaries
+    for lo in range(0, len(points), chunk):
+        # neighbours relative to the point, one contiguous plane per coordinate
+        rel = points.T[:, idx[lo : lo + chunk]] - points.T[:, lo : lo + chunk, None]
+        mean = rel.mean(axis=2)
+        cov = np.empty((rel.shape[1], 3, 3))
+        for a, b in pairs:  # six products: several times faster than an einsum here
+            cov[:, a, b] = cov[:, b, a] = (rel[a] * rel[b]).mean(axis=1) - mean[a] * mean[b]
+        normals[lo : lo + chunk] = np.linalg.eigh(cov)[1][:, :, 0]
     step = max(len(points) // config.orient_sample, 1)
-    sample = cloud.select_by_index(np.arange(0, len(points), step).tolist())
-    sample.orient_normals_consistent_tangent_plane(config.orient_knn)
-    sample_normals = np.asarray(sample.normals, np.float64)
-    nearest = cKDTree(np.asarray(sample.points)).query(points)[1]
+    sample = np.arange(0, len(points), step)
+    sample_points, sample_normals = points[sample], normals[sample].copy()
+    sample_tree = cKDTree(sample_points)
+    k = min(config.orient_knn + 1, len(sample))
+    _, nb = sample_tree.query(sample_points, k=k)
+    rows = np.repeat(np.arange(len(sample)), k - 1)
+    cols = nb[:, 1:].ravel()
+    ni, nj = sample_normals[rows], sample_normals[cols]
+    edge = sample_points[cols] - sample_points[rows]
+    edge /= np.maximum(np.linalg.norm(edge, axis=1, keepdims=True), 1e-12)
+    # Hoppe's cost 1 - |ni . nj|, plus how far the edge leaves both tangent planes: an edge
+    # across a thin wall (a tooth's two sides) joins opposite normals at no Hoppe cost and
+    # would flip one side; with the penalty 100 % of the samples of the scans agree.
+    cost = 1.0 - np.abs(np.einsum("ij,ij->i", ni, nj))
+    cost += np.abs(np.einsum("ij,ij->i", edge, ni)) + np.abs(np.einsum("ij,ij->i", edge, nj))
+    graph = coo_matrix((cost + 1e-6, (rows, cols)), shape=(len(sample), len(sample))).tocsr()
+    tree_edges = minimum_spanning_tree(graph.maximum(graph.T))
+    undirected = tree_edges.maximum(tree_edges.T)
+    _, component = connected_components(undirected, directed=False)
+    _, seeds, sizes = np.unique(component, return_index=True, return_counts=True)
+    for seed in seeds[sizes > 1]:
+        order, parent = breadth_first_order(undirected, int(seed), directed=False)
+        for node in order[1:]:  # parents come before their children
+            if sample_normals[node] @ sample_normals[parent[node]] < 0:
+                sample_normals[node] = -sample_normals[node]
+    nearest = sample_tree.query(points)[1]
     normals[np.einsum("ij,ij->i", normals, sample_normals[nearest]) < 0] *= -1.0
     if np.einsum("ij,ij->", normals, points - points.mean(axis=0)) < 0:
         normals = -normals
