@@ -467,7 +467,7 @@ def _ascii_rows(name: str, element: _PlyElement, rows: list[str], first_line: in
     except ValueError as exc:
         problem = str(exc).strip().splitlines()[0] if str(exc).strip() else "bad row"
         row = _LOADTXT_ROW.search(problem)
-        at: int | None = first_line + int(row.group(1)) - 1 if row else None
+        at: int | None = first_line + int(row.group(1)) if row else None  # rows from 0
     else:
         if table.shape[1] == width:
             return table
