@@ -154,10 +154,13 @@ class _Prepared:
         those points only is several times cheaper to build than over the whole cloud)."""
         if self.mesh_surface is not None:
             return self.mesh_surface
-        near = self.target.tree.query_ball_point(curve_in_model, config.refine.local_radius_mm)
+        near = self.target.tree.query_ball_point(
+            curve_in_model, config.refine.local_radius_mm, return_sorted=False
+        )
         voxels = np.zeros(len(self.target.points), dtype=bool)
-        for hits in near:
-            voxels[hits] = True
+        hits = [h for h in near if h]
+        if hits:
+            voxels[np.concatenate(hits).astype(np.int64)] = True
         keep = voxels[self.voxel_of_point]
         if keep.sum() < config.refine.cloud_neighbours:
             keep[:] = True  # nothing near the curve: the scores will say so
