@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def cmd_process(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
     from aligner_engine import __version__
     from aligner_engine.cell import CellProfile, load_cell_profile
     from aligner_engine.config import RegistrationConfig
@@ -67,6 +69,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     from aligner_engine.registration import register
     from aligner_engine.toolpath.planner import path_surface
 
+    imported = time.perf_counter()
     try:
         cell = load_cell_profile(args.cell) if args.cell is not None else CellProfile()
         model = read_model(args.model)
@@ -81,13 +84,16 @@ def cmd_process(args: argparse.Namespace) -> int:
     job_id = args.job_id or f"J{hashes['curve'][:12]}"
     created_at = args.created_at or datetime.now(UTC).replace(microsecond=0).isoformat()
     info = ProgramInfo(job_id, args.order_id, created_at, hashes, __version__)
+    loaded = time.perf_counter()
 
     try:
         result = register(model, curve, config)
     except AlignerInputError as exc:
         print(f"aligner: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    registered = time.perf_counter()
     out: dict[str, Any] = result.to_dict()
+    timings = {k: v for k, v in result.timings_s.items() if k != "total"}
     out["job_id"] = job_id
     status, reasons = result.status, list(result.reasons)
     artifacts = []
@@ -112,6 +118,7 @@ def cmd_process(args: argparse.Namespace) -> int:
         else:
             out["path"] = dict(path.summary)
             artifacts = list(path.artifacts)
+            timings.update(path.timings_s)
             if path.status == "needs_review" and status == "ok":
                 status = "needs_review"
             reasons += list(path.reasons)
@@ -120,9 +127,21 @@ def cmd_process(args: argparse.Namespace) -> int:
     out["job_reasons"] = reasons
     code = EXIT_BY_STATUS[status]
     # The registration's own outputs, with or without a path.
+    planned = time.perf_counter()
     artifacts += registration_artifacts(
         model, result, surface=None if surface is None else surface.surface
     )
+    timings["registration_pictures"] = time.perf_counter() - planned
+    # Where the time went: the engine's steps, and the command's own (the total before the
+    # writes: result.json is one of them).
+    timings.update(
+        imports=imported - started,
+        load=loaded - imported,
+        register=registered - loaded,
+        path_and_pictures=time.perf_counter() - registered,
+        total=time.perf_counter() - started,
+    )
+    out["timings_s"] = timings
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         for artifact in artifacts:
