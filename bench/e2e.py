@@ -284,28 +284,49 @@ def run_backend(name: str, env: dict[str, str], data_dir: Path, cases: list, job
 
 def engine_job(args: tuple[str, str]) -> float:
     """The bare engine on one case, in a pool process: read, register, plan and post, and the
-    registration pictures (what the worker computes for a job, without the service)."""
+    registration pictures (what the worker computes for a job, without the service).
+    Returns the CPU seconds it took."""
     from aligner_engine import pipeline
     from aligner_engine.cell import CellProfile
     from aligner_engine.io import read_curve, read_model
     from aligner_engine.registration import register
 
-    started = time.perf_counter()
+    started = time.process_time()
     model = read_model(args[0])
     result = register(model, read_curve(args[1]))
     pipeline.registration_artifacts(model, result)
     info = pipeline.ProgramInfo("JBENCH", "bench", "2026-01-01T00:00:00+00:00")
     pipeline.plan_and_post(model, result.registered_curve, CellProfile(), info, result)
-    return time.perf_counter() - started
+    return time.process_time() - started
 
 
-def throughput(env: dict[str, str], data_dir: Path, cases: list, n: int, log: Path) -> None:  # type: ignore[type-arg]
-    work = [(str(cases[k % len(cases)][0]), str(cases[k % len(cases)][1])) for k in range(n)]
+def _cpu_s(pids: list[int]) -> dict[int, float]:
+    tick = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[pid] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def _bare(work: list[tuple[str, str]]) -> tuple[float, float]:
+    """Jobs per minute and CPU seconds per job of the bare engine in 2 processes."""
     with get_context("spawn").Pool(2) as pool:
         pool.map(engine_job, work[:2])  # imports, not counted
         t = time.perf_counter()
-        pool.map(engine_job, work, chunksize=1)
-        bare = n / (time.perf_counter() - t) * 60
+        cpu = pool.map(engine_job, work, chunksize=1)
+        return len(work) / (time.perf_counter() - t) * 60, sum(cpu) / len(work)
+
+
+def throughput(env: dict[str, str], data_dir: Path, cases: list, n: int, log: Path) -> None:  # type: ignore[type-arg]
+    """N jobs at once through `aligner serve --concurrency 2`, between two runs of the bare
+    engine in 2 processes (the machine is shared: the mean of before and after is the
+    baseline); wall throughput and CPU per job of the worker's processes, and their RSS."""
+    work = [(str(cases[k % len(cases)][0]), str(cases[k % len(cases)][1])) for k in range(n)]
+    before, bare_cpu_before = _bare(work)
     service = Service(env, data_dir, 2, log)
     try:
         service.wait_ready()
@@ -315,22 +336,42 @@ def throughput(env: dict[str, str], data_dir: Path, cases: list, n: int, log: Pa
             service.submit(Path(m), Path(c), f"TP-warm-{k}") for k, (m, c) in enumerate(work[:2])
         ]
         wait_done(sessions, warm)
+        pids = _descendants(service.proc.pid)
+        workers = [pid for pid in pids if b"services.worker.main" in _cmdline(pid)]
+        cpu_start = _cpu_s(pids)
         t0 = time.time()
         runs = [service.submit(Path(m), Path(c), f"TP-{k}") for k, (m, c) in enumerate(work)]
         wait_done(sessions, runs, timeout=600)
         last = max(r.sent_at + r.done_s for r in runs)
+        cpu_end = _cpu_s(pids)
         served = n / (last - t0) * 60
         rss = service.worker_pool_rss_mb()
         engine.dispose()
     finally:
         service.stop()
+    after, bare_cpu_after = _bare(work)
+    bare = (before + after) / 2
+    bare_cpu = (bare_cpu_before + bare_cpu_after) / 2
+    used = {pid: cpu_end.get(pid, 0.0) - cpu_start.get(pid, 0.0) for pid in cpu_start}
+    worker_cpu = sum(v for pid, v in used.items() if pid in workers) / n
+    other_cpu = sum(v for pid, v in used.items() if pid not in workers) / n
     print(
         f"\nthroughput, {n} jobs at once, 2 worker processes (embedded): service "
-        f"{served:.1f} jobs/min, bare engine in 2 processes {bare:.1f} jobs/min = "
-        f"{100 * served / bare:.0f} % (target >= 90 %); worker process peak RSS "
-        f"{', '.join(f'{r:.0f}' for r in sorted(rss))} MB (target < 500 MB); "
-        f"load average {os.getloadavg()[0]:.1f}"
+        f"{served:.1f} jobs/min; bare engine in 2 processes {before:.1f} before, {after:.1f} "
+        f"after: service = {100 * served / bare:.0f} % of their mean (target >= 90 %)\n"
+        f"CPU per job: worker processes {worker_cpu:.3f} s (API, gateway, serve "
+        f"{other_cpu:.3f} s), bare engine {bare_cpu:.3f} s: the worker's work is "
+        f"{100 * bare_cpu / worker_cpu:.0f} % engine\n"
+        f"worker processes' peak RSS {', '.join(f'{r:.0f}' for r in sorted(rss))} MB "
+        f"(target < 500 MB); load average {os.getloadavg()[0]:.1f}"
     )
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def print_table(results: dict[str, tuple[float, list[JobRun]]]) -> None:
@@ -389,7 +430,7 @@ def main() -> int:
     databases: list[str] = []
     admin = make_url(PG).set(drivername="postgresql").render_as_string(hide_password=False)
     try:
-        for backend in args.backends.split(","):
+        for backend in [b for b in args.backends.split(",") if b]:
             data_dir = tmp / backend
             env = dict(base_env)
             if backend == "postgres":
@@ -412,7 +453,8 @@ def main() -> int:
                 backend, env, data_dir, cases, args.jobs, tmp / f"{backend}.log"
             )
             print(f"{backend}: done; load average {os.getloadavg()[0]:.1f}", flush=True)
-        print_table(results)
+        if results:
+            print_table(results)
         if args.throughput:
             throughput(base_env, tmp / "throughput", cases, args.throughput, tmp / "tp.log")
     finally:

@@ -9,9 +9,9 @@ Priorities: every message carries its job's priority (0 the most urgent .. 9 the
 Redis, kombu keeps one list per priority (``compute``, ``compute:1`` .. ``compute:9``) and a
 worker pops the most urgent non-empty list first, so an urgent job overtakes the waiting ones
 (not a running one: prefetch 1). kombu's SQLAlchemy transport (the embedded default) has no
-priorities: there the queues are first come, first served. Its worker polls the broker's
-SQLite file every EMBEDDED_POLL_S (kombu's default of 1 s made each of a job's two stages wait
-half a second on average before it started).
+priorities: there the queues are first come, first served. Its workers poll the broker's
+SQLite file every ``broker_poll_interval_s`` (0.05 s; kombu's default of 1 s made each of a
+job's two stages wait half a second on average before it started).
 """
 
 from __future__ import annotations
@@ -27,16 +27,15 @@ from services.common.settings import BaseServiceSettings
 
 log = logging.getLogger(__name__)
 
-# Seconds between polls of an idle embedded queue: one indexed SELECT on a small SQLite file,
-# about 0.1 ms of CPU, so 50 ms costs a worker ~0.2 % of a core while waiting.
-EMBEDDED_POLL_S = 0.05
 
-
-class EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
-    """kombu's SQLAlchemy transport, polling every EMBEDDED_POLL_S (its transport options go
+def _embedded_transport(poll_interval_s: float) -> type:
+    """kombu's SQLAlchemy transport polling every ``poll_interval_s`` (its transport options go
     to create_engine, so the interval cannot be passed as one)."""
-
-    polling_interval = EMBEDDED_POLL_S
+    return type(
+        "EmbeddedBrokerTransport",
+        (kombu_sqlalchemy.Transport,),
+        {"polling_interval": poll_interval_s, "__module__": __name__},
+    )
 
 
 def create_celery(settings: BaseServiceSettings) -> Celery:
@@ -45,7 +44,7 @@ def create_celery(settings: BaseServiceSettings) -> Celery:
         # Without the "sqla+" prefix kombu takes the transport class below and hands the
         # rest of the URL (sqlite:///...) to SQLAlchemy as before.
         app.conf.broker_url = settings.broker.removeprefix("sqla+")
-        app.conf.broker_transport = f"{__name__}:EmbeddedBrokerTransport"
+        app.conf.broker_transport = _embedded_transport(settings.broker_poll_interval_s)
     app.conf.update(
         task_acks_late=True,
         task_reject_on_worker_lost=True,

@@ -67,6 +67,10 @@ class BaseServiceSettings(BaseSettings):
     # have lost the message, e.g. a Redis restart without persistence).
     requeue_after_s: float = Field(default=300.0, gt=0)
     sweep_interval_s: float = Field(default=2.0, gt=0)
+    # The embedded broker (kombu's SQLAlchemy transport) is polled: seconds between polls of an
+    # idle queue. Each poll costs a consuming process about 2.5 ms of CPU (at 0.05 s: ~5 % of
+    # a core while idle); each stage of a job waits half of it on average. kombu's default, 1 s.
+    broker_poll_interval_s: float = Field(default=0.05, gt=0)
 
     @model_validator(mode="after")
     def _fill_embedded_defaults(self) -> BaseServiceSettings:
