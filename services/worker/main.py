@@ -13,14 +13,20 @@ from celery.signals import worker_process_init, worker_ready
 
 from services.common.celery_app import create_celery
 from services.worker.settings import WorkerSettings
-from services.worker.tasks import WorkerContext, preload_engine, register_tasks
+from services.worker.tasks import (
+    WorkerContext,
+    preload_engine,
+    register_tasks,
+    warm_up_process,
+)
 
 
-def create_worker_app(settings: WorkerSettings) -> Celery:
+def create_worker_app(settings: WorkerSettings) -> tuple[Celery, WorkerContext]:
     app = create_celery(settings)
-    register_tasks(app, WorkerContext(settings=settings, app=app))
+    context = WorkerContext(settings=settings, app=app)
+    register_tasks(app, context)
     _include_gateway_tasks(app, settings)
-    return app
+    return app, context
 
 
 def _include_gateway_tasks(app: Celery, settings: WorkerSettings) -> None:
@@ -44,7 +50,7 @@ def lower_cpu_priority(settings: WorkerSettings) -> None:
 
 
 settings = WorkerSettings()
-app = create_worker_app(settings)
+app, context = create_worker_app(settings)
 # Before the pool forks: every task process starts with the engine imported.
 preload_engine()
 
@@ -52,6 +58,7 @@ preload_engine()
 @worker_process_init.connect
 def _on_process_init(**_: Any) -> None:
     lower_cpu_priority(settings)
+    warm_up_process(context)
 
 
 @worker_ready.connect

@@ -58,6 +58,24 @@ def preload_engine() -> None:
     configure_mappers()  # the ORM's one-off set-up, otherwise done by the first job's query
 
 
+def warm_up_process(ctx: WorkerContext) -> None:
+    """In each task process at start: open its database connection and run the claim path
+    once on a job that does not exist (nothing is written), so the first job's claim does
+    not pay for the connection and the statements' compilation (~0.2 s measured)."""
+    try:
+        with ctx.sessions() as session:
+            jobs.claim_stage(
+                session,
+                "J-WARM-UP",
+                "register",
+                lease_s=ctx.settings.job_lease_s,
+                max_attempts=ctx.settings.job_max_attempts,
+            )
+            session.rollback()
+    except OperationalError:
+        log.warning("database not reachable at worker start; the first job will connect")
+
+
 class _ModelCache:
     """The last few models this process read, keyed by (sha256, file name)."""
 
