@@ -261,11 +261,14 @@ class _Parser:
     def describe(self, tok: _Tok) -> str:
         return "end of text" if tok.kind == "eof" else repr(tok.text)
 
+    # is_op, is_word and advance run a few hundred thousand times per module: no property.
     def is_word(self, word: str) -> bool:
-        return self.tok.kind == "id" and self.tok.text.upper() == word
+        tok = self.toks[self.i]
+        return tok.kind == "id" and tok.text.upper() == word
 
     def is_op(self, op: str) -> bool:
-        return self.tok.kind == "op" and self.tok.text == op
+        tok = self.toks[self.i]
+        return tok.kind == "op" and tok.text == op
 
     def expect_word(self, word: str) -> _Tok:
         if not self.is_word(word):
@@ -287,7 +290,7 @@ class _Parser:
         raise self.error(f"expected {op!r}{where}, found {self.describe(self.tok)}")
 
     def advance(self) -> _Tok:
-        tok = self.tok
+        tok = self.toks[self.i]
         self.i += 1
         return tok
 
@@ -301,8 +304,11 @@ class _Parser:
 
     # values
     def value(self) -> _Value:
-        tok = self.tok
-        if self.is_op("-") or self.is_op("+"):
+        tok = self.toks[self.i]
+        if tok.kind == "num":
+            self.i += 1
+            return self._num(float(tok.text), tok)
+        if tok.kind == "op" and tok.text in ("-", "+"):
             self.advance()
             num = self.tok
             if num.kind != "num":
@@ -310,9 +316,6 @@ class _Parser:
             self.advance()
             v = float(num.text) * (-1 if tok.text == "-" else 1)
             return self._num(v, tok)
-        if tok.kind == "num":
-            self.advance()
-            return self._num(float(tok.text), tok)
         if tok.kind == "str":
             self.advance()
             return _new(_Str, (tok.text, tok.line, tok.col))
