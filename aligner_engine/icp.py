@@ -12,9 +12,8 @@ from typing import Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
-from aligner_engine.se3 import apply_T, make_T
+from aligner_engine.se3 import apply_T, make_T, rotvec_to_matrix
 
 
 @dataclass(frozen=True)
@@ -132,7 +131,7 @@ def point_to_plane_step(
         x = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(6), b)
     except np.linalg.LinAlgError:
         x = np.zeros(6)
-    R = Rotation.from_rotvec(x[:3] * radius).as_matrix()
+    R = rotvec_to_matrix(x[:3] * radius)
     # Rotate about the centroid, then translate.
     step = make_T(R, centroid - R @ centroid + x[3:])
     return step, A

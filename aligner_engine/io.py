@@ -166,7 +166,8 @@ def _check_points(
         )
     if n < min_points:
         raise AlignerInputError(name, f"only {n} points; a {kind} needs at least {min_points}")
-    extent = float((points.max(axis=0) - points.min(axis=0)).max())
+    rows = np.ascontiguousarray(points.T)  # (3, n): axis-0 reductions of (n, 3) are slow
+    extent = float((rows.max(axis=1) - rows.min(axis=1)).max())
     if extent == 0.0:
         raise AlignerInputError(name, f"all {n} points are identical")
     if extent < limits.min_extent_mm or extent > limits.max_extent_mm:

@@ -73,7 +73,23 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     Uses the rotation vector rather than arccos of the trace, so small angles stay exact.
     """
     R = np.asarray(R, dtype=np.float64)[:3, :3]
-    return float(np.rad2deg(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())))
+    # atan2(sin, cos) from the skew part and the trace: exact at small angles and near 180°
+    # (and ~30x cheaper than scipy's Rotation.from_matrix, called per basin and per rival).
+    skew = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin = 0.5 * float(np.sqrt(skew @ skew))
+    cos = 0.5 * (float(np.trace(R)) - 1.0)
+    return float(np.rad2deg(np.arctan2(sin, cos)))
+
+
+def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) of the rotation vector (3,) (axis times angle in radians), Rodrigues."""
+    w = np.asarray(rotvec, dtype=np.float64)
+    angle = float(np.sqrt(w @ w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if angle < 1e-12:
+        return np.eye(3) + K
+    K /= angle
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 
 @dataclass(frozen=True)

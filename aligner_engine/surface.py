@@ -221,9 +221,12 @@ def _quadric_foot(
 def _voxel_cells(points: np.ndarray, voxel_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """The occupied voxel (grid anchored at the points' minimum) of each point: (n,) row of
     the occupied cells in key order, and (m,) the number of points in each cell."""
-    ijk = np.floor((points - points.min(axis=0)) / voxel_mm).astype(np.int64)
-    dims = ijk.max(axis=0) + 1
-    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    # Per coordinate on contiguous rows: numpy's axis-0 reductions of an (n, 3) array are
+    # about 20x slower than the same over (3, n) rows.
+    rows = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
+    ijk = np.floor((rows - rows.min(axis=1, keepdims=True)) / voxel_mm).astype(np.int64)
+    dims = ijk.max(axis=1) + 1
+    keys = (ijk[0] * dims[1] + ijk[1]) * dims[2] + ijk[2]
     cells = int(np.prod(dims))
     if cells <= 16 * len(points):  # a dense count array is cheaper than sorting the keys
         per_cell = np.bincount(keys, minlength=cells)
@@ -243,14 +246,14 @@ def voxel_downsample(
     (row of the result) of each input point."""
     inverse, counts = _voxel_cells(points, voxel_mm)
     m = len(counts)
+    point_rows = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
+    normal_rows = np.ascontiguousarray(np.asarray(normals, dtype=np.float64).T)
     mean_points = (
-        np.stack(
-            [np.bincount(inverse, weights=points[:, k], minlength=m) for k in range(3)], axis=1
-        )
+        np.stack([np.bincount(inverse, weights=r, minlength=m) for r in point_rows], axis=1)
         / counts[:, None]
     )
     sum_normals = np.stack(
-        [np.bincount(inverse, weights=normals[:, k], minlength=m) for k in range(3)], axis=1
+        [np.bincount(inverse, weights=r, minlength=m) for r in normal_rows], axis=1
     )
     length = np.linalg.norm(sum_normals, axis=1, keepdims=True)
     return mean_points, sum_normals / np.where(length > 0, length, 1.0), inverse
