@@ -172,3 +172,22 @@ def test_the_command_module_imports_no_heavy_modules() -> None:
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize("model", ["mesh.ply", "cloud.ply"])
+def test_a_registration_imports_nothing_it_does_not_use(
+    files: dict[str, object], model: str
+) -> None:
+    # Open3D's import alone (with its visualisation, plotly and dash) cost more than a whole
+    # registration; matplotlib, trimesh and scipy.ndimage have no part in one either.
+    unused = "('open3d', 'matplotlib', 'trimesh', 'scipy.ndimage', 'plotly', 'dash')"
+    code = (
+        "import sys; from aligner_cli.main import main; "
+        f"code = main(['register', {_p(files, model)!r}, {_p(files, 'curve.csv')!r}]); "
+        f"print(code, sorted(x for x in {unused} if x in sys.modules))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "0 []"
