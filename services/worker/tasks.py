@@ -8,6 +8,7 @@ the service layer, which enqueues the next step after the commit.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import re
@@ -56,6 +57,9 @@ def preload_engine() -> None:
 
     plots.warm_up()
     configure_mappers()  # the ORM's one-off set-up, otherwise done by the first job's query
+    # Everything loaded so far lives as long as the process: out of the garbage collector's
+    # sight, collections in the task processes do not walk (and so copy) the forked pages.
+    gc.freeze()
 
 
 def warm_up_process(ctx: WorkerContext) -> None:
