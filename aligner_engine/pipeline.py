@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -32,6 +31,7 @@ from aligner_engine.rapid.module import RapidFile
 from aligner_engine.rapid.program import module_name_for, toolpath_modules
 from aligner_engine.registration import RegistrationResult
 from aligner_engine.search import LayerScore
+from aligner_engine.stopwatch import Stopwatch
 from aligner_engine.surface import Surface as ModelSurface
 from aligner_engine.toolpath.planner import ToolPath, ToolpathConfig, plan_toolpath
 from aligner_engine.toolpath.surface import Surface
@@ -255,9 +255,9 @@ def plan_and_post(
         raise AlignerError("registration failed: no program is written for a failed job")
     if not info.job_id.strip():
         raise AlignerInputError("job_id", "must not be empty")
-    started = time.perf_counter()
+    watch = Stopwatch()
     toolpath = plan_toolpath(model, curve_on_model, cell, config)
-    planned = time.perf_counter()
+    watch.lap("path")
     name = module_name_for(info.job_id, cell)
     modules = toolpath_modules(toolpath, cell, name, _header(info, cell, toolpath, registration))
     module_lines = []
@@ -273,7 +273,7 @@ def plan_and_post(
                 f"generated module {module.name} fails the RAPID check: {exc}"
             ) from exc
         module_lines.append(checked.n_lines)
-    posted = time.perf_counter()
+    watch.lap("post")
     model_obj = model.model if isinstance(model, Surface) else model
     status: PathStatus = "ok"
     reasons: tuple[str, ...] = ()
@@ -300,12 +300,7 @@ def plan_and_post(
             (json.dumps(path_json, sort_keys=True, indent=1) + "\n").encode("ascii"),
         ),
     ]
-    tabled = time.perf_counter()
+    watch.lap("tables")
     artifacts.append(Artifact("tool_frames.png", "image/png", tool_frames_png(toolpath, model_obj)))
-    timings = {
-        "path": planned - started,
-        "post": posted - planned,
-        "tables": tabled - posted,
-        "pictures": time.perf_counter() - tabled,
-    }
-    return PathResult(toolpath, modules, summary, tuple(artifacts), status, reasons, timings)
+    watch.lap("pictures")
+    return PathResult(toolpath, modules, summary, tuple(artifacts), status, reasons, watch.timings)

@@ -53,6 +53,7 @@ from aligner_engine.search import (
     max_nearest_distance,
     z_layer_search,
 )
+from aligner_engine.stopwatch import Stopwatch
 from aligner_engine.surface import Surface, voxel_downsample
 
 __all__ = ["LayerScore", "RegistrationResult", "RegistrationScores", "TrustFigures", "register"]
@@ -176,17 +177,6 @@ class _Candidate:
     dz_mm: float
 
 
-@dataclass
-class _Stopwatch:
-    timings: dict[str, float] = field(default_factory=dict)
-    _last: float = field(default_factory=time.perf_counter)
-
-    def lap(self, stage: str) -> None:
-        now = time.perf_counter()
-        self.timings[stage] = self.timings.get(stage, 0.0) + now - self._last
-        self._last = now
-
-
 def register(
     model: Model,
     curve: np.ndarray,
@@ -199,7 +189,7 @@ def register(
     points, a degenerate PCA). ``progress(stage, fraction)`` is called during the stages.
     """
     start = time.perf_counter()
-    watch = _Stopwatch()
+    watch = Stopwatch()
     report = progress or (lambda stage, fraction: None)
     curve = np.ascontiguousarray(curve, dtype=np.float64)
     _check_inputs(model, curve, config)
@@ -335,7 +325,7 @@ def _robust(
     curve: np.ndarray,
     config: RegistrationConfig,
     report: Progress,
-    watch: _Stopwatch,
+    watch: Stopwatch,
 ) -> tuple[_Candidate, list[_Candidate]]:
     s, ic = config.search, config.icp
     mf, cf = prepared.model_frame, prepared.curve_frame
@@ -414,7 +404,7 @@ def _paper(
     curve: np.ndarray,
     config: RegistrationConfig,
     report: Progress,
-    watch: _Stopwatch,
+    watch: Stopwatch,
 ) -> tuple[_Candidate, list[_Candidate], tuple[LayerScore, ...]]:
     p = config.paper
     target = prepared.target

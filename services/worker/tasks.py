@@ -27,6 +27,7 @@ from celery import Celery, Task
 from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy.exc import OperationalError
 
+from aligner_engine.stopwatch import Stopwatch
 from services.common import jobs
 from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
@@ -104,30 +105,6 @@ _models = _ModelCache(MODEL_CACHE_SIZE)
 
 
 @dataclass
-class _StageClock:
-    """Seconds per step of a stage, in order, for the job's record and the timing log line."""
-
-    timings: dict[str, float] = field(default_factory=dict)
-    _last: float = field(default_factory=time.perf_counter)
-
-    def lap(self, step: str) -> None:
-        now = time.perf_counter()
-        self.timings[step] = round(self.timings.get(step, 0.0) + now - self._last, 4)
-        self._last = now
-
-    def add(self, steps: Mapping[str, float]) -> None:
-        """Steps timed elsewhere (the engine's own) up to now."""
-        self.timings.update({k: round(float(v), 4) for k, v in steps.items()})
-        self._last = time.perf_counter()
-
-    def split(self, total: str, part: str, part_s: float, rest: str) -> None:
-        """Replace step ``total`` by ``part`` (part_s of it) and ``rest`` (the remainder)."""
-        whole = self.timings.pop(total)
-        self.timings[part] = round(part_s, 4)
-        self.timings[rest] = round(max(whole - part_s, 0.0), 4)
-
-
-@dataclass
 class _TimedStore:
     """The artifact store, counting the seconds spent writing blobs (the stage's "store")."""
 
@@ -154,6 +131,14 @@ class _TimedStore:
         return self.store.local_path(key)
 
 
+def _split_store(clock: Stopwatch, store_s: float) -> None:
+    """The stage's last step (storing and committing its results) as "store" (writing the
+    blobs) and "commit" (the rest: rows, the transaction)."""
+    whole = clock.timings.pop("store_commit")
+    clock.timings["store"] = store_s
+    clock.timings["commit"] = max(whole - store_s, 0.0)
+
+
 def _queue_wait_s(job: Job) -> float | None:
     if job.enqueued_at is None:
         return None
@@ -163,7 +148,8 @@ def _queue_wait_s(job: Job) -> float | None:
 def _log_timings(job_id: str, stage: str, timings: Mapping[str, float | None]) -> None:
     # One line per stage, machine-readable (bench/e2e.py reads it); the database holds the
     # same figures except store+commit, which end after the stage's transaction.
-    log.info("stage timings %s", json.dumps({"job": job_id, "stage": stage, **timings}))
+    rounded = {k: None if v is None else round(v, 4) for k, v in timings.items()}
+    log.info("stage timings %s", json.dumps({"job": job_id, "stage": stage, **rounded}))
 
 
 class StageAbandonedError(Exception):
@@ -304,7 +290,7 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "skipped"
     lease = _Lease(ctx, claim)
     started = time.monotonic()
-    clock = _StageClock()
+    clock = Stopwatch()
     try:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
@@ -344,7 +330,7 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 dispatch=ctx.dispatch,
             )
         clock.lap("store_commit")
-        clock.split("store_commit", "store", store.seconds, "commit")
+        _split_store(clock, store.seconds)
         _log_timings(job_id, "register", {"queue_wait": queue_wait, **clock.timings, **engine})
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
@@ -404,7 +390,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "skipped"
     lease = _Lease(ctx, claim)
     started = time.monotonic()
-    clock = _StageClock()
+    clock = Stopwatch()
     try:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
@@ -456,7 +442,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 reasons=path.reasons,
             )
         clock.lap("store_commit")
-        clock.split("store_commit", "store", store.seconds, "commit")
+        _split_store(clock, store.seconds)
         _log_timings(job_id, "plan", {"queue_wait": queue_wait, **clock.timings})
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +12,7 @@ from aligner_cli.main import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, main
 from aligner_engine.cases import CaseSpec, load_scan, make_case
 from aligner_engine.io import sha256_file, write_curve_csv, write_mesh_ply
 from aligner_engine.rapid.checker import check_module
-from tests.conftest import REPO_ROOT
+from tests.cli.imports import exit_code_and_imported
 
 EXAMPLE_CELL = Path(__file__).resolve().parents[2] / "examples" / "cells" / "default.toml"
 CREATED = "2026-12-14T02:00:00+00:00"
@@ -225,16 +223,7 @@ def test_process_imports_no_open3d_matplotlib_or_trimesh(
     inputs: tuple[Path, Path], tmp_path: Path
 ) -> None:
     # The pictures are Pillow's, the mesh queries libigl's: none of these is used.
-    unused = "('open3d', 'matplotlib', 'trimesh', 'plotly', 'dash')"
+    unused = ("open3d", "matplotlib", "trimesh", "plotly", "dash")
     model, curve = inputs
-    code = (
-        "import sys; from aligner_cli.main import main; "
-        f"code = main(['process', {str(model)!r}, {str(curve)!r}, '--out', "
-        f"{str(tmp_path / 'out')!r}]); "
-        f"print(code, sorted(x for x in {unused} if x in sys.modules))"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip().splitlines()[-1] == "0 []"
+    argv = ["process", str(model), str(curve), "--out", str(tmp_path / "out")]
+    assert exit_code_and_imported(argv, unused) == (EXIT_OK, [])

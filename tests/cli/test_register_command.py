@@ -18,6 +18,7 @@ from aligner_engine.cases import CaseSpec, DentalCase, load_scan, make_case
 from aligner_engine.io import read_curve, write_curve_csv, write_mesh_ply, write_point_cloud_ply
 from aligner_engine.registration import RegistrationResult
 from aligner_engine.se3 import pose_error
+from tests.cli.imports import exit_code_and_imported
 from tests.conftest import REPO_ROOT, scan_paths
 
 
@@ -180,14 +181,6 @@ def test_a_registration_imports_nothing_it_does_not_use(
 ) -> None:
     # Open3D's import alone (with its visualisation, plotly and dash) cost more than a whole
     # registration; matplotlib, trimesh and scipy.ndimage have no part in one either.
-    unused = "('open3d', 'matplotlib', 'trimesh', 'scipy.ndimage', 'plotly', 'dash')"
-    code = (
-        "import sys; from aligner_cli.main import main; "
-        f"code = main(['register', {_p(files, model)!r}, {_p(files, 'curve.csv')!r}]); "
-        f"print(code, sorted(x for x in {unused} if x in sys.modules))"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120
-    )
-    assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip().splitlines()[-1] == "0 []"
+    unused = ("open3d", "matplotlib", "trimesh", "scipy.ndimage", "plotly", "dash")
+    argv = ["register", _p(files, model), _p(files, "curve.csv")]
+    assert exit_code_and_imported(argv, unused) == (EXIT_OK, [])
