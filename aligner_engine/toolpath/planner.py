@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-from scipy.ndimage import convolve1d, maximum_filter1d
 from scipy.spatial.transform import Rotation
 
 from aligner_engine.cell import CellProfile
@@ -35,6 +34,7 @@ from aligner_engine.toolpath.interference import ToolShape, interfering_points
 from aligner_engine.toolpath.leads import APPROACH, RETRACT, plan_leads
 from aligner_engine.toolpath.smoothing import (
     closed_arc_length,
+    periodic_window,
     polyline_deviation,
     resample_closed,
     smooth_closed,
@@ -157,9 +157,9 @@ def _spread(W: np.ndarray, sigma_samples: float) -> np.ndarray:
     pose and fades out around it, never grows)."""
     half = max(1, int(np.ceil(3 * sigma_samples)))
     g = np.exp(-0.5 * (np.arange(-half, half + 1) / max(sigma_samples, 1e-9)) ** 2)
-    S = convolve1d(W, g, axis=0, mode="wrap")
+    S = np.tensordot(g[::-1], periodic_window(W, half), axes=(0, 1))  # periodic convolution
     mag = np.linalg.norm(W, axis=1)
-    cap = maximum_filter1d(mag, size=2 * half + 1, mode="wrap")
+    cap = periodic_window(mag, half).max(axis=1)
     smag = np.linalg.norm(S, axis=1)
     scale = np.where(smag > cap, cap / np.maximum(smag, 1e-12), 1.0)
     return np.asarray(S * scale[:, None])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
 
@@ -28,11 +27,26 @@ def resample_closed(points: np.ndarray, spacing_mm: float) -> np.ndarray:
     return np.column_stack([np.interp(t, s, closed[:, k]) for k in range(3)])
 
 
+def periodic_window(values: np.ndarray, half: int) -> np.ndarray:
+    """values (n, ...) seen through a window of 2 half + 1 samples around each sample of a
+    closed loop: (n, 2 half + 1, ...), entry [i, half + k] = values[(i + k) mod n]."""
+    n = len(values)
+    index = (np.arange(n)[:, None] + np.arange(-half, half + 1)[None, :]) % n
+    return np.asarray(values)[index]
+
+
 def smooth_closed(values: np.ndarray, sigma_samples: float) -> np.ndarray:
-    """Periodic Gaussian smoothing along axis 0 of values (n, d)."""
+    """Periodic Gaussian smoothing along axis 0 of values (n, d): the normalised kernel of
+    scipy.ndimage.gaussian_filter1d (radius 4 sigma) in its "wrap" mode, here in numpy so the
+    path planner does not import scipy.ndimage (0.1-0.2 s of `aligner process`)."""
+    values = np.asarray(values, dtype=np.float64)
     if sigma_samples <= 0:
-        return np.asarray(values, dtype=np.float64).copy()
-    return np.asarray(gaussian_filter1d(values, sigma_samples, axis=0, mode="wrap"))
+        return values.copy()
+    half = int(4.0 * sigma_samples + 0.5)
+    x = np.arange(-half, half + 1)
+    weights = np.exp(-0.5 * (x / sigma_samples) ** 2)
+    weights /= weights.sum()
+    return np.asarray(np.tensordot(weights, periodic_window(values, half), axes=(0, 1)))
 
 
 def smooth_directions(vectors: np.ndarray, sigma_samples: float) -> np.ndarray:
