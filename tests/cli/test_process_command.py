@@ -219,9 +219,7 @@ def test_partial_trim_line_fails_the_path_but_keeps_the_registration(
     assert (out / "registration.png").exists() and (out / "registered_curve.csv").exists()
 
 
-def test_process_imports_nothing_it_does_not_use(
-    inputs: tuple[Path, Path], tmp_path: Path
-) -> None:
+def test_process_imports_nothing_it_does_not_use(inputs: tuple[Path, Path], tmp_path: Path) -> None:
     # The pictures are Pillow's, the mesh queries libigl's, the loop filters numpy's.
     unused = ("open3d", "matplotlib", "trimesh", "scipy.ndimage", "plotly", "dash")
     model, curve = inputs
