@@ -131,7 +131,7 @@ class Service:
         created = subprocess.run(
             [*ALIGNER, "keys", "create", "--role", "mes", "--name", "bench",
              "--data-dir", str(data_dir)],
-            cwd=REPO_ROOT, env=env, capture_output=True, text=True, check=True,
+            cwd=env["PYTHONPATH"], env=env, capture_output=True, text=True, check=True,
         )  # fmt: skip
         self.key = created.stdout.strip()
         self.port = free_port()
@@ -140,7 +140,7 @@ class Service:
             self.proc = subprocess.Popen(
                 [*ALIGNER, "serve", "--port", str(self.port), "--data-dir", str(data_dir),
                  "--concurrency", str(concurrency)],
-                cwd=REPO_ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+                cwd=env["PYTHONPATH"], env=env, stdout=out, stderr=subprocess.STDOUT,
                 start_new_session=True,
             )  # fmt: skip
         self.client = httpx.Client(
@@ -409,6 +409,13 @@ def main() -> int:
     parser.add_argument("--backends", default="embedded,postgres")
     parser.add_argument("--throughput", type=int, default=0, metavar="N")
     parser.add_argument(
+        "--tree",
+        type=Path,
+        default=REPO_ROOT,
+        help="the checkout whose service to run (e.g. an older revision, as a baseline; its "
+        "worker may log no stage timings: those cells stay empty)",
+    )
+    parser.add_argument(
         "--cpu-nice",
         type=int,
         default=0,
@@ -423,7 +430,7 @@ def main() -> int:
     )
     cases = make_cases(tmp / "cases", min(args.jobs + 1, len(SCANS)))
     base_env = {k: v for k, v in os.environ.items() if not k.startswith("ALIGNER_")}
-    base_env["PYTHONPATH"] = str(REPO_ROOT)
+    base_env["PYTHONPATH"] = str(args.tree.resolve())
     base_env["ALIGNER_CPU_NICE"] = str(args.cpu_nice)
     results: dict[str, tuple[float, list[JobRun]]] = {}
     redis = None
