@@ -3,6 +3,7 @@
 - ``registration_png``: the registered trim line on the model (top and oblique views).
 - ``zlayers_png``: the paper's Fig. 12, mean and max distance per z layer of the search.
 - ``tool_frames_png``: the paper's Fig. 21, tool frames along the path (red x, green y, blue z).
+- ``joints_png``: the arm's six joints along the program with their limits shaded.
 
 Drawn with Pillow on numpy rasters: views of 3D data are orthographic projections, the model a
 grey raster of its points. matplotlib drew these before: its import (~0.5 s) and its per-artist
@@ -96,6 +97,11 @@ class _Canvas:
                 self.draw.ellipse(box, fill=fill)
             else:
                 self.draw.rectangle(box, fill=fill)
+
+    def fill(self, box: tuple[float, float, float, float], colour: RGB) -> None:
+        if box[3] > box[1]:
+            x0, y0, x1, y1 = (v * _SCALE for v in box)
+            self.draw.rectangle((x0, y0, x1, y1), fill=colour)
 
     def rectangle(self, box: tuple[float, float, float, float], outline: RGB) -> None:
         x0, y0, x1, y1 = (v * _SCALE for v in box)
@@ -387,3 +393,75 @@ def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: in
     )
     _scale_bar(canvas, panel)
     return canvas.png()
+
+
+def joints_png(
+    joints_deg: np.ndarray,
+    lower_deg: Sequence[float],
+    upper_deg: Sequence[float],
+    margin_deg: float,
+    kinds: Sequence[str],
+    title: str = "",
+) -> bytes:
+    """The six joints along the program (one panel each, target index on x), the range beyond
+    the limits shaded red and the margin inside them amber: "can the arm do it" at a glance.
+
+    joints_deg : (k, 6) in program order; kinds : the role of each target (the cut is drawn
+    solid, approach / retract moves dashed).
+    """
+    q = np.asarray(joints_deg, dtype=np.float64)
+    t = np.arange(len(q), dtype=np.float64)
+    cut = np.array([kd not in ("approach", "retract") for kd in kinds], dtype=bool)
+    canvas = _Canvas(990, 935)
+    canvas.text((495, 12), title or "joints along the program", 11, "mt")
+    left, right, top, height, gap = 70.0, 880.0, 36.0, 136.0, 10.0
+    x_hi = max(float(len(q) - 1), 1.0)
+    for j in range(6):
+        lo, hi = float(lower_deg[j]), float(upper_deg[j])
+        # The whole range, a little beyond the limits, so the distance to them is visible.
+        pad = 0.08 * (hi - lo)
+        y0, y1 = lo - pad, hi + pad
+        box = (left, top + j * (height + gap), right, top + j * (height + gap) + height)
+        panel = _Panel((0.0, x_hi, y0, y1), box)
+        for band_lo, band_hi, colour in (
+            (y0, lo, (240, 194, 194)),
+            (hi, y1, (240, 194, 194)),
+            (lo, lo + margin_deg, (251, 224, 196)),
+            (hi - margin_deg, hi, (251, 224, 196)),
+        ):
+            (_, ya), (_, yb) = panel.to_px(np.array([[0.0, band_hi], [0.0, band_lo]]))
+            canvas.fill((left, max(ya, box[1]), right, min(yb, box[3])), colour)
+        xy = panel.to_px(np.column_stack([t, q[:, j]]))
+        for run in _runs(cut):  # the cut solid, approach and retract dashed
+            if cut[run[0]]:
+                canvas.lines(xy[run[0] : run[1] + 1], (0, 0, 0), 1.0)
+            else:
+                for k in range(run[0], run[1], 2):
+                    canvas.lines(xy[k : min(k + 2, run[1] + 1)], (0, 0, 0), 1.0)
+        canvas.rectangle(box, (0, 0, 0))
+        canvas.text((left - 8, (box[1] + box[3]) / 2), f"J{j + 1} °", 11, "rm")
+        canvas.text((right + 6, (box[1] + box[3]) / 2), f"{lo:g}..{hi:g}", 9, "lm")
+        for tick in _nice_ticks(y0, y1, 4):
+            ((_, ty),) = panel.to_px(np.array([[0.0, tick]]))
+            canvas.lines(np.array([[left - 4, ty], [left, ty]]), (0, 0, 0), 1)
+            canvas.text((left - 30, ty), f"{tick:g}", 9, "rm")
+    bottom = top + 6 * (height + gap) - gap
+    for tick in _nice_ticks(0.0, x_hi):
+        ((tx, _),) = _Panel((0.0, x_hi, 0.0, 1.0), (left, top, right, bottom)).to_px(
+            np.array([[tick, 0.0]])
+        )
+        canvas.lines(np.array([[tx, bottom], [tx, bottom + 4]]), (0, 0, 0), 1)
+        canvas.text((tx, bottom + 7), f"{tick:g}", 9, "mt")
+    canvas.text(((left + right) / 2, 928), "target (program order)", 11, "md")
+    return canvas.png()
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) index of each run of equal values in mask (n,), overlapping by one so the
+    drawn pieces join."""
+    if len(mask) == 0:
+        return []
+    edges = np.flatnonzero(mask[1:] != mask[:-1]) + 1
+    starts = np.r_[0, edges]
+    ends = np.r_[edges, len(mask) - 1]
+    return [(int(a), int(b)) for a, b in zip(starts, ends, strict=True)]

@@ -35,18 +35,34 @@ def periodic_window(values: np.ndarray, half: int) -> np.ndarray:
     return np.asarray(values)[index]
 
 
-def smooth_closed(values: np.ndarray, sigma_samples: float) -> np.ndarray:
-    """Periodic Gaussian smoothing along axis 0 of values (n, d): the normalised kernel of
-    scipy.ndimage.gaussian_filter1d (radius 4 sigma) in its "wrap" mode, here in numpy so the
-    path planner does not import scipy.ndimage (0.1-0.2 s of `aligner process`)."""
+def _gaussian(values: np.ndarray, sigma_samples: float, periodic: bool) -> np.ndarray:
+    """scipy.ndimage.gaussian_filter1d along axis 0 (normalised kernel of radius 4 sigma) in
+    its "wrap" (periodic) or "nearest" (edge values repeated) mode, in numpy: the planner and
+    the robot stage do not import scipy.ndimage (0.1-0.2 s of `aligner process`)."""
     values = np.asarray(values, dtype=np.float64)
     if sigma_samples <= 0:
         return values.copy()
     half = int(4.0 * sigma_samples + 0.5)
-    x = np.arange(-half, half + 1)
-    weights = np.exp(-0.5 * (x / sigma_samples) ** 2)
+    weights = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma_samples) ** 2)
     weights /= weights.sum()
-    return np.asarray(np.tensordot(weights, periodic_window(values, half), axes=(0, 1)))
+    if periodic:
+        window = periodic_window(values, half)
+    else:
+        n = len(values)
+        index = np.clip(np.arange(n)[:, None] + np.arange(-half, half + 1)[None, :], 0, n - 1)
+        window = values[index]
+    return np.asarray(np.tensordot(weights, window, axes=(0, 1)))
+
+
+def smooth_closed(values: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Periodic Gaussian smoothing along axis 0 of values (n, d) (a closed loop)."""
+    return _gaussian(values, sigma_samples, periodic=True)
+
+
+def smooth_open(values: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Gaussian smoothing along axis 0 of values (n, ...) of an open sequence, its end values
+    repeated beyond its ends."""
+    return _gaussian(values, sigma_samples, periodic=False)
 
 
 def smooth_directions(vectors: np.ndarray, sigma_samples: float) -> np.ndarray:
