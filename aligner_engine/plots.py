@@ -414,7 +414,7 @@ def joints_png(
     cut = np.array([kd not in ("approach", "retract") for kd in kinds], dtype=bool)
     canvas = _Canvas(990, 935)
     canvas.text((495, 12), title or "joints along the program", 11, "mt")
-    left, right, top, height, gap = 70.0, 880.0, 36.0, 136.0, 10.0
+    left, right, top, height, gap = 86.0, 880.0, 36.0, 136.0, 10.0
     x_hi = max(float(len(q) - 1), 1.0)
     for j in range(6):
         lo, hi = float(lower_deg[j]), float(upper_deg[j])
@@ -439,12 +439,12 @@ def joints_png(
                 for k in range(run[0], run[1], 2):
                     canvas.lines(xy[k : min(k + 2, run[1] + 1)], (0, 0, 0), 1.0)
         canvas.rectangle(box, (0, 0, 0))
-        canvas.text((left - 8, (box[1] + box[3]) / 2), f"J{j + 1} °", 11, "rm")
+        canvas.text((8, (box[1] + box[3]) / 2), f"J{j + 1} °", 11, "lm")
         canvas.text((right + 6, (box[1] + box[3]) / 2), f"{lo:g}..{hi:g}", 9, "lm")
         for tick in _nice_ticks(y0, y1, 4):
             ((_, ty),) = panel.to_px(np.array([[0.0, tick]]))
             canvas.lines(np.array([[left - 4, ty], [left, ty]]), (0, 0, 0), 1)
-            canvas.text((left - 30, ty), f"{tick:g}", 9, "rm")
+            canvas.text((left - 7, ty), f"{tick:g}", 9, "rm")
     bottom = top + 6 * (height + gap) - gap
     for tick in _nice_ticks(0.0, x_hi):
         ((tx, _),) = _Panel((0.0, x_hi, 0.0, 1.0), (left, top, right, bottom)).to_px(
