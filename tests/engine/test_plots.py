@@ -8,7 +8,7 @@ import numpy as np
 from matplotlib.image import imread
 
 from aligner_engine.cell import CellProfile
-from aligner_engine.plots import registration_png, tool_frames_png, zlayers_png
+from aligner_engine.plots import joints_png, registration_png, tool_frames_png, zlayers_png
 from aligner_engine.search import LayerScore
 from aligner_engine.toolpath import plan_toolpath
 from tests.engine.toolpath.synthetic import circle, plane_model
@@ -56,3 +56,19 @@ def test_tool_frames_picture_has_the_three_axis_colours() -> None:
     assert red_pixels(img) > 50
     assert int(((g > 0.4) & (r < 0.3) & (b < 0.3)).sum()) > 50  # green y axes
     assert int(((b > 0.8) & (r < 0.3) & (g < 0.3)).sum()) > 50  # blue z axes
+
+
+def test_joints_picture_shades_the_limits_and_draws_every_joint() -> None:
+    t = np.linspace(0, 1, 120)
+    joints = np.column_stack([60 * np.sin(2 * np.pi * (t + k / 6)) for k in range(6)])
+    lower, upper = [-90.0] * 6, [90.0] * 6
+    kinds = ["approach"] + ["cut"] * 118 + ["retract"]
+    data = joints_png(joints, lower, upper, 10.0, kinds, "joints")
+    img = decode(data)
+    assert joints_png(joints, lower, upper, 10.0, kinds, "joints") == data
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    assert int(((r > 0.85) & (g < 0.8) & (b < 0.8)).sum()) > 1000  # the red bands
+    assert int(((r < 0.3) & (g < 0.3) & (b < 0.3)).sum()) > 600  # six curves and frames
+    beyond = joints.copy()
+    beyond[50, 2] = 95.0  # past a limit: the picture changes
+    assert joints_png(beyond, lower, upper, 10.0, kinds, "joints") != data
