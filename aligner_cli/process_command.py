@@ -35,8 +35,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         description="Registration, tool path and RAPID post in one run. Exit 0 ok, "
         "3 needs_review, 4 failed (registration or path), 2 bad input.",
     )
-    parser.add_argument("model", type=Path, help="model: STL, PLY, OBJ, PCD or XYZ (mm)")
-    parser.add_argument("curve", type=Path, help="trim line: CSV/TXT/XYZ, JSON or PLY (mm)")
+    parser.add_argument("model", type=Path, help="model: STL, PLY, OBJ, PCD, XYZ or 3MF (mm)")
+    parser.add_argument(
+        "curve",
+        type=Path,
+        help="trim line: CSV/TXT/XYZ/PTS, JSON, PLY or OBJ polyline (mm); x,y,z,nx,ny,nz rows "
+        "give a tool direction per point",
+    )
     parser.add_argument(
         "--cell",
         type=Path,
@@ -71,8 +76,19 @@ def cmd_process(args: argparse.Namespace) -> int:
         PathPlanningError,
         RobotReachError,
     )
-    from aligner_engine.io import read_curve, read_model, sha256_file, write_bytes, write_json
-    from aligner_engine.pipeline import ProgramInfo, plan_and_post, registration_artifacts
+    from aligner_engine.io import (
+        read_curve_directions,
+        read_model,
+        sha256_file,
+        write_bytes,
+        write_json,
+    )
+    from aligner_engine.pipeline import (
+        ProgramInfo,
+        directions_on_model,
+        plan_and_post,
+        registration_artifacts,
+    )
     from aligner_engine.registration import register
     from aligner_engine.toolpath.planner import path_surface
 
@@ -80,7 +96,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     try:
         cell = load_cell_profile(args.cell) if args.cell is not None else CellProfile()
         model = read_model(args.model)
-        curve = read_curve(args.curve)
+        sent = read_curve_directions(args.curve)
         config = RegistrationConfig.from_dict({"method": args.method} if args.method else {})
     except AlignerInputError as exc:
         print(f"aligner: error: {exc}", file=sys.stderr)
@@ -94,7 +110,7 @@ def cmd_process(args: argparse.Namespace) -> int:
     loaded = time.perf_counter()
 
     try:
-        result = register(model, curve, config)
+        result = register(model, sent.points, config)
     except AlignerInputError as exc:
         print(f"aligner: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -111,7 +127,14 @@ def cmd_process(args: argparse.Namespace) -> int:
         try:
             # One surface for the path and the z profile (each would build its own).
             surface = path_surface(model)
-            path = plan_and_post(surface, result.registered_curve, cell, info, registration=result)
+            path = plan_and_post(
+                surface,
+                result.registered_curve,
+                cell,
+                info,
+                registration=result,
+                directions=directions_on_model(sent.directions, result),
+            )
         except PathPlanningError as exc:
             print(f"aligner: path planning failed: {exc}", file=sys.stderr)
             out["path"] = {"error": str(exc), "uncleared_points": list(exc.points)}
@@ -144,10 +167,14 @@ def cmd_process(args: argparse.Namespace) -> int:
     out["job_status"] = status
     out["job_reasons"] = reasons
     code = EXIT_BY_STATUS[status]
-    # The registration's own outputs, with or without a path.
     planned = time.perf_counter()
+    # The registration's own outputs, once: with a path its picture came from plan_and_post
+    # (coloured by the path's fit).
     artifacts += registration_artifacts(
-        model, result, surface=None if surface is None else surface.surface
+        model,
+        result,
+        surface=None if surface is None else surface.surface,
+        picture=not artifacts,
     )
     timings["registration_pictures"] = time.perf_counter() - planned
     # Where the time went: the engine's steps, and the command's own (the total before the

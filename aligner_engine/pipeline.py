@@ -45,6 +45,7 @@ __all__ = [
     "PathResult",
     "PathStatus",
     "ProgramInfo",
+    "directions_on_model",
     "plan_and_post",
     "registration_artifacts",
 ]
@@ -145,31 +146,46 @@ def z_profile(
 
 
 def registration_artifacts(
-    model: Model, registration: RegistrationResult, surface: ModelSurface | None = None
+    model: Model,
+    registration: RegistrationResult,
+    surface: ModelSurface | None = None,
+    picture: bool = True,
 ) -> tuple[Artifact, ...]:
-    """``registered_curve.csv``, ``registration.png`` (curve on the model), ``zlayers.png``
-    (the paper's z-layer table, or for the robust method the z profile of its result).
-    surface : the model's surface when the caller has one (spares building another)."""
-    s = registration.scores
-    title = f"{model.name}: {registration.status}, mean {s.mean_mm:.3f} mm, max {s.max_mm:.3f} mm"
+    """``registered_curve.csv``, ``registration.png`` (the curve on the model, see
+    :func:`registration_picture`; left out with ``picture=False``, when the caller has the
+    path's coloured one), ``zlayers.png`` (the paper's z-layer table, or for the robust
+    method the z profile of its result). surface : the model's surface when the caller has
+    one (spares building another)."""
     if registration.layers:
         layers, layers_title = registration.layers, "z-layer scores (paper method, ICP per layer)"
     else:
         layers = z_profile(model, registration.registered_curve, surface=surface)
         layers_title = "z profile of the robust result (curve shifted along the model's PCA z)"
-    return (
-        Artifact(
-            "registered_curve.csv", "text/csv", curve_csv_bytes(registration.registered_curve)
-        ),
-        Artifact(
-            "registration.png",
-            "image/png",
-            registration_png(model, registration.registered_curve, title),
-        ),
-        Artifact(
-            "zlayers.png",
-            "image/png",
-            zlayers_png(layers, layers_title),
+    artifacts = [
+        Artifact("registered_curve.csv", "text/csv", curve_csv_bytes(registration.registered_curve))
+    ]
+    if picture:
+        artifacts.append(registration_picture(model, registration))
+    artifacts.append(Artifact("zlayers.png", "image/png", zlayers_png(layers, layers_title)))
+    return tuple(artifacts)
+
+
+def registration_picture(
+    model: Model, registration: RegistrationResult, toolpath: ToolPath | None = None
+) -> Artifact:
+    """``registration.png``: the registered curve on the model; with the tool path, coloured
+    by its deviation from the cut, outliers as crosses, bridges in their own colour."""
+    s = registration.scores
+    title = f"{model.name}: {registration.status}, mean {s.mean_mm:.3f} mm, max {s.max_mm:.3f} mm"
+    return Artifact(
+        "registration.png",
+        "image/png",
+        registration_png(
+            model,
+            registration.registered_curve,
+            title,
+            toolpath.fit if toolpath is not None else None,
+            toolpath.summary["deviation_tolerance_mm"] if toolpath is not None else 0.3,
         ),
     )
 
@@ -250,7 +266,81 @@ def _path_tables(toolpath: ToolPath) -> tuple[bytes, dict[str, Any]]:
                 "speed_mm_s": round(float(toolpath.speed_mm_s[k]), 3),
             }
         )
-    return ("\n".join(rows) + "\n").encode("ascii"), {"targets": targets}
+    return ("\n".join(rows) + "\n").encode("ascii"), {
+        "targets": targets,
+        "design": _design_table(toolpath),
+    }
+
+
+def _rounded(values: np.ndarray, digits: int) -> list[float | None]:
+    return [None if not np.isfinite(v) else round(float(v), digits) for v in values]
+
+
+def _design_table(toolpath: ToolPath) -> dict[str, Any]:
+    """Per point of the sent (registered) curve: its deviation from the cut (None for an
+    outlier) and whether it is an outlier; per loop point: position, deviation from the design
+    (None on a bridge) and whether it is bridged. What the 3D view colours."""
+    fit = toolpath.fit
+    return {
+        "tolerance_mm": toolpath.summary["deviation_tolerance_mm"],
+        "deviation_mm": _rounded(fit.design_deviation_mm, 4),
+        "outlier": [bool(v) for v in fit.outliers],
+        "loop": {
+            "positions_mm": [[round(float(v), 4) for v in p] for p in fit.loop],
+            "deviation_mm": _rounded(fit.loop_deviation_mm, 4),
+            "bridged": [bool(v) for v in fit.loop_bridged],
+        },
+    }
+
+
+def directions_on_model(
+    directions: np.ndarray | None, registration: RegistrationResult
+) -> np.ndarray | None:
+    """The design's tool directions (n, 3) (curve frame, one per input point, or None) turned
+    into the model frame by the registration's rotation, row for row with its
+    ``registered_curve``."""
+    if directions is None:
+        return None
+    R = np.asarray(registration.T_model_curve, dtype=np.float64)[:3, :3]
+    return np.asarray(np.asarray(directions, dtype=np.float64) @ R.T)
+
+
+def design_verdict(
+    summary: Mapping[str, Any],
+) -> tuple[PathStatus, tuple[str, ...], list[dict[str, Any]]]:
+    """The path's verdict on the design: (status, reasons, one line per reason for people)."""
+    reasons: list[str] = []
+    review: list[dict[str, Any]] = []
+    if summary["deviation_max_mm"] > summary["deviation_tolerance_mm"]:
+        reasons.append("deviates_from_design")
+        spots = summary["deviation_spots"]
+        where = ", ".join(
+            f"points {s['first_index']}-{s['last_index']} ({s['deviation_mm']:.2f} mm)"
+            for s in spots[:3]
+        )
+        review.append(
+            {
+                "reason": "deviates_from_design",
+                "message": f"the cut is up to {summary['deviation_max_mm']:.2f} mm from the "
+                f"designed line (tolerance {summary['deviation_tolerance_mm']} mm) at "
+                f"{len(spots)} spot(s): {where}",
+            }
+        )
+    if summary["bridged_gaps"]:
+        reasons.append("bridged_gap")
+        gaps = ", ".join(
+            f"{g['length_mm']:.1f} mm between points {g['after_index']} and {g['before_index']}"
+            for g in summary["bridged_gaps"]
+        )
+        review.append(
+            {
+                "reason": "bridged_gap",
+                "message": f"missing stretch(es) bridged on the surface: {gaps} "
+                f"({summary['bridged_share']:.0%} of the loop)",
+            }
+        )
+    status: PathStatus = "needs_review" if reasons else "ok"
+    return status, tuple(reasons), review
 
 
 def plan_and_post(
@@ -260,19 +350,25 @@ def plan_and_post(
     info: ProgramInfo,
     registration: RegistrationResult | None = None,
     config: ToolpathConfig = ToolpathConfig(),  # noqa: B008 (frozen, immutable)
+    directions: np.ndarray | None = None,
 ) -> PathResult:
     """Plan the path for ``curve_on_model`` (n, 3) float64 (the registered curve) and post it.
 
-    model : the model, or a Surface built on it (lets a caller reuse it). Raises
-    AlignerInputError (curve not on the model), PathPlanningError (no safe path) or
+    model : the model, or a Surface built on it (lets a caller reuse it). directions : (n, 3)
+    tool direction per curve point in the model frame, or None (see plan_toolpath). Raises
+    AlignerInputError (curve not on the model, open), PathPlanningError (no safe path) or
     AlignerError (a failed registration given, or a module our checker rejects).
+
+    Status ``needs_review`` with reason ``deviates_from_design`` when the loop is farther from
+    the designed line than ``config.design_tolerance_mm`` somewhere (the spots are in the
+    summary), ``bridged_gap`` when a missing stretch was bridged (its length in the summary).
     """
     if registration is not None and registration.status == "failed":
         raise AlignerError("registration failed: no program is written for a failed job")
     if not info.job_id.strip():
         raise AlignerInputError("job_id", "must not be empty")
     watch = Stopwatch()
-    toolpath = plan_toolpath(model, curve_on_model, cell, config)
+    toolpath = plan_toolpath(model, curve_on_model, cell, config, directions)
     watch.lap("path")
     arm = _arm_plan(toolpath, cell)
     toolpath = _with_arm(toolpath, arm)
@@ -301,10 +397,11 @@ def plan_and_post(
         module_lines.append(checked.n_lines)
     watch.lap("post")
     model_obj = model.model if isinstance(model, Surface) else model
+    _, design_reasons, review_lines = design_verdict(toolpath.summary)
     summary: dict[str, Any] = dict(toolpath.summary)
     summary["robot"] = arm.summary(cell)
     # The path's verdict: every source of doubt adds a reason; any reason means review.
-    review: list[str] = []
+    review: list[str] = list(design_reasons)
     review += _robot_reasons(arm)
     review += _spacing_reasons(summary, config)
     reasons = tuple(review)
@@ -313,6 +410,7 @@ def plan_and_post(
         {
             "status": status,
             "reasons": list(reasons),
+            "review": review_lines,
             "modules": [m.filename for m in modules],
             "module_lines": module_lines,
             "cell": cell.name,
@@ -342,6 +440,8 @@ def plan_and_post(
         Artifact("tool_frames.png", "image/png", tool_frames_png(toolpath, model_obj)),
         Artifact("joints.png", "image/png", _joints_picture(toolpath, arm, cell)),
     ]
+    if registration is not None:  # coloured by the path's fit: it needs the path
+        artifacts.append(registration_picture(model_obj, registration, toolpath))
     watch.lap("pictures")
     return PathResult(toolpath, modules, summary, tuple(artifacts), status, reasons, watch.timings)
 
@@ -384,10 +484,10 @@ def _robot_reasons(arm: ArmPlan) -> list[str]:
 
 
 def _spacing_reasons(summary: Mapping[str, Any], config: ToolpathConfig) -> list[str]:
-    # Thinning to the controller's spacing may not move the cut off the given line by more
-    # than the path tolerance the smoothing is held to.
+    # Thinning to the controller's spacing may not move the cut off the designed line by more
+    # than the tolerance the design is held to.
     deviation = summary.get("max_programmed_deviation_mm", 0.0)
-    return ["chord_error"] if deviation > config.max_curve_deviation_mm else []
+    return ["chord_error"] if deviation > config.design_tolerance_mm else []
 
 
 def _joints_picture(toolpath: ToolPath, arm: ArmPlan, cell: CellProfile) -> bytes:

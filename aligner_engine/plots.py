@@ -5,6 +5,11 @@
 - ``tool_frames_png``: the paper's Fig. 21, tool frames along the path (red x, green y, blue z).
 - ``joints_png``: the arm's six joints along the program with their limits shaded.
 
+With the path's fit to the design, the line is coloured by its deviation from the design
+(green within the tolerance, to red at twice it), dropped outliers are black crosses (never
+joined into the line), a bridged stretch is blue, and a missing stretch is never drawn as a
+chord.
+
 Drawn with Pillow on numpy rasters: views of 3D data are orthographic projections, the model a
 grey raster of its points. matplotlib drew these before: its import (~0.5 s) and its per-artist
 drawing (0.1-0.3 s a picture) were most of a job's picture time; these take milliseconds.
@@ -25,6 +30,7 @@ from PIL import Image, ImageDraw, ImageFont
 
 from aligner_engine.io import Model
 from aligner_engine.search import LayerScore
+from aligner_engine.toolpath.design import LoopFit
 from aligner_engine.toolpath.planner import ToolPath
 
 _MAX_MODEL_POINTS = 200_000
@@ -35,6 +41,37 @@ _MEAN_COLOUR = (31, 119, 180)
 _MAX_COLOUR = (255, 127, 14)
 
 RGB = tuple[int, int, int]
+# Deviation from the design, 0 .. 2 x tolerance: ColorBrewer RdYlGn, reversed.
+_DEVIATION_STOPS: tuple[RGB, ...] = (
+    (26, 150, 65), (166, 217, 106), (255, 255, 191), (253, 174, 97), (215, 25, 28),
+)  # fmt: skip
+_BRIDGE_COLOUR: RGB = (31, 95, 214)
+_GAP_BREAK_MM = 6.0
+
+
+def _deviation_colours(fraction: np.ndarray) -> list[RGB]:
+    """Colours of deviations given as fractions (n,) of twice the tolerance (clipped)."""
+    stops = np.array(_DEVIATION_STOPS, dtype=np.float64)
+    x = np.clip(np.nan_to_num(fraction), 0.0, 1.0) * (len(stops) - 1)
+    i = np.minimum(x.astype(np.int64), len(stops) - 2)
+    f = (x - i)[:, None]
+    rgb = np.rint(stops[i] * (1 - f) + stops[i + 1] * f).astype(int)
+    return [(int(r), int(g), int(b)) for r, g, b in rgb]
+
+
+def _broken_closed(points: np.ndarray, keep: np.ndarray, gap_mm: float) -> np.ndarray:
+    """The kept points (k, 3) as a closed polyline with NaN rows where two consecutive kept
+    points are farther apart than gap_mm (a missing stretch is not a chord)."""
+    kept = points[keep]
+    closed = np.vstack([kept, kept[:1]])
+    jump = np.linalg.norm(np.diff(closed, axis=0), axis=1) > gap_mm
+    out = []
+    for i in range(len(kept)):
+        out.append(closed[i])
+        if jump[i]:
+            out.append(np.full(points.shape[1], np.nan))
+    out.append(closed[-1])
+    return np.asarray(out)
 
 
 @lru_cache(maxsize=8)
@@ -83,6 +120,23 @@ class _Canvas:
         if len(xy) >= 2:
             pts = [(float(a) * _SCALE, float(b) * _SCALE) for a, b in xy]
             self.draw.line(pts, fill=fill, width=max(1, round(width * _SCALE)), joint="curve")
+
+    def broken_lines(self, xy: np.ndarray, fill: RGB, width: float = 1.0) -> None:
+        """A polyline through xy (n, 2) broken at its NaN rows."""
+        finite = np.isfinite(xy).all(axis=1)
+        edges = np.flatnonzero(np.diff(np.r_[0, finite.astype(int), 0]))
+        for start, stop in zip(edges[::2], edges[1::2], strict=True):
+            self.lines(xy[start:stop], fill, width)
+
+    def dots(self, xy: np.ndarray, fills: Sequence[RGB], radius: float) -> None:
+        r = radius * _SCALE
+        for (x, y), fill in zip(xy * _SCALE, fills, strict=True):
+            self.draw.ellipse((float(x - r), float(y - r), float(x + r), float(y + r)), fill=fill)
+
+    def crosses(self, xy: np.ndarray, fill: RGB, radius: float) -> None:
+        d = np.array([[radius, radius], [radius, -radius]])
+        for p in xy:
+            self.segments(np.array([p - d[0], p - d[1]]), np.array([p + d[0], p + d[1]]), fill, 1.2)
 
     def segments(self, starts: np.ndarray, ends: np.ndarray, fill: RGB, width: float) -> None:
         w = max(1, round(width * _SCALE))
@@ -240,31 +294,72 @@ def _scale_bar(canvas: _Canvas, panel: _Panel) -> None:
     canvas.text((left + 12 + length / 2, y - 4), "10 mm", size=10, anchor="md")
 
 
-def registration_png(model: Model, registered_curve: np.ndarray, title: str = "") -> bytes:
+def registration_png(
+    model: Model,
+    registered_curve: np.ndarray,
+    title: str = "",
+    fit: LoopFit | None = None,
+    tolerance_mm: float = 0.3,
+) -> bytes:
     """Model points (grey) and the registered curve (red) seen from two sides.
 
-    registered_curve : (n, 3) float64 in the model frame. The views are along the curve's
-    principal axes u, v, w (w across the arch plane): from the top, and oblique.
+    registered_curve : (n, 3) float64 in the model frame. With ``fit`` (the path's fit to this
+    curve) the curve is coloured by its deviation from the cut, outliers are crosses and the
+    bridged loop stretches blue. The views are along the curve's principal axes u, v, w (w
+    across the arch plane): from the top, and oblique.
     """
     curve = np.asarray(registered_curve, dtype=np.float64)
-    centre, R = _view_frame(curve)
+    centre, R = _view_frame(curve if fit is None else curve[~fit.outliers])
     sample, sample_normals = _model_sample(model)
     pts = (sample - centre) @ R.T
-    closed = (np.vstack([curve, curve[:1]]) - centre) @ R.T
+    view_curve = (curve - centre) @ R.T
+    closed = np.vstack([view_curve, view_curve[:1]])
     canvas = _Canvas(1210, 572)
     canvas.text((605, 14), title or f"registered trim line on {model.name}", 14, "mt")
     views = ((90.0, -90.0, "top (u right, v up)"), (15.0, -60.0, "oblique (elev 15°, azim -60°)"))
     for k, (elev, azim, label) in enumerate(views):
         S = _screen(elev, azim)
-        xy, line = pts @ S.T, closed @ S.T
+        xy = pts @ S.T
         box = (20 + 600 * k, 62, 590 + 600 * k, 560)
-        panel = _equal_panel(np.vstack([xy, line]), box)
+        panel = _equal_panel(np.vstack([xy, closed @ S.T]), box)
         _draw_model(canvas, panel, xy, _facing(sample_normals, R, S))
-        canvas.lines(panel.to_px(line), (255, 0, 0), 1.6)
+        if fit is None:
+            canvas.lines(panel.to_px(closed @ S.T), (255, 0, 0), 1.6)
+        else:
+            _draw_fit(canvas, panel, view_curve @ S.T, fit, ((fit.loop - centre) @ R.T) @ S.T,
+                      tolerance_mm)  # fmt: skip
         canvas.rectangle(box, (160, 160, 160))
         canvas.text(((box[0] + box[2]) / 2, 54), label, 12, "md")
         _scale_bar(canvas, panel)
+    if fit is not None:  # the colour scale
+        x0, x1, y = 930.0, 1180.0, 30.0
+        colours = _deviation_colours(np.linspace(0, 1, 64))
+        for i, colour in enumerate(colours):
+            a = x0 + (x1 - x0) * i / 64
+            canvas.fill((a, y, a + (x1 - x0) / 64 + 0.5, y + 8), colour)
+        canvas.text((x0, y + 10), "0", 9, "mt")
+        canvas.text((x1, y + 10), f"{2 * tolerance_mm:g} mm", 9, "mt")
+        canvas.text((x0 - 6, y + 4), "deviation from the cut", 9, "rm")
     return canvas.png()
+
+
+def _draw_fit(
+    canvas: _Canvas,
+    panel: _Panel,
+    curve_xy: np.ndarray,
+    fit: LoopFit,
+    loop_xy: np.ndarray,
+    tolerance_mm: float,
+) -> None:
+    """The design coloured by deviation, outliers as crosses, the bridged loop stretches."""
+    keep = ~fit.outliers
+    canvas.broken_lines(panel.to_px(_broken_closed(curve_xy, keep, _GAP_BREAK_MM)), (51,) * 3, 0.6)
+    colours = _deviation_colours(fit.design_deviation_mm[keep] / (2 * tolerance_mm))
+    canvas.dots(panel.to_px(curve_xy[keep]), colours, 1.6)
+    if fit.outliers.any():
+        canvas.crosses(panel.to_px(curve_xy[fit.outliers]), (0, 0, 0), 3.0)
+    bridged = np.where(fit.loop_bridged[:, None], loop_xy, np.nan)
+    canvas.broken_lines(panel.to_px(bridged), _BRIDGE_COLOUR, 2.0)
 
 
 def _nice_ticks(lo: float, hi: float, count: int = 7) -> np.ndarray:

@@ -388,7 +388,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
         PathPlanningError,
         RobotReachError,
     )
-    from aligner_engine.io import read_model
+    from aligner_engine.io import read_curve_directions, read_model
 
     claim = _claim(ctx, task, job_id, "plan")
     if claim is None:
@@ -403,7 +403,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 queue_wait = _queue_wait_s(job)
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
                 model = _models.get(model_key)
-                model_path = None if model is not None else _input_files(ctx, job, Path(tmp))[0]
+                model_path, curve_path = _input_files(ctx, job, Path(tmp))
                 assert job.registration is not None, "planning without a registration"
                 registered = registration.RegistrationResult.from_dict(job.registration.result)
                 cell_row = cells_repo.get(session, job.cell) if job.cell else None
@@ -420,12 +420,19 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 else CellProfile()
             )
             if model is None:  # registered by another process: read it here
-                assert model_path is not None
                 model = read_model(model_path)
                 _models.put(model_key, model)
+            # the design's tool directions (if the curve file has them), row for row with the
+            # registered curve, turned into the model frame
+            sent = read_curve_directions(curve_path)
             clock.lap("read")
             path = pipeline.plan_and_post(
-                model, registered.registered_curve, cell, info, registration=registered
+                model,
+                registered.registered_curve,
+                cell,
+                info,
+                registration=registered,
+                directions=pipeline.directions_on_model(sent.directions, registered),
             )
             clock.add(path.timings_s)
         artifacts = [jobs.ArtifactData(a.name, a.media_type, a.data) for a in path.artifacts]

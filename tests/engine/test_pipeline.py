@@ -41,7 +41,10 @@ SUMMARY_KEYS = {
     "max_tilt_deg",
     "n_tilted",
     "interference_free",
-    "max_smoothing_deviation_mm",
+    "deviation_max_mm",
+    "deviation_p95_mm",
+    "deviation_spots",
+    "bridged_gaps",
     "modules",
 }
 
@@ -73,7 +76,8 @@ def test_registered_curve_to_program(result: PathResult, registration: Registrat
         "joints.csv",
         "tool_frames.png",
         "joints.png",
-    ]  # the registration's own pictures come from registration_artifacts, once
+        "registration.png",
+    ]  # coloured by the path's fit; the CSV and zlayers.png only from registration_artifacts
     assert set(result.timings_s) == {"path", "robot", "post", "tables", "pictures"}
     assert set(result.summary) >= SUMMARY_KEYS
     assert result.summary["interference_free"] is True
@@ -192,5 +196,7 @@ def test_noisy_registered_curve_with_outliers(make_dental_case: Callable[..., De
     s = out.summary
     assert s["n_off_surface_dropped"] + s["n_stray_dropped"] > 0
     assert s["interference_free"] is True
-    assert s["max_smoothing_deviation_mm"] <= 0.5
+    # the outliers are dropped, the noisy design is cut within the tolerance: ok
+    assert s["deviation_max_mm"] <= s["deviation_tolerance_mm"]
+    assert out.status == "ok"
     check_module(out.modules[0].text)

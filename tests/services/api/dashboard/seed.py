@@ -155,6 +155,8 @@ def plan(
     module_text: str | None = None,
     path_json: bytes | None = None,
     summary: dict[str, Any] | None = None,
+    status: str = "ok",
+    reasons: tuple[str, ...] = (),
     extra: list[jobs.ArtifactData] | None = None,
 ) -> None:
     claim = _claim(sessions, job_id, "plan")
@@ -170,7 +172,7 @@ def plan(
     with sessions() as s:
         jobs.record_toolpath(
             s, store, claim, summary or {"cycle_time_s": 41.5, "n_points": 812}, [module_name],
-            artifacts, elapsed_s=1.2, dispatch=Sent(),
+            artifacts, elapsed_s=1.2, dispatch=Sent(), status=status, reasons=reasons,
         )  # fmt: skip
 
 
