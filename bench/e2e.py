@@ -80,9 +80,10 @@ STAGES = (
     ("queue wait (plan)", "plan", "queue_wait"),
     ("read (plan)", "plan", "read"),
     ("path", "plan", "path"),
+    ("robot (joints)", "plan", "robot"),
     ("post", "plan", "post"),
     ("tables", "plan", "tables"),
-    ("pictures (tool frames)", "plan", "pictures"),
+    ("pictures (frames, joints, fit)", "plan", "pictures"),
     ("store (plan)", "plan", "store"),
     ("commit (plan)", "plan", "commit"),
 )
