@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -65,6 +66,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def cmd_process(args: argparse.Namespace) -> int:
+    started = time.perf_counter()
     from aligner_engine import __version__
     from aligner_engine.cell import CellProfile, load_cell_profile
     from aligner_engine.config import RegistrationConfig
@@ -88,7 +90,9 @@ def cmd_process(args: argparse.Namespace) -> int:
         registration_artifacts,
     )
     from aligner_engine.registration import register
+    from aligner_engine.toolpath.planner import path_surface
 
+    imported = time.perf_counter()
     try:
         cell = load_cell_profile(args.cell) if args.cell is not None else CellProfile()
         model = read_model(args.model)
@@ -103,22 +107,28 @@ def cmd_process(args: argparse.Namespace) -> int:
     job_id = args.job_id or f"J{hashes['curve'][:12]}"
     created_at = args.created_at or datetime.now(UTC).replace(microsecond=0).isoformat()
     info = ProgramInfo(job_id, args.order_id, created_at, hashes, __version__)
+    loaded = time.perf_counter()
 
     try:
         result = register(model, sent.points, config)
     except AlignerInputError as exc:
         print(f"aligner: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    registered = time.perf_counter()
     out: dict[str, Any] = result.to_dict()
+    timings = {k: v for k, v in result.timings_s.items() if k != "total"}
     out["job_id"] = job_id
     status, reasons = result.status, list(result.reasons)
     artifacts = []
+    surface = None
     if result.status == "failed":
         out["path"] = {"error": "registration failed: no program written"}
     else:
         try:
+            # One surface for the path and the z profile (each would build its own).
+            surface = path_surface(model)
             path = plan_and_post(
-                model,
+                surface,
                 result.registered_curve,
                 cell,
                 info,
@@ -149,6 +159,7 @@ def cmd_process(args: argparse.Namespace) -> int:
             out["path"] = dict(path.summary)
             out["robot"] = path.summary["robot"]
             artifacts = list(path.artifacts)
+            timings.update(path.timings_s)
             if path.status == "needs_review" and status == "ok":
                 status = "needs_review"
             reasons += list(path.reasons)
@@ -156,8 +167,26 @@ def cmd_process(args: argparse.Namespace) -> int:
     out["job_status"] = status
     out["job_reasons"] = reasons
     code = EXIT_BY_STATUS[status]
-    if not artifacts:  # no path: still the registration's own outputs
-        artifacts = list(registration_artifacts(model, result))
+    planned = time.perf_counter()
+    # The registration's own outputs, once: with a path its picture came from plan_and_post
+    # (coloured by the path's fit).
+    artifacts += registration_artifacts(
+        model,
+        result,
+        surface=None if surface is None else surface.surface,
+        picture=not artifacts,
+    )
+    timings["registration_pictures"] = time.perf_counter() - planned
+    # Where the time went: the engine's steps, and the command's own (the total before the
+    # writes: result.json is one of them).
+    timings.update(
+        imports=imported - started,
+        load=loaded - imported,
+        register=registered - loaded,
+        path_and_pictures=time.perf_counter() - registered,
+        total=time.perf_counter() - started,
+    )
+    out["timings_s"] = timings
     try:
         args.out.mkdir(parents=True, exist_ok=True)
         for artifact in artifacts:

@@ -12,6 +12,7 @@ import argparse
 import os
 import signal
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -167,11 +168,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     settings = ApiSettings(host=args.host, port=args.port)
     settings.ensure_dirs()
     migrate_to_head()
+    ready_file = settings.data_dir / "compute-worker.ready"
+    ready_file.unlink(missing_ok=True)
     children = [
         Child(
             "compute worker",
             worker_command(COMPUTE_QUEUE, args.concurrency),
-            {**os.environ, "ALIGNER_QUEUES": COMPUTE_QUEUE},
+            {**os.environ, "ALIGNER_QUEUES": COMPUTE_QUEUE, "ALIGNER_READY_FILE": str(ready_file)},
             (COMPUTE_QUEUE,),
             watch_progress=True,
         ),
@@ -190,6 +193,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _exit_on_signal)
     try:
         supervisor.start()
+        _wait_for_worker(ready_file)
         print(
             f"aligner service on http://{settings.host}:{settings.port} "
             f"(data in {settings.data_dir}); OpenAPI at /docs",
@@ -199,6 +203,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
     finally:
         supervisor.stop()
     return 0
+
+
+def _wait_for_worker(ready_file: Path, timeout_s: float = 60.0) -> None:
+    """Until the compute worker consumes its queue (it writes ready_file): an API that accepts
+    jobs before that makes the first one wait for the worker's start-up. After timeout_s the
+    API opens anyway (jobs queue up; the supervisor restarts a worker that died)."""
+    deadline = time.monotonic() + timeout_s
+    while not ready_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.02)
 
 
 def _stall_probe(settings: object) -> Callable[[], bool]:

@@ -30,10 +30,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from aligner_engine.robot.catalogue import JOINT_NAMES, RobotModel
 from aligner_engine.robot.kinematics import confdata, inverse_all, wrap_deg
+from aligner_engine.toolpath.smoothing import smooth_open
 
 _PENALTY = 1e3  # cost of one degree inside a margin, in seconds: margins win over speed
 # Cost of one degree inside the comfort zone (three margins from a limit, or from J5 = 0):
@@ -328,7 +328,7 @@ def _smoothed(psi: np.ndarray, fixed_after: np.ndarray, sigma: float) -> np.ndar
     that must keep it (approach at the start, retract at the end)."""
     s = np.unwrap(psi)
     if sigma > 0 and len(s) >= 3:
-        s = gaussian_filter1d(s, sigma, mode="nearest")
+        s = smooth_open(s, sigma)
     for t in np.flatnonzero(fixed_after):
         if t < len(s) // 2:
             s[: t + 1] = s[t + 1]

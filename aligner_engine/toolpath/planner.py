@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from scipy.ndimage import convolve1d, maximum_filter1d
 from scipy.spatial.transform import Rotation
 
 from aligner_engine.cell import CellProfile
@@ -43,6 +42,7 @@ from aligner_engine.toolpath.interference import ToolShape, interfering_points
 from aligner_engine.toolpath.leads import APPROACH, CUT, OVERLAP, PLUNGE, RETRACT, plan_leads
 from aligner_engine.toolpath.smoothing import (
     closed_arc_length,
+    periodic_window,
     polyline_deviation,
     smooth_closed,
     smooth_directions,
@@ -154,9 +154,9 @@ def _spread(W: np.ndarray, sigma_samples: float) -> np.ndarray:
     pose and fades out around it, never grows)."""
     half = max(1, int(np.ceil(3 * sigma_samples)))
     g = np.exp(-0.5 * (np.arange(-half, half + 1) / max(sigma_samples, 1e-9)) ** 2)
-    S = convolve1d(W, g, axis=0, mode="wrap")
+    S = np.tensordot(g[::-1], periodic_window(W, half), axes=(0, 1))  # periodic convolution
     mag = np.linalg.norm(W, axis=1)
-    cap = maximum_filter1d(mag, size=2 * half + 1, mode="wrap")
+    cap = periodic_window(mag, half).max(axis=1)
     smag = np.linalg.norm(S, axis=1)
     scale = np.where(smag > cap, cap / np.maximum(smag, 1e-12), 1.0)
     return np.asarray(S * scale[:, None])
@@ -195,6 +195,11 @@ def _given_axes(
     return np.asarray(base / np.linalg.norm(base, axis=1, keepdims=True)), use
 
 
+def path_surface(model: Model, config: ToolpathConfig = ToolpathConfig()) -> Surface:
+    """The Surface plan_toolpath builds for the model (build it once to reuse it)."""
+    return Surface(model, config.interference_sample_spacing_mm, config.holder_sample_spacing_mm)
+
+
 def plan_toolpath(
     model: Model | Surface,
     curve_on_model: np.ndarray,
@@ -214,11 +219,7 @@ def plan_toolpath(
     interference cannot be cleared within the cone or the orientation rate bound cannot be
     met. Never returns an unsafe path.
     """
-    surface = (
-        model
-        if isinstance(model, Surface)
-        else Surface(model, config.interference_sample_spacing_mm, config.holder_sample_spacing_mm)
-    )
+    surface = model if isinstance(model, Surface) else path_surface(model, config)
     curve = _check_curve(curve_on_model)
     if directions is not None and np.shape(directions) != curve.shape:
         raise AlignerInputError(
@@ -387,9 +388,7 @@ def _plan_loop(
     ):
         rate_rounds += 1
         fast = axis_rate > config.max_axis_rate_deg_per_mm
-        near = maximum_filter1d(
-            (fast | np.roll(fast, 1)).astype(np.uint8), 2 * reach + 1, mode="wrap"
-        )
+        near = periodic_window((fast | np.roll(fast, 1)).astype(np.uint8), reach).max(axis=1)
         idx = np.flatnonzero(near)
         cand = axes.copy()
         cand[idx] = smooth_directions(axes, 1.0)[idx]

@@ -9,7 +9,9 @@ Priorities: every message carries its job's priority (0 the most urgent .. 9 the
 Redis, kombu keeps one list per priority (``compute``, ``compute:1`` .. ``compute:9``) and a
 worker pops the most urgent non-empty list first, so an urgent job overtakes the waiting ones
 (not a running one: prefetch 1). kombu's SQLAlchemy transport (the embedded default) has no
-priorities: there the queues are first come, first served.
+priorities: there the queues are first come, first served. Its workers poll the broker's
+SQLite file every ``broker_poll_interval_s`` (0.05 s; kombu's default of 1 s made each of a
+job's two stages wait half a second on average before it started).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from collections.abc import Sequence
 
 from celery import Celery
 from kombu import Queue
+from kombu.transport import sqlalchemy as kombu_sqlalchemy
 
 from services.common import heartbeats
 from services.common.settings import BaseServiceSettings
@@ -27,8 +30,23 @@ from services.jobs.messages import COMPUTE_QUEUE, QUEUES, UPLOAD_QUEUE, Dispatch
 log = logging.getLogger(__name__)
 
 
+def _embedded_transport(poll_interval_s: float) -> type:
+    """kombu's SQLAlchemy transport polling every ``poll_interval_s`` (its transport options go
+    to create_engine, so the interval cannot be passed as one)."""
+    return type(
+        "EmbeddedBrokerTransport",
+        (kombu_sqlalchemy.Transport,),
+        {"polling_interval": poll_interval_s, "__module__": __name__},
+    )
+
+
 def create_celery(settings: BaseServiceSettings) -> Celery:
     app = Celery("aligner", broker=settings.broker, set_as_current=False)
+    if settings.is_embedded_broker:
+        # Without the "sqla+" prefix kombu takes the transport class below and hands the
+        # rest of the URL (sqlite:///...) to SQLAlchemy as before.
+        app.conf.broker_url = settings.broker.removeprefix("sqla+")
+        app.conf.broker_transport = _embedded_transport(settings.broker_poll_interval_s)
     app.conf.update(
         task_acks_late=True,
         task_reject_on_worker_lost=True,

@@ -77,9 +77,11 @@ class BlobWriter(Protocol):
 
 
 class ArtifactStore(Protocol):
-    # True when writes and reads go over the network (S3): an async caller must not run them
-    # on its event loop.
-    remote: bool
+    @property
+    def remote(self) -> bool:
+        """True when writes and reads go over the network (S3): an async caller must not run
+        them on its event loop."""
+        ...
 
     def writer(self, max_bytes: int | None = None) -> BlobWriter:
         """A new streamed blob, refused past ``max_bytes``."""

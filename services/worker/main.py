@@ -9,19 +9,25 @@ import os
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_process_init
+from celery.signals import worker_process_init, worker_ready
 
 from services.common.celery_app import create_celery
 from services.jobs.messages import UPLOAD_QUEUE
 from services.worker.settings import WorkerSettings
-from services.worker.tasks import WorkerContext, register_tasks
+from services.worker.tasks import (
+    WorkerContext,
+    preload_engine,
+    register_tasks,
+    warm_up_process,
+)
 
 
-def create_worker_app(settings: WorkerSettings) -> Celery:
+def create_worker_app(settings: WorkerSettings) -> tuple[Celery, WorkerContext]:
     app = create_celery(settings)
-    register_tasks(app, WorkerContext(settings=settings, app=app))
+    context = WorkerContext(settings=settings, app=app)
+    register_tasks(app, context)
     _include_gateway_tasks(app, settings)
-    return app
+    return app, context
 
 
 def _include_gateway_tasks(app: Celery, settings: WorkerSettings) -> None:
@@ -40,9 +46,18 @@ def lower_cpu_priority(settings: WorkerSettings) -> None:
 
 
 settings = WorkerSettings()
-app = create_worker_app(settings)
+app, context = create_worker_app(settings)
+# Before the pool forks: every task process starts with the engine imported.
+preload_engine()
 
 
 @worker_process_init.connect
 def _on_process_init(**_: Any) -> None:
     lower_cpu_priority(settings)
+    warm_up_process(context)
+
+
+@worker_ready.connect
+def _on_ready(**_: Any) -> None:
+    if settings.ready_file is not None:
+        settings.ready_file.write_text(f"{os.getpid()}\n")

@@ -8,25 +8,32 @@ the service layer, which enqueues the next step after the commit.
 
 from __future__ import annotations
 
+import dataclasses
+import gc
+import json
 import logging
 import re
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 from celery import Celery, Task
 from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy.exc import OperationalError
 
+from aligner_engine.stopwatch import Stopwatch
 from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
-from services.common.models import Job
+from services.common.models import Job, utcnow
 from services.common.repositories import cells as cells_repo
+from services.common.storage import ArtifactStore, BlobWriter, StoredBlob
 from services.jobs import messages, stages
 from services.jobs import repository as jobs_repo
 from services.worker.settings import WorkerSettings
@@ -36,6 +43,125 @@ log = logging.getLogger(__name__)
 # Share of the progress bar per stage (registration includes the z-layer search).
 REGISTER_SHARE = 70.0
 TRANSIENT_RETRY_LIMIT = 5
+# Parsed models kept per task process (by content hash): the plan stage of a job that this
+# process registered does not read and check the model again.
+MODEL_CACHE_SIZE = 2
+
+
+def preload_engine() -> None:
+    """Import the engine (numpy, scipy, libigl, Pillow) and load the picture fonts once, in
+    the worker's main process before the pool forks: no task pays for them, and the task
+    processes share the pages."""
+    from sqlalchemy.orm import configure_mappers
+
+    from aligner_engine import pipeline, plots, registration  # noqa: F401
+    from aligner_engine.cell import CellProfile  # noqa: F401
+    from aligner_engine.io import read_model  # noqa: F401
+
+    plots.warm_up()
+    configure_mappers()  # the ORM's one-off set-up, otherwise done by the first job's query
+    # Everything loaded so far lives as long as the process: out of the garbage collector's
+    # sight, collections in the task processes do not walk (and so copy) the forked pages.
+    gc.freeze()
+
+
+def warm_up_process(ctx: WorkerContext) -> None:
+    """In each task process at start: open its database connection and run the claim path
+    once on a job that does not exist (nothing is written), so the first job's claim does
+    not pay for the connection and the statements' compilation (~0.2 s measured)."""
+    try:
+        with ctx.sessions() as session:
+            stages.claim_stage(
+                session,
+                "J-WARM-UP",
+                "register",
+                lease_s=ctx.settings.job_lease_s,
+                max_attempts=ctx.settings.job_max_attempts,
+            )
+            session.rollback()
+    except OperationalError:
+        log.warning("database not reachable at worker start; the first job will connect")
+
+
+class _ModelCache:
+    """The last few models this process read, keyed by (sha256, file name)."""
+
+    def __init__(self, size: int) -> None:
+        self._size = size
+        self._items: OrderedDict[tuple[str, str], Any] = OrderedDict()
+
+    def get(self, key: tuple[str, str]) -> Any | None:
+        model = self._items.get(key)
+        if model is not None:
+            self._items.move_to_end(key)
+        return model
+
+    def put(self, key: tuple[str, str], model: Any) -> None:
+        self._items[key] = model
+        self._items.move_to_end(key)
+        while len(self._items) > self._size:
+            self._items.popitem(last=False)
+
+
+_models = _ModelCache(MODEL_CACHE_SIZE)
+
+
+@dataclass
+class _TimedStore:
+    """The artifact store, counting the seconds spent writing blobs (the stage's "store")."""
+
+    store: ArtifactStore
+    seconds: float = 0.0
+
+    @property
+    def remote(self) -> bool:
+        return self.store.remote
+
+    def writer(self, max_bytes: int | None = None) -> BlobWriter:
+        return self.store.writer(max_bytes)
+
+    def put(self, data: bytes) -> StoredBlob:
+        started = time.perf_counter()
+        try:
+            return self.store.put(data)
+        finally:
+            self.seconds += time.perf_counter() - started
+
+    def get(self, key: str) -> bytes:
+        return self.store.get(key)
+
+    def chunks(self, key: str) -> Iterator[bytes]:
+        return self.store.chunks(key)
+
+    def exists(self, key: str) -> bool:
+        return self.store.exists(key)
+
+    def check(self) -> None:
+        self.store.check()
+
+    def local_path(self, key: str) -> Path:
+        return self.store.local_path(key)
+
+
+def _split_store(clock: Stopwatch, store_s: float) -> None:
+    """The stage's last step (storing and committing its results) as "store" (writing the
+    blobs) and "commit" (the rest: rows, the transaction)."""
+    whole = clock.timings.pop("store_commit")
+    clock.timings["store"] = store_s
+    clock.timings["commit"] = max(whole - store_s, 0.0)
+
+
+def _queue_wait_s(job: Job) -> float | None:
+    if job.enqueued_at is None:
+        return None
+    return round(max((utcnow() - job.enqueued_at).total_seconds(), 0.0), 4)
+
+
+def _log_timings(job_id: str, stage: str, timings: Mapping[str, float | None]) -> None:
+    # One line per stage, machine-readable (bench/e2e.py reads it); the database holds the
+    # same figures except store+commit, which end after the stage's transaction.
+    rounded = {k: None if v is None else round(v, 4) for k, v in timings.items()}
+    log.info("stage timings %s", json.dumps({"job": job_id, "stage": stage, **rounded}))
 
 
 class StageAbandonedError(Exception):
@@ -109,6 +235,10 @@ def _progress_writer(
 _SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 
 
+def _safe_name(role: str, filename: str) -> str:
+    return _SAFE_NAME.sub("_", Path(filename).name) or f"{role}.bin"
+
+
 def _input_files(ctx: WorkerContext, job: Job, tmp: Path) -> tuple[Path, Path]:
     """The inputs next to each other under their submitted names (the engine reads files and
     names them in its messages): links to the store's local file (an S3 store downloads it
@@ -174,31 +304,48 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "skipped"
     lease = _Lease(ctx, claim)
     started = time.monotonic()
+    clock = Stopwatch()
     try:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
                 job = jobs_repo.require(session, job_id)
+                queue_wait = _queue_wait_s(job)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
+                model_key = (job.model_sha256, _safe_name("model", job.model_filename))
             model = read_model(model_path)
             curve = read_curve(curve_path)
+            _models.put(model_key, model)
+            clock.lap("read")
             result = registration.register(
                 model,
                 curve,
                 RegistrationConfig(),
                 progress=_progress_writer(ctx, claim, lease, 0.0, REGISTER_SHARE),
             )
+            clock.lap("register")
             artifacts = pipeline.registration_artifacts(model, result)
+            clock.lap("pictures")
         outcome = stages.RegistrationOutcome.from_result(result)
+        engine = {k: v for k, v in result.timings_s.items() if k != "total"}
+        # Beside the engine's own steps: the queue wait, reading the inputs, the pictures.
+        waited = {} if queue_wait is None else {"queue_wait": queue_wait}
+        outcome = dataclasses.replace(
+            outcome, timings_s={**outcome.timings_s, **waited, **clock.timings}
+        )
+        store = _TimedStore(ctx.store)
         with ctx.sessions() as session:
             recorded = stages.record_registration(
                 session,
-                ctx.store,
+                store,
                 claim,
                 outcome,
                 artifacts,
                 elapsed_s=time.monotonic() - started,
                 dispatch=ctx.dispatch,
             )
+        clock.lap("store_commit")
+        _split_store(clock, store.seconds)
+        _log_timings(job_id, "register", {"queue_wait": queue_wait, **clock.timings, **engine})
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
         _fail(ctx, claim, "input" if isinstance(exc, AlignerInputError) else "engine", str(exc))
@@ -230,10 +377,14 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
         return "skipped"
     lease = _Lease(ctx, claim)
     started = time.monotonic()
+    clock = Stopwatch()
     try:
         with lease.held(), tempfile.TemporaryDirectory(prefix="aligner-job-") as tmp:
             with ctx.sessions() as session:
                 job = jobs_repo.require(session, job_id)
+                queue_wait = _queue_wait_s(job)
+                model_key = (job.model_sha256, _safe_name("model", job.model_filename))
+                model = _models.get(model_key)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
                 assert job.registration is not None, "planning without a registration"
                 registered = registration.RegistrationResult.from_dict(job.registration.result)
@@ -250,10 +401,13 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 if cell_row is not None
                 else CellProfile()
             )
-            model = read_model(model_path)
+            if model is None:  # registered by another process: read it here
+                model = read_model(model_path)
+                _models.put(model_key, model)
             # the design's tool directions (if the curve file has them), row for row with the
             # registered curve, turned into the model frame
             sent = read_curve_directions(curve_path)
+            clock.lap("read")
             path = pipeline.plan_and_post(
                 model,
                 registered.registered_curve,
@@ -262,15 +416,28 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 registration=registered,
                 directions=pipeline.directions_on_model(sent.directions, registered),
             )
+            clock.add(path.timings_s)
+        outcome = stages.PathOutcome.from_result(path)
+        outcome = dataclasses.replace(
+            outcome,
+            summary={
+                **outcome.summary,
+                "timings_s": {"queue_wait": queue_wait, **clock.timings},
+            },
+        )
+        store = _TimedStore(ctx.store)
         with ctx.sessions() as session:
             recorded = stages.record_toolpath(
                 session,
-                ctx.store,
+                store,
                 claim,
-                stages.PathOutcome.from_result(path),
+                outcome,
                 elapsed_s=time.monotonic() - started,
                 dispatch=ctx.dispatch,
             )
+        clock.lap("store_commit")
+        _split_store(clock, store.seconds)
+        _log_timings(job_id, "plan", {"queue_wait": queue_wait, **clock.timings})
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
         kind = (

@@ -12,6 +12,7 @@ from aligner_cli.main import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, main
 from aligner_engine.cases import CaseSpec, load_scan, make_case
 from aligner_engine.io import sha256_file, write_curve_csv, write_mesh_ply
 from aligner_engine.rapid.checker import check_module
+from tests.cli.imports import exit_code_and_imported
 
 EXAMPLE_CELL = Path(__file__).resolve().parents[2] / "examples" / "cells" / "default.toml"
 CREATED = "2026-12-14T02:00:00+00:00"
@@ -252,3 +253,11 @@ def test_trim_line_open_beyond_the_bridge_limit_fails_the_path_but_keeps_the_reg
     result = json.loads((out / "result.json").read_text())
     assert "not a closed trim line" in result["path"]["error"]
     assert (out / "registration.png").exists() and (out / "registered_curve.csv").exists()
+
+
+def test_process_imports_nothing_it_does_not_use(inputs: tuple[Path, Path], tmp_path: Path) -> None:
+    # The pictures are Pillow's, the mesh queries libigl's.
+    unused = ("open3d", "matplotlib", "trimesh", "plotly", "dash")
+    model, curve = inputs
+    argv = ["process", str(model), str(curve), "--out", str(tmp_path / "out")]
+    assert exit_code_and_imported(argv, unused) == (EXIT_OK, [])

@@ -73,13 +73,12 @@ def test_registered_curve_to_program(result: PathResult, registration: Registrat
         "TRIM_JOB_77.mod",
         "path.csv",
         "path.json",
-        "tool_frames.png",
         "joints.csv",
+        "tool_frames.png",
         "joints.png",
-        "registered_curve.csv",
         "registration.png",
-        "zlayers.png",
-    ]
+    ]  # coloured by the path's fit; the CSV and zlayers.png only from registration_artifacts
+    assert set(result.timings_s) == {"path", "robot", "post", "tables", "pictures"}
     assert set(result.summary) >= SUMMARY_KEYS
     assert result.summary["interference_free"] is True
     text = result.modules[0].text
@@ -112,8 +111,6 @@ def test_path_tables(result: PathResult) -> None:
     assert {"position_mm", "quaternion_wxyz", "normal", "tilt_deg", "speed_mm_s"} <= set(
         doc["targets"][5]
     )
-    reg_csv = by_name["registered_curve.csv"].data.decode().splitlines()
-    assert reg_csv[0] == "x,y,z"
 
 
 def test_same_inputs_give_byte_identical_artifacts(
