@@ -109,6 +109,15 @@ class ArtifactStore(Protocol):
         ...
 
 
+def put_whole(blob: BlobWriter, data: bytes) -> StoredBlob:
+    """``data`` through a store's writer: the one way both stores store bytes they hold whole."""
+    try:
+        blob.write(data)
+        return blob.commit()
+    finally:
+        blob.discard()
+
+
 def is_blob_key(key: str) -> bool:
     """A SHA-256 hex digest: the only keys either store accepts (no path games)."""
     return len(key) == 64 and all(c in "0123456789abcdef" for c in key)
@@ -206,12 +215,7 @@ class LocalArtifactStore:
         return LocalBlobWriter(self, max_bytes)
 
     def put(self, data: bytes) -> StoredBlob:
-        blob = self.writer()
-        try:
-            blob.write(data)
-            return blob.commit()
-        finally:
-            blob.discard()
+        return put_whole(self.writer(), data)
 
     def get(self, key: str) -> bytes:
         try:
@@ -427,12 +431,7 @@ class S3ArtifactStore:
         return S3BlobWriter(self, max_bytes)
 
     def put(self, data: bytes) -> StoredBlob:
-        blob = self.writer()
-        try:
-            blob.write(data)
-            return blob.commit()
-        finally:
-            blob.discard()
+        return put_whole(self.writer(), data)
 
     def _get_object(self, key: str) -> Any:
         object_key = self.object_key(key)
