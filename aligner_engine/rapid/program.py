@@ -14,6 +14,12 @@ in WORLD); the robtargets are the same numbers, still the TCP in the object fram
 Every robtarget carries the robconf of the arm solution planned for it (aligner_engine.robot)
 and configuration monitoring stays on (``ConfL \On``): the controller follows the planned
 configuration or stops before moving (abb_controller_interface.md §6a).
+
+Speeds: every cutting move runs at its planned speed (``ToolPath.speed_mm_s``): ``vTrim`` (the
+feed) or, where the planner slowed the cut so that dense targets keep the controller's
+interval, one ``LOCAL CONST speeddata`` per slower speed, named by its value
+(``vTrim_12_5`` = 12.5 mm/s) and declared fastest first: a few names (the planner's speeds
+are whole steps below the feed), the same text for the same path.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ from aligner_engine.rapid.types import (
     WaitTime,
     WObjData,
     ZoneData,
+    render_number,
     robtarget_from_pose,
 )
 from aligner_engine.toolpath.leads import APPROACH, OVERLAP, PLUNGE, RETRACT
@@ -59,8 +66,18 @@ def _pose(p: CellPose) -> Pose:
     return Pose(Pos(*p.xyz_mm), Orient(*p.quat_wxyz))
 
 
-def cell_declarations(cell: CellProfile) -> tuple[Declaration, ...]:
-    """PERS tooldata / wobjdata for the mounting, LOCAL CONST speeds and the loop zone."""
+def cut_speed_name(speed_mm_s: float, feed_mm_s: float) -> str:
+    """``vTrim`` at the feed, ``vTrim_<speed>`` below it (12.5 -> ``vTrim_12_5``)."""
+    if render_number(speed_mm_s) == render_number(feed_mm_s):
+        return SPEED_CUT
+    return f"{SPEED_CUT}_{render_number(speed_mm_s).replace('.', '_')}"
+
+
+def cell_declarations(
+    cell: CellProfile, slow_speeds_mm_s: Sequence[float] = ()
+) -> tuple[Declaration, ...]:
+    """PERS tooldata / wobjdata for the mounting, LOCAL CONST speeds (the feed, the plunge,
+    the air moves, then each of ``slow_speeds_mm_s``, fastest first) and the loop zone."""
     on_robot = cell.mounting == "workpiece_on_robot"
     tool = ToolData(
         robhold=not on_robot,
@@ -81,6 +98,10 @@ def cell_declarations(cell: CellProfile) -> tuple[Declaration, ...]:
         Declaration("LOCAL CONST", "speeddata", SPEED_CUT, SpeedData(p.feed_mm_s)),
         Declaration("LOCAL CONST", "speeddata", SPEED_PLUNGE, SpeedData(p.plunge_speed_mm_s)),
         Declaration("LOCAL CONST", "speeddata", SPEED_AIR, SpeedData(p.approach_speed_mm_s)),
+        *(
+            Declaration("LOCAL CONST", "speeddata", cut_speed_name(v, p.feed_mm_s), SpeedData(v))
+            for v in sorted({float(render_number(v)) for v in slow_speeds_mm_s}, reverse=True)
+        ),
         Declaration("LOCAL CONST", "zonedata", ZONE_CUT, ZoneData.of_size(p.loop_zone_mm)),
     )
 
@@ -120,6 +141,15 @@ def toolpath_modules(
 
     kinds = toolpath.kinds
     last_cut = max(k for k, kind in enumerate(kinds) if kind == OVERLAP)
+    feed = cell.process.feed_mm_s
+    cut_speeds = [
+        float(toolpath.speed_mm_s[k])
+        for k, kind in enumerate(kinds)
+        if kind not in (APPROACH, PLUNGE, RETRACT)
+    ]
+    if not all(0 < v <= feed + 1e-9 for v in cut_speeds):
+        raise ValueError(f"cutting speeds must be in (0, feed {feed}] mm/s")
+    slow = [v for v in cut_speeds if cut_speed_name(v, feed) != SPEED_CUT]
     q0 = tuple(float(v) for v in start_joints_deg)
     if len(q0) != 6:
         raise ValueError(f"start_joints_deg must have 6 angles, got {len(q0)}")
@@ -137,7 +167,8 @@ def toolpath_modules(
         elif kind == RETRACT:
             teardown.append(move(k, SPEED_AIR, "fine"))
         else:
-            body.append(move(k, SPEED_CUT, "fine" if k == last_cut else ZONE_CUT))
+            speed = cut_speed_name(float(toolpath.speed_mm_s[k]), feed)
+            body.append(move(k, speed, "fine" if k == last_cut else ZONE_CUT))
     teardown.append(SetDO(signal, 0))
     limits = RapidLimits(
         max_lines_per_module=cell.controller.max_lines_per_module,
@@ -146,5 +177,5 @@ def toolpath_modules(
         module_dir=cell.controller.module_dir,
     )
     return write_modules(
-        module_name, header, cell_declarations(cell), setup, body, teardown, limits
+        module_name, header, cell_declarations(cell, slow), setup, body, teardown, limits
     )

@@ -47,7 +47,13 @@ from aligner_engine.toolpath.smoothing import (
     smooth_closed,
     smooth_directions,
 )
-from aligner_engine.toolpath.spacing import Thinning, thin_targets
+from aligner_engine.toolpath.spacing import (
+    FeedLimits,
+    Thinning,
+    cutting_speeds,
+    slow_stretches,
+    thin_targets,
+)
 from aligner_engine.toolpath.surface import Surface
 
 
@@ -86,6 +92,21 @@ class ToolpathConfig:
     axis_interpolation_tolerance_deg : when targets are thinned to the controller's spacing,
         the tool axis the controller interpolates between kept targets may differ this much
         from the planned one at a dropped target.
+    min_feed_mm_s : where the line needs targets closer than the controller's interval at
+        the feed allows (scallop tips), the cut slows down to this at most (spacing.py). 8 mm/s:
+        every step of the planned loop (≥ 0.375 mm between pinned corners) can then be
+        programmed at the default 0.04 s interval (9.4 mm/s); it is under the cell's 10 mm/s
+        plunge into the sheet; and the single-edge cutter at 35,000 rpm still takes
+        0.014 mm per turn (over a third of the 0.038 mm at 22 mm/s) — much thinner chips
+        rub and heat the thermoplastic sheet instead of cutting it (UNVERIFIED for a given
+        sheet: raise it if slowed stretches show melt or burrs).
+    max_feed_change_mm_s : bound on the change of the programmed speed from one cutting
+        move to the next (the controller changes speed at the target). 4 mm/s: 22 → 9 mm/s
+        over 4 targets; at the 0.04 s interval that is ~100 mm/s², far under what the arm's
+        path acceleration follows, so the controller runs the programmed profile, and the
+        chip load changes by under a fifth per target instead of halving at once.
+    feed_step_mm_s : programmed cutting speeds are the feed minus whole steps of this (a few
+        named speeddata in the module instead of one per move).
     """
 
     design: DesignConfig = field(default_factory=DesignConfig)
@@ -106,6 +127,9 @@ class ToolpathConfig:
     twist_mode: Literal["min_rotation", "tangent"] = "min_rotation"
     twist_offset_steps: int = 72
     axis_interpolation_tolerance_deg: float = 1.0
+    min_feed_mm_s: float = 8.0
+    max_feed_change_mm_s: float = 4.0
+    feed_step_mm_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -441,29 +465,24 @@ def _plan_loop(
             tuple(int(li[lifted][k]) for k in np.flatnonzero(lift_hit)),
         )
     kinds = leads.kinds
+    limits = feed_limits(cell, config)
     thinning = _thin_for_controller(
-        positions, axes[li], loop[li], normals[li], kinds, cell, config, surface, shape
+        positions, axes[li], loop[li], normals[li], kinds, cell, config, surface, shape, limits
     )
     thin_keep = thinning.keep
     li, positions = li[thin_keep], positions[thin_keep]
     kinds = tuple(kd for kd, k in zip(kinds, thin_keep, strict=True) if k)
     R = R_loop[li]
     quats = rotations_to_quaternions(R)
-    speed = np.full(len(li), proc.feed_mm_s)
+    # Cutting moves at the feed, slower where the targets must stay denser than the
+    # controller's interval allows at the feed; the leads at their own speeds.
+    speed = cutting_speeds(positions, kinds, limits)
     speed[[k for k, kind in enumerate(kinds) if kind == APPROACH]] = proc.approach_speed_mm_s
-    speed[1] = proc.plunge_speed_mm_s
+    speed[[k for k, kind in enumerate(kinds) if kind == PLUNGE]] = proc.plunge_speed_mm_s
     speed[[k for k, kind in enumerate(kinds) if kind == RETRACT]] = proc.approach_speed_mm_s
 
     cut_len = float(arc[-1] + proc.overlap_mm)
-    cycle = estimate_cycle_time(
-        cut_len,
-        proc.feed_mm_s,
-        proc.approach_mm,
-        proc.plunge_speed_mm_s,
-        proc.retract_mm,
-        proc.approach_speed_mm_s,
-        proc.spin_up_s,
-    )
+    cycle = estimate_cycle_time(positions, speed, kinds, proc.feed_mm_s, proc.spin_up_s)
     turns = turn_angles_deg(np.concatenate([R_loop, R_loop[:1]]))
     # What is cut is the programmed (thinned) loop: the deviation from the design is measured
     # against it.
@@ -510,6 +529,7 @@ def _plan_loop(
             "plunge": cycle.plunge_s,
             "cut": cycle.cut_s,
             "retract": cycle.retract_s,
+            "slowed": cycle.slowed_s,
         },
         "max_deg_per_mm": float(axis_rate.max()),
         "mean_deg_per_mm": float(axis_rate.mean()),
@@ -524,7 +544,7 @@ def _plan_loop(
         "twist_mode": config.twist_mode,
         "offset_normal_mm": proc.offset_normal_mm,
         "offset_lateral_mm": proc.offset_lateral_mm,
-        **_spacing_summary(positions, kinds, speed, thinning, cell),
+        **_spacing_summary(positions, kinds, speed, thinning, cell, limits),
         "max_programmed_deviation_mm": polyline_deviation(programmed, fit.design),
     }
     return ToolPath(
@@ -554,6 +574,7 @@ def _thin_for_controller(
     config: ToolpathConfig,
     surface: Surface,
     shape: ToolShape,
+    limits: FeedLimits,
 ) -> Thinning:
     """The cutting targets thinned to the controller's spacing (toolpath/spacing.py); the pose
     the controller passes at a dropped target is checked for interference like a planned one."""
@@ -575,10 +596,23 @@ def _thin_for_controller(
         positions,
         axes,
         kinds,
-        cell.controller.min_target_interval_s * cell.process.feed_mm_s,
+        limits,
         cell.process.chord_tolerance_mm,
         config.axis_interpolation_tolerance_deg,
         interferes,
+    )
+
+
+def feed_limits(cell: CellProfile, config: ToolpathConfig) -> FeedLimits:
+    """How fast the cutting moves may run on the cell (the minimum feed never above the
+    feed)."""
+    feed = cell.process.feed_mm_s
+    return FeedLimits(
+        feed_mm_s=feed,
+        min_interval_s=cell.controller.min_target_interval_s,
+        min_feed_mm_s=min(config.min_feed_mm_s, feed),
+        max_change_mm_s=config.max_feed_change_mm_s,
+        step_mm_s=config.feed_step_mm_s,
     )
 
 
@@ -588,20 +622,45 @@ def _spacing_summary(
     speed: np.ndarray,
     thinning: Thinning,
     cell: CellProfile,
+    limits: FeedLimits,
 ) -> dict[str, Any]:
-    """Spacing, targets per second and chord error of the cutting moves after thinning."""
+    """Spacing, targets per second, chord error and slowed stretches of the cutting moves
+    after thinning."""
     cut = np.array([kd in (CUT, OVERLAP) for kd in kinds])
     step = np.linalg.norm(np.diff(positions, axis=0), axis=1)[cut[1:]]
-    rate = speed[1:][cut[1:]] / np.maximum(step, 1e-9)
+    v = speed[1:][cut[1:]]
+    rate = v / np.maximum(step, 1e-9)
+    slow = slow_stretches(positions, kinds, speed, limits.feed_mm_s)
     return {
         "n_planned_targets": len(thinning.keep),
+        # at the feed; slowed moves may be shorter (min_target_interval_s × their speed)
         "min_target_spacing_mm": cell.controller.min_target_interval_s * cell.process.feed_mm_s,
+        "min_target_interval_s": cell.controller.min_target_interval_s,
         "target_spacing_mm": {
             "min": float(step.min()),
             "median": float(np.median(step)),
             "max": float(step.max()),
         },
         "targets_per_s": {"max": float(rate.max()), "mean": float(rate.mean())},
+        "cut_speed_mm_s": {"min": float(v.min()), "max": float(v.max())},
+        "min_feed_mm_s": limits.min_feed_mm_s,
+        # moves the interval forced below the minimum feed (short moves into a stop)
+        "n_moves_below_min_feed": int((v < limits.min_feed_mm_s - 1e-9).sum()),
+        "slowed_stretches": {
+            "count": len(slow),
+            "length_mm": round(sum(x.length_mm for x in slow), 3),
+            "min_feed_mm_s": min((x.min_feed_mm_s for x in slow), default=limits.feed_mm_s),
+            "extra_s": round(sum(x.extra_s for x in slow), 3),
+            "stretches": [
+                {
+                    "from_target": x.first,
+                    "to_target": x.last,
+                    "length_mm": round(x.length_mm, 3),
+                    "min_feed_mm_s": x.min_feed_mm_s,
+                }
+                for x in slow
+            ],
+        },
         "max_chord_error_mm": float(thinning.chord_error_mm.max()),
         "chord_tolerance_mm": cell.process.chord_tolerance_mm,
         "max_axis_interpolation_deg": float(thinning.axis_error_deg.max()),

@@ -1,17 +1,26 @@
-"""Target spacing for the controller: thin the cutting targets to what its path planner takes.
+"""Target spacing for the controller: thin the cutting targets and slow the feed where they
+must stay dense.
 
-An ABB controller stops a program whose targets come too close together for its path planner
-(event 50078 "too many closely spaced positions"; the cure is a sparser trajectory,
-../shared/docs/abb_controller_interface.md §6a). The loop is planned at 0.5 mm, 44 targets/s
-at 22 mm/s; here the cutting targets are thinned so that consecutive targets are at least
-``min_spacing_mm`` apart (the cell's ``min_target_interval_s`` × feed, UNVERIFIED default) while
-the straight moves between kept targets stay within ``chord_tolerance_mm`` of every dropped
-target and the tool axis, interpolated between kept targets, within ``axis_tolerance_deg`` of
-the planned one: dynamic programming keeps the fewest targets whose worst move departs least
-from those tolerances. The approach, plunge, the return to the plunge point, the last
-overlap (fine point) and the retract targets are always kept. Where the spacing forces a
-longer move than the tolerance allows, the move is kept anyway and the larger chord error is
-reported (the caller decides what that means).
+An ABB controller stops a program whose targets come too close together in time for its path
+planner (event 50078 "too many closely spaced positions"; the cure is a sparser trajectory,
+../shared/docs/abb_controller_interface.md §6a). The limit is on targets per second: a move
+of length d at speed v takes d / v, and that must be at least the cell's
+``min_target_interval_s`` (UNVERIFIED default 0.04 s: 0.88 mm at the 22 mm/s feed). The loop
+is planned at 0.5 mm; here (``thin_targets``) dynamic programming keeps the targets whose
+straight moves stay within ``chord_tolerance_mm`` of every dropped target (and the tool axis,
+interpolated between kept targets, within ``axis_tolerance_deg`` of the planned one) and
+that take the least time: a move shorter than interval × feed is allowed, but runs slower
+(speed d / interval), down to the minimum feed (``FeedLimits``). So on a smooth line the
+targets are ≥ 0.88 mm apart at the full feed, and at a scallop tip the targets stay as dense
+as the tolerance needs and the feed drops there. ``cutting_speeds`` then gives each move its
+speed: the fastest the interval allows, on a grid of a few speeds (so the program names a few
+speeddata), with the change from one move to the next bounded so the feed ramps down before
+a slow stretch and up after it (the controller changes speed at the target, so the bound is
+per target; long moves next to a slow stretch are split at planned targets so the ramp
+does not slow a whole 8 mm move). The approach, plunge, the return to the
+plunge point, the last overlap (fine point) and the retract targets are always kept. Where
+even the minimum feed does not let targets be close enough for the tolerance, the longer move
+is kept and the larger chord error reported (the caller decides what that means).
 """
 
 from __future__ import annotations
@@ -25,6 +34,65 @@ import numpy as np
 from aligner_engine.toolpath.leads import CUT, OVERLAP, PLUNGE
 
 _WINDOW = 16  # longest run of planned targets one thinned move may span (8 mm at 0.5 mm)
+# Among target choices of about the same time, the one with fewer targets: a target is worth
+# 1 ms (less load on the controller's planner, a shorter program).
+_TARGET_COST_S = 1e-3
+
+
+@dataclass(frozen=True)
+class FeedLimits:
+    """How fast each cutting move may run.
+
+    feed_mm_s : the process feed, the speed of every move the spacing allows it for.
+    min_interval_s : the controller's shortest time between consecutive targets (0: none).
+    min_feed_mm_s : the slowest a cutting move may be programmed (where targets are dense).
+    max_change_mm_s : bound on the change of speed from one cutting move to the next.
+    step_mm_s : programmed speeds are feed − j·step (a few named speeddata, not one per move).
+    """
+
+    feed_mm_s: float
+    min_interval_s: float
+    min_feed_mm_s: float
+    max_change_mm_s: float
+    step_mm_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("feed_mm_s", "min_feed_mm_s", "max_change_mm_s", "step_mm_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not self.min_interval_s >= 0:
+            raise ValueError(f"min_interval_s must be ≥ 0, got {self.min_interval_s}")
+
+    def floor(self, v: np.ndarray) -> np.ndarray:
+        """The largest programmable speed ≤ v (elementwise): feed − j·step, or, below the
+        grid's lowest positive step, v itself to 0.001 mm/s."""
+        v = np.minimum(np.asarray(v, dtype=np.float64), self.feed_mm_s)
+        j = np.ceil((self.feed_mm_s - v) / self.step_mm_s - 1e-9)
+        grid = self.feed_mm_s - j * self.step_mm_s
+        fine = np.floor(np.maximum(v, 1e-3) * 1e3 + 1e-6) / 1e3
+        return np.asarray(np.where(grid > 0.5 * self.step_mm_s, grid, fine))
+
+    @property
+    def slowest_mm_s(self) -> float:
+        """The lowest speed programmed where the spacing asks for it: the smallest grid speed
+        at or above the minimum feed (never above the feed)."""
+        if self.min_feed_mm_s >= self.feed_mm_s:
+            return self.feed_mm_s
+        j = np.floor((self.feed_mm_s - self.min_feed_mm_s) / self.step_mm_s + 1e-9)
+        return float(self.floor(np.array(self.feed_mm_s - j * self.step_mm_s)))
+
+    @property
+    def min_spacing_mm(self) -> float:
+        """The shortest cutting move: min interval × the slowest speed."""
+        return self.min_interval_s * self.slowest_mm_s
+
+    def cap(self, d: np.ndarray) -> np.ndarray:
+        """The fastest programmable speed (mm/s) of moves of length d (mm): the feed, or d over
+        the minimum interval where that is slower."""
+        d = np.asarray(d, dtype=np.float64)
+        if self.min_interval_s <= 0:
+            return np.full(d.shape, self.feed_mm_s)
+        return self.floor(d / self.min_interval_s)
 
 
 @dataclass(frozen=True)
@@ -70,7 +138,7 @@ def thin_targets(
     positions: np.ndarray,
     axes: np.ndarray,
     kinds: tuple[str, ...],
-    min_spacing_mm: float,
+    limits: FeedLimits,
     chord_tolerance_mm: float,
     axis_tolerance_deg: float,
     interferes: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
@@ -78,8 +146,10 @@ def thin_targets(
     """Choose the cutting targets to keep (see the module docstring).
 
     positions : (k, 3), axes : (k, 3) of the planned program targets in order; kinds their
-    roles. interferes(indices, positions, axes) -> bool per dropped target, for the pose the
-    controller will pass there (interpolated); an interfering one is kept.
+    roles. limits : the feed and the controller's interval (a move shorter than
+    ``limits.min_spacing_mm`` is not taken where a longer one can be). interferes(indices,
+    positions, axes) -> bool per dropped target, for the pose the controller will pass there
+    (interpolated); an interfering one is kept.
     """
     k = len(positions)
     cut = np.array([kd in (PLUNGE, CUT, OVERLAP) for kd in kinds])
@@ -110,12 +180,18 @@ def thin_targets(
         dist = np.linalg.norm(positions[dst] - positions[src], axis=1)
         table_x = np.full((last - first, W), np.inf)  # excess of the move i -> i + w
         table_d = np.zeros((last - first, W))
+        table_t = np.zeros((last - first, W))  # its time at the fastest speed it may have
         table_x[src - first, dst - src - 1] = excess
         table_d[src - first, dst - src - 1] = dist
+        table_t[src - first, dst - src - 1] = dist / limits.cap(dist) + _TARGET_COST_S
         stops = sorted({first, last, *([seam[0]] if seam else [])})
         for start, stop in itertools.pairwise(stops):
-            for t in _fewest_targets(table_x, table_d, first, start, stop, min_spacing_mm):
+            for t in _quickest_targets(
+                table_x, table_d, table_t, first, start, stop, limits.min_spacing_mm
+            ):
                 keep[t] = True
+        moving = np.array([kd in (CUT, OVERLAP) for kd in kinds])
+        _split_ramps(positions, axes, keep, moving, limits, chord_tolerance_mm, axis_tolerance_deg)
     # Interpolated poses at dropped targets that interfere: keep those targets, again.
     for _ in range(10):
         chord, axis_err = _errors(positions, axes, keep)
@@ -131,9 +207,10 @@ def thin_targets(
     return Thinning(keep, chord, axis_err)
 
 
-def _fewest_targets(
+def _quickest_targets(
     table_x: np.ndarray,
     table_d: np.ndarray,
+    table_t: np.ndarray,
     first: int,
     start: int,
     stop: int,
@@ -141,12 +218,13 @@ def _fewest_targets(
 ) -> list[int]:
     """The targets to keep from ``start`` to ``stop`` (both kept): by dynamic programming,
     the sequence whose worst move leaves the line least beyond the tolerances, and among
-    those the one with the fewest targets; every move at least ``min_spacing_mm`` long where
-    the stretch allows it (a move may be shorter only when no longer one reaches the stop)."""
+    those the quickest (table_t: each move's time, plus the cost of a target); every move at
+    least ``min_spacing_mm`` long where the stretch allows it (a move may be shorter only when
+    no longer one reaches the stop)."""
     n = stop - start
     W = table_x.shape[1]
     worst = np.full(n + 1, np.inf)  # best worst-excess reaching start + j
-    count = np.zeros(n + 1, dtype=np.int64)
+    elapsed = np.zeros(n + 1)  # the time of that sequence
     prev = np.full(n + 1, -1, dtype=np.int64)
     worst[0] = 0.0
     for j in range(1, n + 1):
@@ -163,12 +241,14 @@ def _fewest_targets(
             if long_ok.any():
                 x = np.where(short, np.inf, x)
         cand = np.maximum(worst[i], x)
-        # Lexicographic: least worst excess (to 1 µm), then fewest targets.
-        key = np.round(cand * 1e3) * 1e6 + count[i]
+        time = elapsed[i] + table_t[rows, j - i - 1]
+        # Lexicographic: least worst excess (to 1 µm), then least time (a program is minutes
+        # at most, far under the 1e4 s one µm of excess weighs).
+        key = np.round(cand * 1e3) * 1e4 + time
         key[~np.isfinite(cand)] = np.inf
         best = int(np.argmin(key))
         if np.isfinite(key[best]):
-            worst[j], count[j], prev[j] = cand[best], count[i[best]] + 1, i[best]
+            worst[j], elapsed[j], prev[j] = cand[best], time[best], i[best]
     if prev[n] < 0:  # no sequence of valid moves: keep every target of the stretch
         return list(range(start, stop + 1))
     out, j = [], n
@@ -209,3 +289,155 @@ def _errors(
         cos = np.clip(np.einsum("ij,ij->i", ax, axes[dropped]), -1.0, 1.0)
         axis_err[dropped] = np.rad2deg(np.arccos(cos))
     return chord, axis_err
+
+
+def cutting_speeds(positions: np.ndarray, kinds: tuple[str, ...], limits: FeedLimits) -> np.ndarray:
+    """Speed (k,) mm/s of the move ending at each cutting target (cut, overlap) of the
+    programmed targets positions : (k, 3); NaN at the others (the caller sets the approach,
+    plunge and retract speeds).
+
+    Each move runs at the fastest programmable speed its length allows (``FeedLimits.cap``:
+    at least ``min_interval_s`` from target to target), and no move differs from the one
+    before it by more than ``max_change_mm_s``: a forward pass bounds the speeding up, a
+    backward pass the slowing down. Both only lower speeds, so every move keeps its interval.
+    The run starts after the plunge, a fine point (the controller accelerates from standstill
+    itself)."""
+    speed = np.full(len(positions), np.nan)
+    cut = np.flatnonzero([kd in (CUT, OVERLAP) for kd in kinds])
+    if len(cut) == 0:
+        return speed
+    speed[cut] = _ramped(
+        limits.cap(np.linalg.norm(positions[cut] - positions[cut - 1], axis=1)), limits
+    )
+    return speed
+
+
+def _ramped(cap: np.ndarray, limits: FeedLimits) -> np.ndarray:
+    v = cap.copy()
+    dv = limits.max_change_mm_s
+    for m in range(1, len(v)):
+        v[m] = min(v[m], float(limits.floor(np.array(v[m - 1] + dv))))
+    for m in range(len(v) - 1, 0, -1):
+        v[m - 1] = min(v[m - 1], float(limits.floor(np.array(v[m] + dv))))
+    return v
+
+
+def _split_ramps(
+    positions: np.ndarray,
+    axes: np.ndarray,
+    keep: np.ndarray,
+    cut: np.ndarray,
+    limits: FeedLimits,
+    chord_tolerance_mm: float,
+    axis_tolerance_deg: float,
+) -> None:
+    """Keep more planned targets (in place) where a long move runs slower than its length
+    allows only because a neighbour is slow (the ramp into or out of a slow stretch): a piece
+    as short as its speed allows is split off at the slow end, so the rest may run one step
+    faster; repeated until no move gains. A split that would take the two shorter moves
+    further from the line than the tolerances (or the move's own error) is not made. Without
+    this, the move before a scallop tip could run its whole length at the ramp's lowest
+    speed."""
+    if limits.min_interval_s <= 0:
+        return
+    T = limits.min_interval_s
+    for _ in range(int(np.ceil(limits.feed_mm_s / limits.max_change_mm_s)) + 2):
+        kept = np.flatnonzero(keep)
+        moving = cut[kept]
+        moving[0] = False  # the move into the first kept target starts nowhere
+        idx = np.flatnonzero(moving)  # positions in `kept` of targets ending a cutting move
+        if len(idx) < 2:
+            return
+        ends, starts = kept[idx], kept[idx - 1]
+        d = np.linalg.norm(positions[ends] - positions[starts], axis=1)
+        cap = limits.cap(d)
+        v = _ramped(cap, limits)
+        added = False
+        for m in np.flatnonzero(v < cap):
+            a, b = int(starts[m]), int(ends[m])
+            if b - a < 2:
+                continue
+            before = v[m - 1] if m > 0 else np.inf
+            after = v[m + 1] if m + 1 < len(v) else np.inf
+            inner = np.arange(a + 1, b)
+            if before <= after:  # slow at the start: split just past a
+                far = np.linalg.norm(positions[inner] - positions[a], axis=1)
+                rest = np.linalg.norm(positions[b] - positions[inner], axis=1)
+            else:  # slow at the end: split just before b
+                far = np.linalg.norm(positions[inner] - positions[b], axis=1)
+                rest = np.linalg.norm(positions[a] - positions[inner], axis=1)
+                inner, far, rest = inner[::-1], far[::-1], rest[::-1]
+            ok = (far >= v[m] * T) & (rest >= (v[m] + limits.max_change_mm_s) * T)
+            if ok.any():
+                ok &= _split_within(
+                    positions, axes, a, b, inner, chord_tolerance_mm, axis_tolerance_deg
+                )
+            if ok.any():
+                keep[inner[int(np.argmax(ok))]] = True
+                added = True
+        if not added:
+            return
+
+
+def _split_within(
+    positions: np.ndarray,
+    axes: np.ndarray,
+    a: int,
+    b: int,
+    split: np.ndarray,
+    chord_tolerance_mm: float,
+    axis_tolerance_deg: float,
+) -> np.ndarray:
+    """For each candidate split target (m,) of the move a -> b: whether the moves a -> t and
+    t -> b stay within the tolerances, or within the move's own errors if those are larger."""
+    own, _ = _deviations(positions, axes, np.array([a]), np.array([b]))
+    chord_lim = max(chord_tolerance_mm, float(own[0].max(initial=0.0))) + 1e-9
+    axis_lim = max(axis_tolerance_deg, float(own[1].max(initial=0.0))) + 1e-9
+    m = len(split)
+    i = np.concatenate([np.full(m, a), split])
+    j = np.concatenate([split, np.full(m, b)])
+    err, (owner, _) = _deviations(positions, axes, i, j)
+    worst = np.zeros((2, 2 * m))
+    np.maximum.at(worst[0], owner, err[0])
+    np.maximum.at(worst[1], owner, err[1])
+    w = np.maximum(worst[:, :m], worst[:, m:])
+    return np.asarray((w[0] <= chord_lim) & (w[1] <= axis_lim))
+
+
+@dataclass(frozen=True)
+class SlowStretch:
+    """A run of consecutive cutting moves slower than the feed.
+
+    first / last : indices of the targets ending its first and last move; length_mm : the
+    moves' length; min_feed_mm_s : the slowest of them; extra_s : the time the stretch takes
+    beyond running it at the feed."""
+
+    first: int
+    last: int
+    length_mm: float
+    min_feed_mm_s: float
+    extra_s: float
+
+
+def slow_stretches(
+    positions: np.ndarray, kinds: tuple[str, ...], speed: np.ndarray, feed_mm_s: float
+) -> tuple[SlowStretch, ...]:
+    """The runs of cutting moves (cut, overlap) whose speed is below ``feed_mm_s``."""
+    cut = np.array([kd in (CUT, OVERLAP) for kd in kinds])
+    slow = cut & (np.nan_to_num(speed, nan=feed_mm_s) < feed_mm_s - 1e-9)
+    d = np.zeros(len(positions))
+    d[1:] = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], slow.astype(np.int8), [0]])))
+    out = []
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        run = slice(int(a), int(b))
+        out.append(
+            SlowStretch(
+                first=int(a),
+                last=int(b) - 1,
+                length_mm=float(d[run].sum()),
+                min_feed_mm_s=float(speed[run].min()),
+                extra_s=float((d[run] / speed[run] - d[run] / feed_mm_s).sum()),
+            )
+        )
+    return tuple(out)

@@ -90,14 +90,19 @@ def test_leads_overlap_and_cycle_time(plane_path: ToolPath) -> None:
     over_len = np.linalg.norm(np.diff(plane_path.positions[overlap], axis=0), axis=1).sum()
     assert over_len == pytest.approx(p.overlap_mm, abs=0.5)
     s = plane_path.summary
+    # The programmed moves (chords of the loop) at the feed: a smooth circle is not slowed.
+    chords = np.linalg.norm(np.diff(plane_path.positions[1:-1], axis=0), axis=1).sum()
+    assert chords == pytest.approx(s["loop_length_mm"] + p.overlap_mm, rel=0.01)
     expected = (
         p.spin_up_s
         + p.approach_mm / p.plunge_speed_mm_s
-        + (s["loop_length_mm"] + p.overlap_mm) / p.feed_mm_s
+        + chords / p.feed_mm_s
         + p.retract_mm / p.approach_speed_mm_s
     )
     assert s["cycle_time_s"] == pytest.approx(expected)
-    assert plane_path.speed_mm_s[overlap[-1]] == p.feed_mm_s
+    assert s["cycle_time_breakdown_s"]["slowed"] == 0.0
+    assert s["slowed_stretches"]["count"] == 0
+    assert (plane_path.speed_mm_s[2:-1] == p.feed_mm_s).all()
 
 
 def test_holder_against_a_wall_is_tilted_away_and_cleared() -> None:
