@@ -171,3 +171,33 @@ def test_wrap_statement_never_breaks_strings() -> None:
     with pytest.raises(ValueError, match="cannot wrap"):
         wrap_statement('TPWrite "' + "y" * 90 + '";', "  ", 80)
     assert RapidFile("M", "").filename == "M.mod"
+
+
+def test_slowed_cutting_moves_are_written_at_their_planned_speeds() -> None:
+    import re
+
+    from tests.engine.toolpath.test_planner import scalloped
+
+    cell = CellProfile()
+    # Scallops 0.6 mm wide, 0.5 mm deep: the planner keeps targets denser than the 0.88 mm
+    # a target at the feed needs, and slows the cut there.
+    path = plan_toolpath(plane_model(), scalloped(n_scallops=40, depth_mm=0.5), cell)
+    assert path.summary["slowed_stretches"]["count"] > 0
+    modules = toolpath_modules(path, cell, "TRIM_SLOW", HEADER)
+    assert modules == toolpath_modules(path, cell, "TRIM_SLOW", HEADER)  # deterministic
+    (module,) = modules
+    checked = check_module(module.text)
+    declared = {
+        name: float(v)
+        for name, v in re.findall(r"LOCAL CONST speeddata (\w+):=\[([0-9.]+),", module.text)
+    }
+    cut = [k for k, kind in enumerate(path.kinds) if kind in ("cut", "overlap")]
+    written = np.array([declared[checked.moves[k].speed] for k in cut])
+    assert np.array_equal(written, path.speed_mm_s[cut])
+    assert any(checked.moves[k].speed.startswith("vTrim_") for k in cut)
+    assert declared["vTrim_" + f"{path.speed_mm_s[cut].min():g}".replace(".", "_")] == (
+        path.speed_mm_s[cut].min()
+    )
+    # declared once each, fastest first after the plunge and air speeds
+    slow = [n for n in declared if n.startswith("vTrim_")]
+    assert [declared[n] for n in slow] == sorted((declared[n] for n in slow), reverse=True)

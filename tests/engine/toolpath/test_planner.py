@@ -225,6 +225,36 @@ def test_a_smooth_line_keeps_its_points() -> None:
         assert path.summary["planned_deviation_p95_mm"] <= 0.05
 
 
+def test_narrow_scallops_slow_the_cut_and_the_cycle_time_counts_it() -> None:
+    from aligner_engine.robot.arm import plan_arm
+
+    path = plan_toolpath(plane_model(), scalloped(n_scallops=40, depth_mm=0.5), CELL)
+    s = path.summary
+    cut = np.array([kd in ("cut", "overlap") for kd in path.kinds])
+    d = np.linalg.norm(np.diff(path.positions, axis=0), axis=1)
+    v = path.speed_mm_s
+    interval = CELL.controller.min_target_interval_s
+    # The cut follows the design within the tolerance at every target interval ...
+    assert s["max_chord_error_mm"] <= CELL.process.chord_tolerance_mm + 1e-9
+    assert s["deviation_max_mm"] <= ToolpathConfig().design_tolerance_mm
+    assert (d[cut[1:]] / v[1:][cut[1:]] >= interval - 1e-9).all()
+    assert s["targets_per_s"]["max"] <= 1 / interval + 1e-6
+    # ... by slowing down there, reported as stretches, smoothly and not below the minimum.
+    slowed = s["slowed_stretches"]
+    assert slowed["count"] >= 1 and slowed["length_mm"] > 0
+    assert ToolpathConfig().min_feed_mm_s <= slowed["min_feed_mm_s"] < CELL.process.feed_mm_s
+    assert slowed["min_feed_mm_s"] == v[cut].min()
+    assert np.abs(np.diff(v[cut])).max() <= ToolpathConfig().max_feed_change_mm_s + 1e-9
+    # The cycle time runs every move at its programmed speed, as the arm's timing does.
+    moves = (d / v[1:]).sum()
+    assert s["cycle_time_s"] == pytest.approx(CELL.process.spin_up_s + moves)
+    assert s["cycle_time_breakdown_s"]["slowed"] == pytest.approx(slowed["extra_s"], abs=1e-3)
+    assert s["cycle_time_breakdown_s"]["slowed"] > 0
+    arm = plan_arm(path, CELL)
+    assert arm.feed_cycle_time_s == pytest.approx(s["cycle_time_s"])
+    assert arm.joint_limited_cycle_time_s >= s["cycle_time_s"] - 1e-9
+
+
 def test_a_missing_stretch_is_bridged_on_the_surface_with_its_tangents() -> None:
     curve = circle(n=400)
     sent = np.roll(curve, -30, axis=0)[40:]  # 10 % removed: points 30..69 of the circle

@@ -1,10 +1,24 @@
-"""Thinning the cutting targets to the controller's spacing: known geometry."""
+"""Thinning the cutting targets to the controller's interval, and the speeds: known geometry."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from aligner_engine.toolpath.spacing import thin_targets
+from aligner_engine.toolpath.cycle_time import estimate_cycle_time
+from aligner_engine.toolpath.spacing import (
+    FeedLimits,
+    cutting_speeds,
+    slow_stretches,
+    thin_targets,
+)
+
+# The default cell: 22 mm/s, 0.04 s between targets (0.88 mm at the feed), 8 mm/s slowest,
+# 4 mm/s change per target, speeds on a 0.5 mm/s grid.
+LIMITS = FeedLimits(
+    feed_mm_s=22.0, min_interval_s=0.04, min_feed_mm_s=8.0, max_change_mm_s=4.0, step_mm_s=0.5
+)
+NO_INTERVAL = FeedLimits(22.0, 0.0, 8.0, 4.0, 0.5)
 
 
 def program(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
@@ -20,7 +34,7 @@ def program(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]
 def test_a_straight_line_keeps_its_ends_and_respects_the_spacing() -> None:
     line = np.column_stack([np.arange(0, 20.01, 0.5), np.zeros(41), np.zeros(41)])
     positions, axes, kinds = program(line)
-    out = thin_targets(positions, axes, kinds, 0.88, 0.1, 1.0)
+    out = thin_targets(positions, axes, kinds, LIMITS, 0.1, 1.0)
     kept = np.flatnonzero(out.keep)
     assert kept[0] == 0 and kept[1] == 1 and kept[-1] == len(positions) - 1
     steps = np.linalg.norm(np.diff(positions[kept[1:-1]], axis=0), axis=1)
@@ -39,11 +53,11 @@ def test_a_corner_keeps_its_apex_and_the_chord_error_is_reported() -> None:
         ]
     )
     positions, axes, kinds = program(corner)
-    out = thin_targets(positions, axes, kinds, 0.88, 0.1, 1.0)
+    out = thin_targets(positions, axes, kinds, LIMITS, 0.1, 1.0)
     apex = 1 + 10  # plunge is target 1; the corner point is 10 steps further
     assert out.keep[apex]
     assert out.chord_error_mm.max() <= 0.1 + 1e-9
-    dense = thin_targets(positions, axes, kinds, 0.0, 1e-6, 1e-6)
+    dense = thin_targets(positions, axes, kinds, NO_INTERVAL, 1e-6, 1e-6)
     assert dense.keep.all() or dense.chord_error_mm.max() < 1e-6
 
 
@@ -56,6 +70,140 @@ def test_a_dropped_target_whose_interpolated_pose_interferes_is_kept() -> None:
         seen.append(idx)
         return idx == 7
 
-    out = thin_targets(positions, axes, kinds, 0.88, 0.1, 1.0, interferes)
+    out = thin_targets(positions, axes, kinds, LIMITS, 0.1, 1.0, interferes)
     assert out.keep[7]
     assert 7 in np.concatenate(seen)
+
+
+def zigzag_between_straights(
+    flank_mm: float = 0.6, turn_deg: float = 140.0, n_teeth: int = 10, straight_mm: float = 20.0
+) -> tuple[np.ndarray, slice]:
+    """A straight run at 0.5 mm, a zig-zag (scallops: flanks of flank_mm turning turn_deg at
+    every tip), a straight run again: (n, 3), and the slice of the zig-zag's points."""
+    lead = np.arange(0.0, straight_mm, 0.5)
+    half = np.deg2rad(turn_deg / 2)  # flanks at ±half from the run: they turn 2·half
+    dx, dy = flank_mm * np.cos(half), flank_mm * np.sin(half)
+    k = np.arange(1, 2 * n_teeth + 1)
+    zig = np.column_stack([straight_mm + k * dx, np.where(k % 2 == 1, dy, 0.0)])
+    end = zig[-1, 0]
+    tail = end + np.arange(0.5, straight_mm + 0.01, 0.5)
+    pts = np.vstack([np.column_stack([lead, 0 * lead]), zig, np.column_stack([tail, 0 * tail])])
+    return np.column_stack([pts, np.zeros(len(pts))]), slice(len(lead), len(lead) + len(zig))
+
+
+def programmed(
+    limits: FeedLimits, chord_tolerance_mm: float = 0.1, **zigzag: float
+) -> tuple[np.ndarray, tuple[str, ...], np.ndarray, np.ndarray, slice]:
+    line, zig = zigzag_between_straights(**zigzag)  # type: ignore[arg-type]
+    positions, axes, kinds = program(line)
+    out = thin_targets(positions, axes, kinds, limits, chord_tolerance_mm, 1.0)
+    kept = positions[out.keep]
+    kinds_kept = tuple(kd for kd, k in zip(kinds, out.keep, strict=True) if k)
+    return kept, kinds_kept, cutting_speeds(kept, kinds_kept, limits), out.chord_error_mm, zig
+
+
+@pytest.mark.parametrize(("flank_mm", "turn_deg"), [(0.4, 100.0), (0.6, 140.0), (0.9, 170.0)])
+def test_scallops_slow_the_feed_so_dense_targets_keep_the_interval(
+    flank_mm: float, turn_deg: float
+) -> None:
+    kept, kinds, speed, chord, _ = programmed(LIMITS, flank_mm=flank_mm, turn_deg=turn_deg)
+    cut = np.array([kd in ("cut", "overlap") for kd in kinds])
+    d = np.linalg.norm(np.diff(kept, axis=0), axis=1)[cut[1:]]
+    v = speed[cut]
+    # The programmed cut stays within the chord tolerance: every scallop tip is a target.
+    assert chord.max() <= 0.1 + 1e-9
+    # At least the controller's interval between targets, at each move's own speed.
+    assert (d / v >= LIMITS.min_interval_s - 1e-9).all()
+    # Bounded: never above the feed, never below the minimum feed; smooth: ≤ 4 mm/s a target.
+    assert v.max() <= 22.0 and v.min() >= 8.0
+    assert np.abs(np.diff(v)).max() <= 4.0 + 1e-9
+    # Slowed where the flanks are shorter than the 0.88 mm a target at the feed needs; the
+    # straight runs are back at the feed.
+    assert v.min() == min(22.0, LIMITS.cap(np.array(flank_mm))[()])  # 10, 15, 22 mm/s
+    assert v[:3].tolist() == [22.0] * 3 and v[-3:].tolist() == [22.0] * 3
+    stretches = slow_stretches(kept, kinds, speed, 22.0)
+    if flank_mm < 0.88:
+        assert len(stretches) == 1
+        (s,) = stretches
+        assert s.min_feed_mm_s == v.min() < 22.0
+        assert s.length_mm > 2 * 10 * flank_mm * 0.9  # the zig-zag and its ramps
+        assert s.extra_s > 0
+    else:
+        assert v.min() == 22.0 and not stretches
+
+
+def test_the_ramp_splits_the_long_move_next_to_a_slow_stretch() -> None:
+    kept, kinds, speed, _, _ = programmed(LIMITS, flank_mm=0.3, turn_deg=100.0)
+    cut = np.array([kd in ("cut", "overlap") for kd in kinds])
+    d = np.linalg.norm(np.diff(kept, axis=0), axis=1)[cut[1:]]
+    v = speed[cut]
+    cap = LIMITS.cap(d)
+    # A move slowed below what its length allows (by the ramp) is at most one planned step
+    # (0.5 mm) longer than one step faster would need: no 8 mm move crawls into a scallop.
+    ramped = v < cap
+    assert ramped.any()
+    assert (d[ramped] <= (v[ramped] + LIMITS.max_change_mm_s) * LIMITS.min_interval_s + 0.5).all()
+
+
+def test_with_the_old_fixed_spacing_the_scallop_tips_are_cut_across() -> None:
+    # The feed may not drop (minimum feed = feed): targets ≥ 0.88 mm apart, tips cut across.
+    fixed = FeedLimits(22.0, 0.04, 22.0, 4.0, 0.5)
+    _, _, speed, chord, _ = programmed(fixed, flank_mm=0.6, turn_deg=140.0)
+    assert chord.max() > 0.3
+    assert np.nanmax(speed) == np.nanmin(speed) == 22.0
+
+
+def test_where_the_minimum_feed_is_not_slow_enough_the_chord_error_is_reported() -> None:
+    # 0.1 s between targets: 0.3 mm flanks would need 3 mm/s, under the 8 mm/s floor.
+    slow_controller = FeedLimits(22.0, 0.1, 8.0, 4.0, 0.5)
+    kept, kinds, speed, chord, _ = programmed(slow_controller, flank_mm=0.3, turn_deg=100.0)
+    cut = np.array([kd in ("cut", "overlap") for kd in kinds])
+    d = np.linalg.norm(np.diff(kept, axis=0), axis=1)[cut[1:]]
+    assert chord.max() > 0.1  # reported, not hidden
+    assert speed[cut].min() >= 8.0
+    assert (d / speed[cut] >= 0.1 - 1e-9).all()
+
+
+def test_a_straight_line_is_not_slowed() -> None:
+    line = np.column_stack([np.arange(0, 40.01, 0.5), np.zeros(81), np.zeros(81)])
+    positions, axes, kinds = program(line)
+    out = thin_targets(positions, axes, kinds, LIMITS, 0.1, 1.0)
+    kept = positions[out.keep]
+    kinds_kept = tuple(kd for kd, k in zip(kinds, out.keep, strict=True) if k)
+    speed = cutting_speeds(kept, kinds_kept, LIMITS)
+    cut = np.array([kd in ("cut", "overlap") for kd in kinds_kept])
+    # All at the feed except a last move into the fine overlap point that the end of the
+    # line makes short.
+    d = np.linalg.norm(np.diff(kept, axis=0), axis=1)[cut[1:]]
+    assert (speed[cut][d >= 0.88] == 22.0).all()
+    assert not slow_stretches(kept[:-2], kinds_kept[:-2], speed[:-2], 22.0)
+    assert np.isnan(speed[~cut]).all()
+
+
+def test_programmable_speeds_lie_on_the_grid_below_the_feed() -> None:
+    assert LIMITS.floor(np.array([22.0, 21.99, 12.5, 12.49, 100.0])).tolist() == [
+        22.0,
+        21.5,
+        12.5,
+        12.0,
+        22.0,
+    ]
+    assert LIMITS.slowest_mm_s == 8.0
+    assert FeedLimits(22.0, 0.04, 8.2, 4.0, 0.5).slowest_mm_s == 8.5
+    assert LIMITS.min_spacing_mm == pytest.approx(0.32)
+    assert LIMITS.cap(np.array([0.88, 0.5, 2.0])).tolist() == [22.0, 12.5, 22.0]
+    assert NO_INTERVAL.cap(np.array([0.01])).tolist() == [22.0]
+    with pytest.raises(ValueError, match="min_feed_mm_s must be > 0"):
+        FeedLimits(22.0, 0.04, 0.0, 4.0, 0.5)
+
+
+def test_cycle_time_is_the_programmed_moves_at_their_speeds() -> None:
+    positions = np.array([[0, 0, 10], [0, 0, 0], [1, 0, 0], [1.5, 0, 0], [1.5, 0, 10.0]])
+    kinds = ("approach", "plunge", "cut", "overlap", "retract")
+    speed = np.array([100.0, 10.0, 22.0, 12.5, 100.0])
+    c = estimate_cycle_time(positions, speed, kinds, 22.0, 2.0)
+    assert c.plunge_s == pytest.approx(1.0)
+    assert c.cut_s == pytest.approx(1 / 22 + 0.5 / 12.5)
+    assert c.slowed_s == pytest.approx(0.5 / 12.5 - 0.5 / 22)
+    assert c.retract_s == pytest.approx(0.1)
+    assert c.total_s == pytest.approx(2.0 + 1.0 + c.cut_s + 0.1)
