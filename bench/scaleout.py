@@ -182,9 +182,7 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
                 deadline = time.monotonic() + 1800
                 while True:
                     with sessions() as session:
-                        rows = session.execute(
-                            select(Job.state, Job.started_at, Job.finished_at)
-                        ).all()
+                        rows = session.execute(select(Job.state, Job.timings_s)).all()
                     if all(r.state in ("done", "failed", "needs_review") for r in rows):
                         break
                     if time.monotonic() > deadline:
