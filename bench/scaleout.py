@@ -200,8 +200,14 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
     return {"wall_s": wall, "jobs_per_min": n_jobs / wall * 60, "job_s": statistics.median(job_s)}
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 @contextlib.contextmanager
-def s3_server(tmp: Path) -> Iterator[str]:
+def s3_server(tmp: Path) -> Iterator[tuple[str, int]]:
     port = free_port()
     server = Path(sys.executable).with_name("moto_server")
     with (tmp / "moto.log").open("ab") as log:
@@ -210,7 +216,7 @@ def s3_server(tmp: Path) -> Iterator[str]:
     try:
         wait_port(port, 30)
         os.environ.update(S3_ENV)
-        yield f"http://127.0.0.1:{port}"
+        yield f"http://127.0.0.1:{port}", proc.pid
     finally:
         proc.terminate()
         proc.wait(timeout=10)
@@ -228,29 +234,31 @@ def main() -> int:
     )
     payloads = make_cases(tmp)
     results: dict[tuple[str, int], dict[str, float]] = {}
-    with s3_server(tmp) as endpoint:
+    with s3_server(tmp) as (endpoint, s3_pid):
         # Interleaved (local, s3) per worker count, so a change of machine load hits both.
         for workers in counts:
             for store in ("local", "s3"):
                 run_dir = tmp / f"{store}-{workers}"
                 run_dir.mkdir()
-                results[(store, workers)] = run(
-                    store, workers, args.jobs, payloads, endpoint, run_dir
-                )
-                r = results[(store, workers)]
+                s3_cpu = cpu_seconds(s3_pid)
+                r = run(store, workers, args.jobs, payloads, endpoint, run_dir)
+                # what the S3 server itself burnt on this machine's cores, per job
+                r["s3_cpu_per_job_s"] = (cpu_seconds(s3_pid) - s3_cpu) / args.jobs
+                results[(store, workers)] = r
                 print(
                     f"  {store:5s} {workers} workers: {r['jobs_per_min']:.1f} jobs/min", flush=True
                 )
     print(f"\n{args.jobs} jobs per run, load after: {os.getloadavg()[0]:.2f}\n")
-    print("| store | workers | wall s | jobs/min | median job compute s | S3 / local |")
-    print("|---|---|---|---|---|---|")
+    print("| store | workers | wall s | jobs/min | median job compute s | S3 server CPU s/job |"
+          " S3 / local |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     for workers in counts:
         local = results[("local", workers)]
         for store in ("local", "s3"):
             r = results[(store, workers)]
             ratio = f"{r['jobs_per_min'] / local['jobs_per_min']:.3f}" if store == "s3" else ""
             print(f"| {store} | {workers} | {r['wall_s']:.1f} | {r['jobs_per_min']:.1f} |"
-                  f" {r['job_s']:.2f} | {ratio} |")  # fmt: skip
+                  f" {r['job_s']:.2f} | {r['s3_cpu_per_job_s']:.3f} | {ratio} |")  # fmt: skip
     return 0
 
 
