@@ -130,21 +130,14 @@ def blob_relpath(key: str) -> str:
     return f"{key[:2]}/{key[2:4]}/{key}"
 
 
-class LocalBlobWriter:
-    """A temporary file in the store's ``.incoming`` directory (same file system, so commit is
-    a rename), hashed as it is written."""
+class _HashingWriter:
+    """What both stores' writers share: the running SHA-256 and size, and the size limit
+    (past it the blob is discarded and BlobTooLargeError raised)."""
 
-    def __init__(self, store: LocalArtifactStore, max_bytes: int | None) -> None:
-        self._store = store
+    def __init__(self, max_bytes: int | None) -> None:
         self._max_bytes = max_bytes
         self._hash = hashlib.sha256()
         self._size = 0
-        incoming = store.root / ".incoming"
-        incoming.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=incoming, prefix=".tmp-")
-        self._fd: int | None = fd
-        self._tmp = Path(tmp)
-        self._committed: StoredBlob | None = None
 
     @property
     def size(self) -> int:
@@ -154,17 +147,38 @@ class LocalBlobWriter:
     def sha256(self) -> str:
         return self._hash.hexdigest()
 
-    def write(self, chunk: bytes | memoryview) -> None:
-        if self._fd is None:
-            raise ValueError("this blob is closed")
+    def discard(self) -> None:
+        raise NotImplementedError
+
+    def _count(self, chunk: bytes | memoryview) -> None:
         if self._max_bytes is not None and self._size + len(chunk) > self._max_bytes:
             self.discard()
             raise BlobTooLargeError(self._max_bytes)
         self._hash.update(chunk)
+        self._size += len(chunk)
+
+
+class LocalBlobWriter(_HashingWriter):
+    """A temporary file in the store's ``.incoming`` directory (same file system, so commit is
+    a rename), hashed as it is written."""
+
+    def __init__(self, store: LocalArtifactStore, max_bytes: int | None) -> None:
+        super().__init__(max_bytes)
+        self._store = store
+        incoming = store.root / ".incoming"
+        incoming.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=incoming, prefix=".tmp-")
+        self._fd: int | None = fd
+        self._tmp = Path(tmp)
+        self._committed: StoredBlob | None = None
+
+    def write(self, chunk: bytes | memoryview) -> None:
+        if self._fd is None:
+            raise ValueError("this blob is closed")
+        self._count(chunk)
         view = memoryview(chunk)
         while view:
             view = view[os.write(self._fd, view) :]
-        self._size += len(chunk)
 
     def commit(self) -> StoredBlob:
         if self._committed is not None:
@@ -272,7 +286,7 @@ _BUCKET = re.compile(r"[a-z0-9][a-z0-9.\-]{1,61}[a-z0-9]")
 S3_PART_BYTES = 8 * 1024 * 1024
 
 
-class S3BlobWriter:
+class S3BlobWriter(_HashingWriter):
     """A blob streamed into S3 while it arrives.
 
     Until a whole part has arrived the bytes stay in memory; a blob that ends within one part
@@ -284,10 +298,8 @@ class S3BlobWriter:
     """
 
     def __init__(self, store: S3ArtifactStore, max_bytes: int | None) -> None:
+        super().__init__(max_bytes)
         self._store = store
-        self._max_bytes = max_bytes
-        self._hash = hashlib.sha256()
-        self._size = 0
         self._buffer = bytearray()
         self._staging_key: str | None = None
         self._upload_id: str | None = None
@@ -295,22 +307,10 @@ class S3BlobWriter:
         self._closed = False
         self._committed: StoredBlob | None = None
 
-    @property
-    def size(self) -> int:
-        return self._size
-
-    @property
-    def sha256(self) -> str:
-        return self._hash.hexdigest()
-
     def write(self, chunk: bytes | memoryview) -> None:
         if self._closed:
             raise ValueError("this blob is closed")
-        if self._max_bytes is not None and self._size + len(chunk) > self._max_bytes:
-            self.discard()
-            raise BlobTooLargeError(self._max_bytes)
-        self._hash.update(chunk)
-        self._size += len(chunk)
+        self._count(chunk)
         self._buffer += chunk
         part = self._store.part_bytes
         try:
