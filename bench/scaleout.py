@@ -19,9 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import secrets
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -35,13 +33,18 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
 
 import httpx  # noqa: E402
-import psycopg  # noqa: E402
 from sqlalchemy import select  # noqa: E402
-from sqlalchemy.engine import make_url  # noqa: E402
 
 from services.common import keys  # noqa: E402
 from services.common.db import make_engine, make_session_factory  # noqa: E402
 from services.common.models import Job  # noqa: E402
+from tests.conftest import port_open  # noqa: E402
+from tests.support.processes import (  # noqa: E402
+    free_port,
+    fresh_postgres_database,
+    wait_for,
+    write_case,
+)
 
 DENTAL = REPO_ROOT.parent / "shared" / "data" / "dental"
 SCANS = ("iosseg_001_upper", "iosseg_010_lower", "iosseg_042_lower", "iosseg_064_upper")
@@ -55,19 +58,8 @@ S3_ENV = {
 }
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 def wait_port(port: int, timeout: float) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", port), 0.2):
-            return
-        time.sleep(0.1)
-    raise SystemExit(f"nothing listens on port {port} after {timeout} s")
+    wait_for(lambda: port_open("127.0.0.1", port), timeout, f"a listener on port {port}")
 
 
 class Stack:
@@ -93,30 +85,10 @@ class Stack:
         self.procs = []
 
 
-@contextlib.contextmanager
-def fresh_database() -> Iterator[str]:
-    url = make_url(PG)
-    admin = url.set(drivername="postgresql").render_as_string(hide_password=False)
-    name = "aligner_scale_" + secrets.token_hex(4)
-    with psycopg.connect(admin, autocommit=True) as conn:
-        conn.execute(f'CREATE DATABASE "{name}"')
-    try:
-        yield url.set(database=name).render_as_string(hide_password=False)
-    finally:
-        with psycopg.connect(admin, autocommit=True) as conn:
-            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-
 def make_cases(out: Path) -> list[tuple[bytes, bytes]]:
-    from aligner_engine import cases, io
-
     made = []
     for scan in SCANS:
-        mesh, labels = cases.load_scan(DENTAL / f"{scan}.ply")
-        case = cases.make_case(mesh, labels, cases.CaseSpec(seed=7), name=scan)
-        model, curve = out / f"{scan}.ply", out / f"{scan}.csv"
-        io.write_mesh_ply(model, case.mesh.points, case.mesh.triangles, case.mesh.normals)
-        io.write_curve_csv(curve, case.curve)
+        model, curve = write_case(DENTAL / f"{scan}.ply", out / scan)
         made.append((model.read_bytes(), curve.read_bytes()))
     return made
 
@@ -125,7 +97,7 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
         s3_endpoint: str | None, tmp: Path) -> dict[str, float]:  # fmt: skip
     stack = Stack(tmp)
     base_env = {k: v for k, v in os.environ.items() if not k.startswith("ALIGNER_")}
-    with fresh_database() as db_url:
+    with fresh_postgres_database(PG) as db_url:
         redis_port = free_port()
         redis_cmd = ["redis-server", "--port", str(redis_port), "--bind", "127.0.0.1",
                      "--save", "", "--appendonly", "no", "--dir", str(tmp)]  # fmt: skip
