@@ -18,7 +18,8 @@ import os
 import re
 import tempfile
 import uuid
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -29,6 +30,9 @@ if TYPE_CHECKING:
 
 # Reads are streamed in pieces of this size (an artifact served by the API, a download).
 CHUNK_BYTES = 1 << 20
+# Blobs of one batch (a stage's artifacts) written at once: an S3 round trip is mostly waiting,
+# so a stage's ~10 artifacts take about one round trip instead of ten.
+PUT_THREADS = 8
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,10 @@ class ArtifactStore(Protocol):
         """Store ``data`` whole."""
         ...
 
+    def put_many(self, items: Sequence[bytes]) -> list[StoredBlob]:
+        """Store each of ``items`` whole, at once (in order); all are stored when it returns."""
+        ...
+
     def get(self, key: str) -> bytes: ...
 
     def chunks(self, key: str) -> Iterator[bytes]:
@@ -116,6 +124,16 @@ def put_whole(blob: BlobWriter, data: bytes) -> StoredBlob:
         return blob.commit()
     finally:
         blob.discard()
+
+
+def put_concurrently(store: ArtifactStore, items: Sequence[bytes]) -> list[StoredBlob]:
+    """``store.put`` of each item on up to PUT_THREADS threads (both stores: S3 requests and
+    local fsyncs wait, they do not compute). A fresh pool per call: a pool made before a worker
+    forks would have no threads in the child."""
+    if len(items) <= 1:
+        return [store.put(data) for data in items]
+    with ThreadPoolExecutor(min(len(items), PUT_THREADS), thread_name_prefix="put") as pool:
+        return list(pool.map(store.put, items))
 
 
 def is_blob_key(key: str) -> bool:
@@ -231,6 +249,9 @@ class LocalArtifactStore:
     def put(self, data: bytes) -> StoredBlob:
         return put_whole(self.writer(), data)
 
+    def put_many(self, items: Sequence[bytes]) -> list[StoredBlob]:
+        return put_concurrently(self, items)
+
     def get(self, key: str) -> bytes:
         try:
             return self._path(key).read_bytes()
@@ -284,17 +305,20 @@ _BUCKET = re.compile(r"[a-z0-9][a-z0-9.\-]{1,61}[a-z0-9]")
 # S3 refuses parts under 5 MiB (but the last); 8 MiB is boto3's own default part size. A writer
 # holds at most one part in memory.
 S3_PART_BYTES = 8 * 1024 * 1024
+# A conditional PutObject that meets a concurrent write of the same key gets 409: tried again.
+PUT_CONFLICT_TRIES = 3
 
 
 class S3BlobWriter(_HashingWriter):
     """A blob streamed into S3 while it arrives.
 
     Until a whole part has arrived the bytes stay in memory; a blob that ends within one part
-    (most trim lines and modules) is stored by one PutObject straight under its hash, or not at
-    all when that key already exists. A larger blob becomes a multipart upload under a staging
-    key (``<prefix>.incoming/<uuid>``): ``commit`` completes it, copies it to the hash key on
-    the server (unless the hash is already stored) and deletes the staging object; ``discard``
-    (or any failure) aborts the multipart upload, so an interrupted upload leaves no object.
+    (trim lines, models, modules, pictures) is stored by one conditional PutObject straight
+    under its hash, which leaves a key that already exists as it is. A larger blob becomes a
+    multipart upload under a staging key (``<prefix>.incoming/<uuid>``): ``commit`` completes
+    it, copies it to the hash key on the server (unless the hash is already stored) and deletes
+    the staging object; ``discard`` (or any failure) aborts the multipart upload, so an
+    interrupted upload leaves no object.
     """
 
     def __init__(self, store: S3ArtifactStore, max_bytes: int | None) -> None:
@@ -347,13 +371,7 @@ class S3BlobWriter(_HashingWriter):
         client, bucket = self._store.client, self._store.bucket
         try:
             if self._upload_id is None:
-                if not self._store.exists(digest):
-                    client.put_object(
-                        Bucket=bucket,
-                        Key=key,
-                        Body=bytes(self._buffer),
-                        ChecksumSHA256=base64.b64encode(bytes.fromhex(digest)).decode("ascii"),
-                    )
+                self._put_if_absent(key, digest)
             elif self._store.exists(digest):
                 # Same bytes stored before (content addressing): nothing new becomes visible.
                 self.discard()
@@ -382,6 +400,29 @@ class S3BlobWriter(_HashingWriter):
         self._buffer = bytearray()
         self._committed = StoredBlob(key=digest, sha256=digest, size=self._size)
         return self._committed
+
+    def _put_if_absent(self, key: str, digest: str) -> None:
+        """One conditional PutObject (``If-None-Match: *``) instead of a HeadObject and then a
+        PutObject: a 412 answer means the same bytes are stored already (content addressing),
+        a 409 that another writer is storing them right now (try again)."""
+        from botocore.exceptions import ClientError
+
+        for attempt in range(PUT_CONFLICT_TRIES):
+            try:
+                self._store.client.put_object(
+                    Bucket=self._store.bucket,
+                    Key=key,
+                    Body=bytes(self._buffer),
+                    ChecksumSHA256=base64.b64encode(bytes.fromhex(digest)).decode("ascii"),
+                    IfNoneMatch="*",
+                )
+                return
+            except ClientError as exc:
+                status = exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode")
+                if status == 412:
+                    return
+                if status != 409 or attempt + 1 == PUT_CONFLICT_TRIES:
+                    raise
 
     def discard(self) -> None:
         if self._committed is not None:
@@ -432,6 +473,9 @@ class S3ArtifactStore:
 
     def put(self, data: bytes) -> StoredBlob:
         return put_whole(self.writer(), data)
+
+    def put_many(self, items: Sequence[bytes]) -> list[StoredBlob]:
+        return put_concurrently(self, items)
 
     def _get_object(self, key: str) -> Any:
         object_key = self.object_key(key)
@@ -501,8 +545,17 @@ def s3_client(endpoint_url: str | None = None, region: str | None = None) -> Any
         # default CRC checksums on every request.
         request_checksum_calculation="when_required",
         response_checksum_validation="when_required",
+        # One connection per thread of a batch write (put_many) and of the API's thread pool.
+        max_pool_connections=2 * PUT_THREADS,
     )
     return boto3.client("s3", endpoint_url=endpoint_url, region_name=region, config=config)
+
+
+def preload_s3_client() -> None:
+    """Import boto3 and load its S3 service description (over a second of CPU) in a process
+    about to fork: each child then makes its own client (``open_store``) in milliseconds. The
+    client made here sends nothing, so no connection crosses the fork."""
+    s3_client()
 
 
 def parse_store_url(url: str) -> tuple[str, str]:

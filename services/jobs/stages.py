@@ -153,8 +153,10 @@ def _store_artifacts(
     kind: str,
     items: Iterable[EngineArtifact],
 ) -> None:
-    for item in items:
-        blob = store.put(item.data)
+    artifacts = list(items)
+    # all the stage's blobs at once: with S3 that is about one round trip, not one per artifact
+    blobs = store.put_many([item.data for item in artifacts])
+    for item, blob in zip(artifacts, blobs, strict=True):
         existing = artifacts_repo.get(session, job.id, item.name)
         if existing is not None:
             session.delete(existing)

@@ -12,6 +12,7 @@ from celery import Celery
 from celery.signals import worker_process_init, worker_ready
 
 from services.common.celery_app import create_celery
+from services.common.storage import preload_s3_client
 from services.jobs.messages import UPLOAD_QUEUE
 from services.worker.settings import WorkerSettings
 from services.worker.tasks import (
@@ -47,8 +48,10 @@ def lower_cpu_priority(settings: WorkerSettings) -> None:
 
 settings = WorkerSettings()
 app, context = create_worker_app(settings)
-# Before the pool forks: every task process starts with the engine imported.
+# Before the pool forks: every task process starts with the engine imported (and boto3).
 preload_engine()
+if settings.artifact_store is not None:
+    preload_s3_client()
 
 
 @worker_process_init.connect

@@ -17,7 +17,7 @@ import tempfile
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -68,7 +68,8 @@ def preload_engine() -> None:
 def warm_up_process(ctx: WorkerContext) -> None:
     """In each task process at start: open its database connection and run the claim path
     once on a job that does not exist (nothing is written), so the first job's claim does
-    not pay for the connection and the statements' compilation (~0.2 s measured)."""
+    not pay for the connection and the statements' compilation (~0.2 s measured); with an S3
+    store, send its first request."""
     try:
         with ctx.sessions() as session:
             stages.claim_stage(
@@ -81,6 +82,12 @@ def warm_up_process(ctx: WorkerContext) -> None:
             session.rollback()
     except OperationalError:
         log.warning("database not reachable at worker start; the first job will connect")
+    if ctx.store.remote:
+        # the same for the S3 client: its connection and its first request's set-up
+        try:
+            ctx.store.check()
+        except Exception:  # only a warm-up: the first job reports a real failure
+            log.warning("artifact store not reachable at worker start", exc_info=True)
 
 
 class _ModelCache:
@@ -124,6 +131,13 @@ class _TimedStore:
         started = time.perf_counter()
         try:
             return self.store.put(data)
+        finally:
+            self.seconds += time.perf_counter() - started
+
+    def put_many(self, items: Sequence[bytes]) -> list[StoredBlob]:
+        started = time.perf_counter()
+        try:
+            return self.store.put_many(items)
         finally:
             self.seconds += time.perf_counter() - started
 

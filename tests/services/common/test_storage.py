@@ -164,3 +164,64 @@ def test_a_download_that_does_not_match_its_hash_is_refused(s3_store: S3Artifact
     assert (
         not list(store.cache_dir.rglob("*.tmp-*")) and not (store.cache_dir / relpath(key)).exists()
     )
+
+
+def test_put_many_stores_each_blob_in_order(store: ArtifactStore) -> None:
+    """A stage's artifacts, written at once: one result per item in the items' order, the
+    same bytes twice in one batch stored once, nothing staged left behind."""
+    items = [f"artifact {i}\n".encode() * (i + 1) for i in range(11)] + [b"artifact 0\n"]
+    blobs = store.put_many(items)
+    assert [b.key for b in blobs] == [hashlib.sha256(data).hexdigest() for data in items]
+    assert [b.size for b in blobs] == [len(data) for data in items]
+    assert all(store.get(b.key) == data for b, data in zip(blobs, items, strict=True))
+    assert stored_files(store) == sorted({relpath(b.key) for b in blobs})
+    assert open_uploads(store) == []
+    assert store.put_many([]) == []
+
+
+def test_put_many_raises_when_a_blob_cannot_be_stored(
+    s3_store: S3ArtifactStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A write that fails in the batch reaches the caller (the stage does not record rows for
+    bytes that are not stored)."""
+    real = s3_store.client.put_object
+
+    def fail_one(**kwargs: Any) -> Any:
+        if kwargs["Body"] == b"unlucky":
+            raise ConnectionResetError("connection reset by peer")
+        return real(**kwargs)
+
+    monkeypatch.setattr(s3_store.client, "put_object", fail_one)
+    with pytest.raises(ConnectionResetError):
+        s3_store.put_many([b"one", b"unlucky", b"three"])
+
+
+def requests_sent(store: S3ArtifactStore) -> list[str]:
+    """The S3 operations the store's client sends from now on (botocore's own event hook)."""
+    sent: list[str] = []
+
+    def record(model: Any, **_: Any) -> None:
+        sent.append(model.name)
+
+    store.client.meta.events.register("before-call.s3", record)
+    return sent
+
+
+def test_a_small_blob_is_one_conditional_put_that_keeps_what_is_stored(
+    s3_store: S3ArtifactStore,
+) -> None:
+    """One request per blob, new or not (no HeadObject first); a key that already exists is
+    not written again: here its object holds other bytes, and they stay."""
+    store = s3_store
+    sent = requests_sent(store)
+    blob = store.put(b"new module\n")
+    assert sent == ["PutObject"]
+    occupied = hashlib.sha256(b"stored before").hexdigest()
+    store.client.put_object(Bucket=store.bucket, Key=store.object_key(occupied), Body=b"kept")
+    sent.clear()
+    again = store.writer()
+    again.write(b"stored before")
+    assert again.commit().key == occupied
+    assert sent == ["PutObject"]
+    assert store.get(occupied) == b"kept"  # the conditional put left the object as it was
+    assert store.get(blob.key) == b"new module\n"
