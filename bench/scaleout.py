@@ -7,11 +7,16 @@ worker with W prefork processes (with S3 the API and the worker have data direct
 own, as on separate hosts). J jobs (meshes made from 4 real scans by the engine's case
 generator, no controller) are submitted at once; the figure is J / (last job done - first
 POST). The median compute time of one job (its registration + planning stages) is printed
-too: docs/deployment.md sizes a factory from these figures.
+too: docs/deployment.md sizes a factory from these figures. Beside the wall clock, the CPU
+seconds per job the stack burnt meanwhile (API, worker and its pool, Redis; the S3 server
+apart; PostgreSQL not counted), which another engineer's load on the machine disturbs far less
+than the throughput.
 
-    .venv/bin/python bench/scaleout.py [--jobs 24] [--workers 1,2]
+    .venv/bin/python bench/scaleout.py [--jobs 24] [--workers 1,2] [--rounds 1]
 
-Target: the S3 store within 10 % of the local one at the same worker count.
+``--rounds R`` runs each (local, S3) pair R times, alternating, and reports the median of the
+pairs' ratios (a shared machine's load changes between runs). Target: the S3 store within
+10 % of the local one at the same worker count.
 """
 
 from __future__ import annotations
@@ -72,6 +77,18 @@ class Stack:
     def start(self, name: str, cmd: list[str], env: dict[str, str]) -> None:
         with (self.tmp / f"{name}.log").open("ab") as out:
             self.procs.append(subprocess.Popen(cmd, env=env, cwd=REPO_ROOT, stdout=out, stderr=out))
+
+    def cpu_seconds(self) -> float:
+        """CPU the stack's processes and their children (the worker's pool) burnt so far."""
+        pids = [proc.pid for proc in self.procs if proc.poll() is None]
+        total = 0.0
+        while pids:
+            pid = pids.pop()
+            with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+                total += cpu_seconds(pid)
+                children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+                pids += [int(c) for c in children]
+        return total
 
     def stop(self) -> None:
         for proc in reversed(self.procs):
@@ -134,14 +151,18 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
                             "services.api.main:app_from_env"], api_env)  # fmt: skip
         try:
             wait_port(api_port, 60)
+            ready = tmp / "worker.ready"
+            worker_env["ALIGNER_READY_FILE"] = str(ready)
             stack.start("worker", [sys.executable, "-m", "celery", "-A", "services.worker.main",
                                    "worker", "-Q", "compute", "-c", str(workers), "--pool",
                                    "prefork", "--without-gossip", "--without-mingle",
                                    "--loglevel", "WARNING"], worker_env)  # fmt: skip
-            time.sleep(3.0)  # the worker's start-up is not part of the throughput
+            # the worker's start-up is not part of the throughput (nor its pool's warm-up)
+            wait_for(ready.exists, 120, "the worker ready")
+            time.sleep(3.0)
             with httpx.Client(base_url=f"http://127.0.0.1:{api_port}", timeout=60,
                               headers={"Authorization": f"Bearer {key}"}) as http:  # fmt: skip
-                started = time.perf_counter()
+                started, cpu_started = time.perf_counter(), stack.cpu_seconds()
                 for k in range(n_jobs):
                     model, curve = payloads[k % len(payloads)]
                     response = http.post(
@@ -161,6 +182,7 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
                         raise SystemExit("jobs did not end in 30 min")
                     time.sleep(0.2)
                 wall = time.perf_counter() - started
+                cpu = stack.cpu_seconds() - cpu_started
             # compute time of one job: its registration and planning stages
             job_s = [sum(float(v) for v in (r.timings_s or {}).values()) for r in rows]
             ended_badly = sum(r.state == "failed" for r in rows)
@@ -169,7 +191,8 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
         finally:
             stack.stop()
             engine.dispose()
-    return {"wall_s": wall, "jobs_per_min": n_jobs / wall * 60, "job_s": statistics.median(job_s)}
+    return {"wall_s": wall, "jobs_per_min": n_jobs / wall * 60, "job_s": statistics.median(job_s),
+            "cpu_per_job_s": cpu / n_jobs}  # fmt: skip
 
 
 def cpu_seconds(pid: int) -> float:
@@ -198,6 +221,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--jobs", type=int, default=24)
     parser.add_argument("--workers", default="1,2", help="worker process counts to run")
+    parser.add_argument("--rounds", type=int, default=1, help="(local, S3) pairs per count")
     args = parser.parse_args()
     counts = [int(w) for w in args.workers.split(",")]
     tmp = Path(tempfile.mkdtemp(prefix="aligner-scaleout-"))
@@ -205,32 +229,45 @@ def main() -> int:
         f"load before: {os.getloadavg()[0]:.2f}; making cases from the real scans ...", flush=True
     )
     payloads = make_cases(tmp)
-    results: dict[tuple[str, int], dict[str, float]] = {}
+    results: dict[tuple[str, int], list[dict[str, float]]] = {}
     with s3_server(tmp) as (endpoint, s3_pid):
         # Interleaved (local, s3) per worker count, so a change of machine load hits both.
-        for workers in counts:
-            for store in ("local", "s3"):
-                run_dir = tmp / f"{store}-{workers}"
-                run_dir.mkdir()
-                s3_cpu = cpu_seconds(s3_pid)
-                r = run(store, workers, args.jobs, payloads, endpoint, run_dir)
-                # what the S3 server itself burnt on this machine's cores, per job
-                r["s3_cpu_per_job_s"] = (cpu_seconds(s3_pid) - s3_cpu) / args.jobs
-                results[(store, workers)] = r
-                print(
-                    f"  {store:5s} {workers} workers: {r['jobs_per_min']:.1f} jobs/min", flush=True
-                )
+        for round_no in range(args.rounds):
+            for workers in counts:
+                for store in ("local", "s3"):
+                    run_dir = tmp / f"{store}-{workers}-{round_no}"
+                    run_dir.mkdir()
+                    s3_cpu = cpu_seconds(s3_pid)
+                    r = run(store, workers, args.jobs, payloads, endpoint, run_dir)
+                    # what the S3 server itself burnt on this machine's cores, per job
+                    r["s3_cpu_per_job_s"] = (cpu_seconds(s3_pid) - s3_cpu) / args.jobs
+                    r["load"] = os.getloadavg()[0]
+                    results.setdefault((store, workers), []).append(r)
+                    print(f"  {store:5s} {workers} workers: {r['jobs_per_min']:.1f} jobs/min,"
+                          f" load {r['load']:.2f}", flush=True)  # fmt: skip
     print(f"\n{args.jobs} jobs per run, load after: {os.getloadavg()[0]:.2f}\n")
-    print("| store | workers | wall s | jobs/min | median job compute s | S3 server CPU s/job |"
-          " S3 / local |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+    print("| round | store | workers | load (1 min) | wall s | jobs/min | median job compute s |"
+          " stack CPU s/job | S3 server CPU s/job | S3 / local jobs/min |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for round_no in range(args.rounds):
+        for workers in counts:
+            local = results[("local", workers)][round_no]
+            for store in ("local", "s3"):
+                r = results[(store, workers)][round_no]
+                ratio = f"{r['jobs_per_min'] / local['jobs_per_min']:.3f}" if store == "s3" else ""
+                print(f"| {round_no + 1} | {store} | {workers} | {r['load']:.2f} |"
+                      f" {r['wall_s']:.1f} | {r['jobs_per_min']:.1f} | {r['job_s']:.2f} |"
+                      f" {r['cpu_per_job_s']:.2f} | {r['s3_cpu_per_job_s']:.3f} |"
+                      f" {ratio} |")  # fmt: skip
+    print()
     for workers in counts:
-        local = results[("local", workers)]
-        for store in ("local", "s3"):
-            r = results[(store, workers)]
-            ratio = f"{r['jobs_per_min'] / local['jobs_per_min']:.3f}" if store == "s3" else ""
-            print(f"| {store} | {workers} | {r['wall_s']:.1f} | {r['jobs_per_min']:.1f} |"
-                  f" {r['job_s']:.2f} | {r['s3_cpu_per_job_s']:.3f} | {ratio} |")  # fmt: skip
+        pairs = list(zip(results[("local", workers)], results[("s3", workers)], strict=True))
+        speed = statistics.median(s["jobs_per_min"] / lo["jobs_per_min"] for lo, s in pairs)
+        cpu = statistics.median(
+            (s["cpu_per_job_s"] + s["s3_cpu_per_job_s"]) / lo["cpu_per_job_s"] for lo, s in pairs
+        )
+        print(f"{workers} workers: S3 / local jobs/min {speed:.3f} (median of {len(pairs)});"
+              f" S3 / local CPU per job, the S3 server's included, {cpu:.3f}")  # fmt: skip
     return 0
 
 
