@@ -116,7 +116,8 @@ class LoopFit:
     design : (k, 3) the designed line the loop was fitted to (kept points and bridges, in
     order); design_bridged : (k,) bool, its bridge points. n_retreats : local retreats of the
     loop where the tool could not follow the design (see ``retreat``). bridge_rank : the
-    bridge shape used (0: the least bending).
+    bridge shape used (0: the least bending). n_detours : steps a bridge was moved aside
+    from material the tool could not clear (see ``detour``).
     """
 
     loop: np.ndarray
@@ -135,6 +136,7 @@ class LoopFit:
     design_bridged: np.ndarray
     n_retreats: int = 0
     bridge_rank: int = 0
+    n_detours: int = 0
 
     @property
     def outliers(self) -> np.ndarray:
@@ -610,6 +612,47 @@ def retreat(
         loop_source=loop_source,
         design_deviation_mm=design_dev,
         n_retreats=fit.n_retreats + 1,
+    )
+
+
+def detour(
+    surface: _Projects,
+    fit: LoopFit,
+    points: np.ndarray,
+    at: np.ndarray,
+    material: np.ndarray,
+    step_mm: float,
+    reach_mm: float = 4.0,
+) -> LoopFit:
+    """The fit with its bridge moved aside on the surface, step_mm away from the material
+    where the tool hits what no tilt clears: at the bridged loop points ``at`` (k,), against
+    ``material`` (k, 3) (unit, across the surface: where the material is), fading out over
+    reach_mm of arc (raised cosine); only bridged points move, so the bridge's ends on the
+    sent line stay. A bridge is a guess at a stretch nobody sent, so it may go round what the
+    tool cannot reach; the operator reviews it (``bridged_gap``). points : the sent curve."""
+    loop = fit.loop
+    s = closed_arc_length(loop)
+    total, pos = s[-1], s[:-1]
+    shift = np.zeros_like(loop)
+    for i, m in zip(np.asarray(at), np.asarray(material), strict=True):
+        d = np.abs(pos - pos[i])
+        d = np.minimum(d, total - d)
+        w = 0.5 + 0.5 * np.cos(np.pi * np.clip(d / reach_mm, 0.0, 1.0))
+        shift -= step_mm * w[:, None] * m
+    shift[~fit.loop_bridged] = 0.0
+    size = np.linalg.norm(shift, axis=1)
+    shift *= np.minimum(1.0, step_mm / np.maximum(size, 1e-12))[:, None]  # spots close together
+    moved = np.asarray(surface.project(loop + shift).points)
+    design_dev, loop_dev, loop_source = _deviations(
+        moved, fit.loop_bridged, points, ~fit.outliers, fit.design, fit.design_bridged
+    )
+    return dataclasses.replace(
+        fit,
+        loop=moved,
+        loop_deviation_mm=loop_dev,
+        loop_source=loop_source,
+        design_deviation_mm=design_dev,
+        n_detours=fit.n_detours + 1,
     )
 
 

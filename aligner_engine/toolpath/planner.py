@@ -24,6 +24,7 @@ from aligner_engine.toolpath.design import (
     DesignConfig,
     LoopFit,
     against_programmed,
+    detour,
     deviation_report,
     fit_loop,
     retreat,
@@ -46,6 +47,7 @@ from aligner_engine.toolpath.smoothing import (
     polyline_deviation,
     smooth_closed,
     smooth_directions,
+    smooth_directions_along,
 )
 from aligner_engine.toolpath.spacing import (
     FeedLimits,
@@ -75,9 +77,13 @@ class ToolpathConfig:
     normal_smoothing_sigma_mm : Gaussian smoothing of the surface normals along the loop.
     max_axis_rate_deg_per_mm : bound on the tool-axis turn per mm of path (12°/mm is 264°/s at
         22 mm/s, within the 500°/s v_ori of the speeddata); max_rate_rounds : passes of
-        interference-aware axis smoothing used to meet it.
+        interference-aware axis smoothing used to meet it, each a Gaussian of
+        rate_smoothing_sigma_mm of arc (by length, so uneven loop steps near corners and
+        retreats are smoothed per mm) near the too-fast turns, within the tilt cone.
     tilt_cone_deg / tilt_step_deg / tilt_directions : tilt search for interfering poses
         (smallest angle from the normal, in steps, over this many directions around it).
+    max_bridge_detours / bridge_detour_step_mm : where a bridge passes material that no tilt
+        clears, it is moved aside on the surface by this step, up to this many times (6 mm).
     tilt_spread_sigma_mm : how far along the loop a tilt is blended into its neighbours.
     max_tilt_rounds : check → tilt → spread rounds before giving up.
     kerf_margin_mm / kerf_radius_mm : what the cut removes on purpose (see interference.py):
@@ -115,6 +121,9 @@ class ToolpathConfig:
     normal_smoothing_sigma_mm: float = 3.0
     max_axis_rate_deg_per_mm: float = 12.0
     max_rate_rounds: int = 30
+    max_bridge_detours: int = 12
+    bridge_detour_step_mm: float = 0.5
+    rate_smoothing_sigma_mm: float = 0.5
     tilt_cone_deg: float = 30.0
     tilt_step_deg: float = 2.0
     tilt_directions: int = 16
@@ -194,6 +203,16 @@ def _axes_from_tilts(base: np.ndarray, W: np.ndarray, cone_rad: float) -> np.nda
     return np.asarray(Rotation.from_rotvec(Wp).apply(base))
 
 
+def _within_cone(base: np.ndarray, axes: np.ndarray, cone_rad: float) -> np.ndarray:
+    """Unit axes (n, 3) turned back towards base (n, 3) where they lean more than cone_rad
+    from it (the tilt limit holds after the rate smoothing too)."""
+    cross = np.cross(base, axes)
+    sin = np.linalg.norm(cross, axis=1)
+    angle = np.arctan2(sin, np.einsum("ij,ij->i", base, axes))
+    W = cross * (angle / np.maximum(sin, 1e-12))[:, None]
+    return np.where((angle > cone_rad)[:, None], _axes_from_tilts(base, W, cone_rad), axes)
+
+
 def _given_axes(
     directions: np.ndarray | None, fit: LoopFit, normals: np.ndarray, spacing: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -259,15 +278,92 @@ def plan_toolpath(
             at = np.asarray([i for i in exc.points if 0 <= i < len(fit.loop)], dtype=np.int64)
             if len(at) == 0:
                 raise
-            if fit.loop_bridged[at].any() and fit.bridge_rank < 3 and fit.n_retreats == 0:
+            reshape = fit.bridge_rank < 3 and fit.n_retreats == 0 and fit.n_detours == 0
+            if fit.loop_bridged[at].any() and reshape:
                 # The tool cannot follow a bridge: take the next bridge shape.
                 fit = fit_loop(surface, curve, config.design, lateral, fit.bridge_rank + 1)
                 continue
+            on_bridge = at[fit.loop_bridged[at]]
+            if len(on_bridge) and fit.n_detours < config.max_bridge_detours:
+                material = _material_sides(surface, fit.loop, on_bridge, cell, config)
+                found = np.linalg.norm(material, axis=1) > 0
+                if found.any():
+                    # Material no tilt clears under a bridge: move the bridge aside from it.
+                    fit = detour(
+                        surface,
+                        fit,
+                        curve,
+                        on_bridge[found],
+                        material[found],
+                        config.bridge_detour_step_mm,
+                    )
+                    continue
             if not sigmas:
                 raise
             # The tool cannot follow the loop there: retreat to what it can reach, measure the
             # deviation that costs, plan again.
             fit = retreat(surface, fit, curve, at, sigmas.pop(0))
+
+
+@dataclass(frozen=True)
+class _LoopFrame:
+    """The loop's surface frame: projection, smoothed normals (n, 3), tangents, lateral
+    directions, tool-centre points (n, 3), arc (n + 1,) and the mean spacing."""
+
+    projection: Any
+    normals: np.ndarray
+    tangents: np.ndarray
+    lateral: np.ndarray
+    tips: np.ndarray
+    arc: np.ndarray
+    spacing: float
+
+
+def _loop_frame(
+    surface: Surface, loop: np.ndarray, cell: CellProfile, config: ToolpathConfig
+) -> _LoopFrame:
+    proc = cell.process
+    p = surface.project(loop)
+    arc = closed_arc_length(loop)
+    spacing = float(arc[-1] / len(loop))
+    normals = smooth_directions(p.normals, config.normal_smoothing_sigma_mm / spacing)
+    tangents = orthogonalise(closed_tangents(loop), normals)
+    lateral = np.cross(normals, tangents)
+    tips = loop + proc.offset_normal_mm * normals + proc.offset_lateral_mm * lateral
+    return _LoopFrame(p, normals, tangents, lateral, tips, arc, spacing)
+
+
+def _tool_shape(cell: CellProfile) -> ToolShape:
+    return ToolShape.from_cutter(
+        cell.cutter.diameter_mm,
+        cell.cutter.flute_length_mm,
+        cell.cutter.holder_diameter_mm,
+        cell.cutter.holder_length_mm,
+        cell.sheet_thickness_mm,
+    )
+
+
+def _material_sides(
+    surface: Surface, loop: np.ndarray, at: np.ndarray, cell: CellProfile, config: ToolpathConfig
+) -> np.ndarray:
+    """Where the material the tool meets at loop points ``at`` (k,) lies, across the surface:
+    unit directions (k, 3) in the tangent plane, for the tool along the normal; zero rows
+    where that tool meets none (the failure there was not interference)."""
+    frame = _loop_frame(surface, loop, cell, config)
+    n = frame.normals[at]
+    _, _, side = interfering_points(
+        (surface.fine, surface.coarse),
+        frame.tips[at],
+        n,
+        loop[at],
+        n,
+        _tool_shape(cell),
+        config.kerf_margin_mm,
+        config.kerf_radius_mm,
+    )
+    across = side - np.einsum("ij,ij->i", side, n)[:, None] * n
+    size = np.linalg.norm(across, axis=1, keepdims=True)
+    return np.asarray(np.where(size > 1e-9, across / np.maximum(size, 1e-12), 0.0))
 
 
 def _plan_loop(
@@ -282,24 +378,14 @@ def _plan_loop(
     the tool cannot follow it."""
     proc = cell.process
     loop = fit.loop
-    p = surface.project(loop)
     n = len(loop)
-    arc = closed_arc_length(loop)
-    spacing = arc[-1] / n
-    normals = smooth_directions(p.normals, config.normal_smoothing_sigma_mm / spacing)
-    tangents = orthogonalise(closed_tangents(loop), normals)
-    lateral = np.cross(normals, tangents)
+    frame = _loop_frame(surface, loop, cell, config)
+    p, normals, tangents, lateral = frame.projection, frame.normals, frame.tangents, frame.lateral
+    tips, arc, spacing = frame.tips, frame.arc, frame.spacing
     base, given = _given_axes(directions, fit, normals, spacing)
-    tips = loop + proc.offset_normal_mm * normals + proc.offset_lateral_mm * lateral
 
     # Interference: check, tilt the smallest angle that clears, spread, check again.
-    shape = ToolShape.from_cutter(
-        cell.cutter.diameter_mm,
-        cell.cutter.flute_length_mm,
-        cell.cutter.holder_diameter_mm,
-        cell.cutter.holder_length_mm,
-        cell.sheet_thickness_mm,
-    )
+    shape = _tool_shape(cell)
     cone = np.deg2rad(config.tilt_cone_deg)
 
     def check(axes: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -415,7 +501,9 @@ def _plan_loop(
         near = periodic_window((fast | np.roll(fast, 1)).astype(np.uint8), reach).max(axis=1)
         idx = np.flatnonzero(near)
         cand = axes.copy()
-        cand[idx] = smooth_directions(axes, 1.0)[idx]
+        cand[idx] = _within_cone(
+            base[idx], smooth_directions_along(axes, arc, config.rate_smoothing_sigma_mm)[idx], cone
+        )
         # only where the smoother axis stays out of the model
         hit_near = check(cand[idx], idx)[0]
         if hit_near.all():
@@ -512,6 +600,7 @@ def _plan_loop(
         "n_given_directions": int(given.sum()),
         "n_retreats": fit.n_retreats,
         "bridge_rank": fit.bridge_rank,
+        "n_bridge_detours": fit.n_detours,
         **deviation_report(fit, curve, config.design_tolerance_mm),
         # the planned loop before thinning (what the path stage itself costs)
         "planned_deviation_max_mm": planned["deviation_max_mm"],

@@ -71,6 +71,27 @@ def smooth_directions(vectors: np.ndarray, sigma_samples: float) -> np.ndarray:
     return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True))
 
 
+def smooth_directions_along(vectors: np.ndarray, arc: np.ndarray, sigma_mm: float) -> np.ndarray:
+    """Periodic Gaussian smoothing of unit vectors (n, 3) along a closed loop by arc length
+    (sigma_mm), renormalised; arc (n + 1,) is ``closed_arc_length`` of the loop. Each sample
+    weighs the length of loop it stands for, so an unevenly sampled loop is smoothed as evenly
+    per mm as an even one: a turn is spread over millimetres, not over samples (a per-sample
+    filter leaves the same turn on a 0.1 mm step as on a 0.5 mm one)."""
+    vectors = np.asarray(vectors, dtype=np.float64)
+    n = len(vectors)
+    if sigma_mm <= 0 or n < 3:
+        return vectors.copy()
+    total, s, seg = float(arc[-1]), np.asarray(arc[:-1]), np.diff(arc)
+    share = 0.5 * (seg + np.roll(seg, 1))  # the length of loop each sample stands for
+    shortest = max(float(seg.min()), 0.25 * total / n)  # slivers shorter than that: truncated
+    half = min((n - 1) // 2, int(np.ceil(4.0 * sigma_mm / shortest)))
+    index = (np.arange(n)[:, None] + np.arange(-half, half + 1)[None, :]) % n
+    d = (s[index] - s[:, None] + 0.5 * total) % total - 0.5 * total  # signed, across the seam
+    w = np.exp(-0.5 * (d / sigma_mm) ** 2) * share[index]
+    v = np.einsum("ik,ikj->ij", w, vectors[index])
+    return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True))
+
+
 def polyline_deviation(points: np.ndarray, reference: np.ndarray, step_mm: float = 0.05) -> float:
     """Largest distance (mm) from the closed polyline ``points`` to the closed polyline
     ``reference`` (directed Hausdorff distance, on a dense resampling of both): how far the

@@ -328,3 +328,46 @@ def test_each_bridge_shape_joins_the_ends_on_the_surface() -> None:
         assert steps.max() < 0.6  # joined, no jump at the ends
         shapes.append(bridge)
     assert len({len(b) for b in shapes}) > 1 or not np.allclose(shapes[0], shapes[1])
+
+
+def test_axis_smoothing_counts_millimetres_not_samples() -> None:
+    # A loop with steps of 0.1 and 0.9 mm in turn whose vectors turn the same angle per sample
+    # (as near pinned corners and retreats): per mm, the short steps turn nine times as fast.
+    from aligner_engine.toolpath.frames import axis_angles_deg
+    from aligner_engine.toolpath.smoothing import smooth_directions, smooth_directions_along
+
+    n = 200
+    seg = np.where(np.arange(n) % 2 == 0, 0.1, 0.9)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    phi = 2 * np.pi * np.arange(n) / n
+    vectors = np.column_stack([np.cos(phi), np.sin(phi), np.ones(n)]) / np.sqrt(2)
+
+    def rate_spread(v: np.ndarray) -> float:
+        rate = axis_angles_deg(v, np.roll(v, -1, axis=0)) / seg
+        return float(rate.max() / rate.min())
+
+    assert rate_spread(vectors) == pytest.approx(9.0, rel=1e-3)
+    assert rate_spread(smooth_directions(vectors, 2.0)) > 8.0  # per sample: no help
+    assert rate_spread(smooth_directions_along(vectors, arc, 1.0)) < 1.2
+
+
+# A slab 4-5 mm up over the middle of the stretch removed below (the circle at 39°-51°), its
+# inner edge 2.3 mm inside the line: no tilt within the cone gets the tool under it there.
+SLAB = ((9.0, 9.0, 4.0), (18.0, 18.0, 5.0))
+
+
+def test_a_bridge_under_material_no_tilt_clears_is_moved_aside() -> None:
+    sent = np.roll(circle(n=400), -30, axis=0)[40:]  # points 30..69 (27°-62°) missing
+    stiff = ToolpathConfig(max_bridge_detours=0, retreat_sigmas_mm=())
+    with pytest.raises(PathPlanningError, match="cannot be cleared"):
+        plan_toolpath(plane_model(SLAB), sent, CELL, stiff)
+    path = plan_toolpath(plane_model(SLAB), sent, CELL)
+    s = path.summary
+    assert s["n_bridge_detours"] > 0 and s["n_retreats"] == 0
+    assert s["interference_free"] is True
+    radius = np.linalg.norm(path.loop_points[:, :2], axis=1)
+    bridged = path.fit.loop_bridged
+    assert radius[bridged].min() < 14.5  # the bridge goes inside, away from the slab
+    # the sent line is not moved: the loop stays on the circle off the bridge
+    assert np.abs(radius[~bridged] - 15.0).max() < 0.05
+    assert s["deviation_max_mm"] < 0.2

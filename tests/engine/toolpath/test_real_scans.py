@@ -6,13 +6,14 @@ sit at the configured offset from the trim line."""
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from aligner_engine.cases import DentalCase
+from aligner_engine.cases import DentalCase, load_scan
 from aligner_engine.cell import CellProfile
 from aligner_engine.pipeline import PathResult, ProgramInfo, plan_and_post
 from aligner_engine.rapid.checker import check_module
@@ -22,6 +23,7 @@ from aligner_engine.toolpath.interference import ToolShape, interfering_points
 from aligner_engine.toolpath.smoothing import resample_closed
 from aligner_engine.toolpath.surface import Surface
 from tests.engine.conftest import SCAN_NAMES
+from tests.factory_lines import FactoryLineSpec, factory_line
 
 CELL = CellProfile()
 CONFIG = ToolpathConfig()
@@ -127,3 +129,28 @@ def test_path_on_the_upsampled_point_cloud(
     assert s["max_deg_per_mm"] <= CONFIG.max_axis_rate_deg_per_mm
     assert 10.0 <= s["cycle_time_s"] <= 20.0
     assert s["max_input_distance_to_surface_mm"] < 0.2
+
+
+@pytest.mark.parametrize(
+    ("scan", "spec"),
+    [
+        ("iosseg_076_lower", FactoryLineSpec(uneven=0.3, seed=107)),
+        ("iosseg_016_lower", FactoryLineSpec(missing_fraction=0.15, seed=104)),
+    ],
+    ids=["uneven-near-the-border", "15-percent-bridge-past-material"],
+)
+def test_factory_lines_the_tool_first_could_not_follow_get_a_path(
+    dental_dir: Path, scan: str, spec: FactoryLineSpec
+) -> None:
+    # Lines from bench/toolpath_robustness.py: an uneven one where the loop's steps are uneven
+    # and the surface turns fast (the axis rate), a bridge across material no tilt clears.
+    path_to_scan = dental_dir / f"{scan}.ply"
+    line = factory_line(path_to_scan, spec)
+    path = plan_toolpath(Surface(load_scan(path_to_scan)[0]), line.curve_on_model, CELL)
+    s = path.summary
+    assert s["interference_free"] is True
+    assert s["max_deg_per_mm"] <= CONFIG.max_axis_rate_deg_per_mm
+    assert path.tilt_deg.max() <= CONFIG.tilt_cone_deg + 1e-6
+    assert s["deviation_max_mm"] <= CONFIG.design_tolerance_mm
+    if spec.missing_fraction:
+        assert s["bridged_length_mm"] > 0 and s["n_bridge_detours"] > 0
