@@ -46,11 +46,16 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
 from aligner_engine.errors import AlignerInputError
-from aligner_engine.toolpath.smoothing import closed_arc_length, resample_closed
+from aligner_engine.toolpath.smoothing import (
+    closed_arc_length,
+    periodic_window,
+    resample_closed,
+    smooth_closed,
+    smooth_open,
+)
 
 
 class _Projects(Protocol):
@@ -325,9 +330,7 @@ def _corners(dense: np.ndarray, step: float, cfg: DesignConfig) -> np.ndarray:
     cand = turn > cfg.corner_angle_deg
     if not cand.any():
         return np.zeros(0, np.int64)
-    from scipy.ndimage import maximum_filter1d
-
-    peak = cand & (turn >= maximum_filter1d(turn, size=2 * w + 1, mode="wrap"))
+    peak = cand & (turn >= periodic_window(turn, w).max(axis=1))
     idx = np.flatnonzero(peak)
     # one corner per plateau
     if len(idx) > 1:
@@ -362,7 +365,7 @@ def _smooth_piece(piece: np.ndarray, sigma: float) -> np.ndarray:
     head = 2 * piece[0] - piece[w:0:-1]
     tail = 2 * piece[-1] - piece[-2 : -w - 2 : -1]
     ext = np.vstack([head, piece, tail])
-    out = gaussian_filter1d(ext, sigma, axis=0, mode="nearest")[w : w + k]
+    out = smooth_open(ext, sigma)[w : w + k]
     out[0], out[-1] = piece[0], piece[-1]
     return np.asarray(out)
 
@@ -512,7 +515,7 @@ def fit_loop(
     sigma_mm = min(config.curve_smoothing_sigma_mm, max(0.1, config.smoothing_per_noise * noise))
     sigma = sigma_mm / step
     if len(pins) == 0:
-        smooth = gaussian_filter1d(dense, sigma, axis=0, mode="wrap")
+        smooth = smooth_closed(dense, sigma)
     else:
         smooth = dense.copy()
         rolled = np.roll(np.arange(len(dense)), -int(pins[0]))
@@ -600,7 +603,7 @@ def retreat(
     d = np.minimum(d, total - d).min(axis=1)
     w = np.clip(1.0 - (d - 2 * sigma_mm) / (2 * sigma_mm), 0.0, 1.0)
     w = 0.5 - 0.5 * np.cos(np.pi * w)
-    smooth = gaussian_filter1d(loop, sigma_mm / step, axis=0, mode="wrap")
+    smooth = smooth_closed(loop, sigma_mm / step)
     moved = np.asarray(surface.project(loop + w[:, None] * (smooth - loop)).points)
     design_dev, loop_dev, loop_source = _deviations(
         moved, fit.loop_bridged, points, ~fit.outliers, fit.design, fit.design_bridged

@@ -37,8 +37,9 @@ def periodic_window(values: np.ndarray, half: int) -> np.ndarray:
 
 def _gaussian(values: np.ndarray, sigma_samples: float, periodic: bool) -> np.ndarray:
     """scipy.ndimage.gaussian_filter1d along axis 0 (normalised kernel of radius 4 sigma) in
-    its "wrap" (periodic) or "nearest" (edge values repeated) mode, in numpy: the planner and
-    the robot stage do not import scipy.ndimage (0.1-0.2 s of `aligner process`)."""
+    its "wrap" (periodic) or "nearest" (edge values repeated) mode, in numpy (equal to 1e-15):
+    the path stage (design, planner, robot) then imports no scipy.ndimage, 55-95 ms of every
+    `aligner process` after scipy.spatial on this machine."""
     values = np.asarray(values, dtype=np.float64)
     if sigma_samples <= 0:
         return values.copy()

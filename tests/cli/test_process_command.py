@@ -256,8 +256,9 @@ def test_trim_line_open_beyond_the_bridge_limit_fails_the_path_but_keeps_the_reg
 
 
 def test_process_imports_nothing_it_does_not_use(inputs: tuple[Path, Path], tmp_path: Path) -> None:
-    # The pictures are Pillow's, the mesh queries libigl's.
-    unused = ("open3d", "matplotlib", "trimesh", "plotly", "dash")
+    # The pictures are Pillow's, the mesh queries libigl's; the path stage's Gaussians are
+    # numpy's (scipy.ndimage costs 55-95 ms to import on top of scipy.spatial).
+    unused = ("open3d", "matplotlib", "trimesh", "scipy.ndimage", "plotly", "dash")
     model, curve = inputs
     argv = ["process", str(model), str(curve), "--out", str(tmp_path / "out")]
     assert exit_code_and_imported(argv, unused) == (EXIT_OK, [])
