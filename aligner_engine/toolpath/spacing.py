@@ -26,6 +26,7 @@ is kept and the larger chord error reported (the caller decides what that means)
 from __future__ import annotations
 
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -71,6 +72,18 @@ class FeedLimits:
         grid = self.feed_mm_s - j * self.step_mm_s
         fine = np.floor(np.maximum(v, 1e-3) * 1e3 + 1e-6) / 1e3
         return np.asarray(np.where(grid > 0.5 * self.step_mm_s, grid, fine))
+
+    def floor_of(self, v: float) -> float:
+        """``floor`` of one speed, in Python floats (the same arithmetic, without numpy's cost
+        per call: the speed ramps call it once per move, twice per pass)."""
+        v = min(v, self.feed_mm_s)
+        grid = (
+            self.feed_mm_s
+            - math.ceil((self.feed_mm_s - v) / self.step_mm_s - 1e-9) * self.step_mm_s
+        )
+        if grid > 0.5 * self.step_mm_s:
+            return grid
+        return math.floor(max(v, 1e-3) * 1e3 + 1e-6) / 1e3
 
     @property
     def slowest_mm_s(self) -> float:
@@ -223,32 +236,38 @@ def _quickest_targets(
     no longer one reaches the stop)."""
     n = stop - start
     W = table_x.shape[1]
+    # The candidate moves into each start + j (rows j - 1), from start + j - w for w = W..1
+    # (earliest first, as the tie-break wants), gathered at once; none from before start.
+    w = np.arange(W, 0, -1)
+    src = np.arange(1, n + 1)[:, None] - w[None, :]  # (n, W)
+    exists = src >= 0
+    rows = np.where(exists, start + src - first, 0)
+    cols = np.broadcast_to(w - 1, src.shape)
+    move_x = np.where(exists, table_x[rows, cols], np.inf)
+    move_t = table_t[rows, cols]
+    long_x = np.where(table_d[rows, cols] < min_spacing_mm, np.inf, move_x)
+    src = np.maximum(src, 0)
     worst = np.full(n + 1, np.inf)  # best worst-excess reaching start + j
     elapsed = np.zeros(n + 1)  # the time of that sequence
     prev = np.full(n + 1, -1, dtype=np.int64)
     worst[0] = 0.0
     for j in range(1, n + 1):
-        lo = max(0, j - W)
-        i = np.arange(lo, j)
-        rows = start + i - first
-        x = table_x[rows, j - i - 1]
-        short = table_d[rows, j - i - 1] < min_spacing_mm
-        if j < n:
-            x = np.where(short, np.inf, x)
-        else:
-            # Into the stop: a short move only if nothing longer can end there.
-            long_ok = np.isfinite(np.where(short, np.inf, np.maximum(worst[i], x)))
-            if long_ok.any():
-                x = np.where(short, np.inf, x)
+        i = src[j - 1]
+        x = long_x[j - 1]
+        if j == n and not np.isfinite(np.maximum(worst[i], x)).any():
+            x = move_x[j - 1]  # into the stop: a short move only if nothing longer can end there
         cand = np.maximum(worst[i], x)
-        time = elapsed[i] + table_t[rows, j - i - 1]
         # Lexicographic: least worst excess (to 1 µm), then least time (a program is minutes
         # at most, far under the 1e4 s one µm of excess weighs).
-        key = np.round(cand * 1e3) * 1e4 + time
+        key = np.round(cand * 1e3) * 1e4 + (elapsed[i] + move_t[j - 1])
         key[~np.isfinite(cand)] = np.inf
         best = int(np.argmin(key))
         if np.isfinite(key[best]):
-            worst[j], elapsed[j], prev[j] = cand[best], time[best], i[best]
+            worst[j], elapsed[j], prev[j] = (
+                cand[best],
+                elapsed[i[best]] + move_t[j - 1, best],
+                i[best],
+            )
     if prev[n] < 0:  # no sequence of valid moves: keep every target of the stretch
         return list(range(start, stop + 1))
     out, j = [], n
@@ -313,13 +332,13 @@ def cutting_speeds(positions: np.ndarray, kinds: tuple[str, ...], limits: FeedLi
 
 
 def _ramped(cap: np.ndarray, limits: FeedLimits) -> np.ndarray:
-    v = cap.copy()
+    v = cap.tolist()
     dv = limits.max_change_mm_s
     for m in range(1, len(v)):
-        v[m] = min(v[m], float(limits.floor(np.array(v[m - 1] + dv))))
+        v[m] = min(v[m], limits.floor_of(v[m - 1] + dv))
     for m in range(len(v) - 1, 0, -1):
-        v[m - 1] = min(v[m - 1], float(limits.floor(np.array(v[m] + dv))))
-    return v
+        v[m - 1] = min(v[m - 1], limits.floor_of(v[m] + dv))
+    return np.asarray(v)
 
 
 def _split_ramps(

@@ -207,3 +207,14 @@ def test_cycle_time_is_the_programmed_moves_at_their_speeds() -> None:
     assert c.slowed_s == pytest.approx(0.5 / 12.5 - 0.5 / 22)
     assert c.retract_s == pytest.approx(0.1)
     assert c.total_s == pytest.approx(2.0 + 1.0 + c.cut_s + 0.1)
+
+
+def test_the_scalar_floor_is_the_array_floor() -> None:
+    # The speed ramps use the scalar one; a programmed speed must not depend on which.
+    limits = FeedLimits(
+        feed_mm_s=22.0, min_interval_s=0.04, min_feed_mm_s=8.0, max_change_mm_s=4.0, step_mm_s=0.5
+    )
+    v = np.concatenate(
+        [np.linspace(-1.0, 30.0, 3101), [0.0, 1e-4, 0.2499, 0.25, 0.2501, 21.5, 22.0, 26.0]]
+    )
+    assert [limits.floor_of(float(x)) for x in v] == limits.floor(v).tolist()
