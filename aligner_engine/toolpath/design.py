@@ -46,11 +46,16 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
 from aligner_engine.errors import AlignerInputError
-from aligner_engine.toolpath.smoothing import closed_arc_length, resample_closed
+from aligner_engine.toolpath.smoothing import (
+    closed_arc_length,
+    periodic_window,
+    resample_closed,
+    smooth_closed,
+    smooth_open,
+)
 
 
 class _Projects(Protocol):
@@ -116,7 +121,8 @@ class LoopFit:
     design : (k, 3) the designed line the loop was fitted to (kept points and bridges, in
     order); design_bridged : (k,) bool, its bridge points. n_retreats : local retreats of the
     loop where the tool could not follow the design (see ``retreat``). bridge_rank : the
-    bridge shape used (0: the least bending).
+    bridge shape used (0: the least bending). n_detours : steps a bridge was moved aside
+    from material the tool could not clear (see ``detour``).
     """
 
     loop: np.ndarray
@@ -135,6 +141,7 @@ class LoopFit:
     design_bridged: np.ndarray
     n_retreats: int = 0
     bridge_rank: int = 0
+    n_detours: int = 0
 
     @property
     def outliers(self) -> np.ndarray:
@@ -323,9 +330,7 @@ def _corners(dense: np.ndarray, step: float, cfg: DesignConfig) -> np.ndarray:
     cand = turn > cfg.corner_angle_deg
     if not cand.any():
         return np.zeros(0, np.int64)
-    from scipy.ndimage import maximum_filter1d
-
-    peak = cand & (turn >= maximum_filter1d(turn, size=2 * w + 1, mode="wrap"))
+    peak = cand & (turn >= periodic_window(turn, w).max(axis=1))
     idx = np.flatnonzero(peak)
     # one corner per plateau
     if len(idx) > 1:
@@ -360,7 +365,7 @@ def _smooth_piece(piece: np.ndarray, sigma: float) -> np.ndarray:
     head = 2 * piece[0] - piece[w:0:-1]
     tail = 2 * piece[-1] - piece[-2 : -w - 2 : -1]
     ext = np.vstack([head, piece, tail])
-    out = gaussian_filter1d(ext, sigma, axis=0, mode="nearest")[w : w + k]
+    out = smooth_open(ext, sigma)[w : w + k]
     out[0], out[-1] = piece[0], piece[-1]
     return np.asarray(out)
 
@@ -510,7 +515,7 @@ def fit_loop(
     sigma_mm = min(config.curve_smoothing_sigma_mm, max(0.1, config.smoothing_per_noise * noise))
     sigma = sigma_mm / step
     if len(pins) == 0:
-        smooth = gaussian_filter1d(dense, sigma, axis=0, mode="wrap")
+        smooth = smooth_closed(dense, sigma)
     else:
         smooth = dense.copy()
         rolled = np.roll(np.arange(len(dense)), -int(pins[0]))
@@ -598,7 +603,7 @@ def retreat(
     d = np.minimum(d, total - d).min(axis=1)
     w = np.clip(1.0 - (d - 2 * sigma_mm) / (2 * sigma_mm), 0.0, 1.0)
     w = 0.5 - 0.5 * np.cos(np.pi * w)
-    smooth = gaussian_filter1d(loop, sigma_mm / step, axis=0, mode="wrap")
+    smooth = smooth_closed(loop, sigma_mm / step)
     moved = np.asarray(surface.project(loop + w[:, None] * (smooth - loop)).points)
     design_dev, loop_dev, loop_source = _deviations(
         moved, fit.loop_bridged, points, ~fit.outliers, fit.design, fit.design_bridged
@@ -610,6 +615,47 @@ def retreat(
         loop_source=loop_source,
         design_deviation_mm=design_dev,
         n_retreats=fit.n_retreats + 1,
+    )
+
+
+def detour(
+    surface: _Projects,
+    fit: LoopFit,
+    points: np.ndarray,
+    at: np.ndarray,
+    material: np.ndarray,
+    step_mm: float,
+    reach_mm: float = 4.0,
+) -> LoopFit:
+    """The fit with its bridge moved aside on the surface, step_mm away from the material
+    where the tool hits what no tilt clears: at the bridged loop points ``at`` (k,), against
+    ``material`` (k, 3) (unit, across the surface: where the material is), fading out over
+    reach_mm of arc (raised cosine); only bridged points move, so the bridge's ends on the
+    sent line stay. A bridge is a guess at a stretch nobody sent, so it may go round what the
+    tool cannot reach; the operator reviews it (``bridged_gap``). points : the sent curve."""
+    loop = fit.loop
+    s = closed_arc_length(loop)
+    total, pos = s[-1], s[:-1]
+    shift = np.zeros_like(loop)
+    for i, m in zip(np.asarray(at), np.asarray(material), strict=True):
+        d = np.abs(pos - pos[i])
+        d = np.minimum(d, total - d)
+        w = 0.5 + 0.5 * np.cos(np.pi * np.clip(d / reach_mm, 0.0, 1.0))
+        shift -= step_mm * w[:, None] * m
+    shift[~fit.loop_bridged] = 0.0
+    size = np.linalg.norm(shift, axis=1)
+    shift *= np.minimum(1.0, step_mm / np.maximum(size, 1e-12))[:, None]  # spots close together
+    moved = np.asarray(surface.project(loop + shift).points)
+    design_dev, loop_dev, loop_source = _deviations(
+        moved, fit.loop_bridged, points, ~fit.outliers, fit.design, fit.design_bridged
+    )
+    return dataclasses.replace(
+        fit,
+        loop=moved,
+        loop_deviation_mm=loop_dev,
+        loop_source=loop_source,
+        design_deviation_mm=design_dev,
+        n_detours=fit.n_detours + 1,
     )
 
 

@@ -37,8 +37,9 @@ def periodic_window(values: np.ndarray, half: int) -> np.ndarray:
 
 def _gaussian(values: np.ndarray, sigma_samples: float, periodic: bool) -> np.ndarray:
     """scipy.ndimage.gaussian_filter1d along axis 0 (normalised kernel of radius 4 sigma) in
-    its "wrap" (periodic) or "nearest" (edge values repeated) mode, in numpy: the planner and
-    the robot stage do not import scipy.ndimage (0.1-0.2 s of `aligner process`)."""
+    its "wrap" (periodic) or "nearest" (edge values repeated) mode, in numpy (equal to 1e-15):
+    the path stage (design, planner, robot) then imports no scipy.ndimage, 55-95 ms of every
+    `aligner process` after scipy.spatial on this machine."""
     values = np.asarray(values, dtype=np.float64)
     if sigma_samples <= 0:
         return values.copy()
@@ -68,6 +69,27 @@ def smooth_open(values: np.ndarray, sigma_samples: float) -> np.ndarray:
 def smooth_directions(vectors: np.ndarray, sigma_samples: float) -> np.ndarray:
     """Periodic Gaussian smoothing of unit vectors (n, 3), renormalised."""
     v = smooth_closed(vectors, sigma_samples)
+    return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True))
+
+
+def smooth_directions_along(vectors: np.ndarray, arc: np.ndarray, sigma_mm: float) -> np.ndarray:
+    """Periodic Gaussian smoothing of unit vectors (n, 3) along a closed loop by arc length
+    (sigma_mm), renormalised; arc (n + 1,) is ``closed_arc_length`` of the loop. Each sample
+    weighs the length of loop it stands for, so an unevenly sampled loop is smoothed as evenly
+    per mm as an even one: a turn is spread over millimetres, not over samples (a per-sample
+    filter leaves the same turn on a 0.1 mm step as on a 0.5 mm one)."""
+    vectors = np.asarray(vectors, dtype=np.float64)
+    n = len(vectors)
+    if sigma_mm <= 0 or n < 3:
+        return vectors.copy()
+    total, s, seg = float(arc[-1]), np.asarray(arc[:-1]), np.diff(arc)
+    share = 0.5 * (seg + np.roll(seg, 1))  # the length of loop each sample stands for
+    shortest = max(float(seg.min()), 0.25 * total / n)  # slivers shorter than that: truncated
+    half = min((n - 1) // 2, int(np.ceil(4.0 * sigma_mm / shortest)))
+    index = (np.arange(n)[:, None] + np.arange(-half, half + 1)[None, :]) % n
+    d = (s[index] - s[:, None] + 0.5 * total) % total - 0.5 * total  # signed, across the seam
+    w = np.exp(-0.5 * (d / sigma_mm) ** 2) * share[index]
+    v = np.einsum("ik,ikj->ij", w, vectors[index])
     return np.asarray(v / np.linalg.norm(v, axis=1, keepdims=True))
 
 
