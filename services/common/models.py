@@ -8,6 +8,7 @@ delivery is here; the broker only carries ids. Schema changes go through Alembic
 from __future__ import annotations
 
 import datetime as dt
+import secrets
 from typing import Any, ClassVar
 
 from sqlalchemy import (
@@ -37,6 +38,10 @@ NAMING_CONVENTION = {
 
 def utcnow() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
+
+
+def new_message_id() -> str:
+    return "msg_" + secrets.token_hex(16)
 
 
 class UTCDateTime(TypeDecorator[dt.datetime]):
@@ -224,6 +229,12 @@ class ApiKey(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     last_used_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
     revoked_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    # The webhooks of this key's jobs are signed with its secret (sealed: services.common.
+    # secretbox); None: with the global ALIGNER_WEBHOOK_SECRET. While a rotation runs (started
+    # at ...) they are signed with the previous secret too (None there: the global one).
+    webhook_secret_sealed: Mapped[str | None] = mapped_column(Text, nullable=True)
+    webhook_previous_secret_sealed: Mapped[str | None] = mapped_column(Text, nullable=True)
+    webhook_rotation_started_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
 
 
 class WebhookDelivery(Base):
@@ -232,6 +243,9 @@ class WebhookDelivery(Base):
     __tablename__ = "webhook_deliveries"
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    # The Standard Webhooks ``webhook-id``: the same on every retry, so a receiver drops a
+    # repeat; random, so it never repeats across databases.
+    message_id: Mapped[str] = mapped_column(String(64), unique=True, default=new_message_id)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
     event: Mapped[str] = mapped_column(String(32))
     url: Mapped[str] = mapped_column(String(2048))

@@ -10,14 +10,18 @@ Celery broker is kombu's SQLAlchemy transport on another SQLite file, both under
 
 from __future__ import annotations
 
+from functools import cached_property
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import Field, SecretStr, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from services.common.egress import CallbackPolicy
 
 # Dev-only secret; production mode refuses to start with it (or with none).
 DEV_WEBHOOK_SECRET = "dev-webhook-secret-change-me"
+DEV_WEBHOOK_SECRETS_KEY = "dev-webhook-secrets-key-change-me"
 
 
 class SettingsError(ValueError):
@@ -55,11 +59,23 @@ class BaseServiceSettings(BaseSettings):
     s3_endpoint_url: str | None = None  # MinIO / Ceph / another S3-compatible server
     s3_region: str | None = None
 
-    # Signing key for webhook bodies (HMAC-SHA256). No default in production.
+    # Signs the webhooks of jobs whose API key has no signing secret of its own (keys created
+    # before keys had one); used as its UTF-8 bytes. No default in production.
     webhook_secret: SecretStr | None = None
+    # Encrypts each API key's webhook signing secret in the database (any string: a Fernet key
+    # is derived from it). Kept out of the database so a copy of it reveals no secret.
+    webhook_secrets_key: SecretStr | None = None
+    # Each network operation of a delivery waits at most webhook_timeout_s, the whole delivery
+    # (connect, send, the answer's headers) at most webhook_deadline_s.
     webhook_timeout_s: float = Field(default=5.0, gt=0)
+    webhook_deadline_s: float = Field(default=10.0, gt=0)
+    # Deliveries in flight at once per sweeping process (each on its own thread).
+    webhook_concurrency: int = Field(default=4, ge=1, le=64)
     webhook_max_attempts: int = Field(default=6, ge=1)
     webhook_backoff_s: float = Field(default=2.0, gt=0)  # delay n = backoff * 4**(n-1)
+    # Callback targets allowed although not public (the factory's MES on its own network):
+    # host names, addresses or CIDRs, comma-separated (ALIGNER_CALLBACK_ALLOW=mes.plant,10.20.0.0/16).
+    callback_allow: Annotated[tuple[str, ...], NoDecode] = ()
 
     # Worker/task limits (shared: the broker's visibility timeout must exceed the hard limit).
     task_soft_time_limit_s: int = Field(default=600, gt=0)
@@ -105,9 +121,28 @@ class BaseServiceSettings(BaseSettings):
             dev_default=DEV_WEBHOOK_SECRET,
             variable="ALIGNER_WEBHOOK_SECRET",
         )
+        self.webhook_secrets_key = secret_or_dev_default(
+            self.webhook_secrets_key,
+            mode=self.mode,
+            dev_default=DEV_WEBHOOK_SECRETS_KEY,
+            variable="ALIGNER_WEBHOOK_SECRETS_KEY",
+        )
+        try:
+            self.callback_policy  # noqa: B018 (parsed once, here, so a bad entry stops the start)
+        except ValueError as exc:
+            raise SettingsError(f"ALIGNER_CALLBACK_ALLOW: {exc}") from None
         if self.task_hard_time_limit_s <= self.task_soft_time_limit_s:
             raise SettingsError("task_hard_time_limit_s must be greater than the soft limit")
         return self
+
+    @field_validator("callback_allow", mode="before")
+    @classmethod
+    def _split_allow_list(cls, value: object) -> object:
+        return tuple(value.split(",")) if isinstance(value, str) else value
+
+    @cached_property
+    def callback_policy(self) -> CallbackPolicy:
+        return CallbackPolicy.parse(self.callback_allow)
 
     @property
     def db_url(self) -> str:
