@@ -44,7 +44,12 @@ class JobSubmission(BaseModel):
         description="0 is the most urgent, 9 the least; a worker takes the most urgent "
         "waiting job first (first come, first served within one priority)",
     )
-    callback_url: str | None = Field(default=None, max_length=2048, pattern=r"^https?://[^\s]+$")
+    callback_url: str | None = Field(
+        default=None,
+        max_length=2048,
+        description="http(s) URL the end of the job is POSTed to (Standard Webhooks signed); "
+        "a public address, or one the service's ALIGNER_CALLBACK_ALLOW lists",
+    )
 
     @classmethod
     def multipart_schema(cls) -> dict[str, Any]:
@@ -272,6 +277,13 @@ class KeyOut(BaseModel):
     created_at: dt.datetime
     last_used_at: dt.datetime | None
     revoked_at: dt.datetime | None
+    webhook_signing: Literal["own", "global"] = Field(
+        description="own: the key's webhooks are signed with its own secret; global: with "
+        "the service's ALIGNER_WEBHOOK_SECRET (keys created before keys had one)"
+    )
+    webhook_rotation_started_at: dt.datetime | None = Field(
+        description="set while webhooks are signed with the previous secret too"
+    )
 
     @classmethod
     def of(cls, row: ApiKey) -> KeyOut:
@@ -282,11 +294,24 @@ class KeyOut(BaseModel):
             created_at=row.created_at,
             last_used_at=row.last_used_at,
             revoked_at=row.revoked_at,
+            webhook_signing="own" if row.webhook_secret_sealed else "global",
+            webhook_rotation_started_at=row.webhook_rotation_started_at,
         )
 
 
 class KeyCreated(KeyOut):
     key: str = Field(description="the full key; shown only in this response")
+    webhook_secret: str = Field(
+        description="signs the webhooks of this key's jobs (Standard Webhooks, whsec_...); "
+        "shown only in this response"
+    )
+
+
+class WebhookSecretRotated(KeyOut):
+    webhook_secret: str = Field(
+        description="the new webhook secret; shown only in this response. Webhooks carry a "
+        "signature with it and one with the previous secret until the rotation is finished"
+    )
 
 
 class CellIn(BaseModel):

@@ -108,9 +108,7 @@ class Target:
         return self.url.port or (443 if self.url.scheme == "https" else 80)
 
 
-def check_url(
-    url: str, policy: CallbackPolicy, resolver: Resolver = system_resolver
-) -> Target:
+def check_url(url: str, policy: CallbackPolicy, resolver: Resolver = system_resolver) -> Target:
     """The address to connect to for ``url``; CallbackRefusedError naming the rule otherwise."""
     try:
         parsed = httpx.URL(url)

@@ -18,6 +18,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from services.common.egress import CallbackPolicy
+from services.common.secretbox import SecretBox
 
 # Dev-only secret; production mode refuses to start with it (or with none).
 DEV_WEBHOOK_SECRET = "dev-webhook-secret-change-me"
@@ -74,7 +75,7 @@ class BaseServiceSettings(BaseSettings):
     webhook_max_attempts: int = Field(default=6, ge=1)
     webhook_backoff_s: float = Field(default=2.0, gt=0)  # delay n = backoff * 4**(n-1)
     # Callback targets allowed although not public (the factory's MES on its own network):
-    # host names, addresses or CIDRs, comma-separated (ALIGNER_CALLBACK_ALLOW=mes.plant,10.20.0.0/16).
+    # host names, addresses or CIDRs, comma-separated: ALIGNER_CALLBACK_ALLOW=mes.plant,10.20.0.0/16
     callback_allow: Annotated[tuple[str, ...], NoDecode] = ()
 
     # Worker/task limits (shared: the broker's visibility timeout must exceed the hard limit).
@@ -143,6 +144,17 @@ class BaseServiceSettings(BaseSettings):
     @cached_property
     def callback_policy(self) -> CallbackPolicy:
         return CallbackPolicy.parse(self.callback_allow)
+
+    @cached_property
+    def webhook_secret_box(self) -> SecretBox:
+        """Seals and opens the per-key webhook secrets."""
+        assert self.webhook_secrets_key is not None
+        return SecretBox(self.webhook_secrets_key.get_secret_value())
+
+    @property
+    def webhook_fallback_secret(self) -> bytes:
+        assert self.webhook_secret is not None
+        return self.webhook_secret.get_secret_value().encode()
 
     @property
     def db_url(self) -> str:

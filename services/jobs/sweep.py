@@ -10,6 +10,7 @@ the next step of every such job through ``messages`` (the job's priority, its qu
 
 Duplicates are harmless: every task claims its step in the database first. The sweep runs as
 a daemon thread in the API process (it never forks); several API processes may each run one.
+It only starts the due webhook deliveries: they run on the sender's own bounded threads.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ import datetime as dt
 import logging
 import threading
 
-import httpx
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -51,15 +51,16 @@ def sweep_once(
     factory: sessionmaker[Session],
     settings: BaseServiceSettings,
     dispatch: messages.Dispatch,
-    client: httpx.Client,
+    sender: webhooks.WebhookSender,
 ) -> tuple[list[str], int]:
-    """(job ids enqueued again, webhook deliveries attempted)."""
+    """(job ids enqueued again, webhook deliveries started). The deliveries run on the
+    sender's threads: a slow receiver never holds the sweep."""
     with factory() as session:
         requeued = requeue_stale(
             session, requeue_after_s=settings.requeue_after_s, dispatch=dispatch
         )
-    delivered = webhooks.deliver_due(factory, settings, client)
-    return requeued, delivered
+    started = sender.send_due()
+    return requeued, len(started)
 
 
 class Sweeper:
@@ -68,10 +69,12 @@ class Sweeper:
         factory: sessionmaker[Session],
         settings: BaseServiceSettings,
         dispatch: messages.Dispatch,
+        sender: webhooks.WebhookSender | None = None,
     ) -> None:
         self._factory = factory
         self._settings = settings
         self._dispatch = dispatch
+        self._sender = sender or webhooks.WebhookSender(factory, settings)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sweeper", daemon=True)
 
@@ -81,15 +84,17 @@ class Sweeper:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=10)
+        self._sender.close()
 
     def _run(self) -> None:
-        with httpx.Client(follow_redirects=False) as client:
-            while not self._stop.wait(self._settings.sweep_interval_s):
-                try:
-                    requeued, _ = sweep_once(self._factory, self._settings, self._dispatch, client)
-                    if requeued:
-                        log.warning("enqueued again (message lost?): %s", ", ".join(requeued))
-                except SQLAlchemyError as exc:
-                    log.warning("sweep skipped: database unavailable (%s)", exc.__class__.__name__)
-                except Exception:
-                    log.exception("sweep failed")
+        while not self._stop.wait(self._settings.sweep_interval_s):
+            try:
+                requeued, _ = sweep_once(
+                    self._factory, self._settings, self._dispatch, self._sender
+                )
+                if requeued:
+                    log.warning("enqueued again (message lost?): %s", ", ".join(requeued))
+            except SQLAlchemyError as exc:
+                log.warning("sweep skipped: database unavailable (%s)", exc.__class__.__name__)
+            except Exception:
+                log.exception("sweep failed")

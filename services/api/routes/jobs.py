@@ -16,7 +16,9 @@ from services.api.auth import Principal, require_role
 from services.api.deps import ApiContext, get_context, get_session
 from services.api.problems import ProblemError, problem_responses
 from services.api.schemas import EventOut, JobOut, JobPage, JobState, JobSubmission
+from services.api.settings import ApiSettings
 from services.api.uploads import FileCheck, ReceivedForm, receive_form
+from services.common import egress
 from services.common.models import Job
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import events as events_repo
@@ -159,6 +161,8 @@ def _submit(
     idempotency_key: str | None,
     ctx: ApiContext,
 ) -> tuple[JobOut, bool]:
+    if sub.callback_url is not None:
+        refuse_callback_url(sub.callback_url, ctx.settings)
     try:
         job, created = submission.submit_job(
             session,
@@ -173,6 +177,20 @@ def _submit(
         raise ProblemError(422, "idempotency-key-reused", str(exc)) from exc
     except submission.UnknownReferenceError as exc:
         raise ProblemError(422, "unknown-reference", str(exc)) from exc
+
+
+def refuse_callback_url(url: str, settings: ApiSettings) -> None:
+    """422 naming the rule when the service may not POST to ``url`` (see services.common.egress;
+    checked again at each delivery)."""
+    try:
+        egress.check_url(url, settings.callback_policy)
+    except egress.CallbackRefusedError as exc:
+        raise ProblemError(
+            422,
+            "callback-url-refused",
+            f"callback_url refused ({exc.rule}): {exc.detail}",
+            errors=[{"field": "callback_url", "message": exc.detail, "type": exc.rule}],
+        ) from exc
 
 
 @router.get("", response_model=JobPage, responses=problem_responses(401, 403, 422))
