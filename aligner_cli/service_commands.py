@@ -1,4 +1,5 @@
-"""`aligner serve | keys create | migrate | worker | cells add`: the job service's commands.
+"""`aligner serve | keys create | keys rotate-webhook-secret | migrate | worker | cells add`:
+the job service's commands.
 
 Every command that touches the service's state takes ``--data-dir DIR`` (environment
 ``ALIGNER_DATA_DIR``, default ``./data``); ``ALIGNER_DATABASE_URL`` and ``ALIGNER_BROKER_URL``
@@ -9,17 +10,20 @@ imported here; the service code is imported inside the handlers.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any, TypeVar
 
 from aligner_cli.cells_command import add_check
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 WORKER_APP = "services.worker.main"
+T = TypeVar("T")
 
 
 def _add_data_dir(parser: argparse.ArgumentParser) -> None:
@@ -69,6 +73,57 @@ def _redact(url: str) -> str:
 
 
 def cmd_keys_create(args: argparse.Namespace) -> int:
+    from services.common import keys
+
+    def create(session: Any, settings: Any) -> tuple[Any, str, str]:
+        secret = keys.new_webhook_secret()
+        row, key = keys.create_key(
+            session,
+            name=args.name,
+            role=args.role,
+            sealed_webhook_secret=settings.webhook_secret_box.seal(secret),
+        )
+        return row, key, secret
+
+    done = _with_keys_db(args, create)
+    if isinstance(done, int):
+        return done
+    row, key, secret = done
+    if args.json:
+        print(json.dumps({"id": row.id, "name": row.name, "role": row.role, "key": key,
+                          "webhook_secret": secret}))  # fmt: skip
+        return 0
+    print(key)
+    print(f"created {row.role} key {row.id} ({row.name}); it is shown only once", file=sys.stderr)
+    print(f"its webhook signing secret (shown only once): {secret}", file=sys.stderr)
+    return 0
+
+
+def cmd_keys_rotate_webhook_secret(args: argparse.Namespace) -> int:
+    from services.common import keys
+
+    def rotate(session: Any, settings: Any) -> tuple[Any, str]:
+        if args.finish:
+            return keys.finish_webhook_rotation(session, args.key_id), ""
+        return keys.rotate_webhook_secret(session, args.key_id, settings.webhook_secret_box)
+
+    done = _with_keys_db(args, rotate)
+    if isinstance(done, int):
+        return done
+    row, secret = done
+    if args.finish:
+        print(f"key {row.id}: webhooks are signed with the new secret only", file=sys.stderr)
+    elif args.json:
+        print(json.dumps({"id": row.id, "webhook_secret": secret}))
+    else:
+        print(secret)
+        print(f"key {row.id}: new webhook secret (shown only once); webhooks carry signatures "
+              "with both secrets until `--finish`", file=sys.stderr)  # fmt: skip
+    return 0
+
+
+def _with_keys_db(args: argparse.Namespace, action: Callable[[Any, Any], T]) -> T | int:
+    """``action(session, settings)`` on the migrated database; a key error exits 2."""
     _apply_data_dir(args)
     from services.common import keys
     from services.common.db import make_engine, make_session_factory
@@ -80,14 +135,11 @@ def cmd_keys_create(args: argparse.Namespace) -> int:
     engine = make_engine(settings.db_url)
     try:
         with make_session_factory(engine)() as session:
-            row, key = keys.create_key(session, name=args.name, role=args.role)
+            return action(session, settings)
     except keys.KeyRequestError as exc:
         return _fail(str(exc))
     finally:
         engine.dispose()
-    print(key)
-    print(f"created {row.role} key {row.id} ({row.name}); it is shown only once", file=sys.stderr)
-    return 0
 
 
 def cmd_cells_add(args: argparse.Namespace) -> int:
@@ -278,8 +330,20 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     create = keys_sub.add_parser("create", help="create a key and print it once")
     create.add_argument("--role", required=True, choices=("mes", "operator", "admin"))
     create.add_argument("--name", required=True)
+    create.add_argument("--json", action="store_true", help="print key and webhook secret")
     _add_data_dir(create)
     create.set_defaults(handler=cmd_keys_create)
+    rotate = keys_sub.add_parser(
+        "rotate-webhook-secret",
+        help="give a key a new webhook secret (printed once); both sign until --finish",
+    )
+    rotate.add_argument("key_id", help="the key's public id (alk_<id>_...)")
+    rotate.add_argument(
+        "--finish", action="store_true", help="end the rotation: only the new secret signs"
+    )
+    rotate.add_argument("--json", action="store_true")
+    _add_data_dir(rotate)
+    rotate.set_defaults(handler=cmd_keys_rotate_webhook_secret)
 
     cells = subparsers.add_parser("cells", help="cell profiles")
     cells_sub = cells.add_subparsers(dest="cells_command", metavar="ACTION", required=True)
