@@ -7,6 +7,7 @@
 # standard AWS variables. docs/deployment.md: sizing and adding a host.
 #
 #   POSTGRES_PASSWORD=... S3_ACCESS_KEY=... S3_SECRET_KEY=... ALIGNER_WEBHOOK_SECRET=... \
+#     ALIGNER_WEBHOOK_SECRETS_KEY=... \
 #     ALIGNER_SESSION_SECRET=... docker compose up -d
 #   docker compose run --rm api aligner keys create --role admin --name ops
 
@@ -21,6 +22,7 @@ x-aligner-env: &aligner-env
   AWS_ACCESS_KEY_ID: ${S3_ACCESS_KEY:?set S3_ACCESS_KEY}
   AWS_SECRET_ACCESS_KEY: ${S3_SECRET_KEY:?set S3_SECRET_KEY}
   ALIGNER_WEBHOOK_SECRET: ${ALIGNER_WEBHOOK_SECRET:?set ALIGNER_WEBHOOK_SECRET}
+  ALIGNER_WEBHOOK_SECRETS_KEY: ${ALIGNER_WEBHOOK_SECRETS_KEY:?set ALIGNER_WEBHOOK_SECRETS_KEY}
 
 x-aligner-image: &aligner-image
   image: aligner-cam:latest

@@ -46,6 +46,7 @@ def test_every_aligner_variable_is_a_settings_field() -> None:
         assert unknown == set(), f"{name}: {unknown} are not fields of {cls.__name__}"
         # Secrets come from the environment of the deployment, never from a default.
         assert env["ALIGNER_WEBHOOK_SECRET"].startswith("${ALIGNER_WEBHOOK_SECRET:?")
+        assert env["ALIGNER_WEBHOOK_SECRETS_KEY"].startswith("${ALIGNER_WEBHOOK_SECRETS_KEY:?")
 
 
 def test_commands_match_the_entry_points() -> None:

@@ -21,13 +21,18 @@ def test_production_refuses_a_missing_or_default_session_key(tmp_path, session_s
             data_dir=tmp_path,
             mode="production",
             webhook_secret="from-the-vault",
+            webhook_secrets_key="from-the-vault-too",
             session_secret=session_secret,
         )
 
 
 def test_production_accepts_a_real_session_key(tmp_path) -> None:
     settings = ApiSettings(
-        data_dir=tmp_path, mode="production", webhook_secret="w", session_secret="s-from-vault"
+        data_dir=tmp_path,
+        mode="production",
+        webhook_secret="w",
+        webhook_secrets_key="k",
+        session_secret="s-from-vault",
     )
     assert settings.session_secret is not None
     assert settings.session_secret.get_secret_value() == "s-from-vault"

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 from pydantic import ValidationError
 
-from services.common.settings import BaseServiceSettings
+from services.common.settings import DEV_WEBHOOK_SECRETS_KEY, BaseServiceSettings
 
 
 def test_only_data_dir_gives_the_embedded_default(
@@ -37,7 +37,16 @@ def test_production_refuses_the_default_or_a_missing_secret(
         BaseServiceSettings(mode="production")
     with pytest.raises(ValidationError, match="ALIGNER_WEBHOOK_SECRET"):
         BaseServiceSettings(mode="production", webhook_secret="dev-webhook-secret-change-me")
-    ok = BaseServiceSettings(mode="production", webhook_secret="s3cr3t-from-vault")
+    # The key that seals the per-key webhook secrets follows the same policy.
+    monkeypatch.delenv("ALIGNER_WEBHOOK_SECRETS_KEY", raising=False)
+    for secrets_key in (None, DEV_WEBHOOK_SECRETS_KEY):
+        with pytest.raises(ValidationError, match="ALIGNER_WEBHOOK_SECRETS_KEY"):
+            BaseServiceSettings(
+                mode="production", webhook_secret="s3cr3t", webhook_secrets_key=secrets_key
+            )
+    ok = BaseServiceSettings(
+        mode="production", webhook_secret="s3cr3t-from-vault", webhook_secrets_key="k-from-vault"
+    )
     assert ok.webhook_secret is not None
 
 
