@@ -183,31 +183,37 @@ def attempt(
     ssl_context: ssl.SSLContext | None = None,
 ) -> None:
     """One POST of ``delivery``, recorded (and committed) on its row."""
-    delivery.attempts += 1
     status: int | None = None
     error: str | None = None
     final = False
+    url, body, event, message_id = delivery.url, delivery.body, delivery.event, delivery.message_id
     try:
-        target = egress.check_url(delivery.url, settings.callback_policy, resolver)
         secrets = _secrets(session, delivery, settings)
-        headers = {
-            "Content-Type": "application/json",
-            "X-Aligner-Event": delivery.event,
-            **signature_headers(delivery.message_id, utcnow(), delivery.body, secrets),
-        }
-        answer = egress.post(
-            target,
-            delivery.body.encode(),
-            headers,
-            timeout_s=settings.webhook_timeout_s,
-            deadline_s=settings.webhook_deadline_s,
-            ssl_context=ssl_context,
-        )
-        status = answer.status
-        if 300 <= status < 400:
-            error = f"receiver answered HTTP {status}: redirects are not followed"
-        elif not 200 <= status < 300:
-            error = f"receiver answered HTTP {status}"
+    except SecretBoxError as exc:  # the operator may restore the right secrets key
+        secrets, error = [], f"not signed: {exc}"
+    # No transaction stays open while the receiver takes its time (SQLite would hold its lock).
+    session.commit()
+    try:
+        if error is None:
+            target = egress.check_url(url, settings.callback_policy, resolver)
+            headers = {
+                "Content-Type": "application/json",
+                "X-Aligner-Event": event,
+                **signature_headers(message_id, utcnow(), body, secrets),
+            }
+            answer = egress.post(
+                target,
+                body.encode(),
+                headers,
+                timeout_s=settings.webhook_timeout_s,
+                deadline_s=settings.webhook_deadline_s,
+                ssl_context=ssl_context,
+            )
+            status = answer.status
+            if 300 <= status < 400:
+                error = f"receiver answered HTTP {status}: redirects are not followed"
+            elif not 200 <= status < 300:
+                error = f"receiver answered HTTP {status}"
     except egress.UnresolvableError as exc:
         error = f"refused ({exc.rule}): {exc.detail}"
     except egress.CallbackRefusedError as exc:
@@ -216,8 +222,7 @@ def attempt(
         final = True
     except _NETWORK_ERRORS as exc:
         error = f"{type(exc).__name__}: {exc}"
-    except SecretBoxError as exc:  # the operator may restore the right secrets key
-        error = f"not signed: {exc}"
+    delivery.attempts += 1
     now = utcnow()
     delivery.last_status_code = status
     delivery.last_error = error

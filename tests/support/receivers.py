@@ -3,6 +3,8 @@ and one that drips its answer a byte at a time (a slow or hostile receiver)."""
 
 from __future__ import annotations
 
+import select
+import socket
 import socketserver
 import ssl
 import threading
@@ -68,26 +70,22 @@ class DrippingReceiver:
         class Handler(socketserver.BaseRequestHandler):
             def handle(self) -> None:
                 started = time.monotonic()
-                data = b""
-                while b"\r\n\r\n" not in data:
-                    chunk = self.request.recv(65536)
-                    if not chunk:
-                        return
-                    data += chunk
+                reader = self.request.makefile("rb")
+                length = 0
+                while (line := reader.readline()) not in (b"\r\n", b""):
+                    name, _, value = line.decode("latin-1").partition(":")
+                    if name.strip().lower() == "content-length":
+                        length = int(value)
+                reader.read(length)
                 receiver.requests += 1
                 answer = b"HTTP/1.1 204 No Content\r\nContent-Length: 0\r\n\r\n"
-                deadline = started + for_s
                 for byte in answer:
-                    if time.monotonic() > deadline:
+                    if time.monotonic() - started > for_s:
                         return
                     try:
                         self.request.sendall(bytes([byte]))
-                        # A closed peer shows on the next send or as a readable EOF.
-                        self.request.settimeout(interval_s)
-                        if self.request.recv(1) == b"":
+                        if hung_up(self.request, interval_s):
                             raise ConnectionResetError
-                    except TimeoutError:
-                        continue
                     except OSError:
                         receiver.cut_after_s = time.monotonic() - started
                         receiver.cut.set()
@@ -102,3 +100,9 @@ class DrippingReceiver:
     def close(self) -> None:
         self.server.shutdown()
         self.server.server_close()
+
+
+def hung_up(sock: socket.socket, wait_s: float) -> bool:
+    """Whether the peer closed ``sock`` within ``wait_s``."""
+    readable, _, _ = select.select([sock], [], [], wait_s)
+    return bool(readable) and sock.recv(1, socket.MSG_PEEK) == b""

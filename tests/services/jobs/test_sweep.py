@@ -1,25 +1,30 @@
 """The sweep re-sends what the broker lost, for every step a job waits on: a message is
-dropped from a real Redis broker and must come back, on its queue, with the job's priority."""
+dropped from a real Redis broker and must come back, on its queue, with the job's priority.
+A slow webhook receiver delays neither the sweep nor the other webhooks."""
 
 from __future__ import annotations
 
 import base64
 import datetime as dt
 import json
+import time
 from collections.abc import Iterator
 
 import pytest
 import redis
-from sqlalchemy import update
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common.celery_app import create_celery, make_dispatch
-from services.common.models import Job, utcnow
+from services.common.models import Job, WebhookDelivery, utcnow
 from services.common.settings import BaseServiceSettings
 from services.common.storage import LocalArtifactStore
 from services.jobs import messages, sweep, transfers
 from services.jobs import repository as jobs_repo
 from tests.support import jobs as factory
+from tests.support.fixtures import Sent
+from tests.support.processes import wait_for
+from tests.support.receivers import DrippingReceiver, Receiver
 
 PRIORITY = 3
 
@@ -166,3 +171,50 @@ def test_a_backlog_with_nothing_running_is_what_a_stalled_worker_looks_like(
     assert not stalled(0)
     expire_lease(sessions, waiting)  # ... and died
     assert stalled(0)
+
+
+def test_a_slow_receiver_holds_neither_the_sweep_nor_the_other_webhooks(
+    sessions: sessionmaker[Session], store: LocalArtifactStore, sent: Sent
+) -> None:
+    """A receiver that drips its answer a byte every 0.5 s (each read well within the 5 s
+    timeout) is cut at the 3 s deadline; meanwhile the sweep re-sends a lost message and
+    another receiver gets its webhook."""
+    settings = BaseServiceSettings(
+        sweep_interval_s=0.1,
+        requeue_after_s=60,
+        webhook_timeout_s=5,
+        webhook_deadline_s=3,
+        webhook_concurrency=2,
+        callback_allow="127.0.0.0/8",  # the receivers listen on loopback
+    )
+    slow, fast = DrippingReceiver(interval_s=0.5), Receiver()
+    sweeper = sweep.Sweeper(sessions, settings, sent)
+    try:
+        factory.fail(sessions, factory.submit(sessions, store, callback_url=slow.url), "bad")
+        sweeper.start()
+        wait_for(lambda: slow.requests == 1, 10, "the slow delivery to start")
+        started = time.monotonic()
+        factory.fail(
+            sessions,
+            factory.submit(sessions, store, order_id="ORD-FAST", callback_url=fast.url),
+            "bad",
+        )
+        lost = factory.submit(sessions, store, order_id="ORD-LOST")
+        age(sessions, lost, 120)
+        wait_for(lambda: fast.received, 10, "the other webhook")
+        wait_for(lambda: (messages.REGISTER_TASK, lost) in [s[:2] for s in sent], 10, "requeue")
+        both_done_after_s = time.monotonic() - started
+        assert not slow.cut.is_set(), "the slow delivery ended before the others were done"
+        assert slow.cut.wait(10), "the slow delivery was never cut"
+    finally:
+        sweeper.stop()
+        slow.close()
+        fast.close()
+    assert both_done_after_s < 2.5
+    assert slow.cut_after_s is not None and 2.5 < slow.cut_after_s < 4.5, slow.cut_after_s
+    with sessions() as s:
+        rows = {d.url: d for d in s.scalars(select(WebhookDelivery))}
+    assert rows[fast.url].state == "delivered"
+    cut = rows[slow.url]
+    assert (cut.state, cut.attempts) == ("pending", 1)  # retried later with backoff
+    assert cut.last_error is not None and "3 s deadline" in cut.last_error
