@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from sqlalchemy import func, select
 
 from services.common.celery_app import create_celery, queue_depths
 from services.common.db import make_engine, make_session_factory
 from services.common.models import Controller, Job
 from services.jobs import messages
-from tests.support.api import Api
+from tests.support.api import Api, make_api
 
 FIELDS = {"order_id": "ORD-7", "case_id": "CASE-7", "arch": "lower", "stage": "2"}
 
@@ -86,6 +88,42 @@ def test_bad_field_values_are_422(api: Api) -> None:
     assert_problem(post(api, stage="-1"), 422, "stage")
     assert_problem(post(api, callback_url="ftp://x"), 422, "callback_url")
     assert job_count(api) == 0
+
+
+def test_a_callback_url_to_an_internal_address_is_a_422_naming_the_rule(api: Api) -> None:
+    for url, rule in (
+        ("http://127.0.0.1:8000/hook", "loopback"),
+        ("http://[::1]/hook", "loopback"),
+        ("http://0.0.0.0/", "unspecified"),
+        ("http://2130706433/", "loopback"),
+        ("http://127.1/", "loopback"),
+        ("http://[::ffff:127.0.0.1]/", "loopback"),
+        ("http://169.254.169.254/latest/meta-data/", "link-local"),
+        ("http://10.0.0.7/", "private"),
+        ("http://172.16.4.4/", "private"),
+        ("http://192.168.0.10/", "private"),
+        ("http://[fd00::1]/", "private"),
+        ("ftp://mes.example.com/hook", "scheme"),
+    ):
+        response = post(api, callback_url=url)
+        assert_problem(response, 422, f"callback_url refused ({rule})")
+        problem = response.json()
+        assert problem["type"].endswith("/callback-url-refused")
+        assert [(e["field"], e["type"]) for e in problem["errors"]] == [("callback_url", rule)]
+    assert job_count(api) == 0
+    # A public address is accepted (nothing is sent before the job ends).
+    assert post(api, callback_url="https://93.184.216.34/hooks/aligner").status_code == 202
+
+
+def test_the_allow_list_admits_the_factory_mes_on_its_network(
+    postgres_db: str, redis_db: str, tmp_path: Path
+) -> None:
+    for api in make_api(postgres_db, redis_db, tmp_path, callback_allow="10.20.0.0/16,127.0.0.1"):
+        assert post(api, callback_url="http://10.20.1.5:8080/hook").status_code == 202
+        assert post(api, callback_url="http://127.0.0.1/", stage="3").status_code == 202
+        assert_problem(
+            post(api, callback_url="http://10.21.0.1/", stage="4"), 422, "refused (private)"
+        )
 
 
 def test_wrong_file_types_are_415(api: Api) -> None:

@@ -5,10 +5,15 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from services.common import heartbeats
+from standardwebhooks import Webhook
+
+from services.common import heartbeats, webhooks
 from services.common.db import make_engine, make_session_factory
+from services.common.models import ApiKey
 from tests.services.api.test_jobs_api import assert_problem, post
+from tests.support import jobs as jobs_factory
 from tests.support.api import Api, make_api
+from tests.support.receivers import Receiver
 
 REPO_ROOT = Path(__file__).resolve().parents[3]
 DEFAULT_CELL = REPO_ROOT / "examples" / "cells" / "default.toml"
@@ -32,6 +37,57 @@ def test_admin_creates_lists_and_revokes_keys(api: Api) -> None:
         "role",
     )
     assert_problem(api.client.get("/api/v1/keys", headers=api.operator), 403, "needs admin")
+
+
+def test_a_key_gets_a_webhook_secret_shown_once_and_rotated_with_an_overlap(
+    postgres_db: str, redis_db: str, tmp_path: Path
+) -> None:
+    for api in make_api(postgres_db, redis_db, tmp_path, callback_allow="127.0.0.0/8"):
+        created = api.client.post(
+            "/api/v1/keys", json={"name": "line 3", "role": "mes"}, headers=api.admin
+        ).json()
+        key_id, first = created["id"], created["webhook_secret"]
+        assert first.startswith("whsec_") and created["webhook_signing"] == "own"
+        listed = api.client.get("/api/v1/keys", headers=api.admin).json()
+        assert all("webhook_secret" not in k for k in listed)
+        assert first not in str(listed)
+        engine = make_engine(api.settings.db_url)
+        sessions = make_session_factory(engine)
+        with sessions() as session:  # sealed in the database, not in clear
+            sealed = session.get(ApiKey, key_id).webhook_secret_sealed  # type: ignore[union-attr]
+        assert sealed and first.removeprefix("whsec_") not in sealed
+
+        rotate = f"/api/v1/keys/{key_id}/webhook-secret/rotate"
+        finish = f"/api/v1/keys/{key_id}/webhook-secret/finish-rotation"
+        rotated = api.client.post(rotate, headers=api.admin)
+        assert rotated.status_code == 200, rotated.text
+        second = rotated.json()["webhook_secret"]
+        assert second != first and rotated.json()["webhook_rotation_started_at"]
+        assert_problem(api.client.post(rotate, headers=api.admin), 409, "in progress")
+
+        # A job of this key: its webhook verifies with either secret during the rotation.
+        r = Receiver()
+        try:
+            headers = {"Authorization": f"Bearer {created['key']}"}
+            job_id = post(api, headers=headers, callback_url=r.url).json()["id"]
+            jobs_factory.fail(sessions, job_id, "model.ply: not a PLY file")
+            assert webhooks.deliver_due(sessions, api.settings) == 1
+        finally:
+            r.close()
+        sent_headers, body = r.received[0]
+        for secret in (first, second):
+            assert Webhook(secret).verify(body, sent_headers)["job_id"] == job_id
+
+        done = api.client.post(finish, headers=api.admin)
+        assert done.status_code == 200 and done.json()["webhook_rotation_started_at"] is None
+        assert_problem(api.client.post(finish, headers=api.admin), 409, "no webhook secret")
+        assert_problem(
+            api.client.post("/api/v1/keys/nope/webhook-secret/rotate", headers=api.admin),
+            404,
+            "no key nope",
+        )
+        assert_problem(api.client.post(rotate, headers=api.operator), 403, "needs admin")
+        engine.dispose()
 
 
 def test_nul_and_control_characters_are_422_not_500(api: Api) -> None:

@@ -63,6 +63,7 @@ def stack(
         job_lease_s=LEASE_S,
         requeue_after_s=3,
         sweep_interval_s=0.5,
+        callback_allow=("127.0.0.0/8",),  # the tests' webhook receivers listen on loopback
     )
     engine = make_engine(postgres_db)
     sessions = make_session_factory(engine)

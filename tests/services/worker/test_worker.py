@@ -170,9 +170,10 @@ def test_restart_of_redis_with_jobs_queued_loses_nothing(stack: Stack) -> None:
 
 
 def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> None:
+    from standardwebhooks import Webhook
+
     from services.common.settings import DEV_WEBHOOK_SECRET
-    from services.common.webhooks import SIGNATURE_HEADER, verify_signature
-    from tests.services.common.test_webhooks import Receiver
+    from tests.support.receivers import Receiver
 
     receiver = Receiver(fail_first=1)  # the first POST fails: the sweep retries it
     try:
@@ -189,8 +190,9 @@ def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> 
         assert wait_end(stack, [job_id], timeout=120)[job_id]["state"] == "done"
         wait_for(lambda: len(receiver.received) >= 2, 30, "the webhook retry", step=0.2)
         headers, body = receiver.received[-1]
-        assert verify_signature(body, DEV_WEBHOOK_SECRET, headers[SIGNATURE_HEADER])
-        assert b'"event": "job.done"' in body and job_id.encode() in body
+        # The stack's key predates per-key secrets: signed with the global (dev) secret.
+        payload = Webhook(DEV_WEBHOOK_SECRET.encode()).verify(body, headers)
+        assert payload["event"] == "job.done" and payload["job_id"] == job_id
     finally:
         receiver.close()
 
