@@ -1,7 +1,9 @@
-"""`aligner migrate | keys create | cells add` on one --data-dir, as a cell is set up by script."""
+"""`aligner migrate | keys create | keys rotate-webhook-secret | cells add` on one --data-dir, as
+a cell is set up by script."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -54,3 +56,30 @@ def test_bad_input_is_one_clear_line_and_exit_2(tmp_path: Path) -> None:
     invalid = aligner("cells", "add", "cell-b", str(broken), "--data-dir", data)
     assert invalid.returncode == 2 and invalid.stderr.startswith("aligner: error:")
     assert len(invalid.stderr.strip().splitlines()) == 1
+
+
+def test_keys_get_a_webhook_secret_and_rotate_it_with_an_overlap(tmp_path: Path) -> None:
+    data = str(tmp_path / "d")
+    created = aligner("keys", "create", "--role", "mes", "--name", "mes-1", "--json",
+                      "--data-dir", data)  # fmt: skip
+    assert created.returncode == 0, created.stderr
+    made = json.loads(created.stdout)
+    assert made["key"].startswith("alk_") and made["webhook_secret"].startswith("whsec_")
+    rotated = aligner("keys", "rotate-webhook-secret", made["id"], "--data-dir", data)
+    assert rotated.returncode == 0, rotated.stderr
+    new_secret = rotated.stdout.strip()
+    assert new_secret.startswith("whsec_") and new_secret != made["webhook_secret"]
+    again = aligner("keys", "rotate-webhook-secret", made["id"], "--data-dir", data)
+    assert again.returncode == 2 and "rotation is in progress" in again.stderr
+    engine = make_engine(f"sqlite:///{tmp_path / 'd' / 'aligner.db'}")
+    with make_session_factory(engine)() as session:
+        row = session.get(ApiKey, made["id"])
+        assert row is not None and row.webhook_rotation_started_at is not None
+        for secret in (made["webhook_secret"], new_secret):  # sealed, never in clear
+            assert secret.removeprefix("whsec_") not in str(row.webhook_secret_sealed)
+            assert secret.removeprefix("whsec_") not in str(row.webhook_previous_secret_sealed)
+    finished = aligner("keys", "rotate-webhook-secret", made["id"], "--finish", "--data-dir", data)
+    assert finished.returncode == 0 and "new secret only" in finished.stderr
+    unknown = aligner("keys", "rotate-webhook-secret", "nope", "--data-dir", data)
+    assert unknown.returncode == 2 and "no key nope" in unknown.stderr
+    engine.dispose()
