@@ -56,7 +56,7 @@ from aligner_engine.toolpath.spacing import (
     slow_stretches,
     thin_targets,
 )
-from aligner_engine.toolpath.surface import Surface
+from aligner_engine.toolpath.surface import Projection, Surface
 
 
 @dataclass(frozen=True)
@@ -310,7 +310,7 @@ class _LoopFrame:
     """The loop's surface frame: projection, smoothed normals (n, 3), tangents, lateral
     directions, tool-centre points (n, 3), arc (n + 1,) and the mean spacing."""
 
-    projection: Any
+    projection: Projection
     normals: np.ndarray
     tangents: np.ndarray
     lateral: np.ndarray
