@@ -219,18 +219,21 @@ def whole_processes(case: DentalCase, runs: int, baseline: Path | None) -> None:
         print(header + ("   ratio" if baseline else ""))
         for label, argv in commands.items():
             cells, walls = [], []
-            for tree in trees.values():
-                env = {**os.environ, "PYTHONPATH": str(tree)}
-                wall, inner = [], []
-                for _ in range(runs + 1):  # the first warms the file cache, not counted
+            wall: dict[str, list[float]] = {t: [] for t in trees}
+            inner: dict[str, list[float]] = {t: [] for t in trees}
+            # The trees take turns run by run, so a change in the shared machine's load falls
+            # on both; the first round warms the file cache and is not counted.
+            for _ in range(runs + 1):
+                for name, tree in trees.items():
+                    env = {**os.environ, "PYTHONPATH": str(tree)}
                     t = time.perf_counter()
                     proc = subprocess.run([sys.executable, "-m", "aligner_cli", *argv], env=env,
                                           cwd=tree, capture_output=True, text=True)  # fmt: skip
-                    wall.append(time.perf_counter() - t)
-                    inner.append(_in_process_s(argv, proc.stdout, d / "out"))
-                wall, inner = wall[1:], inner[1:]
-                walls.append(statistics.median(wall))
-                valid = [x for x in inner if x == x]
+                    wall[name].append(time.perf_counter() - t)
+                    inner[name].append(_in_process_s(argv, proc.stdout, d / "out"))
+            for name in trees:
+                walls.append(statistics.median(wall[name][1:]))
+                valid = [x for x in inner[name][1:] if x == x]
                 cells.append(
                     f"{walls[-1]:>16.3f}"
                     + (f"{statistics.median(valid):>12.3f}" if valid else f"{'-':>12}")
