@@ -27,6 +27,17 @@ class UnknownReferenceError(JobServiceError):
     """The submission names a cell or controller that is not registered."""
 
 
+class OrderClaimedError(JobServiceError):
+    """Another submitter's job holds this order_id + stage + arch (one job each: one aligner
+    is trimmed once). Names nothing of that job."""
+
+    def __init__(self, sub: Submission) -> None:
+        super().__init__(
+            f"order {sub.order_id!r} stage {sub.stage} arch {sub.arch!r} was submitted by "
+            "another API key; nothing was stored (ask an admin to find out which)"
+        )
+
+
 def new_job_id() -> str:
     # "J" + 20 hex digits: a valid RAPID identifier (letter first, <= 32 chars).
     return "J" + secrets.token_hex(10).upper()
@@ -92,9 +103,11 @@ def submit_job(
 ) -> tuple[Job, bool]:
     """Commit the staged inputs to the store, then the job, then enqueue registration.
 
-    Returns (job, created). A repeated Idempotency-Key, or a repeated order_id+stage+arch,
-    returns the existing job (created False). Raises IdempotencyConflictError when the key was
-    used with a different request, UnknownReferenceError for an unknown cell or controller.
+    Returns (job, created). A repeated Idempotency-Key, or a repeated order_id+stage+arch of
+    the same submitter, returns the existing job (created False). Raises
+    IdempotencyConflictError when the key was used with a different request,
+    OrderClaimedError when another submitter's job holds the order stage and arch,
+    UnknownReferenceError for an unknown cell or controller.
     """
     request_hash = sub.request_sha256()
     if idempotency_key is not None:
@@ -107,7 +120,7 @@ def submit_job(
             return existing, False
     existing = jobs_repo.by_order_stage(session, sub.order_id, sub.stage, sub.arch)
     if existing is not None:
-        return existing, False
+        return _own(existing, sub, submitted_by), False
     if sub.cell is not None and cells_repo.get(session, sub.cell) is None:
         raise UnknownReferenceError(f"unknown cell {sub.cell!r}")
     if sub.controller is not None and not _controller_exists(session, sub.controller):
@@ -176,9 +189,16 @@ def submit_job(
             winner = jobs_repo.by_order_stage(session, sub.order_id, sub.stage, sub.arch)
         if winner is None:
             raise
-        return winner, False
+        return _own(winner, sub, submitted_by), False
     messages.send_register(dispatch, job)
     return job, True
+
+
+def _own(job: Job, sub: Submission, submitted_by: str | None) -> Job:
+    """``job`` when this submitter made it; a replay never hands out another submitter's job."""
+    if job.submitted_by != submitted_by:
+        raise OrderClaimedError(sub)
+    return job
 
 
 def input_name(role: str, filename: str) -> str:

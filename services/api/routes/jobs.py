@@ -173,6 +173,8 @@ def _submit(
         raise ProblemError(422, "idempotency-key-reused", str(exc)) from exc
     except submission.UnknownReferenceError as exc:
         raise ProblemError(422, "unknown-reference", str(exc)) from exc
+    except submission.OrderClaimedError as exc:
+        raise ProblemError(409, "order-submitted-by-another-key", str(exc)) from exc
 
 
 @router.get("", response_model=JobPage, responses=problem_responses(401, 403, 422))

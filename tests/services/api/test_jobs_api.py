@@ -71,6 +71,26 @@ def test_retried_submissions_return_the_same_job(api: Api) -> None:
     assert job_count(api) == 1 and compute_queue_length(api) == 1
 
 
+def test_another_key_cannot_replay_or_take_over_an_order(api: Api) -> None:
+    first = post(api, headers={**api.mes, "Idempotency-Key": "k-1"})
+    assert first.status_code == 202, first.text
+    for headers in (api.mes2, {**api.mes2, "Idempotency-Key": "k-1"}):
+        clash = post(api, headers=headers, case_id="CASE-OTHER")
+        assert_problem(clash, 409, "submitted by another API key")
+        body = clash.text
+        assert first.json()["id"] not in body and "CASE-7" not in body
+        assert "idempotent-replayed" not in clash.headers
+    # The first key's own replay still answers its job; the other key's refusals stored nothing.
+    replay = post(api)
+    assert replay.status_code == 200 and replay.headers["idempotent-replayed"] == "true"
+    assert replay.json()["id"] == first.json()["id"]
+    assert job_count(api) == 1 and compute_queue_length(api) == 1
+    assert api.client.get("/api/v1/jobs", headers=api.mes2).json()["items"] == []
+    # Another order stage of the same case is the second key's own job.
+    other_stage = post(api, headers=api.mes2, stage="3")
+    assert other_stage.status_code == 202 and job_count(api) == 2
+
+
 def test_missing_fields_are_422_problems_naming_them(api: Api) -> None:
     response = api.client.post(
         "/api/v1/jobs", data={"order_id": "O1"}, files={"model": ("m.ply", b"x")}, headers=api.mes

@@ -21,9 +21,10 @@ from tests.support.fixtures import Sent
 def submit(
     sessions: sessionmaker[Session], store: LocalArtifactStore, sent: Sent, **overrides: object
 ) -> Job:
+    submitted_by = str(overrides.pop("submitted_by", "k1"))
     fields: dict[str, object] = {"stage": 3, "model": ("model.ply", b"ply model bytes"),
                                  "curve": ("curve.csv", b"1,2,3\n"), **overrides}  # fmt: skip
-    job_id = factory.submit(sessions, store, dispatch=sent, submitted_by="k1", **fields)
+    job_id = factory.submit(sessions, store, dispatch=sent, submitted_by=submitted_by, **fields)
     with sessions() as session:
         return jobs_repo.require(session, job_id)
 
@@ -95,6 +96,35 @@ def test_idempotency_key_and_order_stage_return_the_same_job(
     with sessions() as session:
         assert session.scalar(select(func.count()).select_from(Job)) == 2
     assert len(sent) == 2
+
+
+def test_an_order_of_another_submitter_is_refused_even_when_it_wins_the_race(
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
+    sent: Sent,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    first = submit(sessions, store, sent, submitted_by="key-a")
+    with pytest.raises(submission.OrderClaimedError, match="another API key"):
+        submit(sessions, store, sent, submitted_by="key-b")
+    # The other submitter's insert loses on the unique constraint (a concurrent submission
+    # the first look did not see): still refused, never handed the first job.
+    real_lookup = submission.jobs_repo.by_order_stage
+    looks: list[str] = []
+
+    def blind_first_look(*args: object) -> Job | None:
+        looks.append("look")
+        return None if len(looks) == 1 else real_lookup(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(submission.jobs_repo, "by_order_stage", blind_first_look)
+    with pytest.raises(submission.OrderClaimedError):
+        submit(sessions, store, sent, submitted_by="key-b")
+    assert len(looks) == 2  # the insert was tried and lost
+    monkeypatch.undo()
+    assert submit(sessions, store, sent, submitted_by="key-a").id == first.id
+    with sessions() as session:
+        assert session.scalars(select(Job.submitted_by)).all() == ["key-a"]
+    assert len(sent) == 1
 
 
 def test_unknown_cell_or_controller_is_refused_and_nothing_is_written(
