@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from aligner_cli.service_commands import apply_data_dir
+
 EXIT_OK, EXIT_BAD_INPUT, EXIT_FAILED = 0, 2, 4
 
 
@@ -19,11 +21,6 @@ def _add_data_dir(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--data-dir", help="service state directory (default: $ALIGNER_DATA_DIR or ./data)"
     )
-
-
-def _apply_data_dir(args: argparse.Namespace) -> None:
-    if getattr(args, "data_dir", None):
-        os.environ["ALIGNER_DATA_DIR"] = str(Path(args.data_dir).expanduser().resolve())
 
 
 def _error(message: str, code: int = EXIT_BAD_INPUT) -> int:
@@ -43,7 +40,7 @@ def _sessions():  # type: ignore[no-untyped-def]
 
 
 def cmd_gateway(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.robot_gateway.main import worker_argv
     from services.robot_gateway.settings import GatewaySettings
 
@@ -55,7 +52,7 @@ def cmd_gateway(args: argparse.Namespace) -> int:
 
 
 def cmd_controllers_add(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from pydantic import ValidationError
 
     from services.common import controllers
@@ -96,7 +93,7 @@ def cmd_controllers_add(args: argparse.Namespace) -> int:
 
 
 def cmd_controllers_list(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common import controllers
 
     with _sessions()() as session:
@@ -112,7 +109,7 @@ def cmd_controllers_list(args: argparse.Namespace) -> int:
 
 
 def cmd_controllers_test(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common.controllers import ControllerError
     from services.robot_gateway import service
 

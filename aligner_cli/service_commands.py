@@ -29,7 +29,10 @@ def _add_data_dir(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _apply_data_dir(args: argparse.Namespace) -> None:
+def apply_data_dir(args: argparse.Namespace) -> None:
+    # What the service writes (database, broker, secrets, artifacts, the workers' files) is
+    # its user's only; the workers inherit the mask.
+    os.umask(0o077)
     # Through the environment so worker subprocesses share the same database and broker.
     if getattr(args, "data_dir", None):
         os.environ["ALIGNER_DATA_DIR"] = str(Path(args.data_dir).expanduser().resolve())
@@ -52,7 +55,7 @@ def migrate_to_head() -> None:
 
 
 def cmd_migrate(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common.settings import BaseServiceSettings
 
     settings = BaseServiceSettings()
@@ -69,7 +72,7 @@ def _redact(url: str) -> str:
 
 
 def cmd_keys_create(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common import keys
     from services.common.db import make_engine, make_session_factory
     from services.common.settings import BaseServiceSettings
@@ -91,7 +94,7 @@ def cmd_keys_create(args: argparse.Namespace) -> int:
 
 
 def cmd_cells_add(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common import cells
     from services.common.db import make_engine, make_session_factory
     from services.common.settings import BaseServiceSettings
@@ -142,7 +145,7 @@ def worker_command(queues: str, concurrency: int, hostname: str = "compute@%h") 
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     os.environ["ALIGNER_QUEUES"] = args.queues
     cmd = worker_command(args.queues, args.concurrency)
     os.execv(cmd[0], cmd)
@@ -151,7 +154,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """API + dashboard + a compute worker + a gateway worker, the workers supervised."""
-    _apply_data_dir(args)
+    apply_data_dir(args)
     import logging
 
     import uvicorn

@@ -4,9 +4,16 @@ from __future__ import annotations
 
 from pydantic import Field, SecretStr, model_validator
 
-from services.common.settings import BaseServiceSettings, secret_or_dev_default
+from services.common.settings import (
+    DEV_WEBHOOK_SECRET,
+    BaseServiceSettings,
+    SettingsError,
+    is_loopback,
+    resolve_secret,
+)
 
-# Dev-only key for the dashboard's session cookies; production mode refuses it (or none).
+# A published development key of the dashboard's session cookies (see DEV_WEBHOOK_SECRET):
+# with it anyone could forge an admin session. Never a default.
 DEV_SESSION_SECRET = "dev-session-secret-change-me"
 
 
@@ -22,7 +29,8 @@ class ApiSettings(BaseServiceSettings):
     # request holds one only while it reads or writes (never while an upload streams in).
     db_pool_size: int = Field(default=10, ge=1)
     db_max_overflow: int = Field(default=10, ge=0)
-    # Signs the dashboard's session cookies and CSRF tokens (ALIGNER_SESSION_SECRET).
+    # Signs the dashboard's session cookies and CSRF tokens (ALIGNER_SESSION_SECRET); unset
+    # in dev mode: a random one kept in data_dir/secrets/session.
     session_secret: SecretStr | None = None
     # `aligner serve` restarts a worker that died after supervisor_backoff_s, doubling while
     # it keeps dying young, at most supervisor_backoff_max_s; and restarts a compute worker
@@ -33,10 +41,22 @@ class ApiSettings(BaseServiceSettings):
 
     @model_validator(mode="after")
     def _session_secret_policy(self) -> ApiSettings:
-        self.session_secret = secret_or_dev_default(
+        self.session_secret = resolve_secret(
             self.session_secret,
             mode=self.mode,
-            dev_default=DEV_SESSION_SECRET,
             variable="ALIGNER_SESSION_SECRET",
+            published=DEV_SESSION_SECRET,
+            data_dir=self.data_dir,
+            file_name="session",
         )
+        if not is_loopback(self.host):
+            for variable, value, published in (
+                ("ALIGNER_SESSION_SECRET", self.session_secret, DEV_SESSION_SECRET),
+                ("ALIGNER_WEBHOOK_SECRET", self.webhook_secret, DEV_WEBHOOK_SECRET),
+            ):
+                if value is not None and value.get_secret_value() == published:
+                    raise SettingsError(
+                        f"{variable} is the published development secret; refused while "
+                        f"listening on {self.host} (beyond loopback)"
+                    )
         return self

@@ -10,33 +10,94 @@ Celery broker is kombu's SQLAlchemy transport on another SQLite file, both under
 
 from __future__ import annotations
 
+import ipaddress
+import logging
+import os
+import secrets
+import stat
+import tempfile
 from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-# Dev-only secret; production mode refuses to start with it (or with none).
+log = logging.getLogger(__name__)
+
+# A development secret once published in these docs and examples: anyone can sign with it.
+# Never a default; refused in production and on any address beyond loopback, a warning else.
 DEV_WEBHOOK_SECRET = "dev-webhook-secret-change-me"
+# Where the secrets generated for a data directory live (``<data_dir>/secrets/<name>``).
+SECRETS_DIR = "secrets"
 
 
 class SettingsError(ValueError):
     """The settings cannot be used (e.g. a default secret in production mode)."""
 
 
-def secret_or_dev_default(
-    value: SecretStr | None, *, mode: str, dev_default: str, variable: str
+def resolve_secret(
+    value: SecretStr | None,
+    *,
+    mode: str,
+    variable: str,
+    published: str,
+    data_dir: Path,
+    file_name: str,
 ) -> SecretStr:
-    """``value``; in dev mode a missing one becomes ``dev_default``. Production mode refuses a
-    missing or default secret (SettingsError naming ``variable``)."""
-    if value is None and mode == "dev":
-        return SecretStr(dev_default)
-    if mode == "production":
-        plain = value.get_secret_value() if value else ""
-        if not plain or plain == dev_default:
-            raise SettingsError(f"{variable} must be set to a non-default value in production mode")
-    assert value is not None
+    """``value`` when configured. In dev mode a missing one is the data directory's own random
+    secret (:func:`data_dir_secret`). Production mode refuses a missing or published secret
+    (SettingsError naming ``variable``): several hosts must share one from the vault."""
+    plain = value.get_secret_value() if value is not None else ""
+    if mode == "production" and (not plain or plain == published):
+        raise SettingsError(f"{variable} must be set to a non-default value in production mode")
+    if value is None:
+        return data_dir_secret(data_dir, file_name)
+    if plain == published:
+        log.warning(
+            "%s is the published development secret: anyone can sign with it; unset it "
+            "(a random one is kept in the data directory) or set your own",
+            variable,
+        )
     return value
+
+
+def data_dir_secret(data_dir: Path, name: str) -> SecretStr:
+    """The random secret of this data directory (``secrets/<name>``, mode 0600): made on
+    first start, read ever after. Made atomically: a complete file appears under its name or
+    none does, and of two processes starting at once both use the first one written."""
+    directory = data_dir / SECRETS_DIR
+    directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    path = directory / name
+    if not path.exists():
+        fd, staged = tempfile.mkstemp(dir=directory, prefix=f".{name}.")  # mode 0600
+        try:
+            with os.fdopen(fd, "w", encoding="ascii") as out:
+                out.write(secrets.token_urlsafe(32) + "\n")
+                out.flush()
+                os.fsync(out.fileno())
+            try:
+                os.link(staged, path)  # never replaces: the first one written wins
+                log.info("generated a new secret %s", path)
+            except FileExistsError:
+                pass
+        finally:
+            os.unlink(staged)
+    if path.stat().st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise SettingsError(f"secret file {path} is readable by others; chmod 600 it")
+    plain = path.read_text(encoding="ascii").strip()
+    if len(plain) < 32:
+        raise SettingsError(f"secret file {path} holds no secret; delete it to make a new one")
+    return SecretStr(plain)
+
+
+def is_loopback(host: str) -> bool:
+    """True when ``host`` (a listening address) is reachable from this machine only."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False  # a name: it may resolve to any interface
 
 
 class BaseServiceSettings(BaseSettings):
@@ -99,11 +160,13 @@ class BaseServiceSettings(BaseSettings):
                 parse_store_url(self.artifact_store)
             except ValueError as exc:
                 raise SettingsError(f"ALIGNER_ARTIFACT_STORE: {exc}") from None
-        self.webhook_secret = secret_or_dev_default(
+        self.webhook_secret = resolve_secret(
             self.webhook_secret,
             mode=self.mode,
-            dev_default=DEV_WEBHOOK_SECRET,
             variable="ALIGNER_WEBHOOK_SECRET",
+            published=DEV_WEBHOOK_SECRET,
+            data_dir=data_dir,
+            file_name="webhook",
         )
         if self.task_hard_time_limit_s <= self.task_soft_time_limit_s:
             raise SettingsError("task_hard_time_limit_s must be greater than the soft limit")
@@ -130,7 +193,30 @@ class BaseServiceSettings(BaseSettings):
 
     def ensure_dirs(self) -> None:
         """Create data_dir (embedded SQLite files live there) and the local artifact_dir
-        unless the artifacts live in S3."""
-        self.data_dir.mkdir(parents=True, exist_ok=True)
+        unless the artifacts live in S3, readable by the service's user only: the database
+        holds key hashes, job data and webhook bodies. The embedded SQLite files are made
+        0600 before SQLite opens them (it gives its journal files the database's mode)."""
+        private_dir(self.data_dir)
         if self.artifact_store is None:
-            self.artifacts_path.mkdir(parents=True, exist_ok=True)
+            private_dir(self.artifacts_path)
+        for url in (self.db_url, self.broker.removeprefix("sqla+")):
+            path = sqlite_file(url)
+            if path is not None and path.parent == self.data_dir:
+                os.close(os.open(path, os.O_CREAT | os.O_WRONLY, 0o600))
+                path.chmod(0o600)
+
+
+def private_dir(path: Path) -> None:
+    path.mkdir(mode=0o700, parents=True, exist_ok=True)
+    try:
+        path.chmod(0o700)
+    except PermissionError:  # another user's directory (a mounted volume): leave it
+        log.warning("cannot make %s private to this user (chmod 700 it)", path)
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The file of a ``sqlite:///PATH`` URL (None: another database, or in memory)."""
+    prefix = "sqlite:///"
+    if not url.startswith(prefix) or url == prefix or ":memory:" in url:
+        return None
+    return Path(url.removeprefix(prefix).split("?", 1)[0])

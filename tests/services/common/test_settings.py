@@ -8,6 +8,13 @@ from pydantic import ValidationError
 from services.common.settings import BaseServiceSettings
 
 
+@pytest.fixture(autouse=True)
+def _in_tmp(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # The default data_dir is ./data: keep what the settings make there out of the checkout.
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("ALIGNER_DATA_DIR", raising=False)
+
+
 def test_only_data_dir_gives_the_embedded_default(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

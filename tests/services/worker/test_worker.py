@@ -170,7 +170,6 @@ def test_restart_of_redis_with_jobs_queued_loses_nothing(stack: Stack) -> None:
 
 
 def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> None:
-    from services.common.settings import DEV_WEBHOOK_SECRET
     from services.common.webhooks import SIGNATURE_HEADER, verify_signature
     from tests.services.common.test_webhooks import Receiver
 
@@ -189,7 +188,9 @@ def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> 
         assert wait_end(stack, [job_id], timeout=120)[job_id]["state"] == "done"
         wait_for(lambda: len(receiver.received) >= 2, 30, "the webhook retry", step=0.2)
         headers, body = receiver.received[-1]
-        assert verify_signature(body, DEV_WEBHOOK_SECRET, headers[SIGNATURE_HEADER])
+        # Signed with the data directory's own secret (no secret was configured).
+        secret = stack.client.app.state.settings.webhook_secret.get_secret_value()  # type: ignore[attr-defined]
+        assert verify_signature(body, secret, headers[SIGNATURE_HEADER])
         assert b'"event": "job.done"' in body and job_id.encode() in body
     finally:
         receiver.close()
