@@ -22,6 +22,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import aligner_engine
 from services.api.dashboard import routes as dashboard_routes
+from services.api.dashboard.login_guard import LoginGuard, LoginLimits
 from services.api.deps import ApiContext
 from services.api.problems import install_problem_handlers, problem_openapi
 from services.api.routes import cells, controllers, health, jobs, keys
@@ -73,6 +74,14 @@ def create_app(
         store=open_store(settings),
         celery=celery_app,
         dispatch=make_dispatch(celery_app),
+        login_guard=LoginGuard(
+            LoginLimits(
+                failures_per_address=settings.login_failures_per_address,
+                failures_per_key=settings.login_failures_per_key,
+                window_s=settings.login_failure_window_s,
+                storage_url=settings.login_limit_storage,
+            )
+        ),
     )
 
     @asynccontextmanager

@@ -10,6 +10,7 @@ from fastapi import Request
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
+from services.api.dashboard.login_guard import LoginGuard
 from services.api.settings import ApiSettings
 from services.common.storage import ArtifactStore
 from services.jobs.messages import Dispatch
@@ -23,6 +24,7 @@ class ApiContext:
     store: ArtifactStore
     celery: Celery
     dispatch: Dispatch
+    login_guard: LoginGuard
 
 
 def get_context(request: Request) -> ApiContext:

@@ -32,12 +32,27 @@ class ApiSettings(BaseServiceSettings):
     # Signs the dashboard's session cookies and CSRF tokens (ALIGNER_SESSION_SECRET); unset
     # in dev mode: a random one kept in data_dir/secrets/session.
     session_secret: SecretStr | None = None
+    # Failed dashboard sign-ins allowed per client address and per key id within the window;
+    # then 429 with Retry-After. Counted in Redis (login_limit_storage_url, else the broker's
+    # when it is Redis: shared by every API process), else in each process's memory.
+    login_failures_per_address: int = Field(default=10, ge=1)
+    login_failures_per_key: int = Field(default=5, ge=1)
+    login_failure_window_s: int = Field(default=300, ge=1)
+    login_limit_storage_url: str | None = None
     # `aligner serve` restarts a worker that died after supervisor_backoff_s, doubling while
     # it keeps dying young, at most supervisor_backoff_max_s; and restarts a compute worker
     # that ran nothing for stall_after_s while jobs waited.
     supervisor_backoff_s: float = Field(default=1.0, gt=0)
     supervisor_backoff_max_s: float = Field(default=30.0, gt=0)
     stall_after_s: float = Field(default=30.0, gt=0)
+
+    @property
+    def login_limit_storage(self) -> str:
+        if self.login_limit_storage_url:
+            return self.login_limit_storage_url
+        if self.broker.startswith(("redis://", "rediss://")):
+            return self.broker
+        return "memory://"
 
     @model_validator(mode="after")
     def _session_secret_policy(self) -> ApiSettings:

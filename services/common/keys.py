@@ -8,17 +8,25 @@ cannot be guessed, so one fast salted hash is enough and keeps every request che
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 import hmac
+import logging
 import re
 import secrets
 
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
 from services.common.models import ApiKey, utcnow
 from services.common.repositories import keys as keys_repo
 
+log = logging.getLogger(__name__)
+
 ROLES = ("mes", "operator", "admin")
+# last_used_at is written at most this often per key: a key in use every second would
+# otherwise cost a database write per request.
+LAST_USED_RESOLUTION = dt.timedelta(seconds=60)
 _KEY_RE = re.compile(r"^alk_([a-z0-9]{12})_([A-Za-z0-9_-]{43})$")
 
 
@@ -56,7 +64,23 @@ def authenticate(session: Session, presented: str) -> ApiKey | None:
         return None
     if not hmac.compare_digest(row.secret_sha256, _digest(row.salt, match.group(2))):
         return None
+    note_use(session, row)
     return row
+
+
+def note_use(session: Session, row: ApiKey) -> None:
+    """Record that the key was used now, unless that was recorded less than
+    LAST_USED_RESOLUTION ago. Commits; a busy or failing database skips the note (it is
+    bookkeeping, never a reason to refuse the request)."""
+    now = utcnow()
+    if row.last_used_at is not None and now - row.last_used_at < LAST_USED_RESOLUTION:
+        return
+    try:
+        keys_repo.mark_used(session, row.id, now, unless_since=now - LAST_USED_RESOLUTION)
+        session.commit()
+    except OperationalError as exc:
+        session.rollback()
+        log.warning("could not record the use of key %s: %s", row.id, exc.orig)
 
 
 def revoke_key(session: Session, key_id: str) -> ApiKey | None:

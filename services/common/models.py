@@ -226,6 +226,20 @@ class ApiKey(Base):
     revoked_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
 
 
+class DashboardSession(Base):
+    """A signed-in dashboard session: the cookie names it, so signing out (or its expiry)
+    ends it on the server, and a copied cookie stops working with it."""
+
+    __tablename__ = "dashboard_sessions"
+
+    # 32 random bytes, URL-safe: the cookie carries it signed.
+    id: Mapped[str] = mapped_column(String(64), primary_key=True)
+    key_id: Mapped[str] = mapped_column(ForeignKey("api_keys.id", ondelete="CASCADE"), index=True)
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[dt.datetime] = mapped_column(index=True)
+    revoked_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+
+
 class WebhookDelivery(Base):
     """Outbox and history of webhook POSTs: written with the state change, sent after commit."""
 

@@ -26,6 +26,7 @@ from sqlalchemy.orm import Session
 
 from services.api.dashboard import queries
 from services.api.dashboard.highlight import highlight
+from services.api.dashboard.login_guard import key_id_of
 from services.api.dashboard.scene import SceneCache, SceneError
 from services.api.dashboard.session import (
     CSRF_FIELD,
@@ -215,31 +216,39 @@ def login_page(request: Request, session: Db, next: str | None = None) -> Respon
 def login(
     request: Request,
     session: Db,
+    ctx: Ctx,
     api_key: Annotated[str, Form(max_length=200)] = "",
     csrf_token: Annotated[str, Form(max_length=200)] = "",
     next: Annotated[str, Form(max_length=2000)] = "/dashboard/jobs",
 ) -> Response:
     check_login_csrf(request, csrf_token)
+    presented = api_key.strip()
+    address = request.client.host if request.client else "unknown"
+    key_id = key_id_of(presented)
+    page = {"next": safe_next(next), "token": csrf_token}
+    wait_s = ctx.login_guard.retry_after_s(address, key_id)
+    if wait_s is not None:
+        error = f"too many refused sign-ins; try again in {wait_s} s"
+        refused = _render(request, "login.html", {**page, "error": error}, status_code=429)
+        refused.headers["Retry-After"] = str(wait_s)
+        return refused
     response = RedirectResponse(safe_next(next), status_code=303)
     try:
-        open_session(session, request, response, api_key.strip())
+        open_session(session, request, response, presented)
     except LoginRefusedError as exc:
-        return _render(
-            request,
-            "login.html",
-            {"next": safe_next(next), "error": str(exc), "token": csrf_token},
-            status_code=403,
-        )
+        ctx.login_guard.failed(address, key_id)
+        return _render(request, "login.html", {**page, "error": str(exc)}, status_code=403)
+    ctx.login_guard.succeeded(key_id)
     return response
 
 
 @router.post("/logout")
 def logout(
-    request: Request, user: User, csrf_token: Annotated[str | None, Form()] = None
+    request: Request, user: User, session: Db, csrf_token: Annotated[str | None, Form()] = None
 ) -> Response:
     check_csrf(request, user, csrf_token)
     response = RedirectResponse("/login", status_code=303)
-    close_session(response)
+    close_session(session, user, response)
     return response
 
 

@@ -1,8 +1,12 @@
 """Dashboard login: an operator or admin API key exchanged for a signed session cookie.
 
-- The cookie holds the key id and a per-session CSRF token, signed and time-stamped with
-  itsdangerous; it is HttpOnly and SameSite=Strict. The key row is checked on every request,
-  so revoking the key ends its sessions at once.
+- The cookie holds a session id and a per-session CSRF token, signed and time-stamped with
+  itsdangerous; it is HttpOnly and SameSite=Strict. The session row (``dashboard_sessions``)
+  and its key row are checked on every request: signing out revokes the row, so a copy of
+  the cookie stops working too; revoking the key ends its sessions at once.
+- One message for every refused sign-in (unknown, revoked or MES key alike): the login page
+  tells a caller nothing about a key. Failures are limited per address and key id
+  (:mod:`services.api.dashboard.login_guard`).
 - Every form post carries the CSRF token (hidden field ``csrf_token`` or header
   ``X-CSRF-Token``); the login form itself is protected by a signed double-submit cookie.
 - MES keys are refused: machines submit jobs, people operate the dashboard.
@@ -10,6 +14,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import functools
 import hmac
 import secrets
@@ -24,6 +29,7 @@ from sqlalchemy.orm import Session
 from services.api.auth import Principal
 from services.api.deps import get_context, get_session
 from services.common import keys as keys_service
+from services.common.models import DashboardSession, utcnow
 from services.common.repositories import keys as keys_repo
 
 SESSION_COOKIE = "aligner_session"
@@ -36,14 +42,19 @@ CSRF_FIELD = "csrf_token"
 CSRF_HEADER = "X-CSRF-Token"
 
 
+LOGIN_REFUSED = "sign-in refused: paste a valid operator or admin API key"
+
+
 class LoginRefusedError(Exception):
-    """The presented key cannot open a dashboard session (message shown on the login page)."""
+    """The presented key cannot open a dashboard session (the login page says LOGIN_REFUSED,
+    whatever the reason)."""
 
 
 @dataclass(frozen=True)
 class DashboardUser:
     principal: Principal
     csrf: str
+    session_id: str
 
     @property
     def actor(self) -> str:
@@ -53,7 +64,7 @@ class DashboardUser:
 def _secret(request: Request) -> str:
     """The key that signs session cookies and CSRF tokens (ApiSettings.session_secret)."""
     secret = get_context(request).settings.session_secret
-    assert secret is not None  # ApiSettings fills a dev key and refuses none in production
+    assert secret is not None  # the data dir's own key in dev mode; required in production
     return secret.get_secret_value()
 
 
@@ -117,15 +128,21 @@ def check_login_csrf(request: Request, presented: str | None) -> None:
 
 
 def open_session(session: Session, request: Request, response: Response, api_key: str) -> None:
-    """Check the key and set the session cookie. Raises LoginRefusedError."""
+    """Check the key, store a new session and set its cookie. Raises LoginRefusedError."""
     row = keys_service.authenticate(session, api_key)
-    if row is None:
-        raise LoginRefusedError("that API key is not valid or was revoked")
-    if row.role not in DASHBOARD_ROLES:
-        raise LoginRefusedError(
-            f"a {row.role} key cannot sign in to the dashboard (operator or admin keys only)"
-        )
-    token = _session_serializer(request).dumps({"k": row.id, "c": secrets.token_urlsafe(24)})
+    if row is None or row.role not in DASHBOARD_ROLES:
+        raise LoginRefusedError(LOGIN_REFUSED)
+    now = utcnow()
+    keys_repo.delete_expired_sessions(session, now)
+    stored = DashboardSession(
+        id=secrets.token_urlsafe(32),
+        key_id=row.id,
+        created_at=now,
+        expires_at=now + dt.timedelta(seconds=SESSION_MAX_AGE_S),
+    )
+    session.add(stored)
+    session.commit()
+    token = _session_serializer(request).dumps({"s": stored.id, "c": secrets.token_urlsafe(24)})
     response.set_cookie(
         SESSION_COOKIE,
         token,
@@ -138,12 +155,18 @@ def open_session(session: Session, request: Request, response: Response, api_key
     response.delete_cookie(LOGIN_CSRF_COOKIE, path="/login")
 
 
-def close_session(response: Response) -> None:
+def close_session(session: Session, user: DashboardUser, response: Response) -> None:
+    """Revoke the session on the server (every copy of its cookie) and drop the cookie."""
+    stored = keys_repo.dashboard_session(session, user.session_id)
+    if stored is not None and stored.revoked_at is None:
+        stored.revoked_at = utcnow()
+        session.commit()
     response.delete_cookie(SESSION_COOKIE, path="/")
 
 
 def read_user(session: Session, request: Request) -> DashboardUser | None:
-    """The signed-in user, or None (no cookie, bad signature, expired, key revoked, role)."""
+    """The signed-in user, or None (no cookie, bad signature, expired or revoked session,
+    key revoked, role)."""
     raw = request.cookies.get(SESSION_COOKIE)
     if not raw:
         return None
@@ -151,12 +174,17 @@ def read_user(session: Session, request: Request) -> DashboardUser | None:
         data = _session_serializer(request).loads(raw, max_age=SESSION_MAX_AGE_S)
     except BadSignature:
         return None
-    if not isinstance(data, dict) or not isinstance(data.get("k"), str):
+    if not isinstance(data, dict) or not isinstance(data.get("s"), str):
         return None
-    row = keys_repo.get(session, data["k"])
+    stored = keys_repo.dashboard_session(session, data["s"])
+    if stored is None or stored.revoked_at is not None or stored.expires_at <= utcnow():
+        return None
+    row = keys_repo.get(session, stored.key_id)
     if row is None or row.revoked_at is not None or row.role not in DASHBOARD_ROLES:
         return None
-    return DashboardUser(Principal(key_id=row.id, name=row.name, role=row.role), str(data["c"]))
+    keys_service.note_use(session, row)
+    principal = Principal(key_id=row.id, name=row.name, role=row.role)
+    return DashboardUser(principal, str(data["c"]), stored.id)
 
 
 def login_redirect(request: Request) -> HTTPException:
