@@ -29,14 +29,16 @@ def _error(message: str, code: int = EXIT_BAD_INPUT) -> int:
 
 
 def _sessions():  # type: ignore[no-untyped-def]
+    """The gateway's database sessions and the rules of where credentials may come from."""
     from aligner_cli.service_commands import migrate_to_head
+    from services.common.controllers import CredentialRules
     from services.common.db import make_engine, make_session_factory
     from services.robot_gateway.settings import GatewaySettings
 
     settings = GatewaySettings()
     settings.ensure_dirs()
     migrate_to_head()
-    return make_session_factory(make_engine(settings.db_url))
+    return make_session_factory(make_engine(settings.db_url)), CredentialRules.of(settings)
 
 
 def cmd_gateway(args: argparse.Namespace) -> int:
@@ -79,9 +81,10 @@ def cmd_controllers_add(args: argparse.Namespace) -> int:
             for e in exc.errors()
         )
         return _error(problems)
-    with _sessions()() as session:
+    sessions, rules = _sessions()
+    with sessions() as session:
         try:
-            row = controllers.add_controller(session, spec)
+            row = controllers.add_controller(session, spec, rules)
         except controllers.ControllerError as exc:
             return _error(str(exc))
         print(
@@ -96,7 +99,8 @@ def cmd_controllers_list(args: argparse.Namespace) -> int:
     apply_data_dir(args)
     from services.common import controllers
 
-    with _sessions()() as session:
+    sessions, _ = _sessions()
+    with sessions() as session:
         rows = controllers.all_controllers(session)
         print(f"{'name':<20} {'protocol':<8} {'address':<28} {'remote dir':<20} task   load")
         for row in rows:
@@ -113,9 +117,10 @@ def cmd_controllers_test(args: argparse.Namespace) -> int:
     from services.common.controllers import ControllerError
     from services.robot_gateway import service
 
-    with _sessions()() as session:
+    sessions, rules = _sessions()
+    with sessions() as session:
         try:
-            check = service.check_controller(session, args.name)
+            check = service.check_controller(session, args.name, rules)
         except ControllerError as exc:
             return _error(str(exc))
     if not check.ok:

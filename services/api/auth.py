@@ -1,7 +1,8 @@
 """API-key authentication: ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``.
 
 ``require_role(*roles)`` is a dependency returning the authenticated :class:`Principal`; 401
-without a valid key, 403 when the key's role is not allowed.
+without a valid key, 403 when the key's role is not allowed. An action both the REST API and
+the dashboard offer is a :class:`Permission`: one check serves both.
 """
 
 from __future__ import annotations
@@ -39,6 +40,28 @@ class Principal:
         return self.key_id if self.role == "mes" else None
 
 
+@dataclass(frozen=True)
+class Permission:
+    """Who may do ``action``: the REST route requires it (``require(permission)``) and the
+    dashboard asks it (``allows``) before offering or doing the same thing."""
+
+    action: str
+    roles: frozenset[str]
+
+    def allows(self, principal: Principal) -> bool:
+        return principal.role in self.roles
+
+    def refusal(self, principal: Principal) -> str:
+        return (
+            f"role {principal.role!r} may not {self.action} "
+            f"(needs {' or '.join(sorted(self.roles))})"
+        )
+
+
+# Connecting to a controller sends it the robot credentials: admins only.
+TEST_CONTROLLER = Permission("ask for a controller connection test", frozenset({"admin"}))
+
+
 def _principal(
     request: Request,
     session: Annotated[Session, Depends(get_session)],
@@ -65,15 +88,13 @@ def _principal(
 
 
 def require_role(*roles: str) -> Callable[..., Principal]:
-    allowed = frozenset(roles)
+    return require(Permission("do this", frozenset(roles)))
 
+
+def require(permission: Permission) -> Callable[..., Principal]:
     def dependency(principal: Annotated[Principal, Depends(_principal)]) -> Principal:
-        if principal.role not in allowed:
-            raise ProblemError(
-                403,
-                "forbidden",
-                f"role {principal.role!r} may not do this (needs {' or '.join(sorted(allowed))})",
-            )
+        if not permission.allows(principal):
+            raise ProblemError(403, "forbidden", permission.refusal(principal))
         return principal
 
     return dependency

@@ -10,6 +10,8 @@ found (:func:`record_check`), and both read it from the row.
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -18,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from services.common import paths
 from services.common.models import Controller, utcnow
+from services.common.settings import BaseServiceSettings
 from services.jobs import messages
 
 PROTOCOLS = ("ftp", "ftps", "sftp", "rws1", "rws2")  # ftps: explicit FTPS (FTP transport)
@@ -35,6 +38,46 @@ _ENV_VAR = re.compile(r"[A-Za-z_][A-Za-z0-9_]{0,127}\Z")
 
 class ControllerError(ValueError):
     """A controller request that cannot be done (unknown name, duplicate, bad record)."""
+
+
+class CredentialRuleError(ControllerError):
+    """A record names credentials where the settings do not allow them (names the rule)."""
+
+
+@dataclass(frozen=True)
+class CredentialRules:
+    """Where controller credentials may come from: environment variables whose names start
+    with ``env_prefix``, files inside ``directory``. Checked when an admin registers a record
+    and again each time the gateway reads the credentials (the file system may have changed)."""
+
+    env_prefix: str
+    directory: Path
+
+    @classmethod
+    def of(cls, settings: BaseServiceSettings) -> CredentialRules:
+        return cls(settings.credential_env_prefix, settings.credentials_path)
+
+    def check(
+        self, *, username_env: str | None, password_env: str | None, secrets_file: str | None
+    ) -> Path | None:
+        """The secrets file resolved (links and '..' followed), or None when the record names
+        none. Raises CredentialRuleError naming the field and the rule."""
+        for field, variable in (("username_env", username_env), ("password_env", password_env)):
+            if variable and not variable.startswith(self.env_prefix):
+                raise CredentialRuleError(
+                    f"{field}: {variable!r} is refused: credential variables must start with "
+                    f"{self.env_prefix!r} (setting ALIGNER_CREDENTIAL_ENV_PREFIX)"
+                )
+        if not secrets_file:
+            return None
+        root = self.directory.resolve()
+        resolved = (root / secrets_file).resolve()  # an absolute secrets_file stays itself
+        if resolved == root or not resolved.is_relative_to(root):
+            raise CredentialRuleError(
+                f"secrets_file: {secrets_file!r} is refused: secrets files must be inside "
+                f"{root}, links and '..' resolved (setting ALIGNER_CREDENTIAL_DIR)"
+            )
+        return resolved
 
 
 class ControllerSpec(BaseModel):
@@ -130,7 +173,14 @@ def require_controller(session: Session, name: str) -> Controller:
     return row
 
 
-def add_controller(session: Session, spec: ControllerSpec) -> Controller:
+def add_controller(session: Session, spec: ControllerSpec, rules: CredentialRules) -> Controller:
+    """Raises CredentialRuleError when the credentials are named where ``rules`` forbid,
+    ControllerError when the name is taken."""
+    rules.check(
+        username_env=spec.username_env,
+        password_env=spec.password_env,
+        secrets_file=spec.secrets_file,
+    )
     if get_by_name(session, spec.name) is not None:
         raise ControllerError(f"controller {spec.name!r} exists already")
     row = Controller(**spec.model_dump())

@@ -27,6 +27,9 @@ log = logging.getLogger(__name__)
 # A development secret once published in these docs and examples: anyone can sign with it.
 # Never a default; refused in production and on any address beyond loopback, a warning else.
 DEV_WEBHOOK_SECRET = "dev-webhook-secret-change-me"
+# Secret variables of services other than the one reading its settings (the gateway does not
+# know the API's fields but must not hand them out either).
+SERVICE_SECRETS = ("ALIGNER_SESSION_SECRET", "ALIGNER_WEBHOOK_SECRET", "ALIGNER_DATABASE_URL")
 # Where the secrets generated for a data directory live (``<data_dir>/secrets/<name>``).
 SECRETS_DIR = "secrets"
 
@@ -122,6 +125,15 @@ class BaseServiceSettings(BaseSettings):
     webhook_max_attempts: int = Field(default=6, ge=1)
     webhook_backoff_s: float = Field(default=2.0, gt=0)  # delay n = backoff * 4**(n-1)
 
+    # Controller records may name credentials only in environment variables whose names
+    # start with credential_env_prefix, and secrets files inside credential_dir (default
+    # data_dir/robot-credentials): an admin key cannot point the gateway at another secret
+    # of the host (services.common.controllers.CredentialRules).
+    credential_env_prefix: str = Field(
+        default="ALIGNER_ROBOT_", pattern=r"^[A-Za-z_][A-Za-z0-9_]*$"
+    )
+    credential_dir: Path | None = None
+
     # Worker/task limits (shared: the broker's visibility timeout must exceed the hard limit).
     task_soft_time_limit_s: int = Field(default=600, gt=0)
     task_hard_time_limit_s: int = Field(default=660, gt=0)
@@ -153,6 +165,14 @@ class BaseServiceSettings(BaseSettings):
             self.broker_url = f"sqla+sqlite:///{data_dir / 'broker.db'}"
         if self.artifact_dir is None:
             self.artifact_dir = data_dir / "artifacts"
+        if self.credential_dir is None:
+            self.credential_dir = data_dir / "robot-credentials"
+        own = [f"ALIGNER_{name.upper()}" for name in type(self).model_fields]
+        if any(var.startswith(self.credential_env_prefix) for var in [*own, *SERVICE_SECRETS]):
+            raise SettingsError(
+                f"ALIGNER_CREDENTIAL_ENV_PREFIX {self.credential_env_prefix!r} would let "
+                "controller records read the service's own settings; use e.g. ALIGNER_ROBOT_"
+            )
         if self.artifact_store is not None:
             from services.common.storage import parse_store_url
 
@@ -181,6 +201,11 @@ class BaseServiceSettings(BaseSettings):
     def broker(self) -> str:
         assert self.broker_url is not None
         return self.broker_url
+
+    @property
+    def credentials_path(self) -> Path:
+        assert self.credential_dir is not None
+        return self.credential_dir
 
     @property
     def artifacts_path(self) -> Path:

@@ -47,12 +47,14 @@ from services.robot_gateway.uploader import (
 log = logging.getLogger(__name__)
 
 
-def endpoint_of(row: Controller) -> Endpoint:
-    """The record + its credentials (env vars or secrets file) -> an Endpoint."""
+def endpoint_of(row: Controller, rules: controllers.CredentialRules) -> Endpoint:
+    """The record + its credentials (env vars or secrets file ``rules`` allow) -> an
+    Endpoint. Raises CredentialsError."""
     creds = load_credentials(
         username_env=row.username_env,
         password_env=row.password_env,
         secrets_file=row.secrets_file,
+        rules=rules,
     )
     tls = TlsPolicy(
         verify=row.tls_verify == "verify",
@@ -113,15 +115,18 @@ class ControllerCheck:
         }
 
 
-def check_controller(session: Session, name: str) -> ControllerCheck:
+def check_controller(
+    session: Session, name: str, rules: controllers.CredentialRules
+) -> ControllerCheck:
     """Connect, read the controller state, list the remote directory; the result is stored on
-    the controller row. Raises ControllerError for an unknown name."""
+    the controller row. Credentials ``rules`` forbid are refused before any connection.
+    Raises ControllerError for an unknown name."""
     from services.robot_gateway.credentials import CredentialsError
     from services.robot_gateway.transport import TransportError
 
     row = require_controller(session, name)
     try:
-        transport = transport_class(row.protocol)(endpoint_of(row))
+        transport = transport_class(row.protocol)(endpoint_of(row, rules))
         with transport:
             status = transport.status()
             try:
@@ -254,7 +259,7 @@ def send_job(
                 owned_module_prefix=settings.owned_module_prefix,
                 owned_modules=gateway_module_names(session, controller.id),
             )
-            endpoint = endpoint_of(controller)
+            endpoint = endpoint_of(controller, controllers.CredentialRules.of(settings))
         except (NotEligibleError, ControllerError, ValueError) as exc:
             log.warning("job %s not sent: %s", job_id, exc)
             if job.state == "uploading":

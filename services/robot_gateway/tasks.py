@@ -52,12 +52,12 @@ def run_upload(ctx: GatewayContext, app: Celery, job_id: str) -> str:
 def run_check(ctx: GatewayContext, name: str) -> str:
     """Test the controller ``name`` and store the result on its row: "ok", "failed", or
     "unknown" (deleted since it was asked for)."""
-    from services.common.controllers import ControllerError
+    from services.common.controllers import ControllerError, CredentialRules
     from services.robot_gateway.service import check_controller
 
     with ctx.sessions() as session:
         try:
-            check = check_controller(session, name)
+            check = check_controller(session, name, CredentialRules.of(ctx.settings))
         except ControllerError:
             log.warning("controller %s to test is not registered", name)
             return "unknown"

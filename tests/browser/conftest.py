@@ -142,9 +142,11 @@ def live_service(
                 session,
                 controllers.ControllerSpec(
                     name=CONTROLLER, protocol="ftp", host="127.0.0.1", port=ftp.port,
-                    remote_dir="/trim", username_env="MOCK_FTP_USER",
-                    password_env="MOCK_FTP_PASSWORD", connect_timeout_s=3, io_timeout_s=10,
+                    remote_dir="/trim", username_env="ALIGNER_ROBOT_MOCK_FTP_USER",
+                    password_env="ALIGNER_ROBOT_MOCK_FTP_PASSWORD", connect_timeout_s=3,
+                    io_timeout_s=10,
                 ),
+                controllers.CredentialRules("ALIGNER_ROBOT_", tmp_path / "robot-credentials"),
             )  # fmt: skip
         engine.dispose()
         redis = PrivateRedis(tmp_path)
@@ -155,8 +157,8 @@ def live_service(
             ALIGNER_BROKER_URL=redis.url,
             ALIGNER_RUN_SWEEPER="false",
             ALIGNER_QUEUES="compute,upload",
-            MOCK_FTP_USER=FTP_USER,
-            MOCK_FTP_PASSWORD=FTP_PASSWORD,
+            ALIGNER_ROBOT_MOCK_FTP_USER=FTP_USER,
+            ALIGNER_ROBOT_MOCK_FTP_PASSWORD=FTP_PASSWORD,
         )
         port = free_port()
         log = (tmp_path / "api.log").open("wb")

@@ -45,8 +45,8 @@ def test_jobs_end_on_the_mocked_controllers_over_all_four_protocols(
     env = service_env(
         ALIGNER_DATABASE_URL=postgres_db, ALIGNER_BROKER_URL=redis_db,
         ALIGNER_DATA_DIR=str(data_dir), ALIGNER_QUEUES="compute",
-        ALIGNER_UPLOAD_BACKOFF_BASE_S="0.2", E2E_ROBOT_USER=USERNAME,
-        E2E_ROBOT_PASSWORD=PASSWORD,
+        ALIGNER_UPLOAD_BACKOFF_BASE_S="0.2", ALIGNER_ROBOT_E2E_USER=USERNAME,
+        ALIGNER_ROBOT_E2E_PASSWORD=PASSWORD,
     )  # fmt: skip
     settings = ApiSettings(
         database_url=postgres_db, broker_url=redis_db, data_dir=data_dir, run_sweeper=False
@@ -70,7 +70,8 @@ def test_jobs_end_on_the_mocked_controllers_over_all_four_protocols(
             record = {
                 "name": f"cell-{protocol}", "protocol": protocol, "host": rig.endpoint.host,
                 "port": rig.endpoint.port, "remote_dir": rig.remote_dir,
-                "username_env": "E2E_ROBOT_USER", "password_env": "E2E_ROBOT_PASSWORD",
+                "username_env": "ALIGNER_ROBOT_E2E_USER",
+                "password_env": "ALIGNER_ROBOT_E2E_PASSWORD",
                 "tls_fingerprint_sha256": rig.endpoint.tls.fingerprint_sha256,
             }  # fmt: skip
             response = client.post("/api/v1/controllers", json=record, headers=admin)

@@ -86,8 +86,8 @@ def test_api_two_workers_and_the_gateway_on_separate_hosts_share_only_db_broker_
             ALIGNER_JOB_LEASE_S="6",
             ALIGNER_SWEEP_INTERVAL_S="1",
             ALIGNER_UPLOAD_BACKOFF_BASE_S="0.2",
-            E2E_ROBOT_USER=USERNAME,
-            E2E_ROBOT_PASSWORD=PASSWORD,
+            ALIGNER_ROBOT_E2E_USER=USERNAME,
+            ALIGNER_ROBOT_E2E_PASSWORD=PASSWORD,
             **S3_TEST_ENV,
             **extra,
         )
@@ -141,7 +141,7 @@ def test_api_two_workers_and_the_gateway_on_separate_hosts_share_only_db_broker_
         record = {
             "name": "cell-1", "protocol": "ftp", "host": controller.endpoint.host,
             "port": controller.endpoint.port, "remote_dir": controller.remote_dir,
-            "username_env": "E2E_ROBOT_USER", "password_env": "E2E_ROBOT_PASSWORD",
+            "username_env": "ALIGNER_ROBOT_E2E_USER", "password_env": "ALIGNER_ROBOT_E2E_PASSWORD",
         }  # fmt: skip
         assert client.post("/api/v1/controllers", json=record, headers=admin).status_code == 201
 

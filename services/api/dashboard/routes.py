@@ -24,6 +24,7 @@ from fastapi.templating import Jinja2Templates
 from jinja2 import Environment, FileSystemLoader
 from sqlalchemy.orm import Session
 
+from services.api.auth import TEST_CONTROLLER
 from services.api.dashboard import queries
 from services.api.dashboard.highlight import highlight
 from services.api.dashboard.login_guard import key_id_of
@@ -627,6 +628,7 @@ def controllers_page(
     context = {
         "controllers": queries.controllers_overview(session),
         "notice": read_notice(request, notice),
+        "may_test": TEST_CONTROLLER.allows(user.principal),
     }
     return _render(request, "controllers.html", context, user=user)
 
@@ -643,6 +645,8 @@ def controller_test(
     """Ask the gateway to connect, list the remote directory and read the controller state;
     the page shows the result once the gateway has stored it."""
     check_csrf(request, user, csrf_token)
+    if not TEST_CONTROLLER.allows(user.principal):
+        raise HTTPException(403, TEST_CONTROLLER.refusal(user.principal))
     try:
         controllers.request_check(session, name, dispatch=ctx.dispatch)
     except controllers.ControllerError as exc:

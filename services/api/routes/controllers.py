@@ -16,7 +16,7 @@ from fastapi import APIRouter, Depends, Path, Query
 from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
-from services.api.auth import Principal, require_role
+from services.api.auth import TEST_CONTROLLER, Principal, require, require_role
 from services.api.deps import ApiContext, get_context, get_session
 from services.api.problems import ProblemError, problem_responses
 from services.api.routes.jobs import visible_job
@@ -129,9 +129,13 @@ def add_controller(
     body: controllers.ControllerSpec,
     _: Annotated[Principal, Depends(admin)],
     session: Annotated[Session, Depends(get_session)],
+    ctx: Annotated[ApiContext, Depends(get_context)],
 ) -> ControllerOut:
+    rules = controllers.CredentialRules.of(ctx.settings)
     try:
-        return ControllerOut.of(controllers.add_controller(session, body))
+        return ControllerOut.of(controllers.add_controller(session, body, rules))
+    except controllers.CredentialRuleError as exc:
+        raise ProblemError(422, "credential-source-refused", str(exc)) from exc
     except controllers.ControllerError as exc:
         raise ProblemError(409, "controller-exists", str(exc)) from exc
 
@@ -183,7 +187,7 @@ def controller_uploads(
 )
 def test_controller(
     name: ControllerName,
-    _: Annotated[Principal, Depends(admin)],
+    _: Annotated[Principal, Depends(require(TEST_CONTROLLER))],
     session: Annotated[Session, Depends(get_session)],
     ctx: Annotated[ApiContext, Depends(get_context)],
 ) -> ControllerOut:

@@ -150,7 +150,11 @@ def closed_port() -> int:
         return sock.getsockname()[1]
 
 
+# The default rules: credential variables named ALIGNER_ROBOT_*, no secrets files.
+RULES = controllers.CredentialRules("ALIGNER_ROBOT_", Path("/nonexistent/robot-credentials"))
+
+
 def add_gateway_controller(sessions: sessionmaker[Session], **fields: object) -> None:
     """A controller record as an admin registers it (validated like the API's)."""
     with sessions() as session:
-        controllers.add_controller(session, controllers.ControllerSpec(**fields))  # type: ignore[arg-type]
+        controllers.add_controller(session, controllers.ControllerSpec(**fields), RULES)  # type: ignore[arg-type]

@@ -21,8 +21,8 @@ from tests.support.fixtures import Sent
 
 @pytest.fixture
 def rws1(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Rig]:
-    monkeypatch.setenv("API_TEST_USER", USERNAME)
-    monkeypatch.setenv("API_TEST_PASSWORD", PASSWORD)
+    monkeypatch.setenv("ALIGNER_ROBOT_API_TEST_USER", USERNAME)
+    monkeypatch.setenv("ALIGNER_ROBOT_API_TEST_PASSWORD", PASSWORD)
     rig = start_rig("rws1", tmp_path / "controller")
     yield rig
     rig.server.stop()  # type: ignore[attr-defined]
@@ -32,7 +32,8 @@ def body(rig: Rig, **extra: object) -> dict[str, object]:
     return {
         "name": "cell-a", "protocol": rig.protocol, "host": rig.endpoint.host,
         "port": rig.endpoint.port, "remote_dir": rig.remote_dir,
-        "username_env": "API_TEST_USER", "password_env": "API_TEST_PASSWORD", **extra,
+        "username_env": "ALIGNER_ROBOT_API_TEST_USER",
+        "password_env": "ALIGNER_ROBOT_API_TEST_PASSWORD", **extra,
     }  # fmt: skip
 
 
@@ -40,7 +41,7 @@ def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> No
     created = api.client.post("/api/v1/controllers", json=body(rws1), headers=api.admin)
     assert created.status_code == 201, created.text
     assert created.json()["load_after_upload"] is True
-    assert created.json()["password_env"] == "API_TEST_PASSWORD"
+    assert created.json()["password_env"] == "ALIGNER_ROBOT_API_TEST_PASSWORD"
     again = api.client.post("/api/v1/controllers", json=body(rws1), headers=api.admin)
     assert again.status_code == 409
     one = api.client.get("/api/v1/controllers/cell-a", headers=api.operator)
@@ -60,6 +61,48 @@ def test_admin_registers_lists_and_tests_a_controller(api: Api, rws1: Rig) -> No
     assert missing.status_code == 404
     for response in (created, listed, tested):
         assert PASSWORD not in response.text
+
+
+@pytest.mark.parametrize(
+    ("fields", "rule"),
+    [
+        ({"password_env": "ALIGNER_WEBHOOK_SECRET"}, "password_env: 'ALIGNER_WEBHOOK_SECRET'"),
+        ({"username_env": "HOME"}, "username_env: 'HOME'"),
+        ({"secrets_file": "/root/.aws/credentials"}, "secrets_file: '/root/.aws/credentials'"),
+        ({"secrets_file": "../secrets/session"}, "secrets_file: '../secrets/session'"),
+    ],
+)
+def test_credentials_outside_the_rules_are_a_422_naming_the_rule(
+    api: Api, rws1: Rig, fields: dict[str, object], rule: str
+) -> None:
+    refused = api.client.post("/api/v1/controllers", json=body(rws1, **fields), headers=api.admin)
+    assert refused.status_code == 422, refused.text
+    assert refused.headers["content-type"] == "application/problem+json"
+    problem = refused.json()
+    assert problem["type"].endswith("/credential-source-refused")
+    assert rule in problem["detail"] and "is refused" in problem["detail"]
+    assert "ALIGNER_CREDENTIAL_" in problem["detail"]  # the setting that sets the rule
+    assert api.client.get("/api/v1/controllers", headers=api.admin).json() == []
+
+
+def test_a_secrets_file_in_the_credentials_directory_is_accepted(api: Api, rws1: Rig) -> None:
+    created = api.client.post(
+        "/api/v1/controllers",
+        json=body(rws1, username_env=None, password_env=None, secrets_file="cell-a.json"),
+        headers=api.admin,
+    )
+    assert created.status_code == 201, created.text
+
+
+def test_operators_cannot_ask_for_a_connection_test(api: Api, rws1: Rig) -> None:
+    assert (
+        api.client.post("/api/v1/controllers", json=body(rws1), headers=api.admin).status_code
+        == 201
+    )
+    refused = api.client.post("/api/v1/controllers/cell-a/test", headers=api.operator)
+    assert refused.status_code == 403
+    assert "may not ask for a controller connection test (needs admin)" in refused.json()["detail"]
+    assert api.client.get("/api/v1/controllers/cell-a", headers=api.admin).json()["check"] is None
 
 
 def shared_settings(api: Api) -> dict[str, object]:

@@ -20,6 +20,7 @@ from services.robot_gateway.settings import GatewaySettings
 from tests.services.robot_gateway.conftest import (
     BROKEN_MODULE,
     PASSWORD,
+    RULES,
     USERNAME,
     VALID_MODULE,
     Rig,
@@ -46,8 +47,8 @@ def gateway_settings(tmp_path: Path, db_url: str) -> GatewaySettings:
 
 @pytest.fixture
 def creds(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setenv("TEST_ROBOT_USER", USERNAME)
-    monkeypatch.setenv("TEST_ROBOT_PASSWORD", PASSWORD)
+    monkeypatch.setenv("ALIGNER_ROBOT_TEST_USER", USERNAME)
+    monkeypatch.setenv("ALIGNER_ROBOT_TEST_PASSWORD", PASSWORD)
 
 
 @pytest.fixture(params=["ftp", "ftps", "rws1"])
@@ -62,8 +63,8 @@ def register(sessions: sessionmaker[Session], rig: Rig, **extra: object) -> None
         extra.setdefault("tls_fingerprint_sha256", rig.endpoint.tls.fingerprint_sha256)
     add_gateway_controller(
         sessions, name="cell-a", protocol=rig.protocol, host=rig.endpoint.host,
-        port=rig.endpoint.port, remote_dir=rig.remote_dir, username_env="TEST_ROBOT_USER",
-        password_env="TEST_ROBOT_PASSWORD", **extra,
+        port=rig.endpoint.port, remote_dir=rig.remote_dir, username_env="ALIGNER_ROBOT_TEST_USER",
+        password_env="ALIGNER_ROBOT_TEST_PASSWORD", **extra,
     )  # fmt: skip
 
 
@@ -270,19 +271,19 @@ def test_missing_credentials_refuse_without_contacting(
     cell: Rig,
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setenv("TEST_ROBOT_USER", USERNAME)
-    monkeypatch.delenv("TEST_ROBOT_PASSWORD", raising=False)
+    monkeypatch.setenv("ALIGNER_ROBOT_TEST_USER", USERNAME)
+    monkeypatch.delenv("ALIGNER_ROBOT_TEST_PASSWORD", raising=False)
     register(sessions, cell)
     job = factory.built(sessions, store, controller="cell-a", modules=MODULES)
     assert send(sessions, store, gateway_settings, job.id) == ("refused", None)
     assert cell.controller.events == []
     check_session = sessions()
     try:
-        check = service.check_controller(check_session, "cell-a")
+        check = service.check_controller(check_session, "cell-a", RULES)
     finally:
         check_session.close()
     assert not check.ok and check.error_kind == "credentials"
-    assert "TEST_ROBOT_PASSWORD" in (check.error or "")
+    assert "ALIGNER_ROBOT_TEST_PASSWORD" in (check.error or "")
 
 
 def test_controller_check_lists_and_reports_state(
@@ -292,7 +293,7 @@ def test_controller_check_lists_and_reports_state(
 ) -> None:
     register(sessions, cell)
     with sessions() as session:
-        check = service.check_controller(session, "cell-a")
+        check = service.check_controller(session, "cell-a", RULES)
         assert check.ok, check.error
         if cell.protocol == "rws1":
             assert check.status is not None and check.status.execution_state == "stopped"

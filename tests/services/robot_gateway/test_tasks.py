@@ -34,8 +34,8 @@ def test_transient_failure_resends_the_task_later_with_the_job_priority(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     broker = redis_db
-    monkeypatch.setenv("TASK_ROBOT_USER", USERNAME)
-    monkeypatch.setenv("TASK_ROBOT_PASSWORD", PASSWORD)
+    monkeypatch.setenv("ALIGNER_ROBOT_TASK_USER", USERNAME)
+    monkeypatch.setenv("ALIGNER_ROBOT_TASK_PASSWORD", PASSWORD)
     settings = GatewaySettings(
         data_dir=tmp_path / "gw", database_url=postgres_db, broker_url=broker,
         upload_retry_attempts=1, requeue_countdown_s=45,
@@ -53,7 +53,7 @@ def test_transient_failure_resends_the_task_later_with_the_job_priority(
         add_gateway_controller(
             sessions, name="cell-a", protocol="rws1", host=rig.endpoint.host,
             port=rig.endpoint.port, remote_dir=rig.remote_dir,
-            username_env="TASK_ROBOT_USER", password_env="TASK_ROBOT_PASSWORD",
+            username_env="ALIGNER_ROBOT_TASK_USER", password_env="ALIGNER_ROBOT_TASK_PASSWORD",
         )  # fmt: skip
         job = factory.built(sessions, store, controller="cell-a", modules={"JOB42": VALID_MODULE})
 

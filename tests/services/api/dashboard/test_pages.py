@@ -419,20 +419,21 @@ def test_test_connection_against_the_mocked_ftp_controller(
     from services.robot_gateway.settings import GatewaySettings
     from services.robot_gateway.tasks import GatewayContext, run_check
 
-    csrf = dash.login()
+    csrf = dash.login(dash.key("admin", "root"))
     mock = MockController(tmp_path / "controller", username="robot", password="s3cret")
     (mock.home / "trim").mkdir()
     (mock.home / "trim" / "OLD.mod").write_text("MODULE OLD\nENDMODULE\n")
     server = MockFtpServer(mock)
     server.start()
-    monkeypatch.setenv("DASH_FTP_USER", "robot")
-    monkeypatch.setenv("DASH_FTP_PASS", "s3cret")
+    monkeypatch.setenv("ALIGNER_ROBOT_DASH_FTP_USER", "robot")
+    monkeypatch.setenv("ALIGNER_ROBOT_DASH_FTP_PASS", "s3cret")
     try:
         with dash.sessions() as s:
             for name, port in (("mock-ftp", server.port), ("dead-ftp", free_port())):
                 s.add(Controller(name=name, host="127.0.0.1", port=port, protocol="ftp",
-                                 remote_dir="/trim", username_env="DASH_FTP_USER",
-                                 password_env="DASH_FTP_PASS", connect_timeout_s=2.0))  # fmt: skip
+                                 remote_dir="/trim", username_env="ALIGNER_ROBOT_DASH_FTP_USER",
+                                 password_env="ALIGNER_ROBOT_DASH_FTP_PASS",
+                                 connect_timeout_s=2.0))  # fmt: skip
             s.commit()
         assert dash.client.post("/dashboard/controllers/mock-ftp/test").status_code == 403
         for name in ("mock-ftp", "dead-ftp"):
@@ -461,6 +462,24 @@ def test_test_connection_against_the_mocked_ftp_controller(
         assert missing.status_code == 404
     finally:
         server.stop()
+
+
+def test_operators_get_no_connection_test_the_api_forbids_them(dash: Dash) -> None:
+    from services.common.models import Controller
+
+    with dash.sessions() as s:
+        s.add(Controller(name="cell-9", host="127.0.0.1", port=21, protocol="ftp",
+                         remote_dir="/trim", username_env="ALIGNER_ROBOT_U"))  # fmt: skip
+        s.commit()
+    csrf = dash.login()  # an operator
+    page = dash.client.get("/dashboard/controllers").text
+    assert "cell-9" in page and 'id="test-cell-9"' not in page and "admin only" in page
+    refused = dash.client.post("/dashboard/controllers/cell-9/test", data={"csrf_token": csrf})
+    assert refused.status_code == 403
+    assert "may not ask for a controller connection test (needs admin)" in refused.text
+    assert dash.sent == []
+    with dash.sessions() as s:
+        assert s.scalars(select(Controller.check_state)).one() is None
 
 
 def test_counters_are_shared_for_their_ttl_but_rows_never_are(dash: Dash) -> None:
