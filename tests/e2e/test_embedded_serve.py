@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -66,7 +67,17 @@ def test_serve_embedded_from_post_to_the_module(dental_dir: Path, tmp_path: Path
             mod = next(a for a in final["artifacts"] if a["name"].endswith(".mod"))  # type: ignore[index]
             module = client.get(mod["url"])
             assert module.status_code == 200 and "ENDMODULE" in module.text
-        assert (data_dir / "aligner.db").exists() and (data_dir / "broker.db").exists()
+        # The state is the service user's only, whatever the caller's umask.
+        for path, mode in (
+            (data_dir, 0o700),
+            (data_dir / "aligner.db", 0o600),
+            (data_dir / "broker.db", 0o600),
+            (data_dir / "secrets" / "session", 0o600),
+            (data_dir / "artifacts", 0o700),
+        ):
+            assert stat.S_IMODE(path.stat().st_mode) == mode, path
+        stored = [p for p in (data_dir / "artifacts").rglob("*") if p.is_file()]
+        assert stored and all(stat.S_IMODE(p.stat().st_mode) & 0o077 == 0 for p in stored)
     finally:
         serve.send_signal(signal.SIGTERM)
         try:

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 
 import pytest
@@ -79,3 +81,38 @@ def test_an_unusable_artifact_store_url_is_refused_naming_the_variable(url: str)
         ValidationError, match=r"ALIGNER_ARTIFACT_STORE: .* is not s3://BUCKET|no query"
     ):
         BaseServiceSettings(artifact_store=url)
+
+
+def test_the_data_dir_and_its_sqlite_files_are_the_service_users_only(tmp_path: Path) -> None:
+    from sqlalchemy import text
+
+    from services.common.db import make_engine
+
+    data_dir = tmp_path / "data"
+    data_dir.mkdir(mode=0o755)
+    old_db = data_dir / "aligner.db"
+    old_db.touch(mode=0o644)  # made by an older version: world-readable
+    old_db.chmod(0o644)
+    previous = os.umask(0o022)
+    try:
+        settings = BaseServiceSettings(data_dir=data_dir)
+        settings.ensure_dirs()
+        engine = make_engine(settings.db_url)
+        with engine.begin() as conn:  # SQLite writes the file and its journal
+            conn.execute(text("CREATE TABLE t (x INTEGER)"))
+            conn.execute(text("INSERT INTO t VALUES (1)"))
+        engine.dispose()
+    finally:
+        os.umask(previous)
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in data_dir.iterdir() if p.is_file()}
+    assert modes == {"aligner.db": 0o600, "broker.db": 0o600}
+    assert stat.S_IMODE(data_dir.stat().st_mode) == 0o700
+    assert stat.S_IMODE((data_dir / "artifacts").stat().st_mode) == 0o700
+    assert stat.S_IMODE((data_dir / "secrets" / "webhook").stat().st_mode) == 0o600
+
+
+def test_a_credential_prefix_covering_the_services_own_settings_is_refused() -> None:
+    for prefix in ("ALIGNER_", "ALIGNER_W", "ALIGNER_SESSION", "A"):
+        with pytest.raises(ValidationError, match="ALIGNER_CREDENTIAL_ENV_PREFIX"):
+            BaseServiceSettings(credential_env_prefix=prefix)
+    assert BaseServiceSettings(credential_env_prefix="CELL_").credential_env_prefix == "CELL_"
