@@ -41,7 +41,8 @@ def test_add_list_test_a_pinned_rws2_controller(tmp_path: Path, rws2: Rig) -> No
     added = aligner(
         "controllers", "add", "cell-a", "--protocol", "rws2", "--host", rws2.endpoint.host,
         "--port", str(rws2.endpoint.port), "--remote-dir", "$home/trim", "--task", "T_ROB1",
-        "--load", "--username-env", "ALIGNER_ROBOT_CELL_USER", "--password-env", "ALIGNER_ROBOT_CELL_PASSWORD",
+        "--load", "--username-env", "ALIGNER_ROBOT_CELL_USER",
+        "--password-env", "ALIGNER_ROBOT_CELL_PASSWORD",
         "--tls-fingerprint", fingerprint, "--data-dir", data, env=env,
     )  # fmt: skip
     assert added.returncode == 0, added.stderr
@@ -70,7 +71,8 @@ def test_bad_flags_are_one_line_errors_and_nothing_is_added(tmp_path: Path) -> N
         ([*base, "--protocol", "rws2", "--port", "443", "--tls-fingerprint", "zz"], "64 hex"),
         ([*base, "--protocol", "rws1", "--port", "99999"], "port"),
         (
-            [*base, "--protocol", "rws1", "--port", "80", "--password-env", "ALIGNER_WEBHOOK_SECRET"],
+            [*base, "--protocol", "rws1", "--port", "80"]
+            + ["--password-env", "ALIGNER_WEBHOOK_SECRET"],
             "credential variables must start with 'ALIGNER_ROBOT_'",
         ),
     ]
