@@ -71,8 +71,7 @@ def test_bad_flags_are_one_line_errors_and_nothing_is_added(tmp_path: Path) -> N
         ([*base, "--protocol", "rws2", "--port", "443", "--tls-fingerprint", "zz"], "64 hex"),
         ([*base, "--protocol", "rws1", "--port", "99999"], "port"),
         (
-            [*base, "--protocol", "rws1", "--port", "80"]
-            + ["--password-env", "ALIGNER_WEBHOOK_SECRET"],
+            [*base, "--protocol", "rws1", "--port", "80", "--password-env", "HOME"],
             "credential variables must start with 'ALIGNER_ROBOT_'",
         ),
     ]
