@@ -168,7 +168,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    settings = ApiSettings(host=args.host, port=args.port)
+    from pydantic import ValidationError
+
+    try:
+        settings = ApiSettings(host=args.host, port=args.port)
+    except ValidationError as exc:
+        return _fail("; ".join(e["msg"].removeprefix("Value error, ") for e in exc.errors()))
     settings.ensure_dirs()
     migrate_to_head()
     ready_file = settings.data_dir / "compute-worker.ready"

@@ -15,10 +15,10 @@ from tests.support.processes import REPO_ROOT, service_env
 DEFAULT_CELL = REPO_ROOT / "examples" / "cells" / "default.toml"
 
 
-def aligner(*argv: str) -> subprocess.CompletedProcess[str]:
+def aligner(*argv: str, **env: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "aligner_cli", *argv],
-        cwd=REPO_ROOT, env=service_env(), capture_output=True, text=True, timeout=120,
+        cwd=REPO_ROOT, env=service_env(**env), capture_output=True, text=True, timeout=120,
     )  # fmt: skip
 
 
@@ -54,3 +54,22 @@ def test_bad_input_is_one_clear_line_and_exit_2(tmp_path: Path) -> None:
     invalid = aligner("cells", "add", "cell-b", str(broken), "--data-dir", data)
     assert invalid.returncode == 2 and invalid.stderr.startswith("aligner: error:")
     assert len(invalid.stderr.strip().splitlines()) == 1
+
+
+def test_serve_refuses_a_published_dev_secret_beyond_loopback(tmp_path: Path) -> None:
+    from services.api.settings import DEV_SESSION_SECRET
+    from services.common.settings import DEV_WEBHOOK_SECRET
+
+    data = str(tmp_path / "d")
+    for variable, published in (
+        ("ALIGNER_SESSION_SECRET", DEV_SESSION_SECRET),
+        ("ALIGNER_WEBHOOK_SECRET", DEV_WEBHOOK_SECRET),
+    ):
+        refused = aligner(
+            "serve", "--host", "0.0.0.0", "--port", "1", "--data-dir", data, **{variable: published}
+        )
+        assert refused.returncode == 2, refused.stderr
+        last = refused.stderr.strip().splitlines()[-1]
+        assert last.startswith(f"aligner: error: {variable} is the published")
+        assert "0.0.0.0" in refused.stderr and "Traceback" not in refused.stderr
+    assert not (tmp_path / "d" / "aligner.db").exists()  # refused before anything started
