@@ -126,9 +126,6 @@ def submit_job(
     if sub.controller is not None and not _controller_exists(session, sub.controller):
         raise UnknownReferenceError(f"unknown controller {sub.controller!r}")
 
-    # Durable before the job row commits, so a committed job never lacks its inputs.
-    model_blob = sub.model.blob.commit()
-    curve_blob = sub.curve.blob.commit()
     now = utcnow()
     job = Job(
         id=new_job_id(),
@@ -148,8 +145,8 @@ def submit_job(
         progress_pct=0.0,
         model_filename=sub.model.filename,
         curve_filename=sub.curve.filename,
-        model_sha256=model_blob.sha256,
-        curve_sha256=curve_blob.sha256,
+        model_sha256=sub.model.blob.sha256,
+        curve_sha256=sub.curve.blob.sha256,
         timings_s={},
         attempts=0,
         upload_attempts=0,
@@ -161,26 +158,12 @@ def submit_job(
         enqueued_at=now,
     )
     session.add(job)
-    for name, blob, media_type in (
-        (input_name("model", sub.model.filename), model_blob, sub.model.media_type),
-        (input_name("curve", sub.curve.filename), curve_blob, sub.curve.media_type),
-    ):
-        session.add(
-            Artifact(
-                job=job,
-                name=name,
-                kind="input",
-                media_type=media_type,
-                sha256=blob.sha256,
-                size=blob.size,
-                storage_key=blob.key,
-            )
-        )
     events_repo.add(session, job.id, None, "queued", "submitted", actor)
     try:
-        session.commit()
+        # The unique constraints are checked here, before an input is made durable: a
+        # submission that loses to a concurrent one stores nothing.
+        session.flush()
     except IntegrityError:
-        # A concurrent identical submission won the unique constraint: return its job.
         session.rollback()
         winner = None
         if idempotency_key is not None:
@@ -190,6 +173,21 @@ def submit_job(
         if winner is None:
             raise
         return _own(winner, sub, submitted_by), False
+    # Durable before the job row commits, so a committed job never lacks its inputs.
+    for role, received in (("model", sub.model), ("curve", sub.curve)):
+        blob = received.blob.commit()
+        session.add(
+            Artifact(
+                job=job,
+                name=input_name(role, received.filename),
+                kind="input",
+                media_type=received.media_type,
+                sha256=blob.sha256,
+                size=blob.size,
+                storage_key=blob.key,
+            )
+        )
+    session.commit()
     messages.send_register(dispatch, job)
     return job, True
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import json
 import time
 
@@ -11,7 +12,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from services.common.models import Controller, Job, JobEvent, Upload, WebhookDelivery
-from services.common.storage import LocalArtifactStore
+from services.common.storage import ArtifactNotFoundError, LocalArtifactStore
 from services.jobs import actions, messages, stages, states, submission, sweep, transfers
 from services.jobs import repository as jobs_repo
 from tests.support import jobs as factory
@@ -117,9 +118,12 @@ def test_an_order_of_another_submitter_is_refused_even_when_it_wins_the_race(
         return None if len(looks) == 1 else real_lookup(*args)  # type: ignore[arg-type]
 
     monkeypatch.setattr(submission.jobs_repo, "by_order_stage", blind_first_look)
+    own_model = b"ply the other submitter's model"
     with pytest.raises(submission.OrderClaimedError):
-        submit(sessions, store, sent, submitted_by="key-b")
+        submit(sessions, store, sent, submitted_by="key-b", model=("m.ply", own_model))
     assert len(looks) == 2  # the insert was tried and lost
+    with pytest.raises(ArtifactNotFoundError):  # nothing of the refused submission is kept
+        store.get(hashlib.sha256(own_model).hexdigest())
     monkeypatch.undo()
     assert submit(sessions, store, sent, submitted_by="key-a").id == first.id
     with sessions() as session:
