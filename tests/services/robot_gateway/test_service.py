@@ -286,6 +286,44 @@ def test_missing_credentials_refuse_without_contacting(
     assert "ALIGNER_ROBOT_TEST_PASSWORD" in (check.error or "")
 
 
+def test_a_record_naming_a_forbidden_secret_is_refused_at_use_without_contacting(
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
+    gateway_settings: GatewaySettings,
+    cell: Rig,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A record stored before the rules (or written past the API) still never connects."""
+    from services.common.models import Controller
+
+    monkeypatch.setenv("ALIGNER_WEBHOOK_SECRET", "the-server-secret")
+    outside = gateway_settings.data_dir / "outside.json"
+    outside.write_text('{"username": "u", "password": "the-file-secret"}')
+    outside.chmod(0o600)
+    records = ({"password_env": "ALIGNER_WEBHOOK_SECRET"}, {"secrets_file": str(outside)})
+    for n, fields in enumerate(records):
+        with sessions() as session:
+            session.query(Controller).delete()
+            session.add(Controller(name="cell-a", protocol=cell.protocol, host=cell.endpoint.host,
+                                   port=cell.endpoint.port, remote_dir=cell.remote_dir,
+                                   tls_fingerprint_sha256=cell.endpoint.tls.fingerprint_sha256,
+                                   tls_verify="pinned" if cell.endpoint.tls.fingerprint_sha256
+                                   else "verify", **fields))  # fmt: skip
+            session.commit()
+        job = factory.built(
+            sessions, store, controller="cell-a", modules=MODULES, order_id=f"ORD-{n}"
+        )
+        assert send(sessions, store, gateway_settings, job.id) == ("refused", None)
+        with sessions() as session:
+            check = service.check_controller(
+                session, "cell-a", controllers.CredentialRules.of(gateway_settings)
+            )
+        assert not check.ok and check.error_kind == "credentials"
+        assert "is refused" in (check.error or "")
+        assert "the-server-secret" not in str(check) and "the-file-secret" not in str(check)
+        assert cell.controller.events == []
+
+
 def test_controller_check_lists_and_reports_state(
     sessions: sessionmaker[Session],
     cell: Rig,
