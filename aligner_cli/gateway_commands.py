@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from aligner_cli.service_commands import apply_data_dir
+
 EXIT_OK, EXIT_BAD_INPUT, EXIT_FAILED = 0, 2, 4
 
 
@@ -21,29 +23,26 @@ def _add_data_dir(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _apply_data_dir(args: argparse.Namespace) -> None:
-    if getattr(args, "data_dir", None):
-        os.environ["ALIGNER_DATA_DIR"] = str(Path(args.data_dir).expanduser().resolve())
-
-
 def _error(message: str, code: int = EXIT_BAD_INPUT) -> int:
     print(f"aligner: error: {message}", file=sys.stderr)
     return code
 
 
 def _sessions():  # type: ignore[no-untyped-def]
+    """The gateway's database sessions and the rules of where credentials may come from."""
     from aligner_cli.service_commands import migrate_to_head
+    from services.common.controllers import CredentialRules
     from services.common.db import make_engine, make_session_factory
     from services.robot_gateway.settings import GatewaySettings
 
     settings = GatewaySettings()
     settings.ensure_dirs()
     migrate_to_head()
-    return make_session_factory(make_engine(settings.db_url))
+    return make_session_factory(make_engine(settings.db_url)), CredentialRules.of(settings)
 
 
 def cmd_gateway(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.robot_gateway.main import worker_argv
     from services.robot_gateway.settings import GatewaySettings
 
@@ -55,7 +54,7 @@ def cmd_gateway(args: argparse.Namespace) -> int:
 
 
 def cmd_controllers_add(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from pydantic import ValidationError
 
     from services.common import controllers
@@ -82,9 +81,10 @@ def cmd_controllers_add(args: argparse.Namespace) -> int:
             for e in exc.errors()
         )
         return _error(problems)
-    with _sessions()() as session:
+    sessions, rules = _sessions()
+    with sessions() as session:
         try:
-            row = controllers.add_controller(session, spec)
+            row = controllers.add_controller(session, spec, rules)
         except controllers.ControllerError as exc:
             return _error(str(exc))
         print(
@@ -96,10 +96,11 @@ def cmd_controllers_add(args: argparse.Namespace) -> int:
 
 
 def cmd_controllers_list(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common import controllers
 
-    with _sessions()() as session:
+    sessions, _ = _sessions()
+    with sessions() as session:
         rows = controllers.all_controllers(session)
         print(f"{'name':<20} {'protocol':<8} {'address':<28} {'remote dir':<20} task   load")
         for row in rows:
@@ -112,13 +113,14 @@ def cmd_controllers_list(args: argparse.Namespace) -> int:
 
 
 def cmd_controllers_test(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common.controllers import ControllerError
     from services.robot_gateway import service
 
-    with _sessions()() as session:
+    sessions, rules = _sessions()
+    with sessions() as session:
         try:
-            check = service.check_controller(session, args.name)
+            check = service.check_controller(session, args.name, rules)
         except ControllerError as exc:
             return _error(str(exc))
     if not check.ok:

@@ -33,7 +33,10 @@ def _add_data_dir(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _apply_data_dir(args: argparse.Namespace) -> None:
+def apply_data_dir(args: argparse.Namespace) -> None:
+    # What the service writes (database, broker, secrets, artifacts, the workers' files) is
+    # its user's only; the workers inherit the mask.
+    os.umask(0o077)
     # Through the environment so worker subprocesses share the same database and broker.
     if getattr(args, "data_dir", None):
         os.environ["ALIGNER_DATA_DIR"] = str(Path(args.data_dir).expanduser().resolve())
@@ -56,7 +59,7 @@ def migrate_to_head() -> None:
 
 
 def cmd_migrate(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common.settings import BaseServiceSettings
 
     settings = BaseServiceSettings()
@@ -124,7 +127,7 @@ def cmd_keys_rotate_webhook_secret(args: argparse.Namespace) -> int:
 
 def _with_keys_db(args: argparse.Namespace, action: Callable[[Any, Any], T]) -> T | int:
     """``action(session, settings)`` on the migrated database; a key error exits 2."""
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common import keys
     from services.common.db import make_engine, make_session_factory
     from services.common.settings import BaseServiceSettings
@@ -143,7 +146,7 @@ def _with_keys_db(args: argparse.Namespace, action: Callable[[Any, Any], T]) -> 
 
 
 def cmd_cells_add(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     from services.common import cells
     from services.common.db import make_engine, make_session_factory
     from services.common.settings import BaseServiceSettings
@@ -194,7 +197,7 @@ def worker_command(queues: str, concurrency: int, hostname: str = "compute@%h") 
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
-    _apply_data_dir(args)
+    apply_data_dir(args)
     os.environ["ALIGNER_QUEUES"] = args.queues
     cmd = worker_command(args.queues, args.concurrency)
     os.execv(cmd[0], cmd)
@@ -203,7 +206,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     """API + dashboard + a compute worker + a gateway worker, the workers supervised."""
-    _apply_data_dir(args)
+    apply_data_dir(args)
     import logging
 
     import uvicorn
@@ -217,7 +220,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    settings = ApiSettings(host=args.host, port=args.port)
+    from pydantic import ValidationError
+
+    try:
+        settings = ApiSettings(host=args.host, port=args.port)
+    except ValidationError as exc:
+        return _fail("; ".join(e["msg"].removeprefix("Value error, ") for e in exc.errors()))
     settings.ensure_dirs()
     migrate_to_head()
     ready_file = settings.data_dir / "compute-worker.ready"

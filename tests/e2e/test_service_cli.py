@@ -17,10 +17,10 @@ from tests.support.processes import REPO_ROOT, service_env
 DEFAULT_CELL = REPO_ROOT / "examples" / "cells" / "default.toml"
 
 
-def aligner(*argv: str) -> subprocess.CompletedProcess[str]:
+def aligner(*argv: str, **env: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "aligner_cli", *argv],
-        cwd=REPO_ROOT, env=service_env(), capture_output=True, text=True, timeout=120,
+        cwd=REPO_ROOT, env=service_env(**env), capture_output=True, text=True, timeout=120,
     )  # fmt: skip
 
 
@@ -83,3 +83,22 @@ def test_keys_get_a_webhook_secret_and_rotate_it_with_an_overlap(tmp_path: Path)
     unknown = aligner("keys", "rotate-webhook-secret", "nope", "--data-dir", data)
     assert unknown.returncode == 2 and "no key nope" in unknown.stderr
     engine.dispose()
+
+
+def test_serve_refuses_a_published_dev_secret_beyond_loopback(tmp_path: Path) -> None:
+    from services.api.settings import DEV_SESSION_SECRET
+    from services.common.settings import DEV_WEBHOOK_SECRET
+
+    data = str(tmp_path / "d")
+    for variable, published in (
+        ("ALIGNER_SESSION_SECRET", DEV_SESSION_SECRET),
+        ("ALIGNER_WEBHOOK_SECRET", DEV_WEBHOOK_SECRET),
+    ):
+        refused = aligner(
+            "serve", "--host", "0.0.0.0", "--port", "1", "--data-dir", data, **{variable: published}
+        )
+        assert refused.returncode == 2, refused.stderr
+        last = refused.stderr.strip().splitlines()[-1]
+        assert last.startswith(f"aligner: error: {variable} is the published")
+        assert "0.0.0.0" in refused.stderr and "Traceback" not in refused.stderr
+    assert not (tmp_path / "d" / "aligner.db").exists()  # refused before anything started

@@ -177,6 +177,8 @@ def _submit(
         raise ProblemError(422, "idempotency-key-reused", str(exc)) from exc
     except submission.UnknownReferenceError as exc:
         raise ProblemError(422, "unknown-reference", str(exc)) from exc
+    except submission.OrderClaimedError as exc:
+        raise ProblemError(409, "order-submitted-by-another-key", str(exc)) from exc
 
 
 def refuse_callback_url(url: str, settings: ApiSettings) -> None:

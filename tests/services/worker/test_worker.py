@@ -172,7 +172,6 @@ def test_restart_of_redis_with_jobs_queued_loses_nothing(stack: Stack) -> None:
 def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> None:
     from standardwebhooks import Webhook
 
-    from services.common.settings import DEV_WEBHOOK_SECRET
     from tests.support.receivers import Receiver
 
     receiver = Receiver(fail_first=1)  # the first POST fails: the sweep retries it
@@ -190,8 +189,10 @@ def test_the_end_of_a_job_is_posted_signed_to_its_callback_url(stack: Stack) -> 
         assert wait_end(stack, [job_id], timeout=120)[job_id]["state"] == "done"
         wait_for(lambda: len(receiver.received) >= 2, 30, "the webhook retry", step=0.2)
         headers, body = receiver.received[-1]
-        # The stack's key predates per-key secrets: signed with the global (dev) secret.
-        payload = Webhook(DEV_WEBHOOK_SECRET.encode()).verify(body, headers)
+        # The stack's key predates per-key secrets: signed with the global secret, the data
+        # directory's own (none was configured).
+        secret = stack.client.app.state.settings.webhook_secret.get_secret_value()  # type: ignore[attr-defined]
+        payload = Webhook(secret.encode()).verify(body, headers)
         assert payload["event"] == "job.done" and payload["job_id"] == job_id
     finally:
         receiver.close()
