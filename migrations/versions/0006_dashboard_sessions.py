@@ -15,7 +15,7 @@ from alembic import op
 import services.common.models
 
 revision: str = "0006_dashboard_sessions"
-down_revision: str | None = "0004_worker_heartbeats"
+down_revision: str | None = "0005_webhook_secrets"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
