@@ -28,6 +28,17 @@ class AlignerInputError(AlignerError):
         super().__init__(f"{source}: {problem}")
 
 
+class InputTooLargeError(AlignerInputError):
+    """An input holds more points than the limit (``count`` > ``limit``), e.g. a trim line
+    of a million points that would hold a worker for minutes."""
+
+    def __init__(self, source: str, kind: str, count: int, limit: int) -> None:
+        self.kind = kind
+        self.count = count
+        self.limit = limit
+        super().__init__(source, f"{count} {kind} points, over the limit of {limit}")
+
+
 class PathPlanningError(AlignerError):
     """A safe tool path cannot be planned (e.g. interference that no tilt within the cone clears).
 

@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from aligner_engine.errors import AlignerInputError
+from aligner_engine.errors import AlignerInputError, InputTooLargeError
 
 MODEL_EXTENSIONS = (".stl", ".ply", ".obj", ".pcd", ".xyz", ".3mf")
 CURVE_EXTENSIONS = (".csv", ".txt", ".xyz", ".pts", ".json", ".ply", ".obj")
@@ -38,6 +38,11 @@ class InputLimits:
     max_file_bytes : files above this size are refused before reading (200 MB: a 210k-point
         ASCII cloud is about 10 MB, a 1M-triangle binary STL 50 MB).
     min_curve_points / min_model_points : fewest points accepted.
+    max_curve_points / max_model_points : most points accepted (model: mesh vertices or cloud
+        points). Trim lines are 300-900 points (the case generator) and a CAD export at 0.05
+        mm spacing of a 120 mm arch about 5,000; full-resolution scans hold 100k-300k points
+        (the dental data's sources), dense clouds 150k-210k. The work grows with the points
+        (a million-point curve held a worker for minutes), so far larger inputs are refused.
     min_extent_mm / max_extent_mm : the largest bounding-box side must lie in this range; a dental
         arch is 50-90 mm, so values outside it mean the file is not in millimetres.
     min_axis_variance_ratio : a curve whose second principal variance is below this fraction
@@ -50,6 +55,8 @@ class InputLimits:
     max_file_bytes: int = 200 * 1024 * 1024
     min_curve_points: int = 20
     min_model_points: int = 1000
+    max_curve_points: int = 50_000
+    max_model_points: int = 2_000_000
     min_extent_mm: float = 10.0
     max_extent_mm: float = 300.0
     min_axis_variance_ratio: float = 1e-4
@@ -167,6 +174,7 @@ def _check_points(
     n = len(points)
     if n == 0:
         raise AlignerInputError(name, f"the file holds no {kind} points")
+    check_point_count(n, name, kind, limits)
     finite = np.isfinite(points).all(axis=1)
     if not finite.all():
         first = int(np.flatnonzero(~finite)[0])
@@ -187,6 +195,79 @@ def _check_points(
             f"units look wrong: extent {extent:.3g} mm; expected millimetres "
             f"(a dental {kind} spans {limits.min_extent_mm:g}-{limits.max_extent_mm:g} mm)",
         )
+
+
+def check_point_count(count: int, name: str, kind: str, limits: InputLimits) -> None:
+    """Raise InputTooLargeError when a ``kind`` ("model" or "curve") of ``count`` points is
+    over its limit."""
+    limit = limits.max_model_points if kind == "model" else limits.max_curve_points
+    if count > limit:
+        raise InputTooLargeError(name, kind, count, limit)
+
+
+_NUMBER_LINE = re.compile(rb"(?:\A|[\r\n])[ \t]*[-+]?(?:\d|\.\d)")
+_COUNTED_LINES = {
+    **dict.fromkeys((".csv", ".txt", ".xyz", ".pts"), _NUMBER_LINE),
+    ".obj": re.compile(rb"(?:\A|[\r\n])[ \t]*v[ \t]"),  # vertices, not vn/vt
+}
+
+
+class PointCounter:
+    """Counts the points of a model or curve file as its bytes arrive (any pieces), without
+    parsing a number, so an upload can be refused for its size before a worker reads it.
+
+    Text tables (.csv .txt .xyz .pts) count the lines that start with a number, OBJ files
+    their ``v`` lines, PLY and PCD files the count their header declares. ``count`` is None
+    for formats whose points a stream does not show (JSON, STL, 3MF) and for a header that
+    cannot be read: the readers check those (:func:`check_point_count`). A text table's
+    count may exceed its points by a count line (``.pts``), never fall short of them.
+    """
+
+    HEAD_BYTES = 64 * 1024
+    # A line's start is all a pattern looks at: that much of a line cut by a piece is kept.
+    _CARRY = 64
+
+    def __init__(self, filename: str) -> None:
+        self.name = filename
+        self.suffix = Path(filename).suffix.lower()
+        self._pattern = _COUNTED_LINES.get(self.suffix)
+        self._lines = 0
+        self._carry = b""
+        self._head = bytearray()
+
+    def feed(self, chunk: bytes | memoryview) -> None:
+        if self.suffix in (".ply", ".pcd"):
+            room = self.HEAD_BYTES - len(self._head)
+            if room > 0:
+                self._head += chunk[:room]
+            return
+        if self._pattern is None:
+            return
+        data = self._carry + bytes(chunk)
+        cut = max(data.rfind(b"\n"), data.rfind(b"\r"))
+        if cut < 0:  # one line so far: keep its start
+            self._carry = data[: self._CARRY]
+            return
+        self._lines += len(self._pattern.findall(data, 0, cut))
+        self._carry = data[cut : cut + self._CARRY]
+
+    @property
+    def count(self) -> int | None:
+        if self._pattern is not None:
+            return self._lines + len(self._pattern.findall(self._carry))
+        head = bytes(self._head)
+        if self.suffix == ".ply":
+            try:
+                _, elements, _ = _ply_header(head, self.name)
+            except AlignerInputError:
+                return None
+            return next((e.count for e in elements if e.name == "vertex"), None)
+        if self.suffix == ".pcd":
+            for line in head.splitlines():
+                fields = line.split()
+                if len(fields) == 2 and fields[0].upper() == b"POINTS" and fields[1].isdigit():
+                    return int(fields[1])
+        return None
 
 
 def _check_curve_shape(points: np.ndarray, name: str, limits: InputLimits) -> None:

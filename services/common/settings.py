@@ -16,6 +16,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from aligner_engine.io import InputLimits
+
 # Dev-only secret; production mode refuses to start with it (or with none).
 DEV_WEBHOOK_SECRET = "dev-webhook-secret-change-me"
 
@@ -66,6 +68,10 @@ class BaseServiceSettings(BaseSettings):
     task_hard_time_limit_s: int = Field(default=660, gt=0)
     job_max_attempts: int = Field(default=3, ge=1)  # deliveries of one stage before `failed`
     upload_max_attempts: int = Field(default=5, ge=1)
+    # Most points per input (the engine's defaults, far above real inputs): the API refuses a
+    # larger upload (422), a worker fails a job whose input it reads larger.
+    max_curve_points: int = Field(default=InputLimits.max_curve_points, gt=0)
+    max_model_points: int = Field(default=InputLimits.max_model_points, gt=0)
     # A running stage refreshes its lease every lease/3 s; a stage whose lease expired (its
     # worker died) may be taken over by a redelivered or re-enqueued task.
     job_lease_s: float = Field(default=60.0, gt=0)
@@ -123,6 +129,12 @@ class BaseServiceSettings(BaseSettings):
     def artifacts_path(self) -> Path:
         assert self.artifact_dir is not None
         return self.artifact_dir
+
+    @property
+    def input_limits(self) -> InputLimits:
+        return InputLimits(
+            max_curve_points=self.max_curve_points, max_model_points=self.max_model_points
+        )
 
     @property
     def is_embedded_broker(self) -> bool:

@@ -312,8 +312,8 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 queue_wait = _queue_wait_s(job)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
-            model = read_model(model_path)
-            curve = read_curve(curve_path)
+            model = read_model(model_path, ctx.settings.input_limits)
+            curve = read_curve(curve_path, ctx.settings.input_limits)
             _models.put(model_key, model)
             clock.lap("read")
             result = registration.register(
@@ -402,11 +402,11 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 else CellProfile()
             )
             if model is None:  # registered by another process: read it here
-                model = read_model(model_path)
+                model = read_model(model_path, ctx.settings.input_limits)
                 _models.put(model_key, model)
             # the design's tool directions (if the curve file has them), row for row with the
             # registered curve, turned into the model frame
-            sent = read_curve_directions(curve_path)
+            sent = read_curve_directions(curve_path, ctx.settings.input_limits)
             clock.lap("read")
             path = pipeline.plan_and_post(
                 model,

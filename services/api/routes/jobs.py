@@ -118,6 +118,8 @@ async def submit_job(
         ctx.store,
         file_fields={"model": _model_check, "curve": _curve_check},
         max_file_bytes=ctx.settings.max_upload_bytes,
+        point_kinds={"model": "model", "curve": "curve"},
+        limits=ctx.settings.input_limits,
     )
     try:
         fields = _validated(form)
