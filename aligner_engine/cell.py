@@ -205,6 +205,10 @@ def parse_cell_profile(text: str, source: str = "cell") -> CellProfile:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise AlignerInputError(source, f"not valid TOML ({exc})") from exc
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise AlignerInputError(
+            source, "not a cell profile: arrays or tables nested too deeply to read"
+        ) from None
     cell = _build(CellProfile, data, "cell")
     _check_cell(cell)
     return cell

@@ -21,6 +21,7 @@ from sqlalchemy.exc import OperationalError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import aligner_engine
+from services.api import access_log
 from services.api.dashboard import routes as dashboard_routes
 from services.api.deps import ApiContext
 from services.api.problems import install_problem_handlers, problem_openapi
@@ -64,6 +65,7 @@ def create_app(
     celery: Celery | None = None,
 ) -> FastAPI:
     settings.ensure_dirs()
+    access_log.install()
     engine = make_engine(settings.db_url, **_pool_options(settings))
     celery_app = celery or create_celery(settings)
     context = ApiContext(

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Literal
+import re
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 
 from services.common.models import (
     ApiKey,
@@ -25,6 +26,18 @@ API = "/api/v1"
 SAFE_ID = r"^[\w.\-/]+$"
 
 
+def _decimal_digits(value: Any) -> Any:
+    # int() of text takes "1_0" (10), " 10", "+10", "10.0" and other scripts' digits: a stage
+    # number that is not what the MES meant. Text must be the digits 0-9 and nothing else.
+    if isinstance(value, str) and not re.fullmatch(r"[0-9]{1,18}", value):
+        raise ValueError("must be a whole number written with the digits 0-9 only")
+    return value
+
+
+# An integer sent as text (form fields, query parameters): digits only.
+DecimalInt = Annotated[int, BeforeValidator(_decimal_digits)]
+
+
 class JobSubmission(BaseModel):
     """A job submission: the text fields and, in the same multipart body, the files model and
     curve."""
@@ -34,10 +47,10 @@ class JobSubmission(BaseModel):
     order_id: str = Field(min_length=1, max_length=64, pattern=SAFE_ID)
     case_id: str = Field(min_length=1, max_length=64, pattern=SAFE_ID)
     arch: Literal["upper", "lower"]
-    stage: int = Field(ge=0, le=999, description="aligner stage number")
+    stage: DecimalInt = Field(ge=0, le=999, description="aligner stage number")
     cell: str | None = Field(default=None, min_length=1, max_length=64)
     controller: str | None = Field(default=None, min_length=1, max_length=64)
-    priority: int = Field(
+    priority: DecimalInt = Field(
         default=5,
         ge=0,
         le=9,

@@ -190,7 +190,9 @@ class RegistrationRecord(Base):
     chosen_state: Mapped[dict[str, Any]] = mapped_column(default=dict)
     layers: Mapped[list[Any]] = mapped_column(default=list)
     timings_s: Mapped[dict[str, Any]] = mapped_column(default=dict)
-    result: Mapped[dict[str, Any]] = mapped_column(default=dict)  # RegistrationResult.to_dict()
+    # RegistrationResult.to_dict() less its per-point keys (those are in the job's artifact
+    # registration.json, see services.jobs.stages); deferred: a job's reader never needs it.
+    result: Mapped[dict[str, Any]] = mapped_column(default=dict, deferred=True)
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     job: Mapped[Job] = relationship(back_populates="registration")

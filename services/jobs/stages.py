@@ -2,6 +2,10 @@
 the engine's results (typed: :meth:`RegistrationOutcome.from_result`,
 :meth:`PathOutcome.from_result`; the engine's ``pipeline.Artifact`` is stored as is).
 
+Per-point data never goes into a row: the registration's whole result (with the registered
+curve, one entry per curve point) is the artifact ``registration.json``; its row holds the
+summary (scores, transform, layers), so reading a job costs the same whatever its inputs held.
+
 A stage is claimed by a conditional UPDATE (state + no live lease), so a redelivered or
 re-sent message is harmless; a job whose stage was delivered ``max_attempts`` times without
 finishing (its workers died on it) ends ``failed`` with that reason instead of looping.
@@ -27,7 +31,7 @@ from services.common.models import (
 )
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import events as events_repo
-from services.common.storage import ArtifactStore
+from services.common.storage import ArtifactNotFoundError, ArtifactStore
 from services.jobs import messages, transfers
 from services.jobs import repository as jobs_repo
 from services.jobs.states import STAGES, transition
@@ -172,6 +176,28 @@ def _store_artifacts(
         )
 
 
+# The registration's whole result (RegistrationResult.to_dict()); the keys that grow with the
+# curve stay out of its row.
+REGISTRATION_RESULT = "registration.json"
+PER_POINT_KEYS = ("registered_curve",)
+
+
+def registration_result(session: Session, store: ArtifactStore, job: Job) -> dict[str, Any]:
+    """The job's registration result as the engine made it (RegistrationResult.to_dict()):
+    read from its artifact; a job registered before the artifact existed keeps it in its row.
+    Raises LookupError when the job has no registration."""
+    if job.registration is None:
+        raise LookupError(f"job {job.id} has no registration")
+    row = artifacts_repo.get(session, job.id, REGISTRATION_RESULT)
+    if row is None:
+        return dict(job.registration.result)
+    try:
+        data: dict[str, Any] = json.loads(store.get(row.storage_key))
+    except ArtifactNotFoundError as exc:
+        raise LookupError(f"the bytes of {REGISTRATION_RESULT} are missing") from exc
+    return data
+
+
 @dataclass(frozen=True)
 class RegistrationOutcome:
     """The columns of a ``registration_results`` row."""
@@ -250,11 +276,19 @@ def record_registration(
     dispatch: messages.Dispatch,
     actor: str = "worker",
 ) -> Job | None:
-    """Write the registration (one row per job), its artifacts and the next state in one
-    transaction; then enqueue planning. None when this claim no longer owns the job."""
+    """Write the registration (one row per job: the summary), its artifacts (the whole
+    result among them) and the next state in one transaction; then enqueue planning. None
+    when this claim no longer owns the job."""
+    from aligner_engine.pipeline import Artifact as EngineArtifact
+
     job = _owned(session, claim)
     if job is None:
         return None
+    whole = EngineArtifact(
+        REGISTRATION_RESULT,
+        "application/json",
+        json.dumps(outcome.result, separators=(",", ":")).encode(),
+    )
     session.add(
         RegistrationRecord(
             job_id=job.id,
@@ -270,10 +304,10 @@ def record_registration(
             chosen_state=outcome.chosen_state,
             layers=outcome.layers,
             timings_s=outcome.timings_s,
-            result=outcome.result,
+            result={k: v for k, v in outcome.result.items() if k not in PER_POINT_KEYS},
         )
     )
-    _store_artifacts(session, store, job, "registration", artifacts)
+    _store_artifacts(session, store, job, "registration", [*artifacts, whole])
     job.registration_status = outcome.status
     job.timings_s = {**job.timings_s, "registration": round(elapsed_s, 3)}
     if outcome.status == "failed":

@@ -386,8 +386,9 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
                 model = _models.get(model_key)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
-                assert job.registration is not None, "planning without a registration"
-                registered = registration.RegistrationResult.from_dict(job.registration.result)
+                registered = registration.RegistrationResult.from_dict(
+                    stages.registration_result(session, ctx.store, job)
+                )
                 cell_row = cells_repo.get(session, job.cell) if job.cell else None
                 info = pipeline.ProgramInfo(
                     job_id=job.id,

@@ -44,12 +44,14 @@ from services.api.dashboard.session import (
     sign_notice,
 )
 from services.api.deps import ApiContext, get_context, get_session
+from services.api.routes.jobs import served_media_type
+from services.api.schemas import DecimalInt
 from services.common import controllers
 from services.common.models import Job
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import events as events_repo
 from services.common.storage import ArtifactNotFoundError
-from services.jobs import actions
+from services.jobs import actions, stages
 from services.jobs import repository as jobs_repo
 from services.jobs.repository import ERROR_KINDS, FilterError, JobFilter
 from services.jobs.states import (
@@ -282,7 +284,7 @@ def jobs_page(
     session: Db,
     ctx: Ctx,
     cursor: Annotated[str | None, Query(max_length=512)] = None,
-    limit: Annotated[int | None, Query(ge=1, le=500)] = None,
+    limit: Annotated[DecimalInt | None, Query(ge=1, le=500)] = None,
     notice: Annotated[str | None, Query(max_length=4000)] = None,
 ) -> Response:
     size = _page_size(limit, ctx)
@@ -353,7 +355,7 @@ def jobs_live(
         list[str], Query(alias="id", max_length=max(queries.PAGE_SIZES) + queries.NEW_ROWS_LIMIT)
     ] = [],  # noqa: B006
     since: Annotated[str | None, Query(max_length=512)] = None,
-    added: Annotated[int, Query(ge=0)] = 0,
+    added: Annotated[DecimalInt, Query(ge=0)] = 0,
 ) -> JSONResponse:
     """Fresh rows (rendered by the list's row template) and counters for the polling list.
     With `since` (the first page's newest position, and the page's filter in the query) also
@@ -542,8 +544,19 @@ def job_scene(request: Request, job_id: str, user: User, session: Db, ctx: Ctx) 
     job = _job_or_404(session, job_id)
     artifacts = artifacts_repo.for_job(session, job.id)
     reg = job.registration
-    curve = reg.result.get("registered_curve") if reg is not None else None
     reg_key = f"{reg.id}:{reg.created_at.isoformat()}" if reg is not None else ""
+
+    def curve() -> list[Any] | None:  # read only when the scene is not cached
+        if reg is None:
+            return None
+        try:
+            points: list[Any] = stages.registration_result(session, ctx.store, job)[
+                "registered_curve"
+            ]
+        except (LookupError, ValueError) as exc:
+            raise SceneError(f"the registration result cannot be read: {exc}") from exc
+        return points
+
     try:
         data = _scenes(request).get(ctx.store, job, artifacts, curve, reg_key)
     except SceneError as exc:
@@ -566,7 +579,7 @@ def job_artifact(
     disposition = "attachment" if download or row.media_type != "image/png" else "inline"
     return Response(
         data,
-        media_type=row.media_type,
+        media_type=served_media_type(row),
         headers={
             "Content-Disposition": f'{disposition}; filename="{job.id}_{name}"',
             "ETag": f'"{row.sha256}"',

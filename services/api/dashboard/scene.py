@@ -18,7 +18,7 @@ import json
 import tempfile
 import threading
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -213,10 +213,11 @@ class SceneCache:
         store: ArtifactStore,
         job: Job,
         artifacts: Sequence[Artifact],
-        registered_curve: list[Any] | None,
+        registered_curve: Callable[[], list[Any] | None],
         registration_key: str,
     ) -> bytes:
-        """The scene JSON (bytes). Raises SceneError."""
+        """The scene JSON (bytes); ``registered_curve`` reads the curve's points when the scene
+        is built. Raises SceneError."""
         model = next(
             (a for a in artifacts if a.kind == "input" and a.name.startswith("input_model")), None
         )
@@ -228,7 +229,7 @@ class SceneCache:
             if key in self._items:
                 self._items.move_to_end(key)
                 return self._items[key]
-        data = self._build(store, job, model, registered_curve, path)
+        data = self._build(store, job, model, registered_curve(), path)
         with self._lock:
             self._items[key] = data
             while len(self._items) > self.cfg.cache_entries:

@@ -20,6 +20,7 @@ from services.api.auth import Principal, require_role
 from services.api.deps import ApiContext, get_context, get_session
 from services.api.problems import ProblemError, problem_responses
 from services.api.routes.jobs import visible_job
+from services.api.schemas import DecimalInt
 from services.common import controllers
 from services.common.models import Controller, Upload
 from services.common.repositories import uploads as uploads_repo
@@ -168,7 +169,7 @@ def controller_uploads(
     name: ControllerName,
     _: Annotated[Principal, Depends(staff)],
     session: Annotated[Session, Depends(get_session)],
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    limit: Annotated[DecimalInt, Query(ge=1, le=1000)] = 100,
 ) -> list[UploadOut]:
     row = _require(session, name)
     return [UploadOut.of(u, row.name) for u in uploads_repo.for_controller(session, row.id, limit)]

@@ -20,7 +20,9 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", response_model=Health)
-def healthz() -> Health:
+async def healthz() -> Health:
+    # On the event loop, not in the thread pool: it answers while every thread serves slow
+    # requests (a sync route waits for a free thread).
     return Health(status="ok")
 
 

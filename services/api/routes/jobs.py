@@ -15,9 +15,9 @@ from aligner_engine.io import CURVE_EXTENSIONS, MODEL_EXTENSIONS
 from services.api.auth import Principal, require_role
 from services.api.deps import ApiContext, get_context, get_session
 from services.api.problems import ProblemError, problem_responses
-from services.api.schemas import EventOut, JobOut, JobPage, JobState, JobSubmission
+from services.api.schemas import DecimalInt, EventOut, JobOut, JobPage, JobState, JobSubmission
 from services.api.uploads import FileCheck, ReceivedForm, receive_form
-from services.common.models import Job
+from services.common.models import Artifact, Job
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import events as events_repo
 from services.common.storage import ArtifactNotFoundError
@@ -70,6 +70,13 @@ def _file_check(allowed: tuple[str, ...]) -> FileCheck:
 
 _model_check = _file_check(MODEL_EXTENSIONS)
 _curve_check = _file_check(CURVE_EXTENSIONS)
+
+
+def served_media_type(row: Artifact) -> str:
+    """What an artifact is served as: a submitted file as opaque bytes, whatever its name says.
+    Its content is the client's: a CSV whose cells start with = + - @ runs as formulas in the
+    spreadsheet a browser opens it with, markup in a "text" file renders."""
+    return "application/octet-stream" if row.kind == "input" else row.media_type
 
 
 def visible_job(session: Session, job_id: str, principal: Principal) -> Job:
@@ -189,7 +196,7 @@ def list_jobs(
     created_from: Annotated[str | None, DateTimeQuery] = None,
     created_to: Annotated[str | None, DateTimeQuery] = None,
     cursor: Annotated[str | None, Query(max_length=512)] = None,
-    limit: Annotated[int | None, Query(ge=1, le=500)] = None,
+    limit: Annotated[DecimalInt | None, Query(ge=1, le=500)] = None,
 ) -> JobPage:
     try:
         flt = jobs_repo.JobFilter.of(
@@ -269,8 +276,9 @@ def get_artifact(
         ) from exc
     headers["Content-Disposition"] = f'attachment; filename="{job.id}_{name}"'
     headers["Content-Length"] = str(row.size)
+    headers["X-Content-Type-Options"] = "nosniff"
     # Streamed from the store (local file or S3 object): a large model is never held whole.
-    return StreamingResponse(chunks, media_type=row.media_type, headers=headers)
+    return StreamingResponse(chunks, media_type=served_media_type(row), headers=headers)
 
 
 ACTION_RESPONSES = problem_responses(401, 403, 404, 409)
