@@ -112,6 +112,16 @@ def test_not_toml_and_missing_file(tmp_path: Path) -> None:
         load_cell_profile(tmp_path / "nope.toml")
 
 
+@pytest.mark.parametrize(
+    "nested",
+    ["a = " + "[" * 5000 + "]" * 5000, "a = " + "{b = " * 5000 + "1" + "}" * 5000],
+    ids=["arrays", "inline-tables"],
+)
+def test_toml_nested_too_deeply_is_an_input_error(nested: str) -> None:
+    with pytest.raises(AlignerInputError, match=r"^upload\.toml: .*nested too deeply"):
+        parse_cell_profile(nested, source="upload.toml")
+
+
 def test_tool_on_robot_profile_loads() -> None:
     cell = parse_cell_profile(replace_line(example_text(), "mounting", '"tool_on_robot"'))
     assert cell.mounting == "tool_on_robot"

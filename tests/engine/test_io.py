@@ -13,9 +13,10 @@ import open3d as o3d
 import pytest
 import trimesh
 
-from aligner_engine.errors import AlignerInputError
+from aligner_engine.errors import AlignerInputError, InputTooLargeError
 from aligner_engine.io import (
     InputLimits,
+    PointCounter,
     read_curve,
     read_labels,
     read_model,
@@ -484,6 +485,57 @@ def test_size_limit_is_checked_before_reading(tmp_path: Path) -> None:
         read_curve(tmp_path / "curve.csv", limits)
     assert "over the limit" in one_line_error(e, "curve.csv")
     assert len(read_curve(tmp_path / "curve.csv")) == 900
+
+
+def test_point_limits_name_the_count_and_the_limit(tmp_path: Path) -> None:
+    path = write_text(tmp_path / "curve.csv", csv_text(arch_curve(900)))
+    with pytest.raises(InputTooLargeError) as e:
+        read_curve(path, InputLimits(max_curve_points=899))
+    assert (e.value.kind, e.value.count, e.value.limit) == ("curve", 900, 899)
+    assert "900 curve points, over the limit of 899" in one_line_error(e, "curve.csv")
+    assert len(read_curve(path, InputLimits(max_curve_points=900))) == 900
+    scan = scan_paths()[0]
+    n = len(read_model(scan).points)
+    with pytest.raises(InputTooLargeError) as e:
+        read_model(scan, InputLimits(max_model_points=n - 1))
+    assert f"{n} model points, over the limit of {n - 1}" in one_line_error(e, scan.name)
+
+
+def test_the_default_limits_are_far_above_real_inputs() -> None:
+    limits = InputLimits()
+    largest_scan = max(len(read_model(p).points) for p in scan_paths())
+    assert limits.max_model_points >= 5 * 300_000 > 5 * largest_scan  # full-resolution scans
+    assert limits.max_curve_points >= 50 * 900  # the case generator's longest trim line
+
+
+def _pieces(data: bytes, size: int) -> list[bytes]:
+    return [data[i : i + size] for i in range(0, len(data), size)]
+
+
+@pytest.mark.parametrize("piece", [1, 7, 4096, 1 << 30])
+def test_the_streamed_count_is_the_readers_count(tmp_path: Path, piece: int) -> None:
+    """Real scans' points in each counted format, fed in pieces of any size: the counter finds
+    what the reader reads (the .pts count line counts once more)."""
+    scan = scan_paths()[1]
+    points = read_model(scan).points[:3000]
+    rows = [f"{x:.4f} {y:.4f} {z:.4f}" for x, y, z in points]
+    files = {
+        "scan.ply": (scan.read_bytes(), len(read_model(scan).points)),
+        "c.csv": (("x,y,z\r\n" + "\r\n".join(r.replace(" ", ",") for r in rows)).encode(), 3000),
+        "c.xyz": (("# exported\n" + "\n".join(rows) + "\n").encode(), 3000),
+        "c.pts": (("3000\n" + "\n".join(rows)).encode(), 3001),
+        "c.obj": (("# polyline\n" + "".join(f"v {r}\nvn 0 0 1\n" for r in rows)).encode(), 3000),
+        "c.pcd": (b"VERSION .7\nFIELDS x y z\nPOINTS 3000\nDATA ascii\n" + b"0 0 0\n", 3000),
+    }
+    for name, (data, expected) in files.items():
+        counter = PointCounter(name)
+        for chunk in _pieces(data, piece):
+            counter.feed(memoryview(chunk))
+        assert counter.count == expected, name
+    for name in ("c.json", "m.stl", "m.3mf", "broken.ply"):
+        counter = PointCounter(name)
+        counter.feed(b"not a header")
+        assert counter.count is None, name
 
 
 def test_thresholds_are_limits_fields(tmp_path: Path) -> None:
