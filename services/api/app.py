@@ -14,7 +14,9 @@ from typing import Any
 
 from celery import Celery
 from fastapi import FastAPI
+from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
+from fastapi.responses import HTMLResponse
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
@@ -34,6 +36,10 @@ from services.common.storage import open_store
 from services.jobs.sweep import Sweeper
 
 log = logging.getLogger(__name__)
+
+# Swagger UI from the service's own static files (scripts/vendor_static.sh): a shop-floor
+# network has no internet, and a page that loads its scripts from a CDN stays blank there.
+SWAGGER_UI = "/static/vendor/swagger-ui"
 
 
 def _pool_options(settings: ApiSettings) -> dict[str, int]:
@@ -100,6 +106,8 @@ def create_app(
             "Authenticate with `Authorization: Bearer <key>` or `X-API-Key: <key>`."
         ),
         lifespan=lifespan,
+        docs_url=None,  # served below from the vendored files
+        redoc_url=None,  # one contract page is enough; ReDoc would need a CDN or a second copy
     )
     app.state.context = context
     app.state.settings = settings
@@ -122,6 +130,19 @@ def create_app(
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=f"{app.title} - API",
+            swagger_js_url=f"{SWAGGER_UI}/swagger-ui-bundle.js",
+            swagger_css_url=f"{SWAGGER_UI}/swagger-ui.css",
+            swagger_favicon_url=f"{SWAGGER_UI}/favicon-32x32.png",
+            # No badge from the public validator service: nothing leaves the site.
+            swagger_ui_parameters={"validatorUrl": None},
+        )
+
     return app
 
 

@@ -1,5 +1,6 @@
 """The submission body streamed into the store: exact bytes however the body is split, and every
-malformed, oversize, unexpected or abandoned body refused with nothing left behind."""
+malformed, oversize, unexpected or abandoned body refused with nothing left behind: too many
+points, a field given twice, a charset other than UTF-8, a file name with control characters."""
 
 from __future__ import annotations
 
@@ -15,17 +16,23 @@ import pytest
 import uvicorn
 
 from services.api.app import create_app
+from tests.conftest import scan_paths
 from tests.services.api.test_jobs_api import FIELDS, assert_problem, job_count
-from tests.support.api import Api
+from tests.support.api import Api, make_api
 from tests.support.processes import free_port, wait_for
 
 BOUNDARY = "test-boundary-7f3a"
 CONTENT_TYPE = f"multipart/form-data; boundary={BOUNDARY}"
 
 
-def part(name: str, value: bytes, filename: str | None = None) -> bytes:
+def part(
+    name: str, value: bytes, filename: str | None = None, content_type: str | None = None
+) -> bytes:
     disposition = f'form-data; name="{name}"' + (f'; filename="{filename}"' if filename else "")
-    return f"--{BOUNDARY}\r\nContent-Disposition: {disposition}\r\n\r\n".encode() + value + b"\r\n"
+    head = f"--{BOUNDARY}\r\nContent-Disposition: {disposition}\r\n"
+    if content_type is not None:
+        head += f"Content-Type: {content_type}\r\n"
+    return (head + "\r\n").encode() + value + b"\r\n"
 
 
 def body(
@@ -33,11 +40,12 @@ def body(
     curve: bytes = b"0,0,0\n",
     *,
     model_name: str = "m.ply",
+    curve_name: str = "c.csv",
     extra: bytes = b"",
     **fields: str,
 ) -> bytes:
     text = b"".join(part(k, v.encode()) for k, v in {**FIELDS, **fields}.items())
-    files = part("model", model, model_name) + part("curve", curve, "c.csv")
+    files = part("model", model, model_name) + part("curve", curve, curve_name)
     return text + files + extra + f"--{BOUNDARY}--\r\n".encode()
 
 
@@ -147,3 +155,113 @@ def test_a_client_that_goes_away_mid_upload_leaves_nothing(api: Api) -> None:
     finally:
         server.should_exit = True
         thread.join(timeout=10)
+
+
+# --- point limits ------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def limited(postgres_db: str, redis_db: str, tmp_path: Path) -> Iterator[Api]:
+    """The API with point limits just below or at the test inputs' sizes."""
+    yield from make_api(
+        postgres_db, redis_db, tmp_path / "data", max_curve_points=100, max_model_points=8000
+    )
+
+
+def csv_curve(n: int, newline: str = "\n") -> bytes:
+    return ("x,y,z" + newline + "".join(f"{i}.5,{i % 7},1{newline}" for i in range(n))).encode()
+
+
+@pytest.mark.parametrize(("piece", "newline"), [(7, "\r\n"), (1 << 20, "\n")])
+def test_a_curve_over_the_point_limit_is_422_naming_its_count_and_the_limit(
+    limited: Api, piece: int, newline: str
+) -> None:
+    sent = body(curve=csv_curve(101, newline))
+    response = post(limited, (sent[i : i + piece] for i in range(0, len(sent), piece)))
+    assert_problem(response, 422, "curve file c.csv: 101 curve points, over the limit of 100")
+    assert response.json()["errors"] == [
+        {
+            "field": "curve",
+            "message": "c.csv: 101 curve points, over the limit of 100",
+            "type": "too_many_points",
+        }
+    ]
+    assert job_count(limited) == 0 and stored_files(limited) == []
+    assert post(limited, body(curve=csv_curve(100, newline))).status_code == 202
+
+
+def test_a_real_scan_over_the_model_point_limit_is_422(limited: Api) -> None:
+    scan = scan_paths()[0]  # 8186 vertices, declared in its binary PLY header
+    response = post(limited, body(model=scan.read_bytes(), model_name=scan.name))
+    assert_problem(
+        response, 422, f"model file {scan.name}: 8186 model points, over the limit of 8000"
+    )
+    assert job_count(limited) == 0 and stored_files(limited) == []
+
+
+# --- strict forms --------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("extra", "detail"),
+    [
+        (part("stage", b"3"), "stage given twice"),
+        (part("order_id", b""), "order_id given twice"),  # even an empty second value
+        (part("curve", b"1,2,3"), "curve must be sent as a file"),
+    ],
+)
+def test_a_text_field_given_twice_is_422_naming_it(api: Api, extra: bytes, detail: str) -> None:
+    assert_problem(post(api, body(extra=extra)), 422, detail)
+    assert job_count(api) == 0 and stored_files(api) == []
+
+
+@pytest.mark.parametrize("charset", ["utf-7", "UTF-16", "latin-1", "x-no-such-charset"])
+def test_a_charset_other_than_utf8_is_415_naming_it(api: Api, charset: str) -> None:
+    response = post(api, body(), **{"content-type": f"{CONTENT_TYPE}; charset={charset}"})
+    assert_problem(response, 415, f"the body: charset {charset!r} is not supported")
+    # The same on a text part ("+ADw-" is "<" in UTF-7).
+    utf7 = part("order_id", b"+ADw-ORD", content_type=f"text/plain; charset={charset}")
+    text = b"".join(part(k, v.encode()) for k, v in FIELDS.items() if k != "order_id")
+    sent = utf7 + text + part("model", b"ply\n", "m.ply") + part("curve", b"0,0,0\n", "c.csv")
+    response = post(api, sent + f"--{BOUNDARY}--\r\n".encode())
+    assert_problem(response, 415, f"field order_id: charset {charset!r} is not supported")
+    assert job_count(api) == 0 and stored_files(api) == []
+
+
+@pytest.mark.parametrize("charset", ["utf-8", "UTF8", "us-ascii"])
+def test_utf8_and_ascii_are_accepted(api: Api, charset: str) -> None:
+    response = post(
+        api,
+        body(order_id=f"ORD-{charset}"),
+        **{"content-type": f"{CONTENT_TYPE}; charset={charset}"},
+    )
+    assert response.status_code == 202, response.text
+
+
+@pytest.mark.parametrize(
+    ("filename", "detail"),
+    [
+        ("scan\x00.ply", "model file name holds the control character U+0000"),
+        ("scan\x1b[31m.ply", "model file name holds the control character U+001B"),
+        ("scan\u202eylp.ply", "model file name holds the control character U+202E"),
+        ("a" * 252 + ".ply", "model file name is longer than 255 characters"),
+        ("C:\\scans\\", "model file has no name"),
+    ],
+)
+def test_file_names_with_control_characters_are_422(api: Api, filename: str, detail: str) -> None:
+    assert_problem(post(api, body(model_name=filename)), 422, detail)
+    assert job_count(api) == 0 and stored_files(api) == []
+
+
+@pytest.mark.parametrize(
+    ("sent", "kept"),
+    [
+        ("C:\\scans\\upper.ply", "upper.ply"),  # a browser that sends the whole path
+        ("../../etc/upper.ply", "upper.ply"),
+        ("<img src=x onerror=alert(1)>.ply", "<img src=x onerror=alert(1)>.ply"),
+    ],
+)
+def test_a_file_name_keeps_its_last_component_as_sent(api: Api, sent: str, kept: str) -> None:
+    response = post(api, body(model_name=sent, order_id=f"ORD-{len(sent)}"))
+    assert response.status_code == 202, response.text
+    assert response.json()["model_filename"] == kept

@@ -151,13 +151,17 @@ def test_job_fields_are_escaped(dash: Dash) -> None:
     dash.login()
     evil = '<script>alert("x")</script>'
     job_id = seed.submit(
-        dash.sessions, dash.store, order_id="O<b>1", case_id='C"><img src=x onerror=alert(1)>'
-    )
+        dash.sessions, dash.store, order_id="O<b>1", case_id='C"><img src=x onerror=alert(1)>',
+        model=("<img src=x onerror=alert(2)>.ply", b"ply\n"),
+    )  # fmt: skip
     seed.fail(dash.sessions, job_id, f"bad model {evil}")
     for path in ("/dashboard/jobs", f"/dashboard/jobs/{job_id}", "/dashboard/jobs?q=%3Cscript"):
         page = dash.client.get(path).text
         assert "<script>alert" not in page and "<img src=x" not in page and "O<b>1" not in page
         assert "&lt;script&gt;alert(&#34;x&#34;)&lt;/script&gt;" in page
+    assert "<code>&lt;img src=x onerror=alert(2)&gt;.ply</code>" in dash.client.get(
+        f"/dashboard/jobs/{job_id}"
+    ).text
     # The RAPID module is shown highlighted, escaped too.
     other = seed.submit(dash.sessions, dash.store, order_id="O-2")
     seed.register(dash.sessions, dash.store, other, seed.outcome())
