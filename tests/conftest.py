@@ -7,7 +7,9 @@ elsewhere the tests that need them skip with a message saying what is missing.
 from __future__ import annotations
 
 import os
+import shutil
 import socket
+import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -44,6 +46,15 @@ def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
 def scan_paths() -> list[Path]:
     """The 8 real scans, sorted by name (empty when ../shared is not there)."""
     return sorted(DENTAL_DIR.glob("iosseg_*_*.ply"))
+
+
+@pytest.fixture(scope="session")
+def vendored_static() -> None:
+    """three.js and Swagger UI from the npm registry into services/api/static/vendor (no-op
+    when done)."""
+    if shutil.which("npm") is None and not (REPO_ROOT / "services/api/static/vendor").exists():
+        missing("npm is not installed (needed to vendor the browser libraries)")
+    subprocess.run([str(REPO_ROOT / "scripts" / "vendor_static.sh")], check=True)
 
 
 @pytest.fixture(scope="session")

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
-from sqlalchemy import func, select
+import numpy as np
+import pytest
+from sqlalchemy import func, select, text
 
 from services.common.celery_app import create_celery, queue_depths
 from services.common.db import make_engine, make_session_factory
 from services.common.models import Controller, Job
-from services.jobs import messages
+from services.common.storage import LocalArtifactStore
+from services.jobs import messages, stages
+from services.jobs import repository as jobs_repo
+from tests.support import jobs as seed
 from tests.support.api import Api
 
 FIELDS = {"order_id": "ORD-7", "case_id": "CASE-7", "arch": "lower", "stage": "2"}
@@ -261,3 +266,64 @@ def test_rest_reupload_of_a_done_job_queues_its_upload_with_the_job_priority(api
     events = api.client.get(f"/api/v1/jobs/{job.id}/events", headers=api.operator).json()
     assert events[-1]["reason"] == "re-upload requested"
     assert events[-1]["actor"] == "operator:op"
+
+
+@pytest.mark.parametrize("value", ["1_0", " 10", "10 ", "+10", "10.0", "1e1", "١٠", "0x0A"])
+def test_integers_are_written_with_the_digits_0_to_9_only(api: Api, value: str) -> None:
+    # Python's int() and pydantic's lax mode read most of these as 10: a stage number must be
+    # the one the MES wrote, and a page size too.
+    assert_problem(post(api, stage=value), 422, "stage: Value error, must be a whole number")
+    listed = api.client.get("/api/v1/jobs", params={"limit": value}, headers=api.mes)
+    assert_problem(listed, 422, "limit: Value error, must be a whole number")
+    assert job_count(api) == 0
+
+
+def test_strict_integers_still_read_plain_decimals(api: Api) -> None:
+    for value in ("0_1", " 1", "+1", "1.0", "١"):
+        assert_problem(post(api, priority=value), 422, "priority: Value error, must be a whole")
+    job = post(api, stage="010", priority="0").json()
+    assert (job["stage"], job["priority"]) == (10, 0)  # leading zeros are still decimal
+
+
+def test_a_submitted_curve_is_served_back_as_an_opaque_attachment(api: Api) -> None:
+    # A spreadsheet runs cells that start with = + - @ as formulas.
+    formula = b'=HYPERLINK("http://attacker.invalid/x","open"),+1,-2\n@SUM(A1:A9),2,3\n'
+    job = api.client.post(
+        "/api/v1/jobs", data=FIELDS, files=files(curve=formula), headers=api.mes
+    ).json()
+    got = api.client.get(f"/api/v1/jobs/{job['id']}/artifacts/input_curve.csv", headers=api.mes)
+    assert got.status_code == 200 and got.content == formula
+    assert got.headers["content-type"] == "application/octet-stream"
+    disposition = f'attachment; filename="{job["id"]}_input_curve.csv"'
+    assert got.headers["content-disposition"] == disposition
+    assert got.headers["x-content-type-options"] == "nosniff"
+
+
+def test_large_per_point_data_stays_out_of_the_job_rows(api: Api) -> None:
+    """A registration of a 100,000-point curve: its rows stay small (the per-point result is
+    an artifact) and reading the job reads only them."""
+    job_id = post(api).json()["id"]
+    engine = make_engine(api.settings.db_url)
+    sessions = make_session_factory(engine)
+    store = LocalArtifactStore(api.settings.artifacts_path)
+    curve = np.random.default_rng(3).normal(0.0, 20.0, (100_000, 3)).tolist()
+    seed.register(sessions, store, job_id, seed.outcome(curve=curve))
+    with engine.connect() as conn:
+        row_bytes = {
+            table: conn.scalar(
+                text(f"SELECT pg_column_size(t.*) FROM {table} t WHERE {column} = :id"),
+                {"id": job_id},
+            )
+            for table, column in (("jobs", "id"), ("registration_results", "job_id"))
+        }
+    assert row_bytes["jobs"] < 2_000 and row_bytes["registration_results"] < 4_000, row_bytes
+    got = api.client.get(f"/api/v1/jobs/{job_id}", headers=api.mes)
+    assert got.status_code == 200 and len(got.content) < 8_000
+    assert got.json()["registration"]["scores"]["mean_mm"] == 0.042
+    whole = next(a for a in got.json()["artifacts"] if a["name"] == "registration.json")
+    result = api.client.get(whole["url"], headers=api.mes).json()
+    assert result["registered_curve"] == curve  # every point, exactly
+    with sessions() as session:  # what the plan stage reads back
+        job = jobs_repo.require(session, job_id)
+        assert stages.registration_result(session, store, job)["registered_curve"] == curve
+    engine.dispose()

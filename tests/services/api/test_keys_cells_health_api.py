@@ -5,6 +5,11 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import anyio
+import anyio.to_thread
+import httpx
+import pytest
+
 from services.common import heartbeats
 from services.common.db import make_engine, make_session_factory
 from tests.services.api.test_jobs_api import assert_problem, post
@@ -68,6 +73,61 @@ def test_cells_are_validated_by_the_engine(api: Api) -> None:
     )
     assert_problem(api.client.get("/api/v1/cells/cell-2", headers=api.mes), 404, "no cell")
     assert post(api, cell="cell-1").status_code == 202
+
+
+@pytest.mark.parametrize(
+    ("content", "detail"),
+    [
+        ("a = " + "[" * 5000 + "]" * 5000, "cell.toml: not a cell profile: arrays or tables"),
+        ("a = " + "{b = " * 5000 + "1" + "}" * 5000, "nested too deeply"),
+        ("[robot\nname = 1", "cell.toml: not valid TOML"),
+        ('name = "\\x"', "cell.toml: not valid TOML"),
+    ],
+    ids=["nested-arrays", "nested-tables", "bad-header", "bad-escape"],
+)
+def test_malformed_cell_toml_is_422_naming_the_problem(api: Api, content: str, detail: str) -> None:
+    response = api.client.put("/api/v1/cells/deep", json={"content": content}, headers=api.admin)
+    assert_problem(response, 422, detail)
+    assert api.client.get("/api/v1/cells/deep", headers=api.admin).status_code == 404
+
+
+def test_a_json_body_nested_too_deeply_is_refused_not_a_500(api: Api) -> None:
+    deep = '{"content": ' + "[" * 100_000 + "]" * 100_000 + "}"
+    response = api.client.put(
+        "/api/v1/cells/deep",
+        content=deep,
+        headers={**api.admin, "content-type": "application/json"},
+    )
+    assert response.status_code in (400, 422), response.text
+    assert response.headers["content-type"] == "application/problem+json"
+
+
+def test_healthz_answers_while_every_worker_thread_is_busy(api: Api) -> None:
+    """Sync routes run in the thread pool; /healthz must not wait for a thread (slow requests
+    holding every thread once pushed it to 9 s)."""
+    app = api.client.app
+
+    async def probe() -> tuple[httpx.Response, bool]:
+        limiter = anyio.to_thread.current_default_thread_limiter()
+        holders = [object() for _ in range(int(limiter.total_tokens))]
+        for holder in holders:
+            await limiter.acquire_on_behalf_of(holder)
+        try:
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://api") as client:
+                with anyio.fail_after(20):
+                    health = await client.get("/healthz")
+                # The check can fail: a route that needs a thread does wait.
+                with anyio.move_on_after(0.5) as waited:
+                    await client.get("/api/v1/jobs", headers=api.mes)
+        finally:
+            for holder in holders:
+                limiter.release_on_behalf_of(holder)
+        return health, waited.cancelled_caught
+
+    health, jobs_waited = anyio.run(probe)
+    assert health.status_code == 200 and health.json() == {"status": "ok"}
+    assert jobs_waited
 
 
 def test_health_and_readiness_follow_the_workers_heartbeats(api: Api) -> None:

@@ -159,15 +159,27 @@ def test_job_fields_are_escaped(dash: Dash) -> None:
         page = dash.client.get(path).text
         assert "<script>alert" not in page and "<img src=x" not in page and "O<b>1" not in page
         assert "&lt;script&gt;alert(&#34;x&#34;)&lt;/script&gt;" in page
-    assert "<code>&lt;img src=x onerror=alert(2)&gt;.ply</code>" in dash.client.get(
-        f"/dashboard/jobs/{job_id}"
-    ).text
+    assert (
+        "<code>&lt;img src=x onerror=alert(2)&gt;.ply</code>"
+        in dash.client.get(f"/dashboard/jobs/{job_id}").text
+    )
     # The RAPID module is shown highlighted, escaped too.
     other = seed.submit(dash.sessions, dash.store, order_id="O-2")
     seed.register(dash.sessions, dash.store, other, seed.outcome())
     seed.plan(dash.sessions, dash.store, other, module_text=f"MODULE T1\n  ! {evil}\nENDMODULE\n")
     page = dash.client.get(f"/dashboard/jobs/{other}").text
     assert '<span class="r-cm">! &lt;script&gt;alert(&#34;x&#34;)&lt;/script&gt;</span>' in page
+
+
+def test_a_submitted_file_is_offered_as_an_opaque_download(dash: Dash) -> None:
+    dash.login()
+    formula = b'=HYPERLINK("http://attacker.invalid/x","open"),+1,-2\n'
+    job_id = seed.submit(dash.sessions, dash.store, curve=("curve.csv", formula))
+    got = dash.client.get(f"/dashboard/jobs/{job_id}/artifacts/input_curve.csv")
+    assert got.status_code == 200 and got.content == formula
+    assert got.headers["content-type"] == "application/octet-stream"
+    assert got.headers["content-disposition"].startswith("attachment;")
+    assert got.headers["x-content-type-options"] == "nosniff"
 
 
 def test_job_page_shows_review_reasons_timings_plot_module(dash: Dash) -> None:
