@@ -1,7 +1,8 @@
 """The dashboard in a real browser against the running service with real jobs: sign in, filter,
 open a job and see the 3D view render, approve a needs_review job and retry a failed one
 (state changes without reload), sign out; unauthenticated requests go to the login page; jobs
-submitted after the list loaded appear on it when they match its filter."""
+submitted after the list loaded appear on it when they match its filter; the API docs page
+renders with no other origin reachable (a shop-floor network has no internet)."""
 
 from __future__ import annotations
 
@@ -36,6 +37,28 @@ def sign_in(page: Any, live: LiveService, target: str = "/dashboard/jobs") -> No
     page.fill("#api_key", live.operator_key)
     page.click("#sign-in")
     page.wait_for_url(re.compile(re.escape(live.url + target)))
+
+
+def test_the_api_docs_render_with_no_other_origin_reachable(
+    browser_page: Any, live_service: LiveService
+) -> None:
+    page = browser_page
+    foreign: list[str] = []
+
+    def same_origin_only(route: Any) -> None:
+        if route.request.url.startswith(live_service.url + "/"):
+            route.continue_()
+        else:
+            foreign.append(route.request.url)
+            route.abort()
+
+    page.route("**/*", same_origin_only)
+    page.goto(live_service.url + "/docs")
+    page.wait_for_selector(".swagger-ui .info .title")
+    assert "Aligner CAM job service" in page.locator(".swagger-ui .info .title").inner_text()
+    page.wait_for_selector(".swagger-ui .opblock")
+    assert page.locator(".swagger-ui .opblock").count() > 10
+    assert foreign == []
 
 
 def test_unauthenticated_request_goes_to_login(

@@ -6,8 +6,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import numpy as np
 from sqlalchemy import func, select
 
+from aligner_engine.io import read_curve, write_curve_json
 from services.common.models import Artifact, JobEvent, RegistrationRecord, ToolpathRecord
 from tests.services.worker.conftest import Stack
 from tests.support.processes import wait_for
@@ -96,6 +98,21 @@ def test_a_model_the_engine_rejects_ends_failed_with_the_engine_message(
     assert final["state"] == "failed"
     assert final["error"]["kind"] == "input"
     assert "broken.ply" in final["error"]["message"]
+    assert count(stack, RegistrationRecord, job_id) == 0
+
+
+def test_a_curve_over_the_point_limit_ends_failed_naming_its_count_and_the_limit(
+    stack: Stack, tmp_path: Path
+) -> None:
+    # A JSON curve's points are not counted as the upload streams: the worker's reader
+    # refuses it, before any registration work.
+    points = read_curve(stack.case[1])
+    dense = np.repeat(points, -(-50_001 // len(points)), axis=0)[:50_001]
+    write_curve_json(tmp_path / "dense.json", dense)
+    job_id = submit(stack, "ORD-DENSE", curve=tmp_path / "dense.json")
+    final = wait_end(stack, [job_id], timeout=60)[job_id]
+    assert final["state"] == "failed" and final["error"]["kind"] == "input"
+    assert final["error"]["message"] == "dense.json: 50001 curve points, over the limit of 50000"
     assert count(stack, RegistrationRecord, job_id) == 0
 
 
