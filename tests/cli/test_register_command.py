@@ -156,6 +156,19 @@ def test_bad_config_files_exit_2_with_one_line(
     assert not out.exists()
 
 
+def test_a_curve_over_the_point_limit_exits_2_naming_count_and_limit(
+    files: dict[str, object], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    clean = files["clean"]
+    assert isinstance(clean, DentalCase)
+    dense = np.repeat(clean.curve, -(-50_001 // len(clean.curve)), axis=0)[:50_001]
+    write_curve_csv(tmp_path / "dense.csv", dense)
+    rc = main(["register", _p(files, "cloud.ply"), str(tmp_path / "dense.csv")])
+    assert rc == EXIT_BAD_INPUT
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["aligner: error: dense.csv: 50001 curve points, over the limit of 50000"]
+
+
 def test_missing_config_file(files: dict[str, object], capsys: pytest.CaptureFixture[str]) -> None:
     rc = _run(files, "cloud.ply", "curve.csv", "--config", "no.toml")
     assert rc == EXIT_BAD_INPUT
