@@ -42,6 +42,7 @@ MAX_FIELD_BYTES = 64 * 1024
 MAX_FIELDS = 64
 MAX_FILENAME_CHARS = 255  # the jobs table's column
 TEXT_CHARSETS = ("utf-8", "ascii")  # codecs' names of what a form's text may be sent in
+_PART_HEADERS = (b"content-disposition", b"content-type")  # the part headers read
 # Multipart overhead allowed on top of the files when checking Content-Length.
 MULTIPART_SLACK = 1024 * 1024
 
@@ -90,10 +91,11 @@ def display_filename(raw: str, field: str) -> str:
     name = raw.replace("\\", "/").rsplit("/", 1)[-1].strip()
     bad = next((ch for ch in name if unicodedata.category(ch) in ("Cc", "Cf")), None)
     if bad is not None:
+        what = "control" if unicodedata.category(bad) == "Cc" else "invisible formatting"
         raise ProblemError(
             422,
             "invalid-filename",
-            f"{field} file name holds the control character U+{ord(bad):04X}; rename the file",
+            f"{field} file name holds the {what} character U+{ord(bad):04X}; rename the file",
         )
     if not name:
         raise ProblemError(422, "invalid-filename", f"{field} file has no name")
@@ -142,7 +144,9 @@ class _Receiver:
         self.header_value += data[start:end]
 
     def on_header_end(self) -> None:
-        self.headers[bytes(self.header_name).lower()] = bytes(self.header_value)
+        name = bytes(self.header_name).lower()
+        if name in _PART_HEADERS:
+            self.headers[name] = bytes(self.header_value)
         self.header_name.clear()
         self.header_value.clear()
 

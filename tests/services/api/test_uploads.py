@@ -243,7 +243,7 @@ def test_utf8_and_ascii_are_accepted(api: Api, charset: str) -> None:
     [
         ("scan\x00.ply", "model file name holds the control character U+0000"),
         ("scan\x1b[31m.ply", "model file name holds the control character U+001B"),
-        ("scan\u202eylp.ply", "model file name holds the control character U+202E"),
+        ("scan\u202eylp.ply", "model file name holds the invisible formatting character U+202E"),
         ("a" * 252 + ".ply", "model file name is longer than 255 characters"),
         ("C:\\scans\\", "model file has no name"),
     ],
