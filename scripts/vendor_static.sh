@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Vendors the dashboard's browser libraries (pinned in package.json + package-lock.json) from the
-# npm registry into services/api/static/vendor/, with their licenses: the dashboard runs on a
-# shop-floor network with no internet, so nothing is loaded from a CDN.
+# Vendors the dashboard's browser libraries and the API docs page's Swagger UI (pinned in
+# package.json + package-lock.json) from the npm registry into services/api/static/vendor/, with
+# their licenses: the service runs on a shop-floor network with no internet, so nothing is loaded
+# from a CDN.
 #   scripts/vendor_static.sh          install when package-lock.json changed (else no-op, fast)
 #   scripts/vendor_static.sh --force  install again
 set -euo pipefail
@@ -10,7 +11,8 @@ dest="$root/services/api/static/vendor"
 stamp="$dest/.lock-sha256"
 want="$(sha256sum "$root/package-lock.json" | cut -d' ' -f1)"
 if [ "${1:-}" != "--force" ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] \
-  && [ -f "$dest/three/three.module.js" ] && [ -f "$dest/three/addons/controls/OrbitControls.js" ]; then
+  && [ -f "$dest/three/three.module.js" ] && [ -f "$dest/three/addons/controls/OrbitControls.js" ] \
+  && [ -f "$dest/swagger-ui/swagger-ui-bundle.js" ]; then
   exit 0
 fi
 command -v npm >/dev/null || { echo "vendor_static.sh: npm is required (apt-get install npm)" >&2; exit 2; }
@@ -25,8 +27,14 @@ mkdir -p "$staging/three/addons/controls"
 cp "$three/build/three.module.js" "$three/build/three.core.js" "$staging/three/"
 cp "$three/examples/jsm/controls/OrbitControls.js" "$staging/three/addons/controls/"
 cp "$three/LICENSE" "$staging/three/LICENSE"
-node -e 'const p=require(process.argv[1]);console.log(p.name+"@"+p.version+" "+p.license)' \
-  "$three/package.json" > "$staging/VERSIONS"
+swagger="$work/node_modules/swagger-ui-dist"
+mkdir -p "$staging/swagger-ui"
+cp "$swagger/swagger-ui-bundle.js" "$swagger/swagger-ui.css" "$swagger/favicon-32x32.png" \
+  "$swagger/LICENSE" "$staging/swagger-ui/"
+for package in "$three" "$swagger"; do
+  node -e 'const p=require(process.argv[1]);console.log(p.name+"@"+p.version+" "+p.license)' \
+    "$package/package.json"
+done > "$staging/VERSIONS"
 echo "$want" > "$staging/.lock-sha256"
 # Swap in the complete tree at once: a failed run leaves the previous vendor/ untouched.
 rm -rf "$dest.old"
