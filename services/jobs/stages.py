@@ -4,7 +4,8 @@ the engine's results (typed: :meth:`RegistrationOutcome.from_result`,
 
 Per-point data never goes into a row: the registration's whole result (with the registered
 curve, one entry per curve point) is the artifact ``registration.json``; its row holds the
-summary (scores, transform, layers), so reading a job costs the same whatever its inputs held.
+summary (scores, transform, layers); the path summary's per-point lists stay in ``path.json``.
+Reading a job costs the same whatever its inputs held.
 
 A stage is claimed by a conditional UPDATE (state + no live lease), so a redelivered or
 re-sent message is harmless; a job whose stage was delivered ``max_attempts`` times without
@@ -180,6 +181,9 @@ def _store_artifacts(
 # curve stay out of its row.
 REGISTRATION_RESULT = "registration.json"
 PER_POINT_KEYS = ("registered_curve",)
+# The path summary's lists that grow with the curve: the artifact path.json has the whole
+# summary, the row their counts.
+PER_POINT_PATH_KEYS = ("outlier_indices",)
 
 
 def registration_result(session: Session, store: ArtifactStore, job: Job) -> dict[str, Any]:
@@ -351,7 +355,7 @@ def record_toolpath(
             cycle_time_s=float(cycle) if isinstance(cycle, int | float) else None,
             n_points=int(n_points) if isinstance(n_points, int) else None,
             modules=list(path.modules),
-            summary=path.summary,
+            summary=_path_row_summary(path.summary),
         )
     )
     _store_artifacts(session, store, job, "toolpath", path.artifacts)
@@ -375,6 +379,14 @@ def record_toolpath(
     if after is not None:
         after(dispatch)
     return job
+
+
+def _path_row_summary(summary: dict[str, Any]) -> dict[str, Any]:
+    kept = {k: v for k, v in summary.items() if k not in PER_POINT_PATH_KEYS}
+    for key in PER_POINT_PATH_KEYS:
+        if isinstance(summary.get(key), list):
+            kept["n_" + key.removesuffix("_indices") + "s"] = len(summary[key])
+    return kept
 
 
 def fail_stage(

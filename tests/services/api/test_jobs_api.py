@@ -308,18 +308,25 @@ def test_large_per_point_data_stays_out_of_the_job_rows(api: Api) -> None:
     store = LocalArtifactStore(api.settings.artifacts_path)
     curve = np.random.default_rng(3).normal(0.0, 20.0, (100_000, 3)).tolist()
     seed.register(sessions, store, job_id, seed.outcome(curve=curve))
+    outliers = list(range(0, 100_000, 2))  # the planner's per-point list of dropped points
+    seed.plan(sessions, store, job_id, summary={"cycle_time_s": 41.5, "outlier_indices": outliers})
     with engine.connect() as conn:
         row_bytes = {
             table: conn.scalar(
                 text(f"SELECT pg_column_size(t.*) FROM {table} t WHERE {column} = :id"),
                 {"id": job_id},
             )
-            for table, column in (("jobs", "id"), ("registration_results", "job_id"))
+            for table, column in (
+                ("jobs", "id"),
+                ("registration_results", "job_id"),
+                ("toolpath_summaries", "job_id"),
+            )
         }
-    assert row_bytes["jobs"] < 2_000 and row_bytes["registration_results"] < 4_000, row_bytes
+    assert max(row_bytes.values()) < 2_000, row_bytes
     got = api.client.get(f"/api/v1/jobs/{job_id}", headers=api.mes)
     assert got.status_code == 200 and len(got.content) < 8_000
     assert got.json()["registration"]["scores"]["mean_mm"] == 0.042
+    assert got.json()["toolpath"]["summary"] == {"cycle_time_s": 41.5, "n_outliers": 50_000}
     whole = next(a for a in got.json()["artifacts"] if a["name"] == "registration.json")
     result = api.client.get(whole["url"], headers=api.mes).json()
     assert result["registered_curve"] == curve  # every point, exactly
