@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from aligner_engine.errors import AlignerInputError
+from aligner_engine.errors import AlignerInputError, InputTooLargeError
 
 MODEL_EXTENSIONS = (".stl", ".ply", ".obj", ".pcd", ".xyz", ".3mf")
 CURVE_EXTENSIONS = (".csv", ".txt", ".xyz", ".pts", ".json", ".ply", ".obj")
@@ -38,6 +38,11 @@ class InputLimits:
     max_file_bytes : files above this size are refused before reading (200 MB: a 210k-point
         ASCII cloud is about 10 MB, a 1M-triangle binary STL 50 MB).
     min_curve_points / min_model_points : fewest points accepted.
+    max_curve_points / max_model_points : most points accepted (model: mesh vertices or cloud
+        points). Trim lines are 300-900 points (the case generator) and a CAD export at 0.05
+        mm spacing of a 120 mm arch about 5,000; full-resolution scans hold 100k-300k points
+        (the dental data's sources), dense clouds 150k-210k. The work grows with the points
+        (a million-point curve held a worker for minutes), so far larger inputs are refused.
     min_extent_mm / max_extent_mm : the largest bounding-box side must lie in this range; a dental
         arch is 50-90 mm, so values outside it mean the file is not in millimetres.
     min_axis_variance_ratio : a curve whose second principal variance is below this fraction
@@ -50,6 +55,8 @@ class InputLimits:
     max_file_bytes: int = 200 * 1024 * 1024
     min_curve_points: int = 20
     min_model_points: int = 1000
+    max_curve_points: int = 50_000
+    max_model_points: int = 2_000_000
     min_extent_mm: float = 10.0
     max_extent_mm: float = 300.0
     min_axis_variance_ratio: float = 1e-4
@@ -167,6 +174,7 @@ def _check_points(
     n = len(points)
     if n == 0:
         raise AlignerInputError(name, f"the file holds no {kind} points")
+    check_point_count(n, name, kind, limits)
     finite = np.isfinite(points).all(axis=1)
     if not finite.all():
         first = int(np.flatnonzero(~finite)[0])
@@ -187,6 +195,94 @@ def _check_points(
             f"units look wrong: extent {extent:.3g} mm; expected millimetres "
             f"(a dental {kind} spans {limits.min_extent_mm:g}-{limits.max_extent_mm:g} mm)",
         )
+
+
+def check_point_count(count: int, name: str, kind: str, limits: InputLimits) -> None:
+    """Raise InputTooLargeError when a ``kind`` ("model" or "curve") of ``count`` points is
+    over its limit."""
+    limit = limits.max_model_points if kind == "model" else limits.max_curve_points
+    if count > limit:
+        raise InputTooLargeError(name, kind, count, limit)
+
+
+def _byte_table(chars: bytes) -> np.ndarray:
+    table = np.zeros(256, bool)
+    table[list(chars)] = True
+    return table
+
+
+# What a data line of a text table may start with (a number, or blanks before one).
+_NUMBER_START = _byte_table(b"0123456789+-. \t")
+_BLANK = _byte_table(b" \t")
+
+
+class PointCounter:
+    """Counts the points of a model or curve file as its bytes arrive (any pieces), without
+    parsing a number, so an upload can be refused for its size before a worker reads it.
+
+    Text tables (.csv .txt .xyz .pts) count the lines that start with a number, OBJ files
+    their ``v`` lines, PLY and PCD files the count their header declares. ``count`` is None
+    for formats whose points a stream does not show (JSON, STL, 3MF) and for a header that
+    cannot be read: the readers check those (:func:`check_point_count`). Lines end at LF (CR
+    LF too); a file of CR-only lines counts as one line and is left to the reader. A text
+    table's count may exceed its points by a ``.pts`` count line.
+
+    The work is numpy's over the bytes (about 2 ms per MB), so it runs as the body streams.
+    """
+
+    HEAD_BYTES = 64 * 1024
+
+    def __init__(self, filename: str) -> None:
+        self.name = filename
+        self.suffix = Path(filename).suffix.lower()
+        self._lines = 0
+        # Bytes from the first newline whose line's start has not arrived yet (the file's
+        # start is one: a newline before the first byte).
+        self._carry = b"\n"
+        self._head = bytearray()
+
+    @property
+    def _lines_counted(self) -> bool:
+        return self.suffix in (".csv", ".txt", ".xyz", ".pts", ".obj")
+
+    def feed(self, chunk: bytes | memoryview) -> None:
+        if self.suffix in (".ply", ".pcd"):
+            room = self.HEAD_BYTES - len(self._head)
+            if room > 0:
+                self._head += chunk[:room]
+            return
+        if not self._lines_counted:
+            return
+        data = np.frombuffer(self._carry + bytes(chunk), np.uint8)
+        need = 2 if self.suffix == ".obj" else 1  # bytes of a line's start that decide
+        newlines = np.flatnonzero(data == 10)
+        known = newlines + need < len(data)
+        starts = newlines[known] + 1
+        if self.suffix == ".obj":  # "v x y z": a vertex (not vn, vt)
+            hits = (data[starts] == ord("v")) & _BLANK[data[starts + 1]]
+        else:
+            hits = _NUMBER_START[data[starts]]
+        self._lines += int(np.count_nonzero(hits))
+        pending = newlines[~known]
+        self._carry = data[pending[0] :].tobytes() if len(pending) else b""
+
+    @property
+    def count(self) -> int | None:
+        if self._lines_counted:
+            return self._lines
+        head = bytes(self._head)
+        if self.suffix == ".ply":
+            try:
+                _, elements, _ = _ply_header(head, self.name)
+            except AlignerInputError:
+                return None
+            return next((e.count for e in elements if e.name == "vertex"), None)
+        if self.suffix == ".pcd":
+            for line in head.splitlines():
+                fields = line.split()
+                if len(fields) == 2 and fields[0].upper() == b"POINTS" and fields[1].isdigit():
+                    return int(fields[1])
+        return None
 
 
 def _check_curve_shape(points: np.ndarray, name: str, limits: InputLimits) -> None:
