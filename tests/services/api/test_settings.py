@@ -32,10 +32,9 @@ def test_dev_mode_keeps_a_random_secret_per_data_dir_across_restarts(tmp_path: P
     assert restarted.webhook_secret == first.webhook_secret
     other = ApiSettings(data_dir=tmp_path / "b")
     assert other.session_secret != first.session_secret
-    assert [p.name for p in secret_file.parent.iterdir()] in (
-        ["session", "webhook"],
-        ["webhook", "session"],
-    )  # nothing half-written left behind
+    assert restarted.webhook_secrets_key == first.webhook_secrets_key
+    names = sorted(p.name for p in secret_file.parent.iterdir())
+    assert names == ["session", "webhook", "webhook-secrets-key"]  # nothing half-written left
 
 
 def test_processes_starting_at_once_share_one_secret(tmp_path: Path) -> None:
