@@ -8,6 +8,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
+from services.api.dashboard.session import LOGIN_REFUSED
 from tests.browser.conftest import CONTROLLER, LiveService, save_screenshot
 
 # Pixels of the 3D canvas that differ from its clear colour (0x1d2330), pixels of the trim
@@ -48,7 +49,7 @@ def test_unauthenticated_request_goes_to_login(
     # A wrong key is refused on the page itself.
     page.fill("#api_key", "alk_000000000000_" + "x" * 43)
     page.click("#sign-in")
-    assert "that API key is not valid or was revoked" in page.locator(".error").inner_text()
+    assert LOGIN_REFUSED in page.locator(".error").inner_text()
 
 
 def test_operator_filters_opens_approves_retries_and_signs_out(
