@@ -3,6 +3,10 @@
 Each command group lives in its own module with a ``register(subparsers)`` function. Those
 modules import only the standard library at module level, so ``aligner --help`` and every
 command start fast; heavy imports happen inside the command that needs them.
+
+Results go to standard output, log lines to standard error: warnings and errors only unless
+``-v`` (INFO) or ``-vv`` (DEBUG); ``ALIGNER_LOG_FORMAT=json`` for JSON lines. The service
+commands (``serve``, ``worker``, ``gateway``) log as their services do (``ALIGNER_LOG_LEVEL``).
 """
 
 from __future__ import annotations
@@ -35,15 +39,30 @@ def build_parser() -> argparse.ArgumentParser:
         prog="aligner",
         description="CAM service for clear-aligner trimming.",
     )
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="log more to stderr: -v progress (INFO), -vv debugging (DEBUG)",
+    )
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMAND_MODULES:
         importlib.import_module(module_name).register(subparsers)
     return parser
 
 
+def configure_cli_logging(verbose: int) -> None:
+    from services.common.logs import configure_logging
+    from services.common.settings import LogSettings
+
+    configure_logging(LogSettings(), level=("WARNING", "INFO", "DEBUG")[min(verbose, 2)])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure_cli_logging(args.verbose)
     try:
         return int(args.handler(args))
     except KeyboardInterrupt:

@@ -152,21 +152,22 @@ def cmd_worker(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     """API + dashboard + a compute worker + a gateway worker, the workers supervised."""
     _apply_data_dir(args)
-    import logging
+    from services.api.settings import ApiSettings
+    from services.common.logs import configure_logging
 
+    settings = ApiSettings(host=args.host, port=args.port)
+    configure_logging(settings)
+    metrics_dir = _share_metrics(settings.data_dir)
     import uvicorn
 
     from aligner_cli.supervisor import Child, Supervisor
     from services.api.app import create_app
-    from services.api.settings import ApiSettings
+    from services.common.metrics import reset_multiprocess_dir
     from services.jobs.messages import COMPUTE_QUEUE, UPLOAD_QUEUE
     from services.robot_gateway.main import worker_argv
 
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
-    settings = ApiSettings(host=args.host, port=args.port)
     settings.ensure_dirs()
+    reset_multiprocess_dir(metrics_dir)
     migrate_to_head()
     ready_file = settings.data_dir / "compute-worker.ready"
     ready_file.unlink(missing_ok=True)
@@ -199,10 +200,22 @@ def cmd_serve(args: argparse.Namespace) -> int:
             f"(data in {settings.data_dir}); OpenAPI at /docs",
             file=sys.stderr,
         )
-        uvicorn.run(create_app(settings), host=settings.host, port=settings.port)
+        # log_config=None: uvicorn's lines go through this process's logging set-up.
+        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_config=None)
     finally:
         supervisor.stop()
     return 0
+
+
+def _share_metrics(data_dir: Path) -> Path:
+    """Every process of this service writes its metrics under one directory, so the API's
+    /metrics shows the workers' too: ``$PROMETHEUS_MULTIPROC_DIR`` if set, else
+    ``<data dir>/metrics``. Set before anything imports prometheus_client (it reads the
+    variable once); the workers inherit it."""
+    if "prometheus_client" in sys.modules:
+        raise RuntimeError("prometheus_client was imported before its directory was chosen")
+    path = os.environ.setdefault("PROMETHEUS_MULTIPROC_DIR", str(data_dir / "metrics"))
+    return Path(path)
 
 
 def _wait_for_worker(ready_file: Path, timeout_s: float = 60.0) -> None:

@@ -7,7 +7,9 @@ checks run by the gateway) and the dashboard.
 from __future__ import annotations
 
 import logging
+import re
 import time
+import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -15,7 +17,6 @@ from typing import Any
 from celery import Celery
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
-from prometheus_client import CollectorRegistry, Counter, Histogram
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -27,6 +28,7 @@ from services.api.problems import install_problem_handlers, problem_openapi
 from services.api.routes import cells, controllers, health, jobs, keys
 from services.api.routes import metrics as metrics_routes
 from services.api.settings import ApiSettings
+from services.common import logs, metrics
 from services.common.celery_app import create_celery, make_dispatch
 from services.common.db import make_engine, make_session_factory
 from services.common.storage import open_store
@@ -103,7 +105,8 @@ def create_app(
     app.state.settings = settings
     app.state.metrics = metrics_routes.build_registry(context)
     install_problem_handlers(app)
-    app.add_middleware(MetricsMiddleware, registry=app.state.metrics)
+    app.add_middleware(MetricsMiddleware)
+    app.add_middleware(RequestIdMiddleware)  # outermost: the request's every line has its id
     for module in (health, metrics_routes, jobs, keys, cells, controllers, dashboard_routes):
         app.include_router(module.router)
 
@@ -127,20 +130,8 @@ class MetricsMiddleware:
     """Counts and times every request by route template (pure ASGI: the request body streams
     through untouched)."""
 
-    def __init__(self, app: ASGIApp, registry: CollectorRegistry) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
-        self.requests = Counter(
-            "aligner_http_requests",
-            "HTTP requests served",
-            ["method", "route", "status"],
-            registry=registry,
-        )
-        self.latency = Histogram(
-            "aligner_http_request_duration_seconds",
-            "HTTP request latency",
-            ["method", "route"],
-            registry=registry,
-        )
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -160,5 +151,51 @@ class MetricsMiddleware:
         finally:
             # The router has put the matched route in the scope by now.
             path = getattr(scope.get("route"), "path", "unmatched")
-            self.requests.labels(scope["method"], path, str(status)).inc()
-            self.latency.labels(scope["method"], path).observe(time.perf_counter() - started)
+            metrics.HTTP_REQUESTS.labels(scope["method"], path, str(status)).inc()
+            metrics.HTTP_LATENCY.labels(scope["method"], path).observe(
+                time.perf_counter() - started
+            )
+
+
+REQUEST_ID_HEADER = b"x-request-id"
+# A caller's id is taken as is when it is short and plain (a proxy's or the MES's trace id);
+# anything else could forge log lines or fill them, so a new one is made instead.
+_SAFE_REQUEST_ID = re.compile(r"[A-Za-z0-9._:-]{1,128}")
+
+
+def request_id_of(headers: list[tuple[bytes, bytes]]) -> str:
+    """The caller's ``X-Request-ID`` when it is sane, else a new random one."""
+    for name, value in headers:
+        if name.lower() == REQUEST_ID_HEADER:
+            candidate = value.decode("latin-1")
+            if _SAFE_REQUEST_ID.fullmatch(candidate):
+                return candidate
+            break
+    return uuid.uuid4().hex
+
+
+class RequestIdMiddleware:
+    """Every log line of a request carries its ``request_id`` (the access line too), and the
+    response returns it in ``X-Request-ID``. Pure ASGI: each request runs in an asyncio task of
+    its own, so the id bound here stays with that request (threads of sync routes copy it)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        request_id = request_id_of(scope["headers"])
+        logs.bind(request_id=request_id)
+
+        async def send_with_id(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = [
+                    (k, v) for k, v in message.get("headers", []) if k.lower() != REQUEST_ID_HEADER
+                ]
+                headers.append((REQUEST_ID_HEADER, request_id.encode("latin-1")))
+                message = {**message, "headers": headers}
+            await send(message)
+
+        await self.app(scope, receive, send_with_id)

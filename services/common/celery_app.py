@@ -19,11 +19,12 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 
-from celery import Celery
+from celery import Celery, Task
+from celery.signals import task_postrun, task_prerun
 from kombu import Queue
 from kombu.transport import sqlalchemy as kombu_sqlalchemy
 
-from services.common import heartbeats
+from services.common import heartbeats, logs, metrics
 from services.common.settings import BaseServiceSettings
 from services.jobs.messages import COMPUTE_QUEUE, QUEUES, UPLOAD_QUEUE, Dispatch
 
@@ -78,6 +79,23 @@ def create_celery(settings: BaseServiceSettings) -> Celery:
     )
     heartbeats.install(app, settings)
     return app
+
+
+def _task_started(task: Task | None = None, **_: object) -> None:
+    logs.clear()  # nothing of the previous task on this thread's lines
+    if task is not None:
+        metrics.TASKS_RUNNING.labels(task.name).inc()
+
+
+def _task_ended(task: Task | None = None, **_: object) -> None:
+    # After Celery's own "succeeded"/"failed" line, so that one carries the job's fields too.
+    logs.clear()
+    if task is not None:
+        metrics.TASKS_RUNNING.labels(task.name).dec()
+
+
+task_prerun.connect(_task_started, weak=False, dispatch_uid="aligner.task_started")
+task_postrun.connect(_task_ended, weak=False, dispatch_uid="aligner.task_ended")
 
 
 def _transport_options(settings: BaseServiceSettings) -> dict[str, object]:

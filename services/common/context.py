@@ -6,11 +6,14 @@ from dataclasses import dataclass
 from functools import cached_property
 
 from sqlalchemy import Engine
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
+from services.common import logs
 from services.common.db import make_engine, make_session_factory
 from services.common.settings import BaseServiceSettings
 from services.common.storage import ArtifactStore, open_store
+from services.jobs import repository as jobs_repo
 
 
 @dataclass
@@ -30,3 +33,14 @@ class ServiceContext:
     @cached_property
     def store(self) -> ArtifactStore:
         return open_store(self.settings)
+
+    def bind_job(self, job_id: str) -> None:
+        """``job_id``, ``order_id`` and ``controller`` on every line this task logs (Celery's
+        task signals clear them when the task ends)."""
+        fields: dict[str, str | None] = {"job_id": job_id}
+        try:
+            with self.sessions() as session:
+                fields.update(jobs_repo.log_context(session, job_id))
+        except SQLAlchemyError:
+            pass  # the task's own first query meets the outage and handles it
+        logs.bind(**fields)

@@ -39,10 +39,27 @@ def secret_or_dev_default(
     return value
 
 
-class BaseServiceSettings(BaseSettings):
+LogFormat = Literal["json", "console"]
+
+
+class LogSettings(BaseSettings):
+    """How a process logs (services.common.logs): every service, and the CLI."""
+
     model_config = SettingsConfigDict(env_prefix="ALIGNER_", extra="ignore")
 
     mode: Literal["dev", "production"] = "dev"
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    # None: JSON lines in production mode (a log shipper reads them), human lines in dev.
+    log_format: LogFormat | None = None
+
+    @property
+    def log_renderer(self) -> LogFormat:
+        if self.log_format is not None:
+            return self.log_format
+        return "json" if self.mode == "production" else "console"
+
+
+class BaseServiceSettings(LogSettings):
     data_dir: Path = Path("./data")
     # None means "embedded default under data_dir"; filled in by the validator below.
     database_url: str | None = None
@@ -81,6 +98,11 @@ class BaseServiceSettings(BaseSettings):
     # idle queue. Each poll costs a consuming process about 2.5 ms of CPU (at 0.05 s: ~5 % of
     # a core while idle); each stage of a job waits half of it on average. kombu's default, 1 s.
     broker_poll_interval_s: float = Field(default=0.05, gt=0)
+    # The compute worker and the gateway have no API: with a port set, each one's main process
+    # serves its host's metrics at http://metrics_host:metrics_port/metrics (unauthenticated:
+    # keep it on the service network). The API serves /metrics itself.
+    metrics_host: str = "127.0.0.1"
+    metrics_port: int | None = Field(default=None, ge=1, le=65535)
 
     @model_validator(mode="after")
     def _fill_embedded_defaults(self) -> BaseServiceSettings:

@@ -34,6 +34,14 @@ def get(session: Session, job_id: str, *, for_update: bool = False) -> Job | Non
     return session.scalars(stmt).first()
 
 
+def log_context(session: Session, job_id: str) -> dict[str, str | None]:
+    """What every log line about the job carries besides its id."""
+    row = session.execute(select(Job.order_id, Job.controller).where(Job.id == job_id)).first()
+    if row is None:
+        return {}
+    return {"order_id": row.order_id, "controller": row.controller}
+
+
 def visible(session: Session, job_id: str, submitted_by: str | None) -> Job | None:
     """The job as a reader may see it: ``submitted_by`` set (an MES key) sees only the jobs it
     submitted; None sees every job."""

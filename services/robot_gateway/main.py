@@ -1,11 +1,17 @@
 """Entry point of the robot gateway worker: ``celery -A services.robot_gateway.main worker
--Q upload`` (``aligner gateway`` runs exactly that). Settings are built once here."""
+-Q upload`` (``aligner gateway`` runs exactly that). Settings are built once here; logging and
+the metrics port as for the compute worker (services.worker.main)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from celery import Celery
+from celery.signals import setup_logging, worker_init
 
 from services.common.celery_app import create_celery
+from services.common.logs import configure_logging
+from services.common.metrics import serve_metrics
 from services.robot_gateway.settings import GatewaySettings
 from services.robot_gateway.tasks import register_tasks
 
@@ -30,7 +36,15 @@ def worker_argv(concurrency: int) -> list[str]:
     ]  # fmt: skip
 
 
+_settings: GatewaySettings | None = None
 _app: Celery | None = None
+
+
+def _settings_once() -> GatewaySettings:
+    global _settings
+    if _settings is None:
+        _settings = GatewaySettings()
+    return _settings
 
 
 def __getattr__(name: str) -> object:
@@ -39,6 +53,19 @@ def __getattr__(name: str) -> object:
     global _app
     if name == "app":
         if _app is None:
-            _app = create_gateway_app(GatewaySettings())
+            _app = create_gateway_app(_settings_once())
         return _app
     raise AttributeError(name)
+
+
+# Only a worker process sends these (the CLI imports this module for worker_argv alone).
+@setup_logging.connect
+def _on_setup_logging(**_: Any) -> None:
+    configure_logging(_settings_once())
+
+
+@worker_init.connect
+def _on_worker_init(**_: Any) -> None:
+    settings = _settings_once()
+    if settings.metrics_port is not None:
+        serve_metrics(settings.metrics_host, settings.metrics_port)

@@ -17,9 +17,9 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from services.common import controllers, paths
+from services.common import controllers, metrics, paths
 from services.common.controllers import ControllerError, require_controller
-from services.common.models import Controller, Job, Upload
+from services.common.models import Controller, Job, Upload, utcnow
 from services.common.repositories import artifacts as artifacts_repo
 from services.common.repositories import uploads as uploads_repo
 from services.common.storage import ArtifactStore
@@ -241,6 +241,9 @@ def send_job(
 
     with sessions() as session:
         job = jobs_repo.require(session, job_id)
+        if job.enqueued_at is not None:
+            waited = (utcnow() - job.enqueued_at).total_seconds()
+            metrics.QUEUE_WAIT.labels(messages.UPLOAD_QUEUE).observe(max(waited, 0.0))
         try:
             check_eligible(job)
             controller = require_controller(session, job.controller or "")
@@ -259,6 +262,7 @@ def send_job(
             log.warning("job %s not sent: %s", job_id, exc)
             if job.state == "uploading":
                 transfers.mark_upload_finished(session, job_id, False, str(exc), final=True)
+            metrics.UPLOADS.labels(job.controller or "", "", "refused").inc()
             return "refused", None
         controller_id = controller.id
         cls = transport_class(controller.protocol)
@@ -266,7 +270,14 @@ def send_job(
             transfers.mark_upload_started(session, job_id, lease_s=settings.task_hard_time_limit_s)
         except InvalidTransitionError as exc:  # changed under us (cancelled, approved...)
             log.warning("job %s not sent: %s", job_id, exc)
+            metrics.UPLOADS.labels(target.controller, target.protocol, "refused").inc()
             return "refused", None
+    started = time.monotonic()
+
+    def ended(result: str) -> str:
+        metrics.STAGE_DURATION.labels("upload").observe(time.monotonic() - started)
+        metrics.UPLOADS.labels(target.controller, target.protocol, result).inc()
+        return result
 
     policy = RetryPolicy(
         max_attempts=settings.upload_retry_attempts,
@@ -276,6 +287,11 @@ def send_job(
     )
 
     def on_attempt(record: AttemptRecord) -> None:
+        metrics.UPLOAD_ATTEMPTS.labels(target.controller, record.protocol).inc()
+        if record.result != "ok":
+            metrics.UPLOAD_FAILURES.labels(
+                target.controller, record.protocol, record.error_kind or "unknown"
+            ).inc()
         with sessions() as session:
             record_attempt(session, job_id, controller_id, record)
 
@@ -292,7 +308,7 @@ def send_job(
     except paths.UnsafePathError as exc:
         with sessions() as session:
             transfers.mark_upload_finished(session, job_id, False, str(exc), final=True)
-        return "refused", None
+        return ended("refused"), None
     except Exception as exc:
         # A bug or an unmapped library error: never leave the job `uploading`. It goes back to
         # `ready` (or `failed` at the delivery cap) and the traceback is in the log.
@@ -303,14 +319,14 @@ def send_job(
                 max_attempts=settings.upload_max_attempts, dispatch=dispatch,
                 retry_in_s=settings.requeue_countdown_s,
             )  # fmt: skip
-        return ("retry" if job.state == "ready" else "failed"), None
+        return ended("retry" if job.state == "ready" else "failed"), None
     with sessions() as session:
         if outcome.ok:
             row = controllers.get_by_name(session, target.controller)
             if row is not None:
                 row.last_contact_at = dt.datetime.now(dt.UTC)
             transfers.mark_upload_finished(session, job_id, True, None)
-            return "done", outcome
+            return ended("done"), outcome
         last = outcome.attempts[-1] if outcome.attempts else None
         transient = (
             last is not None
@@ -328,4 +344,4 @@ def send_job(
             dispatch=dispatch,
             retry_in_s=settings.requeue_countdown_s,
         )
-        return ("retry" if job.state == "ready" else "failed"), outcome
+        return ended("retry" if job.state == "ready" else "failed"), outcome

@@ -71,6 +71,7 @@ def register_tasks(app: Celery, settings: BaseServiceSettings) -> None:
 
     @app.task(name=messages.UPLOAD_TASK, bind=True)
     def upload_job(self: Task, job_id: str) -> str:
+        ctx.bind_job(job_id)
         return run_upload(ctx, app, job_id)
 
     @app.task(name=messages.CHECK_CONTROLLER_TASK)

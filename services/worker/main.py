@@ -1,6 +1,9 @@
 """Entry point of the compute worker: ``celery -A services.worker.main worker -Q compute``.
 
-The settings are built once here (environment ``ALIGNER_*``) and passed down.
+The settings are built once here (environment ``ALIGNER_*``) and passed down. Logging is
+this service's (``services.common.logs``, through Celery's ``setup_logging`` signal, so Celery
+installs no handler of its own); with ``ALIGNER_METRICS_PORT`` the main process serves the
+host's metrics.
 """
 
 from __future__ import annotations
@@ -9,9 +12,11 @@ import os
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_process_init, worker_ready
+from celery.signals import setup_logging, worker_init, worker_process_init, worker_ready
 
 from services.common.celery_app import create_celery
+from services.common.logs import configure_logging
+from services.common.metrics import serve_metrics
 from services.jobs.messages import UPLOAD_QUEUE
 from services.worker.settings import WorkerSettings
 from services.worker.tasks import (
@@ -49,6 +54,17 @@ settings = WorkerSettings()
 app, context = create_worker_app(settings)
 # Before the pool forks: every task process starts with the engine imported.
 preload_engine()
+
+
+@setup_logging.connect
+def _on_setup_logging(**_: Any) -> None:
+    configure_logging(settings)
+
+
+@worker_init.connect
+def _on_worker_init(**_: Any) -> None:
+    if settings.metrics_port is not None:
+        serve_metrics(settings.metrics_host, settings.metrics_port)
 
 
 @worker_process_init.connect

@@ -29,6 +29,7 @@ from celery.exceptions import SoftTimeLimitExceeded
 from sqlalchemy.exc import OperationalError
 
 from aligner_engine.stopwatch import Stopwatch
+from services.common import metrics
 from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
 from services.common.models import Job, utcnow
@@ -274,18 +275,36 @@ def _claim(ctx: WorkerContext, task: Task, job_id: str, stage: str) -> stages.Cl
     return claim
 
 
-def _fail(ctx: WorkerContext, claim: stages.Claim, kind: str, message: str) -> None:
+def _fail(ctx: WorkerContext, claim: stages.Claim, stage: str, kind: str, message: str) -> None:
     with ctx.sessions() as session:
-        stages.fail_stage(session, claim, kind=kind, message=message)
+        failed = stages.fail_stage(session, claim, kind=kind, message=message)
+    if failed is not None:
+        metrics.STAGE_RESULTS.labels(stage, "failed", kind).inc()
 
 
-def _transient(ctx: WorkerContext, task: Task, claim: stages.Claim, exc: Exception) -> None:
+def _ended(stage: str, elapsed_s: float, result: str, timings_s: Mapping[str, float]) -> None:
+    """The metrics of a stage this worker recorded (``stage``: registration | planning)."""
+    metrics.STAGE_DURATION.labels(stage).observe(elapsed_s)
+    metrics.observe_steps(stage, timings_s, timings_s.keys())
+    error_kind = "registration" if result == "failed" else ""
+    metrics.STAGE_RESULTS.labels(stage, result, error_kind).inc()
+
+
+def _waited(queue_wait_s: float | None) -> None:
+    if queue_wait_s is not None:
+        metrics.QUEUE_WAIT.labels(messages.COMPUTE_QUEUE).observe(queue_wait_s)
+
+
+def _transient(
+    ctx: WorkerContext, task: Task, claim: stages.Claim, stage: str, exc: Exception
+) -> None:
     """Give the stage back and retry with backoff (database hiccup), then fail for good."""
     retries = task.request.retries or 0
     try:
         with ctx.sessions() as session:
             if retries >= TRANSIENT_RETRY_LIMIT:
-                stages.fail_stage(session, claim, kind="transient", message=f"gave up: {exc}")
+                if stages.fail_stage(session, claim, kind="transient", message=f"gave up: {exc}"):
+                    metrics.STAGE_RESULTS.labels(stage, "failed", "transient").inc()
                 return
             stages.release_claim(session, claim)
     except OperationalError:
@@ -310,6 +329,7 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
             with ctx.sessions() as session:
                 job = jobs_repo.require(session, job_id)
                 queue_wait = _queue_wait_s(job)
+                _waited(queue_wait)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
             model = read_model(model_path)
@@ -333,30 +353,28 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
             outcome, timings_s={**outcome.timings_s, **waited, **clock.timings}
         )
         store = _TimedStore(ctx.store)
+        elapsed = time.monotonic() - started
         with ctx.sessions() as session:
             recorded = stages.record_registration(
-                session,
-                store,
-                claim,
-                outcome,
-                artifacts,
-                elapsed_s=time.monotonic() - started,
-                dispatch=ctx.dispatch,
+                session, store, claim, outcome, artifacts, elapsed_s=elapsed, dispatch=ctx.dispatch
             )
         clock.lap("store_commit")
         _split_store(clock, store.seconds)
         _log_timings(job_id, "register", {"queue_wait": queue_wait, **clock.timings, **engine})
+        if recorded is not None:
+            _ended("registration", elapsed, outcome.status, clock.timings)
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
-        _fail(ctx, claim, "input" if isinstance(exc, AlignerInputError) else "engine", str(exc))
+        kind = "input" if isinstance(exc, AlignerInputError) else "engine"
+        _fail(ctx, claim, "registration", kind, str(exc))
         return "failed"
     except StageAbandonedError:
         return "abandoned"
     except SoftTimeLimitExceeded:
-        _fail(ctx, claim, "time_limit", "registration exceeded the task time limit")
+        _fail(ctx, claim, "registration", "time_limit", "registration exceeded the task time limit")
         return "failed"
     except OperationalError as exc:
-        _transient(ctx, task, claim, exc)
+        _transient(ctx, task, claim, "registration", exc)
         return "retrying"
 
 
@@ -383,6 +401,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
             with ctx.sessions() as session:
                 job = jobs_repo.require(session, job_id)
                 queue_wait = _queue_wait_s(job)
+                _waited(queue_wait)
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
                 model = _models.get(model_key)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
@@ -426,18 +445,16 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
             },
         )
         store = _TimedStore(ctx.store)
+        elapsed = time.monotonic() - started
         with ctx.sessions() as session:
             recorded = stages.record_toolpath(
-                session,
-                store,
-                claim,
-                outcome,
-                elapsed_s=time.monotonic() - started,
-                dispatch=ctx.dispatch,
+                session, store, claim, outcome, elapsed_s=elapsed, dispatch=ctx.dispatch
             )
         clock.lap("store_commit")
         _split_store(clock, store.seconds)
         _log_timings(job_id, "plan", {"queue_wait": queue_wait, **clock.timings})
+        if recorded is not None:
+            _ended("planning", elapsed, outcome.status, clock.timings)
         return "recorded" if recorded is not None else "abandoned"
     except AlignerError as exc:
         kind = (
@@ -449,23 +466,25 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
             if isinstance(exc, AlignerInputError)
             else "engine"
         )
-        _fail(ctx, claim, kind, str(exc))
+        _fail(ctx, claim, "planning", kind, str(exc))
         return "failed"
     except StageAbandonedError:
         return "abandoned"
     except SoftTimeLimitExceeded:
-        _fail(ctx, claim, "time_limit", "path planning exceeded the task time limit")
+        _fail(ctx, claim, "planning", "time_limit", "path planning exceeded the task time limit")
         return "failed"
     except OperationalError as exc:
-        _transient(ctx, task, claim, exc)
+        _transient(ctx, task, claim, "planning", exc)
         return "retrying"
 
 
 def register_tasks(app: Celery, ctx: WorkerContext) -> None:
     @app.task(name=messages.REGISTER_TASK, bind=True)
     def register_job(self: Task, job_id: str) -> str:
+        ctx.bind_job(job_id)
         return run_register(ctx, self, job_id)
 
     @app.task(name=messages.PLAN_TASK, bind=True)
     def plan_job(self: Task, job_id: str) -> str:
+        ctx.bind_job(job_id)
         return run_plan(ctx, self, job_id)
