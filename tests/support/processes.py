@@ -179,3 +179,64 @@ def write_case(scan: Path, out_dir: Path, seed: int = 7, **spec: float) -> tuple
     io.write_mesh_ply(model_path, case.mesh.points, case.mesh.triangles, case.mesh.normals)
     io.write_curve_csv(curve_path, case.curve)
     return model_path, curve_path
+
+
+class EmbeddedService:
+    """``aligner serve`` on a free port with a data dir of its own, in its own process group;
+    its output and its workers' (they inherit it) in ``log_path``."""
+
+    def __init__(self, data_dir: Path, env: dict[str, str], log_path: Path) -> None:
+        self.data_dir, self.env, self.log_path = data_dir, env, log_path
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def aligner(self, *argv: str) -> str:
+        """``aligner ARGV --data-dir DIR`` (e.g. ``keys create``): its standard output."""
+        done = subprocess.run(
+            [sys.executable, "-m", "aligner_cli", *argv, "--data-dir", str(self.data_dir)],
+            cwd=REPO_ROOT, env=self.env, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        with self.log_path.open("a") as log:
+            log.write(done.stderr)
+        return done.stdout
+
+    def start(self, timeout: float = 90) -> None:
+        import httpx
+
+        with self.log_path.open("ab") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "aligner_cli", "serve", "--port", str(self.port),
+                 "--data-dir", str(self.data_dir)],
+                cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )  # fmt: skip
+
+        def ready() -> bool:
+            try:
+                return httpx.get(f"{self.url}/readyz", timeout=5).status_code == 200
+            except httpx.HTTPError:
+                return False
+
+        wait_for(ready, timeout, "aligner serve to be ready", step=0.5)
+
+    def stop(self) -> list[int]:
+        """SIGTERM, SIGKILL after a minute; the processes left running (killed), if any."""
+        from tests.support.chaos import processes_using
+
+        if self.proc is not None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+        leftovers = processes_using(self.data_dir)
+        for pid in leftovers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        return leftovers
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
