@@ -16,23 +16,13 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-from prometheus_client.parser import text_string_to_metric_families
 
 from tests.conftest import scan_paths
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, start_rig
+from tests.support.api import metric
 from tests.support.processes import EmbeddedService, service_env, wait_for, write_case
 
 JOB_LOGGERS = ("services.worker", "services.robot_gateway", "celery.app.trace")
-
-
-def metric(text: str, name: str, **labels: str) -> float:
-    """The sum of the samples ``name`` whose labels include ``labels`` (0 when none)."""
-    total = 0.0
-    for family in text_string_to_metric_families(text):
-        for sample in family.samples:
-            if sample.name == name and labels.items() <= sample.labels.items():
-                total += sample.value
-    return total
 
 
 def test_a_run_logs_no_secret_names_its_jobs_and_counts_its_work(tmp_path: Path) -> None:

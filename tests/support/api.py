@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fastapi.testclient import TestClient
+from prometheus_client.parser import text_string_to_metric_families
 
 from services.api.app import create_app
 from services.api.settings import ApiSettings
@@ -43,3 +44,13 @@ def make_api(db_url: str, broker: str, data_dir: Path, **overrides: object) -> I
         yield Api(
             client, settings, headers["admin"], headers["op"], headers["mes"], headers["mes2"]
         )
+
+
+def metric(text: str, name: str, **labels: str) -> float:
+    """The sum of the samples ``name`` whose labels include ``labels`` (0 when none)."""
+    total = 0.0
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == name and labels.items() <= sample.labels.items():
+                total += sample.value
+    return total

@@ -1,4 +1,4 @@
-"""Keys and cells (admin), health checks, Prometheus metrics."""
+"""Keys and cells (admin), health checks."""
 
 from __future__ import annotations
 
@@ -98,14 +98,3 @@ def test_readiness_is_503_when_the_broker_is_unreachable(postgres_db: str, tmp_p
     dead_broker = "redis://127.0.0.1:1/0"
     for api in make_api(postgres_db, dead_broker, tmp_path):
         assert_problem(api.client.get("/readyz"), 503, "broker unreachable")
-
-
-def test_metrics_report_jobs_by_state_stage_durations_and_queue_depth(api: Api) -> None:
-    post(api)
-    assert_problem(api.client.get("/metrics"), 401, "API key")
-    text = api.client.get("/metrics", headers=api.operator).text
-    assert 'aligner_jobs{state="queued"} 1.0' in text
-    assert 'aligner_jobs{state="done"} 0.0' in text
-    assert 'aligner_queue_depth{queue="compute"} 1.0' in text
-    assert 'aligner_stage_duration_seconds_count{stage="registration"}' in text
-    assert "aligner_http_requests_total" in text
