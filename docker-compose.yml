@@ -4,7 +4,10 @@
 # share only PostgreSQL, Redis and the bucket), the robot gateway, and a mocked ABB controller
 # in the `dev` profile. Every setting is an ALIGNER_* variable of the settings classes
 # (services/common/settings.py and one subclass per service); the S3 credentials are the
-# standard AWS variables. docs/deployment.md: sizing and adding a host.
+# standard AWS variables. docs/deployment.md: sizing, adding a host, logs and metrics.
+# Logs: JSON lines on stderr (production mode). Metrics: each container's processes share
+# PROMETHEUS_MULTIPROC_DIR on a tmpfs (empty at every start); the API serves them at /metrics
+# (operator key), the worker and the gateway at :9100/metrics (ALIGNER_METRICS_PORT).
 #
 #   POSTGRES_PASSWORD=... S3_ACCESS_KEY=... S3_SECRET_KEY=... ALIGNER_WEBHOOK_SECRET=... \
 #     ALIGNER_SESSION_SECRET=... docker compose up -d
@@ -21,12 +24,17 @@ x-aligner-env: &aligner-env
   AWS_ACCESS_KEY_ID: ${S3_ACCESS_KEY:?set S3_ACCESS_KEY}
   AWS_SECRET_ACCESS_KEY: ${S3_SECRET_KEY:?set S3_SECRET_KEY}
   ALIGNER_WEBHOOK_SECRET: ${ALIGNER_WEBHOOK_SECRET:?set ALIGNER_WEBHOOK_SECRET}
+  PROMETHEUS_MULTIPROC_DIR: /run/aligner-metrics
 
 x-aligner-image: &aligner-image
   image: aligner-cam:latest
   build:
     context: .
     dockerfile: Dockerfile
+
+# Where a container's processes share their metrics: emptied by every (re)start.
+x-metrics-dir: &metrics-dir
+  - /run/aligner-metrics
 
 x-needs-store: &needs-store
   migrate:
@@ -122,6 +130,7 @@ services:
       ALIGNER_SESSION_SECRET: ${ALIGNER_SESSION_SECRET:?set ALIGNER_SESSION_SECRET}
     ports:
       - "8000:8000"
+    tmpfs: *metrics-dir
     depends_on: *needs-store
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
@@ -142,6 +151,9 @@ services:
       ALIGNER_CPU_NICE: "10"   # registrations yield the CPU to the API and the uploads
       ALIGNER_TASK_SOFT_TIME_LIMIT_S: "600"
       ALIGNER_TASK_HARD_TIME_LIMIT_S: "660"
+      ALIGNER_METRICS_HOST: 0.0.0.0
+      ALIGNER_METRICS_PORT: "9100"   # per container, on the compose network only
+    tmpfs: *metrics-dir
     depends_on: *needs-store
     healthcheck:
       test: ["CMD-SHELL", "celery -A services.worker.main inspect ping -d celery@$$HOSTNAME --timeout 5 || exit 1"]
@@ -157,6 +169,9 @@ services:
     environment:
       <<: *aligner-env
       ALIGNER_CONCURRENCY: "4"
+      ALIGNER_METRICS_HOST: 0.0.0.0
+      ALIGNER_METRICS_PORT: "9100"
+    tmpfs: *metrics-dir
     depends_on: *needs-store
     healthcheck:
       test: ["CMD-SHELL", "celery -A services.robot_gateway.main inspect ping --timeout 5 || exit 1"]

@@ -79,7 +79,7 @@ UPLOADS = Counter(
 )
 TASKS_RUNNING = Gauge(
     "aligner_tasks_running",
-    "Tasks running now, per task (aligner.register, aligner.plan, robot_gateway.upload ...)",
+    "Tasks running now, per task (aligner.register_job, robot_gateway.upload_job ...)",
     ["task"],
     multiprocess_mode="livesum",
     registry=PROCESS_REGISTRY,

@@ -100,3 +100,21 @@ def test_every_host_shares_the_s3_store_and_nothing_else() -> None:
     for name in ("minio", "create_bucket"):
         assert ":RELEASE." in SERVICES[name]["image"], f"{name}: pin the image"
     assert (REPO_ROOT / "Dockerfile").exists()
+
+
+def test_each_container_shares_its_metrics_on_a_fresh_tmpfs_and_serves_them() -> None:
+    """The processes of a container (two uvicorn workers, a Celery pool) add up their metrics
+    in PROMETHEUS_MULTIPROC_DIR; a tmpfs there is empty at every start, as the directory must
+    be. The worker and the gateway have no API: their main process serves /metrics."""
+    for name in ("api", "worker", "robot_gateway"):
+        service = SERVICES[name]
+        directory = service["environment"]["PROMETHEUS_MULTIPROC_DIR"]
+        assert directory in service["tmpfs"], name
+    for name in ("worker", "robot_gateway"):
+        env = SERVICES[name]["environment"]
+        settings = SETTINGS[name](
+            metrics_host=env["ALIGNER_METRICS_HOST"], metrics_port=env["ALIGNER_METRICS_PORT"],
+            webhook_secret="x",
+        )  # fmt: skip
+        assert settings.metrics_port == 9100 and settings.metrics_host == "0.0.0.0"
+    assert "ALIGNER_METRICS_PORT" not in SERVICES["api"]["environment"]  # it has /metrics

@@ -22,7 +22,7 @@ from services.common import metrics
 metrics.STAGE_DURATION.labels("registration").observe(float(sys.argv[1]))
 metrics.UPLOAD_ATTEMPTS.labels("cell-1", "ftp").inc()
 metrics.UPLOAD_FAILURES.labels("cell-1", "ftp", "auth").inc()
-metrics.TASKS_RUNNING.labels("aligner.register").inc()
+metrics.TASKS_RUNNING.labels("aligner.register_job").inc()
 print("counted", flush=True)
 sys.stdin.readline()
 """
@@ -57,14 +57,14 @@ def test_a_scrape_adds_up_every_process_and_forgets_only_the_dead_ones_live_gaug
         assert metric(text, "aligner_stage_duration_seconds_bucket", le="5.0") == 1
         assert metric(text, "aligner_upload_attempts_total", controller="cell-1") == 2
         assert metric(text, "aligner_upload_failures_total", error_kind="auth") == 2
-        assert metric(text, "aligner_tasks_running", task="aligner.register") == 2
+        assert metric(text, "aligner_tasks_running", task="aligner.register_job") == 2
 
         first.communicate("\n", timeout=30)  # the first process exits
         text = scrape(directory, monkeypatch)
         # What it counted stays (counters never go down); its running task does not.
         assert metric(text, "aligner_stage_duration_seconds_count", stage="registration") == 2
         assert metric(text, "aligner_upload_attempts_total", controller="cell-1") == 2
-        assert metric(text, "aligner_tasks_running", task="aligner.register") == 1
+        assert metric(text, "aligner_tasks_running", task="aligner.register_job") == 1
         assert not list(directory.glob(f"gauge_live*_{first.pid}.db"))
     finally:
         for proc in (first, second):

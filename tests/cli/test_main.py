@@ -1,0 +1,34 @@
+"""The CLI's log lines: standard error only (standard output holds the results), warnings and
+errors by default, progress with -v, JSON with ALIGNER_LOG_FORMAT=json."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.support.processes import REPO_ROOT, service_env
+
+
+def aligner(*argv: str, **env: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "aligner_cli", *argv],
+        cwd=REPO_ROOT, env=service_env(**env), capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+
+
+def test_the_cli_is_quiet_by_default_and_logs_to_stderr_with_v(tmp_path: Path) -> None:
+    quiet = aligner("migrate", "--data-dir", str(tmp_path / "a"))
+    assert quiet.returncode == 0, quiet.stderr
+    assert quiet.stdout.startswith("database at head: sqlite:///") and quiet.stderr == ""
+
+    verbose = aligner("-v", "migrate", "--data-dir", str(tmp_path / "b"))
+    assert verbose.returncode == 0, verbose.stderr
+    assert verbose.stdout.startswith("database at head: ")
+    assert "[info" in verbose.stderr and "alembic.runtime.migration" in verbose.stderr
+
+    as_json = aligner("-v", "migrate", "--data-dir", str(tmp_path / "c"), ALIGNER_LOG_FORMAT="json")
+    lines = [json.loads(line) for line in as_json.stderr.splitlines()]
+    assert lines and all(line["level"] == "info" and "timestamp" in line for line in lines)
+    assert as_json.stdout.startswith("database at head: ")
