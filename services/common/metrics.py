@@ -14,6 +14,7 @@ and the broker are read at scrape time by the API (``services.api.routes.metrics
 
 from __future__ import annotations
 
+import logging
 import os
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
@@ -21,6 +22,10 @@ from pathlib import Path
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, multiprocess
 from prometheus_client.core import Metric
 from prometheus_client.registry import Collector
+
+from services.common.settings import BaseServiceSettings
+
+log = logging.getLogger(__name__)
 
 MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"
 # This process's metrics when they are not shared through files (tests, a lone process).
@@ -171,15 +176,21 @@ def scrape_registry(*collectors: Collector) -> CollectorRegistry:
     return registry
 
 
-def serve_metrics(host: str, port: int) -> None:
-    """Serve this host's metrics on ``http://host:port/metrics`` (a thread): the workers and the
-    gateway, which have no API of their own. Needs the multiprocess directory (the pool
-    processes that do the work write there)."""
+def serve_metrics(settings: BaseServiceSettings) -> None:
+    """With ``settings.metrics_port``: serve this host's metrics at
+    ``http://metrics_host:metrics_port/metrics`` (a thread of this process): the workers and
+    the gateway, which have no API of their own. That needs the multiprocess directory (the
+    pool processes that do the work write there): without it the process exits, as for any
+    setting it cannot use."""
+    if settings.metrics_port is None:
+        return
     from prometheus_client import start_http_server
 
     if multiprocess_dir() is None:
-        raise RuntimeError(
-            f"ALIGNER_METRICS_PORT needs {MULTIPROC_ENV}: the worker's pool processes share "
-            "their metrics through that directory"
+        log.critical(
+            "ALIGNER_METRICS_PORT needs %s: the pool processes share their metrics there",
+            MULTIPROC_ENV,
         )
-    start_http_server(port, addr=host, registry=scrape_registry())
+        raise SystemExit(2)
+    start_http_server(settings.metrics_port, addr=settings.metrics_host, registry=scrape_registry())
+    log.info("metrics at http://%s:%d/metrics", settings.metrics_host, settings.metrics_port)

@@ -66,6 +66,4 @@ def _on_setup_logging(**_: Any) -> None:
 
 @worker_init.connect
 def _on_worker_init(**_: Any) -> None:
-    settings = _settings_once()
-    if settings.metrics_port is not None:
-        serve_metrics(settings.metrics_host, settings.metrics_port)
+    serve_metrics(_settings_once())

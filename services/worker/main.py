@@ -63,8 +63,7 @@ def _on_setup_logging(**_: Any) -> None:
 
 @worker_init.connect
 def _on_worker_init(**_: Any) -> None:
-    if settings.metrics_port is not None:
-        serve_metrics(settings.metrics_host, settings.metrics_port)
+    serve_metrics(settings)
 
 
 @worker_process_init.connect

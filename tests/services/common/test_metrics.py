@@ -12,13 +12,15 @@ import pytest
 from prometheus_client import generate_latest
 
 from services.common import metrics
+from services.common.settings import BaseServiceSettings
 from tests.support.api import metric
-from tests.support.processes import REPO_ROOT, service_env
+from tests.support.processes import REPO_ROOT, free_port, service_env
 
 # One stage observed, one upload attempt failed, one task "running"; then wait on stdin.
 WORKER = """
 import sys
 from services.common import metrics
+from services.common.settings import BaseServiceSettings
 metrics.STAGE_DURATION.labels("registration").observe(float(sys.argv[1]))
 metrics.UPLOAD_ATTEMPTS.labels("cell-1", "ftp").inc()
 metrics.UPLOAD_FAILURES.labels("cell-1", "ftp", "auth").inc()
@@ -101,5 +103,6 @@ def test_the_worker_metrics_port_needs_the_shared_directory(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     monkeypatch.delenv(metrics.MULTIPROC_ENV, raising=False)
-    with pytest.raises(RuntimeError, match="PROMETHEUS_MULTIPROC_DIR"):
-        metrics.serve_metrics("127.0.0.1", 1)
+    metrics.serve_metrics(BaseServiceSettings())  # no port: nothing to serve
+    with pytest.raises(SystemExit):
+        metrics.serve_metrics(BaseServiceSettings(metrics_port=free_port()))
