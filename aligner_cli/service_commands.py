@@ -9,6 +9,7 @@ imported here; the service code is imported inside the handlers.
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import signal
 import sys
@@ -256,9 +257,8 @@ def _give_back_messages(settings: object, queues: tuple[str, ...]) -> None:
     assert isinstance(settings, BaseServiceSettings)
     restored = restore_unacked(settings, queues)
     if restored:
-        print(
-            f"aligner: {restored} message(s) the dead worker held are handed out again",
-            file=sys.stderr,
+        logging.getLogger("aligner.supervisor").warning(
+            "%d message(s) the dead worker held are handed out again", restored
         )
 
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 from celery import Celery, Task
 
+from services.common import logs
 from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
 from services.common.settings import BaseServiceSettings
@@ -76,4 +77,5 @@ def register_tasks(app: Celery, settings: BaseServiceSettings) -> None:
 
     @app.task(name=messages.CHECK_CONTROLLER_TASK)
     def check_controller(name: str) -> str:
+        logs.bind(controller=name)
         return run_check(ctx, name)
