@@ -18,8 +18,6 @@ from __future__ import annotations
 import logging
 import re
 import sys
-from collections.abc import Iterator, MutableMapping
-from contextlib import contextmanager
 from typing import Any, TextIO
 
 import structlog
@@ -142,15 +140,3 @@ def bind(**fields: Any) -> None:
 
 def clear() -> None:
     structlog.contextvars.clear_contextvars()
-
-
-@contextmanager
-def bound(**fields: Any) -> Iterator[None]:
-    """``fields`` on every line logged inside the block; the previous values after it."""
-    with structlog.contextvars.bound_contextvars(**fields):
-        yield
-
-
-def context() -> MutableMapping[str, Any]:
-    """The fields bound now (tests, and code that forwards them)."""
-    return structlog.contextvars.get_contextvars()

@@ -77,8 +77,8 @@ def test_bound_fields_are_on_every_line_of_their_thread_only(
     thread.join()
     logging.getLogger("services.worker.tasks").warning("here")
     structlog.get_logger("native").info("native")
-    with logs.bound(request_id="r-1"):
-        logging.getLogger("uvicorn.error").error("in a request")
+    logs.bind(request_id="r-1")
+    logging.getLogger("uvicorn.error").error("in a request")
     logs.clear()
     logging.getLogger("t").info("after")
     elsewhere, here, native, request, after = json_lines(capsys.readouterr().err)
