@@ -39,7 +39,7 @@ _SECRET_TEXT = (
         r"\1=" + MASK,
     ),
 )
-# Libraries that install handlers of their own: their records go to the root's instead.
+# Libraries that install handlers and levels of their own: theirs go to the root's instead.
 _OWN_HANDLERS = ("uvicorn", "uvicorn.error", "uvicorn.access")
 
 
@@ -120,6 +120,7 @@ def configure_logging(settings: LogSettings, *, level: str | None = None) -> Non
         library = logging.getLogger(name)
         library.handlers.clear()
         library.propagate = True
+        library.setLevel(logging.NOTSET)  # the level is ALIGNER_LOG_LEVEL's
     logging.captureWarnings(True)
     structlog.configure(
         processors=[

@@ -31,7 +31,8 @@ def scrape(api: Api) -> str:
 def test_metrics_report_jobs_by_state_queue_depth_and_what_is_up(api: Api) -> None:
     assert_problem(api.client.get("/metrics"), 401, "API key")
     assert_problem(api.client.get("/metrics", headers=api.mes), 403, "operator")
-    before = metric(scrape(api), "aligner_http_requests_total", route="/api/v1/jobs")
+    posted = {"route": "/api/v1/jobs", "method": "POST", "status": "202"}
+    before = metric(scrape(api), "aligner_http_requests_total", **posted)  # other tests' too
     assert post(api).status_code == 202
     workers_beat(api.settings.db_url, ("compute@h", ["compute"]))
     text = scrape(api)
@@ -43,7 +44,6 @@ def test_metrics_report_jobs_by_state_queue_depth_and_what_is_up(api: Api) -> No
     assert metric(text, "aligner_database_up") == 1 and metric(text, "aligner_broker_up") == 1
     assert metric(text, "aligner_queue_consumers_up", queue="compute") == 1
     assert 'aligner_queue_consumers_up{queue="upload"} 0.0' in text
-    posted = {"route": "/api/v1/jobs", "method": "POST", "status": "202"}
     assert metric(text, "aligner_http_requests_total", **posted) == 1 + before
     assert metric(text, "aligner_http_request_duration_seconds_count", route="/api/v1/jobs") >= 1
     assert "-1" not in text.split("aligner_queue_depth", 1)[1]
