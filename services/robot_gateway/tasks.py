@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 from celery import Celery, Task
 
+from services.common import logs
 from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
 from services.common.settings import BaseServiceSettings
@@ -71,8 +72,10 @@ def register_tasks(app: Celery, settings: BaseServiceSettings) -> None:
 
     @app.task(name=messages.UPLOAD_TASK, bind=True)
     def upload_job(self: Task, job_id: str) -> str:
+        ctx.bind_job(job_id)
         return run_upload(ctx, app, job_id)
 
     @app.task(name=messages.CHECK_CONTROLLER_TASK)
     def check_controller(name: str) -> str:
+        logs.bind(controller=name)
         return run_check(ctx, name)

@@ -1,6 +1,9 @@
 """Entry point of the compute worker: ``celery -A services.worker.main worker -Q compute``.
 
-The settings are built once here (environment ``ALIGNER_*``) and passed down.
+The settings are built once here (environment ``ALIGNER_*``) and passed down. Logging is
+this service's (``services.common.logs``, through Celery's ``setup_logging`` signal, so Celery
+installs no handler of its own); with ``ALIGNER_METRICS_PORT`` the main process serves the
+host's metrics.
 """
 
 from __future__ import annotations
@@ -9,9 +12,11 @@ import os
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_process_init, worker_ready
+from celery.signals import setup_logging, worker_init, worker_process_init, worker_ready
 
 from services.common.celery_app import create_celery
+from services.common.logs import configure_logging
+from services.common.metrics import serve_metrics
 from services.common.storage import preload_s3_client
 from services.jobs.messages import UPLOAD_QUEUE
 from services.worker.settings import WorkerSettings
@@ -52,6 +57,16 @@ app, context = create_worker_app(settings)
 preload_engine()
 if settings.artifact_store is not None:
     preload_s3_client()
+
+
+@setup_logging.connect
+def _on_setup_logging(**_: Any) -> None:
+    configure_logging(settings)
+
+
+@worker_init.connect
+def _on_worker_init(**_: Any) -> None:
+    serve_metrics(settings)
 
 
 @worker_process_init.connect

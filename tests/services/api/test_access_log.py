@@ -9,8 +9,8 @@ import httpx
 import pytest
 import uvicorn
 
-from services.api.access_log import redact
 from services.api.app import create_app
+from services.common.logs import scrub
 from tests.support.api import Api
 from tests.support.processes import free_port, wait_for
 
@@ -20,16 +20,16 @@ KEY = "alk_0123456789ab_" + "S" * 43
 @pytest.mark.parametrize(
     ("target", "logged"),
     [
-        ("/api/v1/jobs?api_key=abc&state=queued", "/api/v1/jobs?api_key=REDACTED&state=queued"),
-        ("/healthz?KEY=x;Token=y#top", "/healthz?KEY=REDACTED;Token=REDACTED#top"),
-        ("/x?monkey=1&key=", "/x?monkey=1&key=REDACTED"),
-        (f"/dashboard/jobs?q={KEY}", "/dashboard/jobs?q=REDACTED"),
-        (f"/api/v1/jobs/{KEY}", "/api/v1/jobs/REDACTED"),
+        ("/api/v1/jobs?api_key=abc&state=queued", "/api/v1/jobs?api_key=***&state=queued"),
+        ("/healthz?KEY=x;Token=y#top", "/healthz?KEY=***;Token=***#top"),
+        ("/x?monkey=1&key=", "/x?monkey=1&key=***"),
+        (f"/dashboard/jobs?q={KEY}", "/dashboard/jobs?q=alk_***"),
+        (f"/api/v1/jobs/{KEY}", "/api/v1/jobs/alk_***"),
         ("/api/v1/jobs?order_id=ORD-1&stage=2", "/api/v1/jobs?order_id=ORD-1&stage=2"),
     ],
 )
 def test_redact_blanks_credentials_and_keeps_the_rest(target: str, logged: str) -> None:
-    assert redact(target) == logged
+    assert scrub(target) == logged
 
 
 def test_a_key_in_the_query_string_is_not_in_the_access_log(
@@ -57,6 +57,6 @@ def test_a_key_in_the_query_string_is_not_in_the_access_log(
     access = [line for line in log.splitlines() if "HTTP/1.1" in line]
     assert len(access) == 3, log
     assert key not in log and "hunter2" not in log
-    assert "/api/v1/jobs?api_key=REDACTED&state=queued" in access[0]
-    assert "/healthz?token=REDACTED&x-api-key=REDACTED" in access[1]
-    assert "/api/v1/jobs?q=REDACTED" in access[2]
+    assert "/api/v1/jobs?api_key=***&state=queued" in access[0]
+    assert "/healthz?token=***&x-api-key=***" in access[1]
+    assert "/api/v1/jobs?q=alk_***" in access[2]
