@@ -18,7 +18,6 @@ from pathlib import Path
 
 from aligner_cli.cells_command import add_check
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 WORKER_APP = "services.worker.main"
 
 
@@ -42,13 +41,9 @@ def _fail(message: str) -> int:
 
 def migrate_to_head() -> None:
     """Upgrade the configured database to the newest schema (Alembic)."""
-    from alembic import command
-    from alembic.config import Config
+    from services.common.db import upgrade_to_head
 
-    cfg = Config(str(REPO_ROOT / "alembic.ini"))
-    cfg.set_main_option("script_location", str(REPO_ROOT / "migrations"))
-    cfg.attributes["configure_logging"] = False
-    command.upgrade(cfg, "head")
+    upgrade_to_head()
 
 
 def cmd_migrate(args: argparse.Namespace) -> int:

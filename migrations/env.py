@@ -12,7 +12,9 @@ from services.common.models import Base
 from services.common.settings import BaseServiceSettings
 
 config = context.config
-if config.config_file_name is not None and config.attributes.get("configure_logging", True):
+# Only the `alembic` command reads alembic.ini; the service's configuration has no file
+# (services.common.db.alembic_config) and its entry point sets up logging.
+if config.config_file_name is not None:
     fileConfig(config.config_file_name, disable_existing_loggers=False)
 
 target_metadata = Base.metadata

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from importlib import resources
 from typing import Any
 
+from alembic import command
+from alembic.config import Config
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -33,3 +36,20 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(bind=engine, expire_on_commit=False)
+
+
+def alembic_config(url: str | None = None) -> Config:
+    """Alembic's configuration, built here rather than read from an ini file: the scripts are
+    the importable ``migrations`` package, wherever it is installed (a source checkout or a
+    wheel). Without ``url`` the service settings name the database (``migrations/env.py``)."""
+    cfg = Config()
+    cfg.set_main_option("script_location", str(resources.files("migrations")))
+    cfg.set_main_option("path_separator", "os")
+    if url is not None:
+        cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))  # configparser escaping
+    return cfg
+
+
+def upgrade_to_head(url: str | None = None) -> None:
+    """Upgrade the database to the newest schema (the only way the schema changes)."""
+    command.upgrade(alembic_config(url), "head")

@@ -23,7 +23,7 @@ from mock_controller.ftp_server import MockFtpServer
 from mock_controller.state import MockController
 from services.common import controllers
 from services.common import keys as keys_service
-from services.common.db import make_engine, make_session_factory
+from services.common.db import make_engine, make_session_factory, upgrade_to_head
 from tests.conftest import REPO_ROOT, missing
 from tests.support.processes import (
     PrivateRedis,
@@ -31,7 +31,6 @@ from tests.support.processes import (
     free_port,
     fresh_postgres_database,
     service_env,
-    upgrade_to_head,
     wait_for,
     write_case,
 )

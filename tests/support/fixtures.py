@@ -17,10 +17,10 @@ import redis
 from sqlalchemy import delete, text
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common.db import make_engine, make_session_factory
+from services.common.db import make_engine, make_session_factory, upgrade_to_head
 from services.common.models import Base
 from services.common.storage import LocalArtifactStore
-from tests.support.processes import fresh_postgres_database, upgrade_to_head
+from tests.support.processes import fresh_postgres_database
 
 # Redis database numbers: 0 is left alone; each xdist worker gets REDIS_SLOTS of its own.
 REDIS_SLOTS = 3

@@ -15,13 +15,13 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from services.common.db import make_engine, make_session_factory
+from services.common.db import make_engine, make_session_factory, upgrade_to_head
 from services.common.models import Artifact, Job
 from tests.conftest import missing
 from tests.services.api.test_jobs_api import FIELDS, assert_problem, files
 from tests.services.api.test_keys_cells_health_api import workers_beat
 from tests.support.api import make_api
-from tests.support.processes import free_port, upgrade_to_head
+from tests.support.processes import free_port
 
 PG_BIN = sorted(Path("/usr/lib/postgresql").glob("*/bin"))
 

@@ -8,9 +8,9 @@ from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import inspect
 
-from services.common.db import make_engine
+from services.common.db import make_engine, upgrade_to_head
 from services.common.models import Base
-from tests.support.processes import fresh_postgres_database, upgrade_to_head
+from tests.support.processes import fresh_postgres_database
 
 
 def assert_matches_models(url: str) -> None:
