@@ -7,6 +7,7 @@ switches to PostgreSQL). Only the standard library is imported here.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -101,6 +102,9 @@ def cmd_controllers_list(args: argparse.Namespace) -> int:
 
     with _sessions()() as session:
         rows = controllers.all_controllers(session)
+        if args.json:
+            print(json.dumps([_controller_json(row) for row in rows], indent=2, sort_keys=True))
+            return EXIT_OK
         print(f"{'name':<20} {'protocol':<8} {'address':<28} {'remote dir':<20} task   load")
         for row in rows:
             address = f"{row.host}:{row.port}"
@@ -109,6 +113,14 @@ def cmd_controllers_list(args: argparse.Namespace) -> int:
                 f"{row.rapid_task:<6} {'yes' if row.load_after_upload else 'no'}"
             )
     return EXIT_OK
+
+
+def _controller_json(row: object) -> dict[str, object]:
+    # The record as the API shows it: connection settings and credential names, no secret.
+    names = ("name", "protocol", "host", "port", "remote_dir", "rapid_task", "load_after_upload",
+             "tls_verify", "tls_fingerprint_sha256", "username_env", "password_env",
+             "secrets_file")  # fmt: skip
+    return {name: getattr(row, name) for name in names}
 
 
 def cmd_controllers_test(args: argparse.Namespace) -> int:
@@ -204,6 +216,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     add.set_defaults(handler=cmd_controllers_add)
 
     listing = sub.add_parser("list", help="list the registered controllers")
+    listing.add_argument("--json", action="store_true", help="print the records as JSON")
     _add_data_dir(listing)
     listing.set_defaults(handler=cmd_controllers_list)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import sys
 from collections.abc import Sequence
 
@@ -27,7 +28,9 @@ COMMAND_MODULES = (
     "aligner_cli.process_command",  # aligner process
     "aligner_cli.service_commands",  # aligner serve | keys | migrate
     "aligner_cli.gateway_commands",  # aligner gateway | controllers | mock-controller
+    "aligner_cli.jobs_command",  # aligner jobs submit | list | show | wait | fetch | actions
 )
+DISTRIBUTION = "aligner-cam"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,10 +38,18 @@ def build_parser() -> argparse.ArgumentParser:
         prog="aligner",
         description="CAM service for clear-aligner trimming.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMAND_MODULES:
         importlib.import_module(module_name).register(subparsers)
     return parser
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version(DISTRIBUTION)
+    except importlib.metadata.PackageNotFoundError:  # a source tree that was never installed
+        return "(not installed)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -14,6 +14,7 @@ from typing import Any
 
 from celery import Celery
 from fastapi import FastAPI
+from fastapi.routing import APIRoute
 from fastapi.openapi.utils import get_openapi
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from sqlalchemy import Engine
@@ -98,6 +99,7 @@ def create_app(
             "Authenticate with `Authorization: Bearer <key>` or `X-API-Key: <key>`."
         ),
         lifespan=lifespan,
+        generate_unique_id_function=operation_id,
     )
     app.state.context = context
     app.state.settings = settings
@@ -121,6 +123,12 @@ def create_app(
 
     app.openapi = openapi  # type: ignore[method-assign]
     return app
+
+
+def operation_id(route: APIRoute) -> str:
+    """A route's OpenAPI operationId: its name (the route function's, e.g. ``submit_job``), so
+    generated clients get stable, clean method names."""
+    return route.name
 
 
 class MetricsMiddleware:

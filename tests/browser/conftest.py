@@ -16,7 +16,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
 
 from mock_controller.ftp_server import MockFtpServer
@@ -30,6 +29,7 @@ from tests.support.processes import (
     WorkerProcess,
     free_port,
     fresh_postgres_database,
+    judged_curves,
     service_env,
     wait_for,
     write_case,
@@ -87,22 +87,6 @@ def _submit(
         )
     assert response.status_code == 202, response.text
     return str(response.json()["id"])
-
-
-def _curves(case_dir: Path, curve: Path) -> dict[str, Path]:
-    """The real trim line, and two made from it that the engine judges differently: three
-    stray points 1.5 mm off (distance over the limit: needs_review, still plannable) and 1 mm
-    of noise on every point (no fit: failed)."""
-    from aligner_engine import io
-
-    points = io.read_curve(curve)
-    stray = points.copy()
-    stray[np.linspace(0, len(points) - 1, 3).astype(int)] += [0.0, 0.0, 1.5]
-    review = case_dir / "curve_stray.csv"
-    io.write_curve_csv(review, stray)
-    noisy = case_dir / "curve_noisy.csv"
-    io.write_curve_csv(noisy, points + np.random.default_rng(1).normal(0.0, 1.0, points.shape))
-    return {"ok": curve, "review": review, "failed": noisy}
 
 
 @pytest.fixture(scope="session")
@@ -171,7 +155,7 @@ def live_service(
             wait_for(lambda: _up(url), 60, "the API on " + url)
             worker.start()
             model, curve = write_case(dental_dir / "iosseg_001_upper.ply", tmp_path / "case")
-            curves = _curves(tmp_path / "case", curve)
+            curves = judged_curves(tmp_path / "case", curve)
             # The needs_review job names the controller: approving it sends it to the robot.
             jobs = {
                 role: _submit(api, f"B{i}", model, path, CONTROLLER if role == "review" else None)

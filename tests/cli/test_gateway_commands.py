@@ -3,6 +3,7 @@ script: the real console script in a subprocess, an embedded data dir, the mocke
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -48,6 +49,15 @@ def test_add_list_test_a_pinned_rws2_controller(tmp_path: Path, rws2: Rig) -> No
     assert "tls=pinned" in added.stdout
     listed = aligner("controllers", "list", "--data-dir", data)
     assert listed.returncode == 0 and re.search(r"cell-a\s+rws2", listed.stdout)
+    as_json = aligner("controllers", "list", "--json", "--data-dir", data)
+    assert as_json.returncode == 0, as_json.stderr
+    [record] = json.loads(as_json.stdout)
+    assert (record["name"], record["protocol"], record["port"]) == (
+        "cell-a", "rws2", rws2.endpoint.port,
+    )  # fmt: skip
+    assert (record["tls_fingerprint_sha256"], record["password_env"]) == (
+        fingerprint, "CELL_PASSWORD",
+    )  # fmt: skip
     rws2.controller.home.joinpath("trim").mkdir()
     rws2.controller.home.joinpath("trim", "OLD.mod").write_text("MODULE OLD\nENDMODULE\n")
     tested = aligner("controllers", "test", "cell-a", "--data-dir", data, env=env)

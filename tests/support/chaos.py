@@ -49,29 +49,39 @@ def _cmdline(pid: int) -> bytes:
 
 @dataclass
 class Service:
-    """``aligner serve`` with its own data dir (embedded), or on PostgreSQL + Redis."""
+    """``aligner serve`` with its own data dir (embedded), or on PostgreSQL + Redis. ``argv``
+    runs the command (default: this interpreter on the source tree), from ``cwd``."""
 
     data_dir: Path
     log_path: Path
     env: dict[str, str]
+    argv: list[str] = field(default_factory=lambda: list(ALIGNER))
+    cwd: Path = REPO_ROOT
     proc: subprocess.Popen[bytes] | None = None
     key: str = ""
     base_url: str = ""
+    leftovers: list[int] = field(default_factory=list)  # what stop() had to kill
+
+    def aligner(self, *args: str) -> subprocess.CompletedProcess[str]:
+        """``aligner ARGS --data-dir`` on the service's data dir, checked."""
+        done = subprocess.run(
+            [*self.argv, *args, "--data-dir", str(self.data_dir)],
+            cwd=self.cwd, env=self.env, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert done.returncode == 0, done.stdout + done.stderr
+        return done
+
+    def create_key(self, role: str, name: str) -> str:
+        return self.aligner("keys", "create", "--role", role, "--name", name).stdout.strip()
 
     def start(self) -> None:
-        created = subprocess.run(
-            [*ALIGNER, "keys", "create", "--role", "operator", "--name", "chaos",
-             "--data-dir", str(self.data_dir)],
-            cwd=REPO_ROOT, env=self.env, capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert created.returncode == 0, created.stderr
-        self.key = created.stdout.strip()
+        self.key = self.create_key("operator", "chaos")
         port = free_port()
         self.base_url = f"http://127.0.0.1:{port}"
         with self.log_path.open("ab") as log:
             self.proc = subprocess.Popen(
-                [*ALIGNER, "serve", "--port", str(port), "--data-dir", str(self.data_dir)],
-                cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                [*self.argv, "serve", "--port", str(port), "--data-dir", str(self.data_dir)],
+                cwd=self.cwd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
                 start_new_session=True,
             )  # fmt: skip
         wait_for(lambda: self.ready() == 200, 120, "aligner serve ready", step=0.5)
@@ -108,7 +118,8 @@ class Service:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait()
-        for pid in processes_using(self.data_dir):  # never leave a worker behind
+        self.leftovers = processes_using(self.data_dir)
+        for pid in self.leftovers:  # never leave a worker behind
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
         self.proc = None

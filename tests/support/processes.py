@@ -165,3 +165,21 @@ def write_case(scan: Path, out_dir: Path, seed: int = 7, **spec: float) -> tuple
     io.write_mesh_ply(model_path, case.mesh.points, case.mesh.triangles, case.mesh.normals)
     io.write_curve_csv(curve_path, case.curve)
     return model_path, curve_path
+
+
+def judged_curves(case_dir: Path, curve: Path) -> dict[str, Path]:
+    """The real trim line, and two made from it that the engine judges differently: three
+    stray points 1.5 mm off (distance over the limit: needs_review, still plannable) and 1 mm
+    of noise on every point (no fit: failed)."""
+    import numpy as np
+
+    from aligner_engine import io
+
+    points = io.read_curve(curve)
+    stray = points.copy()
+    stray[np.linspace(0, len(points) - 1, 3).astype(int)] += [0.0, 0.0, 1.5]
+    review = case_dir / "curve_stray.csv"
+    io.write_curve_csv(review, stray)
+    noisy = case_dir / "curve_noisy.csv"
+    io.write_curve_csv(noisy, points + np.random.default_rng(1).normal(0.0, 1.0, points.shape))
+    return {"ok": curve, "review": review, "failed": noisy}

@@ -164,7 +164,7 @@ def get_controller(
     response_model=list[UploadOut],
     responses=problem_responses(401, 403, 404),
 )
-def controller_uploads(
+def list_controller_uploads(
     name: ControllerName,
     _: Annotated[Principal, Depends(staff)],
     session: Annotated[Session, Depends(get_session)],
@@ -196,7 +196,7 @@ def test_controller(
     response_model=list[UploadOut],
     responses=problem_responses(401, 403, 404),
 )
-def job_uploads(
+def list_job_uploads(
     job_id: Annotated[str, Path(min_length=1, max_length=32)],
     principal: Annotated[Principal, Depends(reader)],
     session: Annotated[Session, Depends(get_session)],

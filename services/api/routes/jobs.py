@@ -222,7 +222,7 @@ def get_job(
 @router.get(
     "/{job_id}/events", response_model=list[EventOut], responses=problem_responses(401, 403, 404)
 )
-def job_events(
+def list_job_events(
     job_id: str,
     principal: Annotated[Principal, Depends(any_role)],
     session: Annotated[Session, Depends(get_session)],
