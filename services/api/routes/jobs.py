@@ -80,6 +80,10 @@ def visible_job(session: Session, job_id: str, principal: Principal) -> Job:
     return job
 
 
+# Schemas the routes name but FastAPI does not see (the multipart body is read by hand): the
+# app adds them to the document's components, so a generated client has a JobSubmission model.
+OPENAPI_SCHEMAS = {"JobSubmission": JobSubmission.multipart_schema()}
+
 SUBMIT_RESPONSES = {
     200: {"description": "A retried submission: the job created before", "model": JobOut},
     **problem_responses(400, 401, 403, 409, 413, 415, 422, 503),
@@ -95,7 +99,9 @@ SUBMIT_RESPONSES = {
     openapi_extra={
         "requestBody": {
             "required": True,
-            "content": {"multipart/form-data": {"schema": JobSubmission.multipart_schema()}},
+            "content": {
+                "multipart/form-data": {"schema": {"$ref": "#/components/schemas/JobSubmission"}}
+            },
         }
     },
 )

@@ -1,9 +1,16 @@
 """The OpenAPI document is the MES contract: schemathesis, against the API served by uvicorn on
 PostgreSQL and Redis, finds no 5xx and no response that breaks the schema (bounded: at most 25
-examples per operation, no shrinking)."""
+examples per operation, no shrinking); a client generated from it (openapi-python-client) has
+clean, stable names and submits a job."""
 
 from __future__ import annotations
 
+import importlib
+import io
+import json
+import re
+import subprocess
+import sys
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -21,6 +28,7 @@ from services.common import keys
 from services.common.db import make_engine, make_session_factory
 from tests.services.api.test_keys_cells_health_api import workers_beat
 from tests.support.fixtures import empty_tables, isolated_redis
+from tests.support.jobs import CURVE_CSV
 from tests.support.processes import free_port, wait_for
 
 
@@ -87,3 +95,54 @@ def test_no_server_error_and_every_response_matches_the_schema(
         headers=served.headers,
         excluded_checks=[checks.positive_data_acceptance],
     )
+
+
+def test_operation_ids_are_the_route_names() -> None:
+    operations = [op for ops in _spec()["paths"].values() for op in ops.values()]  # type: ignore[attr-defined]
+    ids = [op["operationId"] for op in operations]
+    assert len(ids) == len(set(ids))
+    assert all(re.fullmatch(r"[a-z][a-z0-9_]*", i) for i in ids), ids
+    assert {"submit_job", "list_jobs", "get_job", "list_job_events", "get_artifact",
+            "approve_job", "retry_job", "cancel_job", "reupload_job", "list_job_uploads",
+            "create_key", "list_controllers", "put_cell", "readyz"} <= set(ids)  # fmt: skip
+
+
+def test_a_generated_client_submits_a_job(served: Served, tmp_path: Path) -> None:
+    spec = tmp_path / "openapi.json"
+    spec.write_text(json.dumps(_spec()))
+    bin_dir = Path(sys.executable).parent
+    generated = subprocess.run(
+        [str(bin_dir / "openapi-python-client"), "generate", "--path", str(spec),
+         "--output-path", str(tmp_path / "aligner_api"), "--meta", "none"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        env={"PATH": f"{bin_dir}:/usr/bin:/bin"},  # its ruff post-hook: the pinned one
+    )  # fmt: skip
+    assert generated.returncode == 0, generated.stdout + generated.stderr
+    sys.path.insert(0, str(tmp_path))
+    try:
+        api = importlib.import_module("aligner_api")
+        submit_job = importlib.import_module("aligner_api.api.jobs.submit_job")
+        get_job = importlib.import_module("aligner_api.api.jobs.get_job")
+        models = importlib.import_module("aligner_api.models")
+        types = importlib.import_module("aligner_api.types")
+        token = served.headers["Authorization"].removeprefix("Bearer ")
+        client = api.AuthenticatedClient(base_url=served.base_url, token=token)
+        body = models.JobSubmission(
+            order_id="GEN-1", case_id="CASE-GEN", arch=models.JobSubmissionArch.LOWER, stage=4,
+            model=types.File(payload=io.BytesIO(b"ply\n"), file_name="model.ply"),
+            curve=types.File(payload=io.BytesIO(CURVE_CSV), file_name="curve.csv"),
+        )  # fmt: skip
+        response = submit_job.sync_detailed(client=client, body=body)
+        assert response.status_code == 202, response.content
+        job = response.parsed
+        assert isinstance(job, models.JobOut) and job.state == models.JobOutState.QUEUED
+        read = get_job.sync(client=client, job_id=job.id)
+        assert isinstance(read, models.JobOut)
+        assert (read.order_id, read.arch, read.stage) == ("GEN-1", "lower", 4)
+        assert [a.name for a in read.artifacts if a.kind == "input"]  # the files were stored
+        refused = get_job.sync(client=client, job_id="NOPE")
+        assert isinstance(refused, models.Problem) and refused.status == 404
+    finally:
+        sys.path.remove(str(tmp_path))
+        for name in [m for m in sys.modules if m == "aligner_api" or m.startswith("aligner_api.")]:
+            del sys.modules[name]
