@@ -7,7 +7,9 @@ elsewhere the tests that need them skip with a message saying what is missing.
 from __future__ import annotations
 
 import os
+import shutil
 import socket
+import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -54,6 +56,16 @@ def dental_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def vendored_static() -> Path:
+    """three.js from the npm registry into services/api/static/vendor (no-op when done)."""
+    vendor = REPO_ROOT / "services" / "api" / "static" / "vendor"
+    if shutil.which("npm") is None and not vendor.exists():
+        missing("npm is not installed (needed to vendor three.js)")
+    subprocess.run([str(REPO_ROOT / "scripts" / "vendor_static.sh")], check=True)
+    return vendor
+
+
+@pytest.fixture(scope="session")
 def postgres_url() -> str:
     if not port_open("127.0.0.1", 5432):
         missing("PostgreSQL is not reachable on 127.0.0.1:5432")
@@ -72,7 +84,6 @@ def s3_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A real S3 API server process on loopback (moto's standalone server), spoken to over
     HTTP by the same boto3 code as production. Credentials go through the standard AWS
     variables, as in production (moto accepts any)."""
-    import subprocess
     import sys
     import time
 

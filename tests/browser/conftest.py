@@ -96,14 +96,6 @@ def chromium() -> Path:
     return CHROMIUM
 
 
-@pytest.fixture(scope="session")
-def vendored_static() -> None:
-    """three.js from the npm registry into services/api/static/vendor (no-op when done)."""
-    if shutil.which("npm") is None and not (REPO_ROOT / "services/api/static/vendor").exists():
-        missing("npm is not installed (needed to vendor three.js)")
-    subprocess.run([str(REPO_ROOT / "scripts" / "vendor_static.sh")], check=True)
-
-
 @pytest.fixture(scope="module")
 def live_service(
     postgres_url: str, dental_dir: Path, vendored_static: None
