@@ -6,7 +6,6 @@ install, and run from a directory outside the checkout: ``aligner --version``, `
 
 from __future__ import annotations
 
-import fnmatch
 import json
 import os
 import shutil
@@ -17,41 +16,15 @@ from pathlib import Path
 
 import httpx
 
+from tests.support.build_context import copy_build_context
 from tests.support.chaos import Service
-from tests.support.processes import REPO_ROOT, write_case
+from tests.support.processes import write_case
 
 VENDOR = Path("services/api/static/vendor")
 
 
-def dockerignored(root: Path) -> object:
-    """A copytree ``ignore`` that leaves out what .dockerignore does (its plain and ``**/``
-    patterns, the only kinds it uses)."""
-    patterns = [
-        line.strip()
-        for line in (REPO_ROOT / ".dockerignore").read_text().splitlines()
-        if line.strip() and not line.startswith("#")
-    ]
-
-    def ignore(directory: str, names: list[str]) -> set[str]:
-        rel = Path(directory).relative_to(root)
-        ignored = set()
-        for name in names:
-            path = (rel / name).as_posix()
-            for pattern in patterns:
-                if pattern.startswith("**/"):
-                    hit = fnmatch.fnmatch(name, pattern[3:])
-                else:
-                    hit = fnmatch.fnmatch(path, pattern)
-                if hit:
-                    ignored.add(name)
-        return ignored
-
-    return ignore
-
-
 def build_wheel(vendor: Path, tmp_path: Path) -> Path:
-    context = tmp_path / "context"
-    shutil.copytree(REPO_ROOT, context, ignore=dockerignored(REPO_ROOT))  # type: ignore[arg-type]
+    context = copy_build_context(tmp_path / "context")
     assert not (context / ".venv").exists() and not (context / VENDOR).exists()
     shutil.copytree(vendor, context / VENDOR)  # the Dockerfile's COPY --from=static
     built = subprocess.run(

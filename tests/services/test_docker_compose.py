@@ -1,9 +1,11 @@
-"""docker-compose.yml cannot run here (no Docker engine): check its structure instead —
-services, commands, ports, health checks, and that every ALIGNER_* variable is a field of the
-settings class of the service that reads it."""
+"""docker-compose.yml and the Dockerfile cannot run here (no Docker engine): check their
+structure instead — services, commands, ports, health checks, that every ALIGNER_* variable is
+a field of the settings class of the service that reads it, and that the image vendors the
+dashboard's browser files, installs the wheel and gets a small build context."""
 
 from __future__ import annotations
 
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +17,7 @@ from services.api.settings import ApiSettings
 from services.common.settings import BaseServiceSettings
 from services.robot_gateway.settings import GatewaySettings
 from services.worker.settings import WorkerSettings
+from tests.support.build_context import dockerignore_patterns, is_dockerignored
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = yaml.safe_load((REPO_ROOT / "docker-compose.yml").read_text())
@@ -100,3 +103,56 @@ def test_every_host_shares_the_s3_store_and_nothing_else() -> None:
     for name in ("minio", "create_bucket"):
         assert ":RELEASE." in SERVICES[name]["image"], f"{name}: pin the image"
     assert (REPO_ROOT / "Dockerfile").exists()
+
+
+def dockerfile_stages() -> dict[str, list[tuple[str, str]]]:
+    """Stage name (``final`` for the unnamed last one) -> its (instruction, arguments)."""
+    text = (REPO_ROOT / "Dockerfile").read_text().replace("\\\n", " ")
+    stages: dict[str, list[tuple[str, str]]] = {}
+    current: list[tuple[str, str]] = []
+    for line in text.splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        instruction, _, rest = line.partition(" ")
+        if instruction.upper() == "FROM":
+            words = rest.split()
+            name = words[2] if len(words) == 3 and words[1].upper() == "AS" else "final"
+            current = stages.setdefault(name, [])
+        current.append((instruction.upper(), rest.strip()))
+    return stages
+
+
+def test_the_image_vendors_the_static_files_and_installs_the_wheel() -> None:
+    stages = dockerfile_stages()
+    assert list(stages)[-1] == "final"
+    [static] = [n for n, s in stages.items() if ("RUN", "scripts/vendor_static.sh --force") in s]
+    assert any(i == "COPY" and "package-lock.json" in a for i, a in stages[static])
+    vendor = "services/api/static/vendor"
+    [wheel] = [n for n, s in stages.items() if any(a.startswith("pip wheel") for _, a in s)]
+    assert ("COPY", f"--from={static} /src/{vendor} {vendor}") in stages[wheel]
+    # Every package the wheel is built from is in the wheel stage.
+    find = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    copied = {a.split()[0] for i, a in stages[wheel] if i == "COPY" and "--from" not in a}
+    assert {p.rstrip("*") for p in find["packages"]["find"]["include"]} <= copied
+    final = stages["final"]
+    assert ("COPY", f"--from={wheel} /wheels /wheels") in final
+    installs = [a for i, a in final if i == "RUN" and "pip install" in a]
+    assert len(installs) == 1 and ".whl" in installs[0] and " -e " not in installs[0]
+    assert ("USER", "aligner") in final
+    # What the stages copy from the checkout is there and not left out of the context.
+    for instruction, args in (step for stage in stages.values() for step in stage):
+        if instruction == "COPY" and not args.startswith("--from"):
+            for source in args.split()[:-1]:
+                assert (REPO_ROOT / source).exists(), source
+                assert not is_dockerignored(source), source
+
+
+def test_the_build_context_leaves_out_what_a_checkout_accumulates() -> None:
+    patterns = dockerignore_patterns()
+    for path in (".venv", ".git", "node_modules", "out", "data", ".mypy_cache", ".ruff_cache",
+                 ".pytest_cache", "services/api/static/vendor", "services/api/__pycache__",
+                 "aligner_cam.egg-info", "build"):  # fmt: skip
+        assert is_dockerignored(path, patterns), path
+    for path in ("services/api/static/viewer.js", "migrations/versions", "pyproject.toml"):
+        assert not is_dockerignored(path, patterns), path
