@@ -22,11 +22,14 @@ $(VENV)/.installed: pyproject.toml requirements.lock | $(BIN)/python
 install: $(VENV)/.installed
 
 # Makes a realistic case from a real scan (trim line moved to another frame), then runs
-# registration, tool path and RAPID post on it.
+# registration, tool path and RAPID post on it with the CLI; then the same case as a factory
+# runs it: the embedded service and a mocked ABB controller, the job submitted over HTTP, its
+# module uploaded to the controller (scripts/demo_service.sh; stops everything it started).
 demo: install
 	$(BIN)/aligner cases make $(DEMO_SCAN) --out $(DEMO_OUT)/case --seed 7
 	$(BIN)/aligner process $(DEMO_OUT)/case/model.ply $(DEMO_OUT)/case/curve.csv --out $(DEMO_OUT) --job-id DEMO1; \
 	  rc=$$?; echo "outputs are in $(DEMO_OUT)/"; ls $(DEMO_OUT); exit $$rc
+	BIN=$(abspath $(BIN)) scripts/demo_service.sh $(DEMO_OUT)/case/model.ply $(DEMO_OUT)/case/curve.csv $(DEMO_OUT)/service
 
 lint: install
 	$(BIN)/ruff check .

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -171,7 +172,9 @@ def cmd_mock_controller(args: argparse.Namespace) -> int:
     print(f"mocked ABB controller, HOME in {controller.home} (user {args.username!r})")
     for line in servers.describe():
         print("  " + line)
-    print("Ctrl-C stops it.", flush=True)
+    print("Ctrl-C (or SIGTERM) stops it.", flush=True)
+    # SIGTERM (docker stop, a script's trap) closes the servers as Ctrl-C does.
+    signal.signal(signal.SIGTERM, lambda signum, _frame: sys.exit(128 + signum))
     try:
         while True:
             time.sleep(3600)
