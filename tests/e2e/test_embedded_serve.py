@@ -4,49 +4,28 @@ HTTP and fetch the RAPID module."""
 
 from __future__ import annotations
 
-import contextlib
-import os
-import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import httpx
 
-from tests.support.chaos import processes_using
-from tests.support.processes import REPO_ROOT, free_port, service_env, wait_for, write_case
-
-ALIGNER = [sys.executable, "-m", "aligner_cli"]
+from tests.support.chaos import Service
+from tests.support.processes import service_env, wait_for, write_case
 
 
 def test_serve_embedded_from_post_to_the_module(dental_dir: Path, tmp_path: Path) -> None:
     data_dir = tmp_path / "data"
     model, curve = write_case(dental_dir / "iosseg_003_upper.ply", tmp_path / "case", seed=3)
-    env = service_env(ALIGNER_SWEEP_INTERVAL_S="0.5")
-    created = subprocess.run(
-        [*ALIGNER, "keys", "create", "--role", "mes", "--name", "mes-1",
-         "--data-dir", str(data_dir)],
-        cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert created.returncode == 0, created.stderr
-    key = created.stdout.strip()
-    port = free_port()
-    log = (tmp_path / "serve.log").open("wb")
-    serve = subprocess.Popen(
-        [*ALIGNER, "serve", "--port", str(port), "--data-dir", str(data_dir)],
-        cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-    )  # fmt: skip
-    base = f"http://127.0.0.1:{port}"
+    service = Service(
+        data_dir=data_dir,
+        log_path=tmp_path / "serve.log",
+        env=service_env(ALIGNER_SWEEP_INTERVAL_S="0.5"),
+    )
+    key = service.create_key("mes", "mes-1")
+    service.start()
     try:
-        with httpx.Client(base_url=base, headers={"X-API-Key": key}, timeout=30) as client:
-
-            def ready() -> bool:
-                try:
-                    return client.get("/readyz").status_code == 200
-                except httpx.HTTPError:
-                    return False
-
-            wait_for(ready, 90, "aligner serve to be ready", step=0.5)
+        with httpx.Client(
+            base_url=service.base_url, headers={"X-API-Key": key}, timeout=30
+        ) as client:
             response = client.post(
                 "/api/v1/jobs",
                 data={"order_id": "ORD-EMB", "case_id": "iosseg_003", "arch": "upper",
@@ -68,16 +47,6 @@ def test_serve_embedded_from_post_to_the_module(dental_dir: Path, tmp_path: Path
             assert module.status_code == 200 and "ENDMODULE" in module.text
         assert (data_dir / "aligner.db").exists() and (data_dir / "broker.db").exists()
     finally:
-        serve.send_signal(signal.SIGTERM)
-        try:
-            serve.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            os.killpg(serve.pid, signal.SIGKILL)
-            serve.wait()
-        log.close()
-        leftovers = processes_using(data_dir)
-        for pid in leftovers:  # never leave a worker behind, even when the check below fails
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
+        service.stop()  # never leaves a worker behind, even when a check above fails
     # SIGTERM stops the service and every worker it started.
-    assert leftovers == [], f"processes left running: {leftovers}"
+    assert service.leftovers == [], f"processes left running: {service.leftovers}"
