@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import sys
 from collections.abc import Sequence
 
@@ -31,7 +32,9 @@ COMMAND_MODULES = (
     "aligner_cli.process_command",  # aligner process
     "aligner_cli.service_commands",  # aligner serve | keys | migrate
     "aligner_cli.gateway_commands",  # aligner gateway | controllers | mock-controller
+    "aligner_cli.jobs_command",  # aligner jobs submit | list | show | wait | fetch | actions
 )
+DISTRIBUTION = "aligner-cam"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=0,
         help="log more to stderr: -v progress (INFO), -vv debugging (DEBUG)",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name in COMMAND_MODULES:
         importlib.import_module(module_name).register(subparsers)
@@ -57,6 +61,13 @@ def configure_cli_logging(verbose: int) -> None:
     from services.common.settings import LogSettings
 
     configure_logging(LogSettings(), level=("WARNING", "INFO", "DEBUG")[min(verbose, 2)])
+
+
+def _version() -> str:
+    try:
+        return importlib.metadata.version(DISTRIBUTION)
+    except importlib.metadata.PackageNotFoundError:  # a source tree that was never installed
+        return "(not installed)"
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -49,19 +49,21 @@ def scan_paths() -> list[Path]:
 
 
 @pytest.fixture(scope="session")
-def vendored_static() -> None:
-    """three.js and Swagger UI from the npm registry into services/api/static/vendor (no-op
-    when done)."""
-    if shutil.which("npm") is None and not (REPO_ROOT / "services/api/static/vendor").exists():
-        missing("npm is not installed (needed to vendor the browser libraries)")
-    subprocess.run([str(REPO_ROOT / "scripts" / "vendor_static.sh")], check=True)
-
-
-@pytest.fixture(scope="session")
 def dental_dir() -> Path:
     if len(scan_paths()) != 8:
         missing(f"the 8 real scans are not in {DENTAL_DIR}")
     return DENTAL_DIR
+
+
+@pytest.fixture(scope="session")
+def vendored_static() -> Path:
+    """three.js and Swagger UI from the npm registry into services/api/static/vendor (no-op
+    when done)."""
+    vendor = REPO_ROOT / "services" / "api" / "static" / "vendor"
+    if shutil.which("npm") is None and not vendor.exists():
+        missing("npm is not installed (needed to vendor the browser libraries)")
+    subprocess.run([str(REPO_ROOT / "scripts" / "vendor_static.sh")], check=True)
+    return vendor
 
 
 @pytest.fixture(scope="session")
@@ -83,7 +85,6 @@ def s3_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A real S3 API server process on loopback (moto's standalone server), spoken to over
     HTTP by the same boto3 code as production. Credentials go through the standard AWS
     variables, as in production (moto accepts any)."""
-    import subprocess
     import sys
     import time
 

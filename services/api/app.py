@@ -19,6 +19,7 @@ from fastapi import FastAPI
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse
+from fastapi.routing import APIRoute
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -119,6 +120,7 @@ def create_app(
         lifespan=lifespan,
         docs_url=None,  # served below from the vendored files
         redoc_url=None,  # one contract page is enough; ReDoc would need a CDN or a second copy
+        generate_unique_id_function=operation_id,
     )
     app.state.context = context
     app.state.settings = settings
@@ -131,14 +133,16 @@ def create_app(
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
-            app.openapi_schema = problem_openapi(
-                get_openapi(
-                    title=app.title,
-                    version=app.version,
-                    description=app.description,
-                    routes=app.routes,
-                )
+            schema = get_openapi(
+                title=app.title,
+                version=app.version,
+                description=app.description,
+                routes=app.routes,
             )
+            schema.setdefault("components", {}).setdefault("schemas", {}).update(
+                jobs.OPENAPI_SCHEMAS
+            )
+            app.openapi_schema = problem_openapi(schema)
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
@@ -156,6 +160,12 @@ def create_app(
         )
 
     return app
+
+
+def operation_id(route: APIRoute) -> str:
+    """A route's OpenAPI operationId: its name (the route function's, e.g. ``submit_job``), so
+    generated clients get stable, clean method names."""
+    return route.name
 
 
 class MetricsMiddleware:

@@ -16,8 +16,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import psycopg
-from alembic import command
-from alembic.config import Config
 from sqlalchemy.engine import make_url
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -54,18 +52,6 @@ def fresh_postgres_database(base_url: str) -> Iterator[str]:
     finally:
         with psycopg.connect(admin, autocommit=True) as conn:
             conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
-
-
-def alembic_config(url: str) -> Config:
-    cfg = Config(str(REPO_ROOT / "alembic.ini"))
-    cfg.set_main_option("script_location", str(REPO_ROOT / "migrations"))
-    cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
-    cfg.attributes["configure_logging"] = False
-    return cfg
-
-
-def upgrade_to_head(url: str) -> None:
-    command.upgrade(alembic_config(url), "head")
 
 
 class PrivateRedis:
@@ -240,3 +226,21 @@ class EmbeddedService:
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
+
+
+def judged_curves(case_dir: Path, curve: Path) -> dict[str, Path]:
+    """The real trim line, and two made from it that the engine judges differently: three
+    stray points 1.5 mm off (distance over the limit: needs_review, still plannable) and 1 mm
+    of noise on every point (no fit: failed)."""
+    import numpy as np
+
+    from aligner_engine import io
+
+    points = io.read_curve(curve)
+    stray = points.copy()
+    stray[np.linspace(0, len(points) - 1, 3).astype(int)] += [0.0, 0.0, 1.5]
+    review = case_dir / "curve_stray.csv"
+    io.write_curve_csv(review, stray)
+    noisy = case_dir / "curve_noisy.csv"
+    io.write_curve_csv(noisy, points + np.random.default_rng(1).normal(0.0, 1.0, points.shape))
+    return {"ok": curve, "review": review, "failed": noisy}

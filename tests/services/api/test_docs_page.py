@@ -4,11 +4,12 @@ service itself (vendored by scripts/vendor_static.sh), nothing from another orig
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 from tests.support.api import Api
 
 
-def test_docs_reference_only_same_origin_urls_that_answer(api: Api, vendored_static: None) -> None:
+def test_docs_reference_only_same_origin_urls_that_answer(api: Api, vendored_static: Path) -> None:
     page = api.client.get("/docs")
     assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
     urls = re.findall(r'(?:src|href)="([^"]+)"', page.text) + re.findall(
