@@ -13,9 +13,13 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
 
 
-def make_self_signed(directory: Path, common_name: str = "mock-omnicore") -> tuple[Path, Path, str]:
+def make_self_signed(
+    directory: Path, common_name: str = "mock-omnicore", dns_names: tuple[str, ...] = ("localhost",)
+) -> tuple[Path, Path, str]:
     """Write ``cert.pem`` and ``key.pem`` into ``directory``; return their paths and the
-    certificate's SHA-256 fingerprint (hex of the DER), as an operator would pin it."""
+    certificate's SHA-256 fingerprint (hex of the DER), as an operator would pin it. The
+    certificate names ``dns_names`` and 127.0.0.1, and is its own CA: a client may trust it
+    by its file as well as by its fingerprint."""
     directory.mkdir(parents=True, exist_ok=True)
     key = ec.generate_private_key(ec.SECP256R1())
     name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
@@ -30,10 +34,14 @@ def make_self_signed(directory: Path, common_name: str = "mock-omnicore") -> tup
         .not_valid_after(now + datetime.timedelta(days=365))
         .add_extension(
             x509.SubjectAlternativeName(
-                [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+                [
+                    *(x509.DNSName(dns) for dns in dns_names),
+                    x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
+                ]
             ),
             critical=False,
         )
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
         .sign(key, hashes.SHA256())
     )
     cert_path, key_path = directory / "cert.pem", directory / "key.pem"
