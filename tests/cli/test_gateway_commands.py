@@ -57,7 +57,7 @@ def test_add_list_test_a_pinned_rws2_controller(tmp_path: Path, rws2: Rig) -> No
         "cell-a", "rws2", rws2.endpoint.port,
     )  # fmt: skip
     assert (record["tls_fingerprint_sha256"], record["password_env"]) == (
-        fingerprint, "CELL_PASSWORD",
+        fingerprint, "ALIGNER_ROBOT_CELL_PASSWORD",
     )  # fmt: skip
     rws2.controller.home.joinpath("trim").mkdir()
     rws2.controller.home.joinpath("trim", "OLD.mod").write_text("MODULE OLD\nENDMODULE\n")
