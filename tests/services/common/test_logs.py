@@ -37,7 +37,12 @@ def json_lines(err: str) -> list[dict[str, object]]:
 def test_production_mode_writes_json_lines_and_dev_mode_human_lines(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    assert BaseServiceSettings(mode="production", webhook_secret="x").log_renderer == "json"
+    assert (
+        BaseServiceSettings(
+            mode="production", webhook_secret="x", webhook_secrets_key="y"
+        ).log_renderer
+        == "json"
+    )
     assert BaseServiceSettings().log_renderer == "console"
     assert LogSettings(mode="production", log_format="console").log_renderer == "console"
 
