@@ -175,8 +175,10 @@ def cmd_mock_controller(args: argparse.Namespace) -> int:
     for line in servers.describe():
         print("  " + line)
     print("Ctrl-C (or SIGTERM) stops it.", flush=True)
-    # SIGTERM (docker stop, a script's trap) closes the servers as Ctrl-C does.
+    # SIGTERM (docker stop, a script's trap) closes the servers as Ctrl-C does; Ctrl-C works
+    # even when a background shell started this with SIGINT ignored.
     signal.signal(signal.SIGTERM, lambda signum, _frame: sys.exit(128 + signum))
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         while True:
             time.sleep(3600)

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, Rig, start_rig
+from tests.support.processes import interruptible
 
 
 def aligner(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
@@ -115,7 +116,7 @@ def test_mock_controller_command_serves_all_four_protocols(tmp_path: Path) -> No
     proc = subprocess.Popen(
         [sys.executable, "-m", "aligner_cli", "mock-controller", "--protocols",
          "ftp,rws1,rws2,sftp", "--home", str(tmp_path / "home")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=interruptible,
     )  # fmt: skip
     try:
         lines: list[str] = []

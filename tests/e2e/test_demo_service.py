@@ -17,7 +17,7 @@ from services.common import keys
 from services.common.db import make_engine, make_session_factory
 from tests.conftest import port_open
 from tests.support.chaos import processes_using
-from tests.support.processes import REPO_ROOT, service_env, wait_for, write_case
+from tests.support.processes import REPO_ROOT, interruptible, service_env, wait_for, write_case
 
 SCRIPT = REPO_ROOT / "scripts" / "demo_service.sh"
 
@@ -33,7 +33,7 @@ def demo(case: tuple[Path, Path], out: Path) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [str(SCRIPT), str(case[0]), str(case[1]), str(out)],
         env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-        text=True, start_new_session=True,
+        text=True, start_new_session=True, preexec_fn=interruptible,
     )  # fmt: skip
 
 

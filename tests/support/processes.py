@@ -244,3 +244,9 @@ def judged_curves(case_dir: Path, curve: Path) -> dict[str, Path]:
     noisy = case_dir / "curve_noisy.csv"
     io.write_curve_csv(noisy, points + np.random.default_rng(1).normal(0.0, 1.0, points.shape))
     return {"ok": curve, "review": review, "failed": noisy}
+
+
+def interruptible() -> None:
+    """``preexec_fn`` of a child a test stops with SIGINT (Ctrl-C): a shell that runs the suite
+    in the background starts it with SIGINT ignored, and an ignored signal is inherited."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
