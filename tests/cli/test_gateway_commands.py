@@ -133,5 +133,9 @@ def test_mock_controller_command_serves_all_four_protocols(tmp_path: Path) -> No
         assert answer.status_code == 401 and "Digest" in answer.headers["WWW-Authenticate"]
     finally:
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=20)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()  # never leave it running; the check below fails
+            proc.wait()
     assert proc.returncode == 0
