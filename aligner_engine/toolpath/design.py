@@ -557,6 +557,21 @@ def fit_loop(
     )
 
 
+def _with_loop(fit: LoopFit, moved: np.ndarray, points: np.ndarray) -> LoopFit:
+    """``fit`` with its loop replaced by ``moved`` (n, 3), the deviations measured again
+    against the sent curve ``points``."""
+    design_dev, loop_dev, loop_source = _deviations(
+        moved, fit.loop_bridged, points, ~fit.outliers, fit.design, fit.design_bridged
+    )
+    return dataclasses.replace(
+        fit,
+        loop=moved,
+        loop_deviation_mm=loop_dev,
+        loop_source=loop_source,
+        design_deviation_mm=design_dev,
+    )
+
+
 def _deviations(
     loop: np.ndarray,
     loop_bridged: np.ndarray,
@@ -605,17 +620,7 @@ def retreat(
     w = 0.5 - 0.5 * np.cos(np.pi * w)
     smooth = smooth_closed(loop, sigma_mm / step)
     moved = np.asarray(surface.project(loop + w[:, None] * (smooth - loop)).points)
-    design_dev, loop_dev, loop_source = _deviations(
-        moved, fit.loop_bridged, points, ~fit.outliers, fit.design, fit.design_bridged
-    )
-    return dataclasses.replace(
-        fit,
-        loop=moved,
-        loop_deviation_mm=loop_dev,
-        loop_source=loop_source,
-        design_deviation_mm=design_dev,
-        n_retreats=fit.n_retreats + 1,
-    )
+    return dataclasses.replace(_with_loop(fit, moved, points), n_retreats=fit.n_retreats + 1)
 
 
 def detour(
@@ -646,17 +651,7 @@ def detour(
     size = np.linalg.norm(shift, axis=1)
     shift *= np.minimum(1.0, step_mm / np.maximum(size, 1e-12))[:, None]  # spots close together
     moved = np.asarray(surface.project(loop + shift).points)
-    design_dev, loop_dev, loop_source = _deviations(
-        moved, fit.loop_bridged, points, ~fit.outliers, fit.design, fit.design_bridged
-    )
-    return dataclasses.replace(
-        fit,
-        loop=moved,
-        loop_deviation_mm=loop_dev,
-        loop_source=loop_source,
-        design_deviation_mm=design_dev,
-        n_detours=fit.n_detours + 1,
-    )
+    return dataclasses.replace(_with_loop(fit, moved, points), n_detours=fit.n_detours + 1)
 
 
 def _distance_to_closed(query: np.ndarray, dense: np.ndarray) -> np.ndarray:
