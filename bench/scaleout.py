@@ -5,12 +5,14 @@ HTTP by the production client) and each worker count, a fresh stack on this mach
 PostgreSQL database on the local server, a private Redis, the API under uvicorn and one Celery
 worker with W prefork processes (with S3 the API and the worker have data directories of their
 own, as on separate hosts). J jobs (meshes made from 4 real scans by the engine's case
-generator, no controller) are submitted at once; the figure is J / (last job done - first
-POST). The median compute time of one job (its registration + planning stages) is printed
-too: docs/deployment.md sizes a factory from these figures. Beside the wall clock, the CPU
-seconds per job the stack burnt meanwhile (API, worker and its pool, Redis; the S3 server
-apart; PostgreSQL not counted), which another engineer's load on the machine disturbs far less
-than the throughput.
+generator, no controller; each job's files made unique by a PLY comment and a CSV comment
+naming the job, so every submission uploads new blobs as a factory's patients do rather than
+finding them in the content-addressed store) are submitted at once; the figure is J / (last job
+done - first POST). The median compute time of one job (its registration + planning stages) is
+printed too, and each step's median per store: docs/deployment.md sizes a factory from these
+figures. Beside the wall clock, the CPU seconds per job the stack burnt meanwhile (API, worker
+and its pool, Redis; the S3 server apart; PostgreSQL not counted), which another engineer's
+load on the machine disturbs far less than the throughput.
 
     .venv/bin/python bench/scaleout.py [--jobs 24] [--workers 1,2] [--rounds 1]
 
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import os
 import signal
 import statistics
@@ -110,6 +113,14 @@ def make_cases(out: Path) -> list[tuple[bytes, bytes]]:
     return made
 
 
+def unique_payload(payload: tuple[bytes, bytes], k: int) -> tuple[bytes, bytes]:
+    """The case's model and curve with a comment naming job ``k``: same geometry, new bytes."""
+    model, curve = payload
+    after_format = model.index(b"\n", model.index(b"\nformat ") + 1) + 1  # after "ply", "format"
+    model = model[:after_format] + f"comment bench job {k}\n".encode() + model[after_format:]
+    return model, f"# bench job {k}\n".encode() + curve
+
+
 def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes]],
         s3_endpoint: str | None, tmp: Path) -> dict[str, float]:  # fmt: skip
     stack = Stack(tmp)
@@ -156,7 +167,7 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
             stack.start("worker", [sys.executable, "-m", "celery", "-A", "services.worker.main",
                                    "worker", "-Q", "compute", "-c", str(workers), "--pool",
                                    "prefork", "--without-gossip", "--without-mingle",
-                                   "--loglevel", "WARNING"], worker_env)  # fmt: skip
+                                   "--loglevel", "INFO"], worker_env)  # fmt: skip
             # the worker's start-up is not part of the throughput (nor its pool's warm-up)
             wait_for(ready.exists, 120, "the worker ready")
             time.sleep(3.0)
@@ -164,7 +175,7 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
                               headers={"Authorization": f"Bearer {key}"}) as http:  # fmt: skip
                 started, cpu_started = time.perf_counter(), stack.cpu_seconds()
                 for k in range(n_jobs):
-                    model, curve = payloads[k % len(payloads)]
+                    model, curve = unique_payload(payloads[k % len(payloads)], k)
                     response = http.post(
                         "/api/v1/jobs",
                         data={"order_id": f"S-{k}", "case_id": "C", "arch": "upper", "stage": "1"},
@@ -192,7 +203,23 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
             stack.stop()
             engine.dispose()
     return {"wall_s": wall, "jobs_per_min": n_jobs / wall * 60, "job_s": statistics.median(job_s),
-            "cpu_per_job_s": cpu / n_jobs}  # fmt: skip
+            "cpu_per_job_s": cpu / n_jobs, **stage_steps(tmp / "worker.log")}  # fmt: skip
+
+
+def stage_steps(worker_log: Path) -> dict[str, float]:
+    """Median seconds of each step of each stage over the run's jobs, from the worker's
+    "stage timings" lines (``register.read``, ``plan.store``, ...)."""
+    steps: dict[str, list[float]] = {}
+    for line in worker_log.read_text(errors="replace").splitlines():
+        if "stage timings " not in line:
+            continue
+        record, _ = json.JSONDecoder().raw_decode(line.split("stage timings ", 1)[1])
+        stage = record.pop("stage")
+        record.pop("job")
+        for step, value in record.items():
+            if isinstance(value, (int, float)):
+                steps.setdefault(f"{stage}.{step}", []).append(float(value))
+    return {f"step:{k}": statistics.median(v) for k, v in steps.items()}
 
 
 def cpu_seconds(pid: int) -> float:
@@ -268,6 +295,17 @@ def main() -> int:
         )
         print(f"{workers} workers: S3 / local jobs/min {speed:.3f} (median of {len(pairs)});"
               f" S3 / local CPU per job, the S3 server's included, {cpu:.3f}")  # fmt: skip
+    print("\nmedian step times, ms (worker's stage timings; first round, each worker count)")
+    for workers in counts:
+        local, s3 = results[("local", workers)][0], results[("s3", workers)][0]
+        names = sorted(k for k in local.keys() | s3.keys() if k.startswith("step:"))
+        print(
+            f"{workers} workers: "
+            + ", ".join(
+                f"{n[5:]} {1000 * local.get(n, 0):.0f}/{1000 * s3.get(n, 0):.0f}" for n in names
+            )
+            + "  (local/S3)"
+        )
     return 0
 
 
