@@ -76,22 +76,30 @@ class Stack:
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
         self.procs: list[subprocess.Popen[bytes]] = []
+        self.names: dict[int, str] = {}
 
     def start(self, name: str, cmd: list[str], env: dict[str, str]) -> None:
         with (self.tmp / f"{name}.log").open("ab") as out:
-            self.procs.append(subprocess.Popen(cmd, env=env, cwd=REPO_ROOT, stdout=out, stderr=out))
+            proc = subprocess.Popen(cmd, env=env, cwd=REPO_ROOT, stdout=out, stderr=out)
+        self.procs.append(proc)
+        self.names[proc.pid] = name
 
-    def cpu_seconds(self) -> float:
-        """CPU the stack's processes and their children (the worker's pool) burnt so far."""
-        pids = [proc.pid for proc in self.procs if proc.poll() is None]
-        total = 0.0
-        while pids:
-            pid = pids.pop()
-            with contextlib.suppress(FileNotFoundError, ProcessLookupError):
-                total += cpu_seconds(pid)
-                children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
-                pids += [int(c) for c in children]
-        return total
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU each of the stack's processes and their children (the worker's pool) burnt so
+        far, by name (api, worker, redis)."""
+        totals: dict[str, float] = {}
+        for proc in self.procs:
+            if proc.poll() is not None:
+                continue
+            pids, total = [proc.pid], 0.0
+            while pids:
+                pid = pids.pop()
+                with contextlib.suppress(FileNotFoundError, ProcessLookupError):
+                    total += cpu_seconds(pid)
+                    children = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+                    pids += [int(c) for c in children]
+            totals[self.names[proc.pid]] = total
+        return totals
 
     def stop(self) -> None:
         for proc in reversed(self.procs):
@@ -193,7 +201,8 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
                         raise SystemExit("jobs did not end in 30 min")
                     time.sleep(0.2)
                 wall = time.perf_counter() - started
-                cpu = stack.cpu_seconds() - cpu_started
+                cpu_now = stack.cpu_seconds()
+                cpu = {k: v - cpu_started.get(k, 0.0) for k, v in cpu_now.items()}
             # compute time of one job: its registration and planning stages
             job_s = [sum(float(v) for v in (r.timings_s or {}).values()) for r in rows]
             ended_badly = sum(r.state == "failed" for r in rows)
@@ -202,8 +211,14 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
         finally:
             stack.stop()
             engine.dispose()
-    return {"wall_s": wall, "jobs_per_min": n_jobs / wall * 60, "job_s": statistics.median(job_s),
-            "cpu_per_job_s": cpu / n_jobs, **stage_steps(tmp / "worker.log")}  # fmt: skip
+    return {
+        "wall_s": wall,
+        "jobs_per_min": n_jobs / wall * 60,
+        "job_s": statistics.median(job_s),
+        "cpu_per_job_s": sum(cpu.values()) / n_jobs,
+        **{f"cpu:{k}": v / n_jobs for k, v in cpu.items()},
+        **stage_steps(tmp / "worker.log"),
+    }
 
 
 def stage_steps(worker_log: Path) -> dict[str, float]:
@@ -295,6 +310,14 @@ def main() -> int:
         )
         print(f"{workers} workers: S3 / local jobs/min {speed:.3f} (median of {len(pairs)});"
               f" S3 / local CPU per job, the S3 server's included, {cpu:.3f}")  # fmt: skip
+    print("\nstack CPU per job by process, s (local/S3; first round)")
+    for workers in counts:
+        local, s3 = results[("local", workers)][0], results[("s3", workers)][0]
+        names = sorted(k for k in local.keys() | s3.keys() if k.startswith("cpu:"))
+        print(
+            f"{workers} workers: "
+            + ", ".join(f"{n[4:]} {local.get(n, 0):.3f}/{s3.get(n, 0):.3f}" for n in names)
+        )
     print("\nmedian step times, ms (worker's stage timings; first round, each worker count)")
     for workers in counts:
         local, s3 = results[("local", workers)][0], results[("s3", workers)][0]

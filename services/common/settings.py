@@ -26,6 +26,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 from aligner_engine.io import InputLimits
 from services.common.egress import CallbackPolicy
 from services.common.secretbox import SecretBox
+from services.common.storage import S3_CACHE_MAX_BYTES
 
 log = logging.getLogger(__name__)
 
@@ -145,6 +146,9 @@ class BaseServiceSettings(LogSettings):
     artifact_store: str | None = None
     s3_endpoint_url: str | None = None  # MinIO / Ceph / another S3-compatible server
     s3_region: str | None = None
+    # The bound of this host's cache of S3 blobs (data_dir/s3-cache), least recently used
+    # removed first.
+    s3_cache_max_bytes: int = Field(default=S3_CACHE_MAX_BYTES, ge=64 * 1024**2)
 
     # Signs the webhooks of jobs whose API key has no signing secret of its own (keys created
     # before keys had one); used as its UTF-8 bytes. No default in production.

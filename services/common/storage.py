@@ -13,12 +13,15 @@ the database does not care which store holds the bytes. ``open_store(settings)``
 from __future__ import annotations
 
 import base64
+import contextlib
 import hashlib
 import os
 import re
 import tempfile
+import threading
+import time
 import uuid
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -305,6 +308,10 @@ _BUCKET = re.compile(r"[a-z0-9][a-z0-9.\-]{1,61}[a-z0-9]")
 # S3 refuses parts under 5 MiB (but the last); 8 MiB is boto3's own default part size. A writer
 # holds at most one part in memory.
 S3_PART_BYTES = 8 * 1024 * 1024
+# The host's cache of S3 blobs: a few thousand jobs' inputs and results by default. A file used
+# in the last ten minutes stays (a stage reads its inputs within seconds of linking them).
+S3_CACHE_MAX_BYTES = 2 * 1024**3
+CACHE_KEEP_S = 600.0
 # A conditional PutObject that meets a concurrent write of the same key gets 409: tried again.
 PUT_CONFLICT_TRIES = 3
 
@@ -441,9 +448,16 @@ class S3ArtifactStore:
 
     client : a boto3 S3 client (thread-safe; one per process). Credentials come from boto3's
     own chain (the standard AWS environment variables, a profile, an instance role), never
-    from the database. ``local_path`` downloads into ``cache_dir`` (content-addressed, so a
-    cached file never goes stale), written to a temporary name, checked against its hash and
-    renamed, so a reader never sees half a file.
+    from the database.
+
+    This host keeps a cache of blobs in ``cache_dir`` (content-addressed, so a cached file
+    never goes stale): ``local_path`` downloads into it, ``put`` keeps what it stored there
+    (the next stage of a job on this host reads its inputs and the previous stage's results
+    without a request), and ``get`` and ``chunks`` read from it first. Every file is written to
+    a temporary name, checked against its hash and renamed, so a reader never sees half a file.
+    The cache is bounded: beyond ``cache_max_bytes`` the least recently used files are removed
+    (down to three quarters of the bound), never one used in the last ``CACHE_KEEP_S`` seconds
+    (a running job's inputs are links into it).
     """
 
     remote = True
@@ -455,6 +469,7 @@ class S3ArtifactStore:
         prefix: str = "",
         *,
         cache_dir: Path,
+        cache_max_bytes: int = S3_CACHE_MAX_BYTES,
         part_bytes: int = S3_PART_BYTES,
     ) -> None:
         if part_bytes < 5 * 1024 * 1024:
@@ -463,7 +478,12 @@ class S3ArtifactStore:
         self.bucket = bucket
         self.prefix = prefix.strip("/") + "/" if prefix.strip("/") else ""
         self.cache_dir = Path(cache_dir)
+        self.cache_max_bytes = cache_max_bytes
         self.part_bytes = part_bytes
+        # Bytes added to the cache since its size was last counted: the directory is walked
+        # only when this could have taken it past the bound.
+        self._cache_added = cache_max_bytes
+        self._cache_lock = threading.Lock()
 
     def object_key(self, key: str) -> str:
         return self.prefix + blob_relpath(key)
@@ -472,10 +492,70 @@ class S3ArtifactStore:
         return S3BlobWriter(self, max_bytes)
 
     def put(self, data: bytes) -> StoredBlob:
-        return put_whole(self.writer(), data)
+        stored = put_whole(self.writer(), data)
+        path = self._cached(stored.key)
+        if path is None:
+            self._cache_write(stored.key, [data])
+        return stored
 
     def put_many(self, items: Sequence[bytes]) -> list[StoredBlob]:
         return put_concurrently(self, items)
+
+    def _cached(self, key: str) -> Path | None:
+        """The cached file of ``key`` (its time of use renewed), or None."""
+        path = self.cache_dir / blob_relpath(key)
+        try:
+            os.utime(path)
+        except FileNotFoundError:
+            return None
+        return path
+
+    def _cache_write(self, key: str, pieces: Iterable[bytes]) -> Path:
+        """``pieces`` into the cache as ``key``'s file: written to a temporary name, checked
+        against the key and renamed into place (OSError when the bytes do not hash to it)."""
+        path = self.cache_dir / blob_relpath(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        digest, size = hashlib.sha256(), 0
+        try:
+            with os.fdopen(fd, "wb") as out:
+                for piece in pieces:
+                    digest.update(piece)
+                    out.write(piece)
+                    size += len(piece)
+            if digest.hexdigest() != key:
+                raise OSError(
+                    f"s3://{self.bucket}/{self.object_key(key)}: content does not hash to its key"
+                )
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        self._bound_cache(size)
+        return path
+
+    def _bound_cache(self, added: int) -> None:
+        with self._cache_lock:
+            self._cache_added += added
+            if self._cache_added < self.cache_max_bytes // 4:
+                return
+            self._cache_added = 0
+            files = []
+            for path in self.cache_dir.glob("??/??/*"):
+                with contextlib.suppress(FileNotFoundError):
+                    st = path.stat()
+                    files.append((st.st_mtime, st.st_size, path))
+            total = sum(size for _, size, _ in files)
+            if total <= self.cache_max_bytes:
+                self._cache_added = total - self.cache_max_bytes * 3 // 4
+                return
+            recent = time.time() - CACHE_KEEP_S
+            for mtime, size, path in sorted(files, key=lambda f: f[0]):
+                if total <= self.cache_max_bytes * 3 // 4 or mtime > recent:
+                    break
+                path.unlink(missing_ok=True)
+                total -= size
+            self._cache_added = max(total - self.cache_max_bytes * 3 // 4, 0)
 
     def _get_object(self, key: str) -> Any:
         object_key = self.object_key(key)
@@ -485,12 +565,20 @@ class S3ArtifactStore:
             raise ArtifactNotFoundError(key) from exc
 
     def get(self, key: str) -> bytes:
+        cached = self._cached(key) if is_blob_key(key) else None
+        if cached is not None:
+            with contextlib.suppress(FileNotFoundError):  # removed by the bound meanwhile
+                return cached.read_bytes()
         body = self._get_object(key)["Body"]
         with body:
             data: bytes = body.read()
         return data
 
     def chunks(self, key: str) -> Iterator[bytes]:
+        cached = self._cached(key) if is_blob_key(key) else None
+        if cached is not None:
+            with contextlib.suppress(FileNotFoundError):
+                return _read_chunks(cached.open("rb"))
         return _read_chunks(self._get_object(key)["Body"])
 
     def exists(self, key: str) -> bool:
@@ -510,26 +598,12 @@ class S3ArtifactStore:
         self.client.head_bucket(Bucket=self.bucket)
 
     def local_path(self, key: str) -> Path:
-        path = self.cache_dir / blob_relpath(key)
-        if path.is_file():
-            return path
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-        digest = hashlib.sha256()
-        try:
-            with os.fdopen(fd, "wb") as out:
-                for piece in self.chunks(key):
-                    digest.update(piece)
-                    out.write(piece)
-            if digest.hexdigest() != key:
-                raise OSError(
-                    f"s3://{self.bucket}/{self.object_key(key)}: content does not hash to its key"
-                )
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        cached = self._cached(key) if is_blob_key(key) else None
+        if cached is not None:
+            return cached
+        body = self._get_object(key)["Body"]
+        with body:
+            return self._cache_write(key, _read_chunks(body))
 
 
 def s3_client(endpoint_url: str | None = None, region: str | None = None) -> Any:
@@ -578,4 +652,10 @@ def open_store(settings: BaseServiceSettings) -> LocalArtifactStore | S3Artifact
         return LocalArtifactStore(settings.artifacts_path)
     bucket, prefix = parse_store_url(url)
     client = s3_client(settings.s3_endpoint_url, settings.s3_region)
-    return S3ArtifactStore(client, bucket, prefix, cache_dir=settings.data_dir / "s3-cache")
+    return S3ArtifactStore(
+        client,
+        bucket,
+        prefix,
+        cache_dir=settings.data_dir / "s3-cache",
+        cache_max_bytes=settings.s3_cache_max_bytes,
+    )

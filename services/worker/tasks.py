@@ -18,6 +18,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -256,17 +257,23 @@ def _safe_name(role: str, filename: str) -> str:
 
 def _input_files(ctx: WorkerContext, job: Job, tmp: Path) -> tuple[Path, Path]:
     """The inputs next to each other under their submitted names (the engine reads files and
-    names them in its messages): links to the store's local file (an S3 store downloads it
-    once into its cache, so the next stage of the job reads it from there)."""
-    paths = []
-    for role, filename, digest in (
+    names them in its messages): links to the store's local file (an S3 store downloads them
+    into this host's cache, both at once; the next stage of the job reads them from there)."""
+    inputs = (
         ("model", job.model_filename, job.model_sha256),
         ("curve", job.curve_filename, job.curve_sha256),
-    ):
-        safe = _SAFE_NAME.sub("_", Path(filename).name) or f"{role}.bin"
-        target = tmp / role / safe
+    )
+    digests = [digest for _, _, digest in inputs]
+    if ctx.store.remote:
+        with ThreadPoolExecutor(len(digests), thread_name_prefix="fetch") as pool:
+            sources = list(pool.map(ctx.store.local_path, digests))
+    else:
+        sources = [ctx.store.local_path(digest) for digest in digests]
+    paths = []
+    for (role, filename, _), source in zip(inputs, sources, strict=True):
+        target = tmp / role / _safe_name(role, filename)
         target.parent.mkdir()
-        target.symlink_to(ctx.store.local_path(digest))
+        target.symlink_to(source)
         paths.append(target)
     return paths[0], paths[1]
 

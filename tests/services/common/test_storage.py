@@ -4,6 +4,8 @@ loopback, spoken to over HTTP by the production client code)."""
 from __future__ import annotations
 
 import hashlib
+import os
+import time
 import uuid
 from pathlib import Path
 from typing import Any
@@ -11,6 +13,7 @@ from typing import Any
 import pytest
 
 from services.common.storage import (
+    CACHE_KEEP_S,
     CHUNK_BYTES,
     ArtifactNotFoundError,
     ArtifactStore,
@@ -225,3 +228,52 @@ def test_a_small_blob_is_one_conditional_put_that_keeps_what_is_stored(
     assert sent == ["PutObject"]
     assert store.get(occupied) == b"kept"  # the conditional put left the object as it was
     assert store.get(blob.key) == b"new module\n"
+
+
+def test_what_a_host_stored_or_fetched_it_reads_again_without_a_request(
+    s3_store: S3ArtifactStore, tmp_path: Path
+) -> None:
+    """A job's next stage on the same host reads the previous stage's results and its inputs
+    from the host's cache; another host (a cache of its own) fetches them from the bucket."""
+    store = s3_store
+    stored = store.put(b"registration result\n")
+    sent = requests_sent(store)
+    assert store.get(stored.key) == b"registration result\n"
+    assert b"".join(store.chunks(stored.key)) == b"registration result\n"
+    assert store.local_path(stored.key).read_bytes() == b"registration result\n"
+    assert sent == []
+    other_host = S3ArtifactStore(
+        store.client, store.bucket, store.prefix, cache_dir=tmp_path / "other-host"
+    )
+    assert other_host.local_path(stored.key).read_bytes() == b"registration result\n"
+    assert sent == ["GetObject"]
+    assert other_host.get(stored.key) == b"registration result\n"
+    assert sent == ["GetObject"]
+
+
+def test_the_host_cache_is_bounded_least_recently_used_first_sparing_files_in_use(
+    s3_endpoint: str, tmp_path: Path
+) -> None:
+    client = s3_client(s3_endpoint)
+    bucket = f"aligner-{uuid.uuid4().hex[:12]}"
+    client.create_bucket(Bucket=bucket)
+    store = S3ArtifactStore(client, bucket, cache_dir=tmp_path / "cache", cache_max_bytes=4000)
+    blobs = [store.put(bytes([k]) * 1000) for k in range(3)]
+    cached = [store.cache_dir / relpath(b.key) for b in blobs]
+    assert all(p.is_file() for p in cached)
+    # used long ago, in this order (the second most recently): beyond the bound they go first
+    old = time.time() - 2 * CACHE_KEEP_S
+    for age, path in zip((30, 10, 20), cached, strict=True):
+        os.utime(path, (old - age, old - age))
+    store.put(b"x" * 1000)  # 4000 bytes: at the bound, nothing removed
+    assert all(p.is_file() for p in cached)
+    store.put(b"y" * 1000)  # beyond it: down to 3000, the oldest two go
+    assert [p.is_file() for p in cached] == [False, True, False]
+    # more: the last old file goes, then the bound waits rather than remove what a running
+    # job may be reading (six recent files, 6000 bytes)
+    for k in range(4):
+        store.put(bytes([100 + k]) * 1000)
+    assert not cached[1].is_file()
+    assert len(list(store.cache_dir.glob("??/??/*"))) == 6
+    # what was removed is fetched again when asked for
+    assert store.get(blobs[0].key) == bytes([0]) * 1000
