@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.metadata
+import logging
 import sys
 from collections.abc import Sequence
 
@@ -56,11 +57,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def configure_cli_logging(verbose: int) -> None:
-    from services.common.logs import configure_logging
-    from services.common.settings import LogSettings
+class _FirstRecordHandler(logging.Handler):
+    """Stands in for the log pipeline until the first record reaches it; then sets the
+    pipeline up (services.common.logs) and hands it that record. Setting it up costs more than
+    a whole ``aligner register`` run: a command that logs nothing (the usual case at the
+    default level) never pays for it, one that logs gets the same lines as before."""
 
-    configure_logging(LogSettings(), level=("WARNING", "INFO", "DEBUG")[min(verbose, 2)])
+    def __init__(self, level: str) -> None:
+        super().__init__()
+        self.set_name("aligner")  # the pipeline's own handler replaces it by this name
+        self._level = level
+
+    def emit(self, record: logging.LogRecord) -> None:
+        from services.common.logs import configure_logging
+        from services.common.settings import LogSettings
+
+        configure_logging(LogSettings(), level=self._level)
+        for handler in logging.getLogger().handlers:
+            if handler is not self and handler.get_name() == "aligner":
+                handler.handle(record)
+
+
+def configure_cli_logging(verbose: int) -> None:
+    level = ("WARNING", "INFO", "DEBUG")[min(verbose, 2)]
+    root = logging.getLogger()
+    for old in [h for h in root.handlers if h.get_name() == "aligner"]:
+        root.removeHandler(old)
+    root.addHandler(_FirstRecordHandler(level))
+    root.setLevel(level)
+    logging.captureWarnings(True)  # as the pipeline does: a warning is a record too
 
 
 def _version() -> str:
