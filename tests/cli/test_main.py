@@ -32,3 +32,24 @@ def test_the_cli_is_quiet_by_default_and_logs_to_stderr_with_v(tmp_path: Path) -
     lines = [json.loads(line) for line in as_json.stderr.splitlines()]
     assert lines and all(line["level"] == "info" and "timestamp" in line for line in lines)
     assert as_json.stdout.startswith("database at head: ")
+
+
+def test_a_command_that_logs_nothing_never_loads_the_log_pipeline() -> None:
+    """Setting up structlog and the settings classes costs more than a whole registration: a
+    command pays for it only when a record is logged (above, the same lines when one is)."""
+    probe = (
+        "import logging, sys\n"
+        "from aligner_cli.main import configure_cli_logging\n"
+        "configure_cli_logging(0)\n"
+        "logging.getLogger('aligner_engine.x').info('below the level: not a record')\n"
+        "print(sorted(m for m in ('structlog', 'services.common.settings') if m in sys.modules))\n"
+        "logging.getLogger('aligner_engine.x').warning('one record')\n"
+        "print(sorted(m for m in ('structlog', 'services.common.settings') if m in sys.modules))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", probe], cwd=REPO_ROOT, env=service_env(), capture_output=True,
+        text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.splitlines() == ["[]", "['services.common.settings', 'structlog']"]
+    assert "one record" in done.stderr and "below the level" not in done.stderr
