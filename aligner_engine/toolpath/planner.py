@@ -5,7 +5,8 @@ uniform arc length; smooth it while staying on the surface; surface normals (smo
 axes; TCP p_t = p_h + x·n + y·m; interference of cutter and holder with the model grown by the
 sheet thickness, cleared by the smallest tilt within the cone, spread along the loop and checked
 again; the bounded orientation rate; tool frames with the free rotation about the axis chosen to
-turn the workpiece least; lead-in / lead-out; cycle time.
+turn the workpiece least; lead-in / lead-out at a start whose moves along the tool axis are
+clear; cycle time.
 """
 
 from __future__ import annotations
@@ -40,7 +41,15 @@ from aligner_engine.toolpath.frames import (
     turn_angles_deg,
 )
 from aligner_engine.toolpath.interference import ToolShape, interfering_points
-from aligner_engine.toolpath.leads import APPROACH, CUT, OVERLAP, PLUNGE, RETRACT, plan_leads
+from aligner_engine.toolpath.leads import (
+    APPROACH,
+    CUT,
+    OVERLAP,
+    PLUNGE,
+    RETRACT,
+    overlap_steps,
+    plan_leads,
+)
 from aligner_engine.toolpath.smoothing import (
     closed_arc_length,
     periodic_window,
@@ -150,8 +159,9 @@ class ToolPath:
     point; curve_points : (k, 3) the cut point p_h on the smoothed loop; tilt_deg : (k,) angle
     between axis and normal; kinds : role of each target (approach, plunge, cut, overlap,
     retract); speed_mm_s : (k,) speed of the move ending at each target; loop_index : (k,) loop
-    pose of each target. loop_points : (n, 3) the smoothed loop. summary : numbers for reports.
-    fit : the loop against the design (per-point deviation, outliers, bridged stretches).
+    pose of each target (from summary["start_loop_index"] round the loop, mod n). loop_points :
+    (n, 3) the smoothed loop. summary : numbers for reports. fit : the loop against the design
+    (per-point deviation, outliers, bridged stretches).
     """
 
     positions: np.ndarray
@@ -529,28 +539,12 @@ def _plan_loop(
     R_loop = tcp_rotations(axes, x_axes)
     tilt = axis_angles_deg(axes, normals)
 
-    # Targets: approach, plunge, loop, overlap, retract.
-    leads = plan_leads(n, spacing, proc.overlap_mm, proc.approach_mm, proc.retract_mm)
+    # Targets: approach, plunge, loop, overlap, retract, from a start whose lead moves are
+    # clear.
+    start = _lead_start(surface, loop, tips, axes, normals, arc, cell, config, shape)
+    leads = plan_leads(n, spacing, proc.overlap_mm, proc.approach_mm, proc.retract_mm, start)
     li = leads.loop_index
     positions = tips[li] + leads.lift_mm[:, None] * axes[li]
-    # The tool moves in and out along its own axis, so the swept volume is the cutting pose's
-    # tool (checked above) plus the lifted pose's: check the lifted approach and retract poses.
-    lifted = np.flatnonzero(leads.lift_mm > 0)
-    lift_hit, _, _ = interfering_points(
-        (surface.fine, surface.coarse),
-        positions[lifted],
-        axes[li[lifted]],
-        loop[li[lifted]],
-        normals[li[lifted]],
-        shape,
-        config.kerf_margin_mm,
-        config.kerf_radius_mm,
-    )
-    if lift_hit.any():
-        raise PathPlanningError(
-            "the approach or retract move along the tool axis runs into the model",
-            tuple(int(li[lifted][k]) for k in np.flatnonzero(lift_hit)),
-        )
     kinds = leads.kinds
     limits = feed_limits(cell, config)
     thinning = _thin_for_controller(
@@ -606,6 +600,7 @@ def _plan_loop(
         "planned_deviation_max_mm": planned["deviation_max_mm"],
         "planned_deviation_p95_mm": planned["deviation_p95_mm"],
         "n_loop_points": n,
+        "start_loop_index": start,
         "n_targets": len(li),
         "spacing_mm": float(spacing),
         "loop_length_mm": float(arc[-1]),
@@ -650,6 +645,63 @@ def _plan_loop(
         summary=summary,
         fit=fit,
     )
+
+
+def _lead_start(
+    surface: Surface,
+    loop: np.ndarray,
+    tips: np.ndarray,
+    axes: np.ndarray,
+    normals: np.ndarray,
+    arc: np.ndarray,
+    cell: CellProfile,
+    config: ToolpathConfig,
+    shape: ToolShape,
+) -> int:
+    """The loop pose to start the cut at: pose 0 (where the sent line starts) when the lead
+    moves there are clear, else the clear start nearest to it along the loop.
+
+    The tool moves in and out along its own axis, so the swept volume is the cutting pose's
+    tool (checked already) plus the lifted pose's: the approach pose above the start and the
+    retract pose above the end of the overlap must be clear of the model. loop, tips, axes,
+    normals : (n, 3); arc : (n + 1,) closed arc length along the loop. Raises
+    PathPlanningError (with pose 0's interfering lead poses, where a retreat helps start 0
+    first) when no start is clear.
+    """
+    proc = cell.process
+    n = len(loop)
+    n_over = overlap_steps(float(arc[-1]) / n, proc.overlap_mm)
+
+    def lifted_hit(idx: np.ndarray, lift_mm: np.ndarray) -> np.ndarray:
+        hit, _, _ = interfering_points(
+            (surface.fine, surface.coarse),
+            tips[idx] + lift_mm[:, None] * axes[idx],
+            axes[idx],
+            loop[idx],
+            normals[idx],
+            shape,
+            config.kerf_margin_mm,
+            config.kerf_radius_mm,
+        )
+        return np.asarray(hit)
+
+    lifts = np.array([proc.approach_mm, proc.retract_mm])
+    first = np.array([0, n_over % n])
+    hit0 = lifted_hit(first, lifts)
+    if not hit0.any():
+        return 0  # the usual case, settled by two poses
+    # Every start in one check: approach above pose s, retract above pose s + n_over.
+    every = np.arange(n)
+    hit = lifted_hit(np.concatenate([every, every]), np.repeat(lifts, n))
+    clear = ~hit[:n] & ~np.roll(hit[n:], -n_over)
+    if not clear.any():
+        raise PathPlanningError(
+            f"the approach or retract move along the tool axis runs into the model from every "
+            f"start on the loop ({n} tried)",
+            tuple(int(i) for i in first[hit0]),
+        )
+    along = np.minimum(arc[:-1], arc[-1] - arc[:-1])  # distance from pose 0 either way
+    return int(np.flatnonzero(clear)[np.argmin(along[clear])])
 
 
 def _thin_for_controller(

@@ -161,12 +161,56 @@ def test_rate_bound_violation_fails() -> None:
         )
 
 
-def test_approach_along_the_axis_into_an_overhang_fails() -> None:
-    # 40 mm above the start: the cutting poses' tool (up to ~36 mm) passes under it, the tool
-    # lifted 10 mm for the approach and retract does not.
-    overhang = ((12.0, -4.0, 40.0), (18.0, 4.0, 41.0))
-    with pytest.raises(PathPlanningError, match="approach or retract") as info:
-        plan_toolpath(plane_model(overhang), circle(), CELL)
+# 40 mm above the line: the cutting poses' tool (up to ~36 mm) passes under it, the tool
+# lifted 10 mm for the approach and retract does not. Over the start of circle() (x = 15, y = 0).
+OVERHANG = ((12.0, -4.0, 40.0), (18.0, 4.0, 41.0))
+HOLDER_REACH_MM = CELL.cutter.holder_diameter_mm / 2 + CELL.sheet_thickness_mm
+
+
+def _lifted_clearance(xy: np.ndarray) -> np.ndarray:
+    """Horizontal distance (k,) of loop points xy (k, 2) from the overhang's footprint grown by
+    the holder radius and the sheet: > 0 where the lifted holder passes beside it."""
+    (x0, y0, _), (x1, y1, _) = OVERHANG
+    dx = np.maximum(np.maximum(x0 - xy[:, 0], xy[:, 0] - x1), 0.0)
+    dy = np.maximum(np.maximum(y0 - xy[:, 1], xy[:, 1] - y1), 0.0)
+    return np.asarray(np.hypot(dx, dy) - HOLDER_REACH_MM)
+
+
+def test_approach_into_an_overhang_starts_the_cut_at_the_nearest_clear_pose() -> None:
+    path = plan_toolpath(plane_model(OVERHANG), circle(), CELL)
+    s, li, kinds = path.summary, path.loop_index, path.kinds
+    n, start = s["n_loop_points"], s["start_loop_index"]
+    loop = path.loop_points
+    assert _lifted_clearance(loop[:1, :2])[0] < -3.0  # pose 0's approach runs into it
+    # the approach above the start, the retract above the end of the overlap, beside it
+    assert kinds[0] == "approach" and li[0] == li[1] == start
+    assert kinds[-1] == "retract" and li[-1] == li[-2]
+    assert (_lifted_clearance(path.positions[[0, -1], :2]) > -0.6).all()  # 1 mm sampling
+    lift = path.positions[0] - path.positions[1]
+    assert np.allclose(lift, CELL.process.approach_mm * path.axes[1])
+    # the nearest such start: no pose clearly beside the overhang (both lifts) is nearer
+    n_over = int(np.ceil(CELL.process.overlap_mm / (s["loop_length_mm"] / n) - 1e-9))
+    every = np.arange(n)
+    clear = (_lifted_clearance(loop[:, :2]) > 0.6) & (
+        _lifted_clearance(loop[(every + n_over) % n, :2]) > 0.6
+    )
+    along = np.minimum(every, n - every)
+    assert 0 < along[start] <= along[clear].min()
+    # once round from the start (mod n; thinned to the controller's spacing), then past it by
+    # the overlap
+    cut = [k for k, kd in enumerate(kinds) if kd in ("plunge", "cut")]
+    steps = (li[cut] - start) % n
+    assert steps[0] == 0 and (np.diff(steps) > 0).all()
+    assert n - steps[-1] <= np.diff(steps).max()
+    overlap = [k for k, kd in enumerate(kinds) if kd == "overlap"]
+    assert li[overlap[0]] == start and li[-1] == (start + n_over) % n
+    assert s["interference_free"] is True
+
+
+def test_approach_into_a_roof_over_the_whole_line_fails() -> None:
+    roof = ((-25.0, -25.0, 40.0), (25.0, 25.0, 41.0))  # above every start
+    with pytest.raises(PathPlanningError, match=r"approach or retract .* from every start") as info:
+        plan_toolpath(plane_model(roof), circle(), CELL)
     assert 0 in info.value.points
 
 
