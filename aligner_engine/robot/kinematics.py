@@ -1,8 +1,11 @@
 """Forward and inverse kinematics of the catalogue arms, and ABB's confdata.
 
-Both directions are py-opw-kinematics (the Rust OPW solver): ``Robot.batch_forward`` and
-``Robot.reach``, which returns all eight branches of every pose at once (the tool-rotation
-search asks for 36 rotations × every target of the thinned program, ~5,000 poses).
+Both directions are py-opw-kinematics (the Rust OPW solver): ``batch_forward`` and ``reach``,
+which returns all eight branches of every pose at once (the tool-rotation search asks for 36
+rotations × every target of the thinned program, ~5,000 poses). They are called on the
+library's compiled robot (``py_opw_kinematics._internal.Robot``, typed by the package's stub),
+which takes and returns flattened 4×4 matrices: the Python wrapper round-trips every pose
+through scipy's RigidTransform, whose validation costs as much as a fifth of the solve.
 
 Branch slots follow the library: ``s = 4·wrist_flip + 2·shoulder + elbow``. Joint angles are
 degrees, wrapped to [-180, 180]; J4/J6 turns beyond that are chosen by the redundancy search.
@@ -20,27 +23,33 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-from py_opw_kinematics import KinematicModel, Robot
+from py_opw_kinematics import KinematicModel
+from py_opw_kinematics._internal import Robot
 
 from aligner_engine.robot.catalogue import RobotModel
 
 N_BRANCHES = 8
+# reach() computes each branch's Jacobian conditioning (an SVD per branch, most of its
+# time) except where the branch lies outside the given joint limits. The search never uses
+# it, so it is given an empty window for every joint: every branch is "outside", no SVD is
+# done; the joints are returned as without limits (limits are never applied to them).
+_SKIP_CONDITIONING = [(1.0, -1.0)] * 6
 
 
 @lru_cache(maxsize=16)
 def library_robot(model: RobotModel) -> Robot:
-    """The py-opw-kinematics robot of a catalogue arm (degrees, mm)."""
+    """The py-opw-kinematics (compiled) robot of a catalogue arm (degrees, mm)."""
     p = model.opw
     km = KinematicModel(
         a1=p.a1, a2=p.a2, b=p.b, c1=p.c1, c2=p.c2, c3=p.c3, c4=p.c4, offsets=p.offsets_deg
     )
-    return Robot(km, degrees=True)
+    return Robot(km, True)
 
 
 def forward(model: RobotModel, joints_deg: np.ndarray) -> np.ndarray:
-    """Flange poses (n, 4, 4) in the base frame of joints (n, 6) in degrees."""
+    """Flange poses T_base_flange (n, 4, 4) of joints (n, 6) in degrees."""
     q = np.ascontiguousarray(np.asarray(joints_deg, dtype=np.float64).reshape(-1, 6))
-    return np.asarray(library_robot(model).batch_forward(q).as_matrix()).reshape(-1, 4, 4)
+    return np.asarray(library_robot(model).batch_forward(q, None)).reshape(-1, 4, 4)
 
 
 def wrap_deg(angles: np.ndarray) -> np.ndarray:
@@ -51,16 +60,14 @@ def wrap_deg(angles: np.ndarray) -> np.ndarray:
 def inverse_all(model: RobotModel, T_base_flange: np.ndarray) -> np.ndarray:
     """All eight OPW branches of flange poses (n, 4, 4) -> joints (n, 8, 6) degrees.
 
-    py-opw-kinematics ``Robot.reach``: every branch that exists in a stable slot, no continuity
+    py-opw-kinematics ``reach``: every branch that exists in a stable slot, no continuity
     selection and no limit filtering (the redundancy search applies the limits with their
     margins and the multi-turn ranges itself). A branch that does not exist for a pose (wrist
     centre out of reach) is NaN.
     """
-    from scipy.spatial.transform import RigidTransform
-
-    T = np.asarray(T_base_flange, dtype=np.float64).reshape(-1, 4, 4)
-    reach = library_robot(model).reach(RigidTransform.from_matrix(T))
-    J = wrap_deg(np.asarray(reach.joints, dtype=np.float64).reshape(-1, N_BRANCHES, 6))
+    T = np.ascontiguousarray(np.asarray(T_base_flange, dtype=np.float64).reshape(-1, 16))
+    joints = library_robot(model).reach(T, _SKIP_CONDITIONING, None, 1)[0]
+    J = wrap_deg(np.asarray(joints, dtype=np.float64).reshape(-1, N_BRANCHES, 6))
     J[np.isnan(J).any(axis=-1)] = np.nan
     return J
 

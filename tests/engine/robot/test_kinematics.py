@@ -12,6 +12,7 @@ from aligner_engine.robot.kinematics import (
     confdata,
     forward,
     inverse_all,
+    library_robot,
     wrap_deg,
 )
 
@@ -53,6 +54,22 @@ def random_joints(model: RobotModel, n: int, seed: int = 0) -> np.ndarray:
     q = rng.uniform(lo, hi, (n, 6))
     q[:, 4] = np.where(np.abs(q[:, 4]) < 2.0, 2.0, q[:, 4])  # away from the wrist singularity
     return q
+
+
+@pytest.mark.parametrize("model", ARMS, ids=IDS)
+def test_ik_without_the_conditioning_gives_the_library_joints_without_limits(
+    model: RobotModel,
+) -> None:
+    # inverse_all skips the library's Jacobian conditioning by an empty limit window; the
+    # joints must be exactly those reach() gives without limits (limits never filter them).
+    T = forward(model, random_joints(model, 300, seed=3))
+    T[::7, :3, 3] *= 3.0  # some out of reach: NaN branches
+    plain = library_robot(model).reach(np.ascontiguousarray(T.reshape(-1, 16)), None, None, 1)[0]
+    expected = wrap_deg(np.asarray(plain).reshape(-1, 8, 6))
+    expected[np.isnan(expected).any(axis=-1)] = np.nan
+    got = inverse_all(model, T)
+    assert np.isnan(got).any()
+    assert np.array_equal(got, expected, equal_nan=True)
 
 
 @pytest.mark.parametrize("model", ARMS, ids=IDS)
