@@ -21,10 +21,11 @@ the holder) is interference: it would be gouged or hit.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import chain
 
 import numpy as np
+from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 
 
@@ -57,10 +58,35 @@ class ToolShape:
 
 @dataclass(frozen=True)
 class PointSet:
-    """Model sample points (m, 3) and their KD-tree."""
+    """Model sample points (m, 3) and their KD-tree (plus, per ball radius asked for, the
+    occupancy grid ``may_hold`` uses; built once, reused by every later check)."""
 
     points: np.ndarray
     tree: cKDTree
+    _grids: dict[float, tuple[np.ndarray, np.ndarray]] = field(
+        default_factory=dict, compare=False, repr=False
+    )
+
+    def may_hold(self, centres: np.ndarray, radius: float) -> np.ndarray:
+        """(k,) bool: False where the ball of ``radius`` about each of centres (k, 3) surely
+        holds no point. Conservative: a point within radius of a centre lies in the centre's
+        grid cell (of size radius) or a neighbour, so the occupied cells grown by one cell
+        cover every ball that holds one. Most of the holder's balls are in the air above the
+        model; this skips their tree queries."""
+        grid = self._grids.get(radius)
+        if grid is None:
+            origin = self.points.min(axis=0) - radius  # a free cell below every point
+            cell = np.floor((self.points - origin) / radius).astype(np.int64)
+            occupied = np.zeros(cell.max(axis=0) + 3, dtype=bool)  # and one above
+            occupied[tuple(cell.T)] = True
+            grid = (origin, binary_dilation(occupied, np.ones((3, 3, 3), dtype=bool)))
+            self._grids[radius] = grid
+        origin, grown = grid
+        cell = np.floor((centres - origin) / radius).astype(np.int64)
+        inside = ((cell >= 0) & (cell < np.asarray(grown.shape))).all(axis=1)
+        out = np.zeros(len(centres), dtype=bool)
+        out[inside] = grown[tuple(cell[inside].T)]
+        return out
 
 
 def interfering_points(
@@ -104,6 +130,8 @@ def interfering_points(
         # A ball inside the kerf sphere around the cut point holds only kerf: skip it.
         outside = np.linalg.norm(centres - cut_points[owner], axis=1) + ball > kerf_radius_mm
         centres, owner = centres[outside], owner[outside]
+        near = pset.may_hold(centres, ball)
+        centres, owner = centres[near], owner[near]
         found = pset.tree.query_ball_point(centres, ball, return_sorted=False)
         lens = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
         if lens.sum() == 0:
