@@ -21,8 +21,8 @@ is dropped before the search), then picks ψ along the path:
 
 The chosen ψ staircase (10° steps) is smoothed along the path and solved again exactly for the
 chosen branch; the smoothed result is kept when it is as good (it is what the program carries).
-Everything is arrays: ~0.06 s IK + ~0.02 s DP for 600 targets × 36 rotations on this machine
-(bench/robot.py).
+Everything is arrays: the IK of ~150 targets × 36 rotations takes ~0.02 s (without the
+library's Jacobian conditioning, see kinematics.py), the DP about as long (bench/robot.py).
 """
 
 from __future__ import annotations
