@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 from itertools import chain
 
 import numpy as np
-from scipy.ndimage import binary_dilation
 from scipy.spatial import cKDTree
 
 
@@ -79,7 +78,7 @@ class PointSet:
             cell = np.floor((self.points - origin) / radius).astype(np.int64)
             occupied = np.zeros(cell.max(axis=0) + 3, dtype=bool)  # and one above
             occupied[tuple(cell.T)] = True
-            grid = (origin, binary_dilation(occupied, np.ones((3, 3, 3), dtype=bool)))
+            grid = (origin, _grown_by_one_cell(occupied))
             self._grids[radius] = grid
         origin, grown = grid
         cell = np.floor((centres - origin) / radius).astype(np.int64)
@@ -87,6 +86,22 @@ class PointSet:
         out = np.zeros(len(centres), dtype=bool)
         out[inside] = grown[tuple(cell[inside].T)]
         return out
+
+
+def _grown_by_one_cell(occupied: np.ndarray) -> np.ndarray:
+    """A 3D bool grid grown by one cell in every direction (diagonals too): the 3×3×3 cube is
+    three passes of one cell along each axis. In numpy, so the path stage imports no
+    scipy.ndimage (tens of milliseconds of every CLI start)."""
+    grown = occupied
+    for axis in range(3):
+        step = grown.copy()
+        up = [slice(None)] * 3
+        down = [slice(None)] * 3
+        up[axis], down[axis] = slice(1, None), slice(None, -1)
+        step[tuple(up)] |= grown[tuple(down)]
+        step[tuple(down)] |= grown[tuple(up)]
+        grown = step
+    return grown
 
 
 def interfering_points(
