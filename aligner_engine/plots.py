@@ -12,20 +12,25 @@ chord.
 
 Drawn with Pillow on numpy rasters: views of 3D data are orthographic projections, the model a
 grey raster of its points. matplotlib drew these before: its import (~0.5 s) and its per-artist
-drawing (0.1-0.3 s a picture) were most of a job's picture time; these take milliseconds.
-Everything is drawn at twice the size and reduced (antialiased lines and text). The PNG carries
-no metadata, so the same input gives the same bytes.
+drawing (0.1-0.3 s a picture) were most of a job's picture time. Lines and text are drawn at
+twice the size and reduced (antialiasing); the model raster, smooth anyway, is stretched at the
+final size and only doubled. The PNG is written here: every row "up"-filtered (Pillow's encoder
+tries all five filters per row, most of its time) and deflated by ISA-L (about 8 times zlib
+level 1's speed for the same size), no metadata. The same input gives the same bytes.
 """
 
 from __future__ import annotations
 
-import io
 import math
+import struct
+import weakref
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from isal import isal_zlib
 from PIL import Image, ImageDraw, ImageFont
 
 from aligner_engine.io import Model
@@ -47,6 +52,8 @@ _DEVIATION_STOPS: tuple[RGB, ...] = (
 )  # fmt: skip
 _BRIDGE_COLOUR: RGB = (31, 95, 214)
 _GAP_BREAK_MM = 6.0
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_DEFLATE_LEVEL = 1  # ISA-L's 0..3: 2 and 3 are no smaller on these pictures
 
 
 def _deviation_colours(fraction: np.ndarray) -> list[RGB]:
@@ -79,6 +86,39 @@ def _font(size: int) -> ImageFont.FreeTypeFont | ImageFont.ImageFont:
     return ImageFont.load_default(size=size * _SCALE)
 
 
+_MEASURE = ImageDraw.Draw(Image.new("L", (1, 1)))
+
+
+@lru_cache(maxsize=1024)
+def _label(text: str, size: int, anchor: str) -> tuple[Image.Image, int, int]:
+    """The text rendered once as a mask (white on black) and its offset from the anchor point:
+    tick labels and legends repeat in every picture of every job."""
+    font = _font(size)
+    left, top, right, bottom = (int(v) for v in _MEASURE.textbbox((0, 0), text, font, anchor))
+    mask = Image.new("L", (max(1, right - left), max(1, bottom - top)), 0)
+    ImageDraw.Draw(mask).text((-left, -top), text, fill=255, font=font, anchor=anchor)
+    return mask, left, top
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """A PNG of an RGB raster (h, w, 3) uint8: every row "up"-filtered, one zlib stream."""
+    h, w, _ = rgb.shape
+    rows = np.ascontiguousarray(rgb, dtype=np.uint8).reshape(h, w * 3)
+    raw = np.empty((h, w * 3 + 1), dtype=np.uint8)
+    raw[:, 0] = 2  # filter type "up": the difference to the row above (none above the first)
+    raw[0, 1:] = rows[0]
+    np.subtract(rows[1:], rows[:-1], out=raw[1:, 1:])
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        )
+
+    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)  # 8 bits, RGB, no interlace
+    idat = isal_zlib.compress(raw.tobytes(), _DEFLATE_LEVEL)
+    return _PNG_MAGIC + chunk(b"IHDR", header) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
 def warm_up() -> None:
     """Load the fonts and the PNG encoder once (a long-lived process calls it at start)."""
     for size in (10, 11, 12, 13, 14):
@@ -105,20 +145,18 @@ class _Canvas:
     ) -> None:
         """Text at xy (final pixels); anchor as Pillow's (e.g. "mm" centred). ``vertical``
         turns it a quarter left (reads upwards), centred on xy."""
-        x, y = xy[0] * _SCALE, xy[1] * _SCALE
+        x, y = round(xy[0] * _SCALE), round(xy[1] * _SCALE)
         if not vertical:
-            self.draw.text((x, y), text, fill=fill, font=_font(size), anchor=anchor)
+            mask, dx, dy = _label(text, size, anchor)
+            self.draw.bitmap((x + dx, y + dy), mask, fill=fill)
             return
-        box = self.draw.textbbox((0, 0), text, font=_font(size), anchor="lt")
-        label = Image.new("RGB", (int(box[2]) + 2, int(box[3]) + 2), "white")
-        ImageDraw.Draw(label).text((1, 1), text, fill=fill, font=_font(size), anchor="lt")
-        label = label.rotate(90, expand=True)
-        self.image.paste(label, (int(x - label.width / 2), int(y - label.height / 2)))
+        mask = _label(text, size, "lt")[0].rotate(90, expand=True)
+        self.draw.bitmap((x - mask.width // 2, y - mask.height // 2), mask, fill=fill)
 
     def lines(self, xy: np.ndarray, fill: RGB, width: float = 1.0) -> None:
         """A polyline through xy (n, 2) in final pixels."""
         if len(xy) >= 2:
-            pts = [(float(a) * _SCALE, float(b) * _SCALE) for a, b in xy]
+            pts = (np.asarray(xy, dtype=np.float64) * _SCALE).ravel().tolist()
             self.draw.line(pts, fill=fill, width=max(1, round(width * _SCALE)), joint="curve")
 
     def broken_lines(self, xy: np.ndarray, fill: RGB, width: float = 1.0) -> None:
@@ -162,17 +200,16 @@ class _Canvas:
         self.draw.rectangle((x0, y0, x1, y1), outline=outline, width=_SCALE)
 
     def paste(self, grey: np.ndarray, box: tuple[float, float, float, float]) -> None:
-        """A grey raster (rows top to bottom, values 0..1) stretched over box (final px)."""
-        x0, y0, x1, y1 = (round(v * _SCALE) for v in box)
+        """A grey raster (rows top to bottom, values 0..1) stretched over box (final px), at
+        the final size and then doubled (a quarter of the work; the reduction undoes it)."""
+        x0, y0, x1, y1 = (round(v) for v in box)
         tile = Image.fromarray(np.clip(grey * 255, 0, 255).astype(np.uint8), mode="L")
-        tile = tile.resize((x1 - x0, y1 - y0), Image.Resampling.BILINEAR)
-        self.image.paste(tile.convert("RGB"), (x0, y0))
+        tile = tile.resize((x1 - x0, y1 - y0), Image.Resampling.BILINEAR).convert("RGB")
+        tile = tile.resize((tile.width * _SCALE, tile.height * _SCALE), Image.Resampling.NEAREST)
+        self.image.paste(tile, (x0 * _SCALE, y0 * _SCALE))
 
     def png(self) -> bytes:
-        buf = io.BytesIO()
-        # zlib level 1: a fraction of level 6's time for files about 20 % larger.
-        self.image.resize(self.size, Image.Resampling.BOX).save(buf, "PNG", compress_level=1)
-        return buf.getvalue()
+        return png_bytes(np.asarray(self.image.reduce(_SCALE)))
 
 
 @dataclass(frozen=True)
@@ -208,16 +245,35 @@ def _equal_panel(
     )
 
 
-def _model_sample(model: Model) -> tuple[np.ndarray, np.ndarray | None]:
+_Sample = tuple[np.ndarray, np.ndarray | None]
+# The last two models' samples: a job draws its model in up to three pictures over its two
+# stages (the same Model object in one process). Weak: a model's sample goes with the model.
+_SAMPLES: list[tuple[weakref.ref[Model], _Sample]] = []
+
+
+def _model_sample(model: Model) -> _Sample:
     """Points (k, 3) to draw the model with and their unit normals (or None): a cloud's
-    points (strided down to _MAX_MODEL_POINTS), a mesh's vertices and face centroids."""
+    points (strided down to _MAX_MODEL_POINTS), a mesh's vertices and face centroids. Read
+    only; computed once per model (a Model is immutable)."""
+    for ref, sample in list(_SAMPLES):
+        if ref() is model:
+            return sample
+    sample = _sample_of(model)
+    for array in sample:
+        if array is not None:
+            array.setflags(write=False)
+    _SAMPLES[:] = [(weakref.ref(model), sample), *_SAMPLES[:1]]
+    return sample
+
+
+def _sample_of(model: Model) -> _Sample:
     points = np.asarray(model.points, dtype=np.float64)
     normals = None if model.normals is None else np.asarray(model.normals, dtype=np.float64)
     if model.triangles is not None:
-        tri = np.asarray(model.triangles)
-        points = np.vstack([points, points[tri].mean(axis=1)])
+        a, b, c = np.asarray(model.triangles).T  # three gathers: several times mean(axis=1)'s speed
+        points = np.vstack([points, (points[a] + points[b] + points[c]) / 3.0])
         if normals is not None:
-            normals = np.vstack([normals, normals[tri].mean(axis=1)])
+            normals = np.vstack([normals, (normals[a] + normals[b] + normals[c]) / 3.0])
     step = max(1, len(points) // _MAX_MODEL_POINTS)
     return points[::step], None if normals is None else normals[::step]
 
