@@ -36,6 +36,7 @@ from aligner_engine.robot.redundancy import ArmReachError
 from aligner_engine.search import LayerScore
 from aligner_engine.stopwatch import Stopwatch
 from aligner_engine.surface import Surface as ModelSurface
+from aligner_engine.surface import mesh_surface_of
 from aligner_engine.toolpath.frames import turn_angles_deg
 from aligner_engine.toolpath.planner import ToolPath, ToolpathConfig, plan_toolpath
 from aligner_engine.toolpath.surface import Surface
@@ -113,6 +114,7 @@ def curve_csv_bytes(points: np.ndarray) -> bytes:
 
 
 Z_PROFILE_POINTS = 128
+Z_PROFILE_NEAR_MM = 2.0
 
 
 def z_profile(
@@ -126,17 +128,26 @@ def z_profile(
 
     The robust method searches without z layers, so this is its Fig. 12: how sharply the
     chosen height is pinned (no ICP per layer; ``iterations`` is 0). registered_curve : (n, 3)
-    float64 in the model frame; dz over -range_mm..+range_mm in step_mm steps (the paper's).
-    Scored on Z_PROFILE_POINTS points evenly spread along the curve (a picture's worth: the
-    mean and max of a layer move by a few percent at most), all layers in one query.
-    surface : the model's surface when the caller has built one already.
+    float64 in the model frame; dz over -range_mm..+range_mm in step_mm steps (the paper's)
+    within Z_PROFILE_NEAR_MM of the result, every other one beyond (a smooth slope on the log
+    scale there, and far layers cost the most to query). Scored on Z_PROFILE_POINTS points
+    evenly spread along the curve (a picture's worth: the mean and max of a layer move by a
+    few percent at most), all layers in one query. surface : the model's surface when the
+    caller has built one already; a mesh's is its registration's when that ran on this Model
+    object (:data:`aligner_engine.surface.mesh_surface_of`).
     """
     z_axis = pca_frame(model.points).axes[:, 2]
     if surface is None:
-        surface = ModelSurface(model.points, model.normals, model.triangles)
+        surface = (
+            mesh_surface_of(model)
+            if model.triangles is not None
+            else ModelSurface(model.points, model.normals, model.triangles)
+        )
     curve = np.asarray(registered_curve, dtype=np.float64)
     curve = curve[np.linspace(0, len(curve) - 1, min(len(curve), Z_PROFILE_POINTS)).astype(int)]
     offsets = np.linspace(-range_mm, range_mm, round(2 * range_mm / step_mm) + 1)
+    near = np.abs(offsets) <= Z_PROFILE_NEAR_MM + 1e-9 * step_mm
+    offsets = offsets[near | (np.rint(offsets / step_mm).astype(np.int64) % 2 == 0)]
     shifted = (curve[None, :, :] + offsets[:, None, None] * z_axis).reshape(-1, 3)
     distances = surface.match(shifted).distances.reshape(len(offsets), len(curve))
     return tuple(

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import struct
-import weakref
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -34,6 +33,7 @@ from isal import isal_zlib
 from PIL import Image, ImageDraw, ImageFont
 
 from aligner_engine.io import Model
+from aligner_engine.memo import PerObject
 from aligner_engine.search import LayerScore
 from aligner_engine.toolpath.design import LoopFit
 from aligner_engine.toolpath.planner import ToolPath
@@ -235,7 +235,9 @@ def _equal_panel(
     xy: np.ndarray, pixels: tuple[float, float, float, float], pad: float = 0.04
 ) -> _Panel:
     """The panel showing all of xy (n, 2) at one scale on both axes, centred."""
-    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    # Per column: numpy's min(axis=0) over two columns is ~20 times slower.
+    lo = np.array([xy[:, 0].min(), xy[:, 1].min()])
+    hi = np.array([xy[:, 0].max(), xy[:, 1].max()])
     left, top, right, bottom = pixels
     w, h = right - left, bottom - top
     per_px = max((hi - lo)[0] / w, (hi - lo)[1] / h, 1e-9) * (1 + 2 * pad)
@@ -246,27 +248,12 @@ def _equal_panel(
 
 
 _Sample = tuple[np.ndarray, np.ndarray | None]
-# The last two models' samples: a job draws its model in up to three pictures over its two
-# stages (the same Model object in one process). Weak: a model's sample goes with the model.
-_SAMPLES: list[tuple[weakref.ref[Model], _Sample]] = []
-
-
-def _model_sample(model: Model) -> _Sample:
-    """Points (k, 3) to draw the model with and their unit normals (or None): a cloud's
-    points (strided down to _MAX_MODEL_POINTS), a mesh's vertices and face centroids. Read
-    only; computed once per model (a Model is immutable)."""
-    for ref, sample in list(_SAMPLES):
-        if ref() is model:
-            return sample
-    sample = _sample_of(model)
-    for array in sample:
-        if array is not None:
-            array.setflags(write=False)
-    _SAMPLES[:] = [(weakref.ref(model), sample), *_SAMPLES[:1]]
-    return sample
 
 
 def _sample_of(model: Model) -> _Sample:
+    """Points (k, 3) to draw the model with and their unit normals (or None): a cloud's
+    points (strided down to _MAX_MODEL_POINTS), a mesh's vertices and face centroids. Read
+    only (shared by the pictures of one model)."""
     points = np.asarray(model.points, dtype=np.float64)
     normals = None if model.normals is None else np.asarray(model.normals, dtype=np.float64)
     if model.triangles is not None:
@@ -275,7 +262,15 @@ def _sample_of(model: Model) -> _Sample:
         if normals is not None:
             normals = np.vstack([normals, (normals[a] + normals[b] + normals[c]) / 3.0])
     step = max(1, len(points) // _MAX_MODEL_POINTS)
-    return points[::step], None if normals is None else normals[::step]
+    sample = points[::step], None if normals is None else normals[::step]
+    for array in sample:
+        if array is not None:
+            array.setflags(write=False)
+    return sample
+
+
+# A job draws its model in up to three pictures over its two stages.
+_model_sample: PerObject[Model, _Sample] = PerObject(_sample_of)
 
 
 def _view_frame(curve: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -388,14 +383,15 @@ def registration_png(
         canvas.text(((box[0] + box[2]) / 2, 54), label, 12, "md")
         _scale_bar(canvas, panel)
     if fit is not None:  # the colour scale
-        x0, x1, y = 930.0, 1180.0, 30.0
+        # Below the title, its labels beside it: clear of a long title and the panel's label.
+        x0, x1, y = 975.0, 1150.0, 32.0
         colours = _deviation_colours(np.linspace(0, 1, 64))
         for i, colour in enumerate(colours):
             a = x0 + (x1 - x0) * i / 64
             canvas.fill((a, y, a + (x1 - x0) / 64 + 0.5, y + 8), colour)
-        canvas.text((x0, y + 10), "0", 9, "mt")
-        canvas.text((x1, y + 10), f"{2 * tolerance_mm:g} mm", 9, "mt")
-        canvas.text((x0 - 6, y + 4), "deviation from the cut", 9, "rm")
+        canvas.text((x0 - 3, y + 4), "0", 9, "rm")
+        canvas.text((x1 + 3, y + 4), f"{2 * tolerance_mm:g} mm", 9, "lm")
+        canvas.text((x0 - 14, y + 4), "deviation from the cut", 9, "rm")
     return canvas.png()
 
 

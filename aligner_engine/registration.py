@@ -54,7 +54,7 @@ from aligner_engine.search import (
     z_layer_search,
 )
 from aligner_engine.stopwatch import Stopwatch
-from aligner_engine.surface import Surface, voxel_downsample
+from aligner_engine.surface import Surface, mesh_surface_of, voxel_downsample
 
 __all__ = ["LayerScore", "RegistrationResult", "RegistrationScores", "TrustFigures", "register"]
 
@@ -301,7 +301,7 @@ def _prepare(model: Model, curve: np.ndarray, config: RegistrationConfig) -> _Pr
     return _Prepared(
         target=target,
         coarse_surface=Surface.from_target(target),
-        mesh_surface=None if model.triangles is None else Surface(points, normals, model.triangles),
+        mesh_surface=None if model.triangles is None else mesh_surface_of(model),
         points=points,
         normals=np.asarray(normals, dtype=np.float64),
         voxel_of_point=voxel_of_point,

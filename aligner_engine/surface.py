@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from aligner_engine.icp import PointTarget
+from aligner_engine.io import Model
+from aligner_engine.memo import PerObject
 
 CLOUD_FITS = ("normals", "plane", "quadric")
 # How a cloud's k nearest samples are weighted: "gaussian" (width 1.5 x the nearest distance:
@@ -165,6 +167,17 @@ class Surface:
         # Project onto the local plane, so point-to-plane steps see the plane's foot point.
         foot = query - ((query - closest) * normals).sum(axis=1, keepdims=True) * normals
         return SurfaceMatch(np.where((sideways < 0.5)[:, None], foot, closest), normals, distances)
+
+
+def _mesh_surface(model: Model) -> Surface:
+    if model.triangles is None:
+        raise ValueError(f"{model.name}: not a mesh")
+    return Surface(np.asarray(model.points, dtype=np.float64), None, model.triangles)
+
+
+# A mesh's surface (its AABB tree), built once per Model object: registration and the z
+# profile after it (the registration pictures) share it.
+mesh_surface_of: PerObject[Model, Surface] = PerObject(_mesh_surface)
 
 
 def _barycentric_uv(points: np.ndarray, corners: np.ndarray) -> np.ndarray:

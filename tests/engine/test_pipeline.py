@@ -133,13 +133,34 @@ def test_registration_artifacts_alone(case: DentalCase, registration: Registrati
     assert all(a.data for a in arts)
 
 
+def test_registration_pictures_reuse_the_registrations_mesh_surface(
+    case: DentalCase, registration: RegistrationResult, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The worker hands the registered Model object to registration_artifacts: its z profile
+    # queries the AABB tree the registration built (building one is most of its time).
+    from aligner_engine import surface
+
+    register(case.mesh, case.curve)  # this Model object's tree is built here
+
+    def no_new_surface(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a second surface was built")
+
+    monkeypatch.setattr(surface.Surface, "__init__", no_new_surface)
+    arts = registration_artifacts(case.mesh, registration)
+    assert [a.name for a in arts] == ["registered_curve.csv", "registration.png", "zlayers.png"]
+
+
 def test_robust_z_profile_is_lowest_at_the_registered_height(
     case: DentalCase, registration: RegistrationResult
 ) -> None:
     # The robust method has no z layers; the picture shows its result's z profile instead.
     assert registration.layers == ()
     layers = z_profile(case.mesh, registration.registered_curve)
-    assert len(layers) == 61 and layers[0].dz_mm == -7.5 and layers[-1].dz_mm == 7.5
+    dz = [layer.dz_mm for layer in layers]
+    # The paper's 0.25 mm steps within 2 mm of the result, 0.5 mm beyond, to +-7.5 mm.
+    assert dz[0] == -7.5 and dz[-1] == 7.5 and len(dz) == 39
+    assert np.allclose(np.diff([d for d in dz if abs(d) <= 2.0]), 0.25)
+    assert np.allclose(np.diff([d for d in dz if abs(d) >= 2.0 and d < 0]), 0.5)
     best = min(layers, key=lambda layer: layer.mean_mm)
     assert best.dz_mm == 0.0 and best.mean_mm < 0.1
     assert min(layer.mean_mm for layer in layers if abs(layer.dz_mm) >= 1.0) > 0.3

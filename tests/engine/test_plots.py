@@ -93,3 +93,35 @@ def test_registration_picture_with_the_fit_colours_by_deviation_and_marks_outlie
     drawn = line[np.isfinite(line[:, 0])]
     assert not any(np.all(np.isclose(drawn, o), axis=1).any() for o in sent[fit.outliers])
     assert tool_frames_png(path, plane_model()) == tool_frames_png(path, plane_model())
+
+
+def test_png_writer_is_lossless_and_carries_no_metadata() -> None:
+    import struct
+
+    from PIL import Image
+
+    from aligner_engine.plots import png_bytes
+
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    rgb[10:20] = 255  # runs, as on a white page
+    data = png_bytes(rgb)
+    np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(data)).convert("RGB")), rgb)
+    assert png_bytes(rgb.copy()) == data
+    chunks, at = [], len(PNG_MAGIC)
+    while at < len(data):
+        (length,) = struct.unpack(">I", data[at : at + 4])
+        chunks.append(data[at + 4 : at + 8])
+        at += 12 + length
+    assert chunks == [b"IHDR", b"IDAT", b"IEND"]  # no time, text or software chunks
+
+
+def test_a_models_pictures_share_one_read_only_sample_of_it() -> None:
+    from aligner_engine.plots import _model_sample
+
+    model = plane_model()
+    points, normals = _model_sample(model)
+    assert _model_sample(model)[0] is points
+    assert len(points) == len(model.points) + len(model.triangles)  # vertices and centroids
+    assert normals is not None and not points.flags.writeable and not normals.flags.writeable
+    assert _model_sample(plane_model())[0] is not points  # another model, its own sample

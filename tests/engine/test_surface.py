@@ -109,3 +109,19 @@ def test_voxel_downsample_means_each_cell_and_first_points_keeps_samples() -> No
     np.testing.assert_allclose(mean_normals[0], np.array([0.0, 1.0, 2.0]) / np.sqrt(5.0))
     np.testing.assert_array_equal(cell, [0, 0, 1, 0])
     np.testing.assert_array_equal(voxel_first_points(points, 1.0), points[[0, 2]])
+
+
+def test_a_models_mesh_surface_is_built_once_and_answers_like_a_new_one() -> None:
+    from aligner_engine.io import Model
+    from aligner_engine.surface import mesh_surface_of
+
+    points, triangles = _plane_mesh()
+    model = Model(points, None, triangles, "plane")
+    shared = mesh_surface_of(model)
+    assert mesh_surface_of(model) is shared
+    assert mesh_surface_of(Model(points, None, triangles, "plane")) is not shared
+    query = np.array([[5.3, 4.1, 0.25], [12.0, 5.0, 0.0]])
+    fresh = Surface(points, None, triangles).match(query)
+    np.testing.assert_array_equal(shared.match(query).distances, fresh.distances)
+    with pytest.raises(ValueError, match="not a mesh"):
+        mesh_surface_of(Model(points, None, None, "cloud"))
