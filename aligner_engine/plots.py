@@ -24,7 +24,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -90,14 +90,24 @@ _MEASURE = ImageDraw.Draw(Image.new("L", (1, 1)))
 
 
 @lru_cache(maxsize=1024)
-def _label(text: str, size: int, anchor: str) -> tuple[Image.Image, int, int]:
-    """The text rendered once as a mask (white on black) and its offset from the anchor point:
-    tick labels and legends repeat in every picture of every job."""
+def _label(
+    text: str, size: int, anchor: str, vertical: bool = False
+) -> tuple[Image.Image, int, int]:
+    """The text as a mask (white on black) at the final size and its offset from the anchor
+    point (final px), rendered once at _SCALE and reduced (antialiased as the lines are):
+    tick labels and legends repeat in every picture of every job. ``vertical``: turned a
+    quarter left (no offset: the caller centres it)."""
     font = _font(size)
+    anchor = "lt" if vertical else anchor
     left, top, right, bottom = (int(v) for v in _MEASURE.textbbox((0, 0), text, font, anchor))
-    mask = Image.new("L", (max(1, right - left), max(1, bottom - top)), 0)
+    # Whole final pixels on each side, so the reduction keeps the anchor where it was.
+    left, top = _SCALE * math.floor(left / _SCALE), _SCALE * math.floor(top / _SCALE)
+    right, bottom = _SCALE * math.ceil(right / _SCALE), _SCALE * math.ceil(bottom / _SCALE)
+    mask = Image.new("L", (max(_SCALE, right - left), max(_SCALE, bottom - top)), 0)
     ImageDraw.Draw(mask).text((-left, -top), text, fill=255, font=font, anchor=anchor)
-    return mask, left, top
+    if vertical:
+        mask = mask.rotate(90, expand=True)
+    return mask.reduce(_SCALE), left // _SCALE, top // _SCALE
 
 
 def png_bytes(rgb: np.ndarray) -> bytes:
@@ -126,13 +136,81 @@ def warm_up() -> None:
     zlayers_png([])
 
 
+_Box = tuple[float, float, float, float]
+_InkOp = Callable[[ImageDraw.ImageDraw, np.ndarray], None]
+
+
+def _area(box: _Box) -> float:
+    return (box[2] - box[0]) * (box[3] - box[1])
+
+
+def _overlap(a: _Box, b: _Box) -> bool:
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
+
+
 class _Canvas:
-    """A white picture of width x height pixels, drawn on at _SCALE times that size."""
+    """A white picture of width x height pixels. Areas, frames, text and the model raster are
+    drawn at that size (nothing to antialias, or antialiased already); lines and dots ("ink")
+    at _SCALE times it, over a copy of the picture under their bounding box only, and reduced
+    back into it (antialiasing where it matters: a fraction of the picture, and no picture-size
+    raster at twice the size). The ink is kept until something drawn at the final size would
+    touch it, so what is drawn later still lies on top of it."""
 
     def __init__(self, width: int, height: int) -> None:
         self.size = (width, height)
-        self.image = Image.new("RGB", (width * _SCALE, height * _SCALE), "white")
+        self.image = Image.new("RGB", (width, height), "white")
         self.draw = ImageDraw.Draw(self.image)
+        self._ink: list[_InkOp] = []
+        self._ink_box: _Box | None = None  # final px
+
+    def _add_ink(self, xy: np.ndarray, reach: float, op: _InkOp) -> None:
+        """op draws at _SCALE on a region given its origin (2,) in scaled px; it stays within
+        ``reach`` (final px) of the points xy (n, 2) (final px)."""
+        box = (
+            float(xy[:, 0].min()) - reach,
+            float(xy[:, 1].min()) - reach,
+            float(xy[:, 0].max()) + reach,
+            float(xy[:, 1].max()) + reach,
+        )
+        pending = self._ink_box
+        if pending is not None:
+            union = (
+                min(box[0], pending[0]),
+                min(box[1], pending[1]),
+                max(box[2], pending[2]),
+                max(box[3], pending[3]),
+            )
+            if _area(union) > 1.5 * (_area(box) + _area(pending)):
+                self.flush()  # far apart (another panel): two small regions, not one large
+            else:
+                box = union
+        self._ink_box = box
+        self._ink.append(op)
+
+    def _flat(self, box: _Box) -> None:
+        """Before drawing at the final size within box: the ink it would cover goes first."""
+        if self._ink_box is not None and _overlap(box, self._ink_box):
+            self.flush()
+
+    def flush(self) -> None:
+        """Draw the pending ink: the picture under it doubled, the ink drawn, reduced back."""
+        if self._ink_box is None:
+            return
+        w, h = self.size
+        x0, y0 = max(0, math.floor(self._ink_box[0])), max(0, math.floor(self._ink_box[1]))
+        x1, y1 = min(w, math.ceil(self._ink_box[2]) + 1), min(h, math.ceil(self._ink_box[3]) + 1)
+        ops, self._ink, self._ink_box = self._ink, [], None
+        if x1 <= x0 or y1 <= y0:
+            return
+        region = self.image.crop((x0, y0, x1, y1))
+        region = region.resize(
+            (region.width * _SCALE, region.height * _SCALE), Image.Resampling.NEAREST
+        )
+        draw = ImageDraw.Draw(region)
+        origin = np.array([x0 * _SCALE, y0 * _SCALE], dtype=np.float64)
+        for op in ops:
+            op(draw, origin)
+        self.image.paste(region.reduce(_SCALE), (x0, y0))
 
     def text(
         self,
@@ -145,19 +223,25 @@ class _Canvas:
     ) -> None:
         """Text at xy (final pixels); anchor as Pillow's (e.g. "mm" centred). ``vertical``
         turns it a quarter left (reads upwards), centred on xy."""
-        x, y = round(xy[0] * _SCALE), round(xy[1] * _SCALE)
-        if not vertical:
-            mask, dx, dy = _label(text, size, anchor)
-            self.draw.bitmap((x + dx, y + dy), mask, fill=fill)
-            return
-        mask = _label(text, size, "lt")[0].rotate(90, expand=True)
-        self.draw.bitmap((x - mask.width // 2, y - mask.height // 2), mask, fill=fill)
+        mask, dx, dy = _label(text, size, anchor, vertical)
+        if vertical:
+            dx, dy = -mask.width // 2, -mask.height // 2
+        x, y = round(xy[0]) + dx, round(xy[1]) + dy
+        self._flat((x, y, x + mask.width, y + mask.height))
+        self.draw.bitmap((x, y), mask, fill=fill)
 
     def lines(self, xy: np.ndarray, fill: RGB, width: float = 1.0) -> None:
         """A polyline through xy (n, 2) in final pixels."""
-        if len(xy) >= 2:
-            pts = (np.asarray(xy, dtype=np.float64) * _SCALE).ravel().tolist()
-            self.draw.line(pts, fill=fill, width=max(1, round(width * _SCALE)), joint="curve")
+        if len(xy) < 2:
+            return
+        pts = np.asarray(xy, dtype=np.float64)
+        w = max(1, round(width * _SCALE))
+
+        def op(draw: ImageDraw.ImageDraw, origin: np.ndarray) -> None:
+            flat = (pts * _SCALE - origin).ravel().tolist()
+            draw.line(flat, fill=fill, width=w, joint="curve")
+
+        self._add_ink(pts, w / _SCALE + 1, op)
 
     def broken_lines(self, xy: np.ndarray, fill: RGB, width: float = 1.0) -> None:
         """A polyline through xy (n, 2) broken at its NaN rows."""
@@ -167,49 +251,70 @@ class _Canvas:
             self.lines(xy[start:stop], fill, width)
 
     def dots(self, xy: np.ndarray, fills: Sequence[RGB], radius: float) -> None:
-        r = radius * _SCALE
-        for (x, y), fill in zip(xy * _SCALE, fills, strict=True):
-            self.draw.ellipse((float(x - r), float(y - r), float(x + r), float(y + r)), fill=fill)
+        if len(xy) == 0:
+            return
+        pts, colours, r = np.asarray(xy, dtype=np.float64), list(fills), radius * _SCALE
+
+        def op(draw: ImageDraw.ImageDraw, origin: np.ndarray) -> None:
+            for (x, y), fill in zip((pts * _SCALE - origin).tolist(), colours, strict=True):
+                draw.ellipse((x - r, y - r, x + r, y + r), fill=fill)
+
+        self._add_ink(pts, radius + 1, op)
 
     def crosses(self, xy: np.ndarray, fill: RGB, radius: float) -> None:
         d = np.array([[radius, radius], [radius, -radius]])
-        for p in xy:
-            self.segments(np.array([p - d[0], p - d[1]]), np.array([p + d[0], p + d[1]]), fill, 1.2)
+        pts = np.asarray(xy, dtype=np.float64)
+        if len(pts):
+            starts = np.concatenate([pts - d[0], pts - d[1]])
+            self.segments(starts, np.concatenate([pts + d[0], pts + d[1]]), fill, 1.2)
 
     def segments(self, starts: np.ndarray, ends: np.ndarray, fill: RGB, width: float) -> None:
+        if len(starts) == 0:
+            return
         w = max(1, round(width * _SCALE))
-        for (x0, y0), (x1, y1) in zip(starts * _SCALE, ends * _SCALE, strict=True):
-            self.draw.line([(float(x0), float(y0)), (float(x1), float(y1))], fill=fill, width=w)
+        a, b = np.asarray(starts, dtype=np.float64), np.asarray(ends, dtype=np.float64)
+
+        def op(draw: ImageDraw.ImageDraw, origin: np.ndarray) -> None:
+            ends_px = np.hstack([a * _SCALE - origin, b * _SCALE - origin]).tolist()
+            for x0, y0, x1, y1 in ends_px:
+                draw.line([(x0, y0), (x1, y1)], fill=fill, width=w)
+
+        self._add_ink(np.vstack([a, b]), w / _SCALE + 1, op)
 
     def markers(self, xy: np.ndarray, fill: RGB, shape: str, radius: float = 3.0) -> None:
-        r = radius * _SCALE
-        for x, y in xy * _SCALE:
-            box = (float(x - r), float(y - r), float(x + r), float(y + r))
-            if shape == "o":
-                self.draw.ellipse(box, fill=fill)
-            else:
-                self.draw.rectangle(box, fill=fill)
+        if len(xy) == 0:
+            return
+        pts, r = np.asarray(xy, dtype=np.float64), radius * _SCALE
 
-    def fill(self, box: tuple[float, float, float, float], colour: RGB) -> None:
+        def op(draw: ImageDraw.ImageDraw, origin: np.ndarray) -> None:
+            for x, y in (pts * _SCALE - origin).tolist():
+                box = (x - r, y - r, x + r, y + r)
+                if shape == "o":
+                    draw.ellipse(box, fill=fill)
+                else:
+                    draw.rectangle(box, fill=fill)
+
+        self._add_ink(pts, radius + 1, op)
+
+    def fill(self, box: _Box, colour: RGB) -> None:
         if box[3] > box[1]:
-            x0, y0, x1, y1 = (v * _SCALE for v in box)
-            self.draw.rectangle((x0, y0, x1, y1), fill=colour)
+            self._flat(box)
+            self.draw.rectangle(box, fill=colour)
 
-    def rectangle(self, box: tuple[float, float, float, float], outline: RGB) -> None:
-        x0, y0, x1, y1 = (v * _SCALE for v in box)
-        self.draw.rectangle((x0, y0, x1, y1), outline=outline, width=_SCALE)
+    def rectangle(self, box: _Box, outline: RGB) -> None:
+        self._flat((box[0] - 1, box[1] - 1, box[2] + 1, box[3] + 1))
+        self.draw.rectangle(box, outline=outline, width=1)
 
-    def paste(self, grey: np.ndarray, box: tuple[float, float, float, float]) -> None:
-        """A grey raster (rows top to bottom, values 0..1) stretched over box (final px), at
-        the final size and then doubled (a quarter of the work; the reduction undoes it)."""
+    def paste(self, grey: np.ndarray, box: _Box) -> None:
+        """A grey raster (rows top to bottom, values 0..1) stretched over box (final px)."""
         x0, y0, x1, y1 = (round(v) for v in box)
+        self._flat((x0, y0, x1, y1))
         tile = Image.fromarray(np.clip(grey * 255, 0, 255).astype(np.uint8), mode="L")
-        tile = tile.resize((x1 - x0, y1 - y0), Image.Resampling.BILINEAR).convert("RGB")
-        tile = tile.resize((tile.width * _SCALE, tile.height * _SCALE), Image.Resampling.NEAREST)
-        self.image.paste(tile, (x0 * _SCALE, y0 * _SCALE))
+        self.image.paste(tile.resize((x1 - x0, y1 - y0), Image.Resampling.BILINEAR), (x0, y0))
 
     def png(self) -> bytes:
-        return png_bytes(np.asarray(self.image.reduce(_SCALE)))
+        self.flush()
+        return png_bytes(np.asarray(self.image))
 
 
 @dataclass(frozen=True)
