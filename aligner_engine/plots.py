@@ -140,6 +140,11 @@ _Box = tuple[float, float, float, float]
 _InkOp = Callable[[ImageDraw.ImageDraw, np.ndarray], None]
 
 
+# Ink drawn this far apart (the area between, final px) is doubled and reduced in two regions:
+# about what a region's own overhead costs to double and reduce.
+_INK_APART_PX = 40_000
+
+
 def _area(box: _Box) -> float:
     return (box[2] - box[0]) * (box[3] - box[1])
 
@@ -180,7 +185,8 @@ class _Canvas:
                 max(box[2], pending[2]),
                 max(box[3], pending[3]),
             )
-            if _area(union) > 1.5 * (_area(box) + _area(pending)):
+            apart = _area(union) - _area(box) - _area(pending)
+            if apart > 0.5 * (_area(box) + _area(pending)) and apart > _INK_APART_PX:
                 self.flush()  # far apart (another panel): two small regions, not one large
             else:
                 box = union
@@ -305,12 +311,11 @@ class _Canvas:
         self._flat((box[0] - 1, box[1] - 1, box[2] + 1, box[3] + 1))
         self.draw.rectangle(box, outline=outline, width=1)
 
-    def paste(self, grey: np.ndarray, box: _Box) -> None:
-        """A grey raster (rows top to bottom, values 0..1) stretched over box (final px)."""
-        x0, y0, x1, y1 = (round(v) for v in box)
-        self._flat((x0, y0, x1, y1))
-        tile = Image.fromarray(np.clip(grey * 255, 0, 255).astype(np.uint8), mode="L")
-        self.image.paste(tile.resize((x1 - x0, y1 - y0), Image.Resampling.BILINEAR), (x0, y0))
+    def paste(self, tile: Image.Image, box: _Box) -> None:
+        """A tile (see :func:`_tile`) at box's top left corner (final px)."""
+        x0, y0 = round(box[0]), round(box[1])
+        self._flat((x0, y0, x0 + tile.width, y0 + tile.height))
+        self.image.paste(tile, (x0, y0))
 
     def png(self) -> bytes:
         self.flush()
@@ -401,11 +406,62 @@ def _screen(elev_deg: float, azim_deg: float) -> np.ndarray:
     return np.array([right, up])
 
 
-def _draw_model(canvas: _Canvas, panel: _Panel, xy: np.ndarray, facing: np.ndarray | None) -> None:
+@dataclass(frozen=True)
+class _ModelView:
+    """A model's sample seen along a projection: xy (n, 2), facing (n,) = |normal . view
+    direction| (or None), its extents lo, hi (2,), and its rasters by panel."""
+
+    xy: np.ndarray
+    facing: np.ndarray | None
+    lo: np.ndarray
+    hi: np.ndarray
+    rasters: dict[tuple[tuple[float, ...], tuple[float, ...]], Image.Image]
+
+
+# A job's two registration pictures (the registration's, then the one coloured by the path's
+# fit) see its model from the same views unless the fit drops outliers: one projection and
+# raster each, in a process that runs both stages.
+_VIEWS: PerObject[Model, dict[bytes, _ModelView]] = PerObject(lambda _: {})
+
+
+def _model_view(model: Model, M: np.ndarray, origin: np.ndarray) -> _ModelView:
+    """The model's sample projected by M (2, 3) (screen rows, model frame) about origin (3,)."""
+    views = _VIEWS(model)
+    key = np.asarray(M, dtype=np.float64).tobytes() + np.asarray(origin, np.float64).tobytes()
+    view = views.get(key)
+    if view is None:
+        sample, normals = _model_sample(model)
+        xy = (sample - origin) @ M.T
+        facing = None if normals is None else np.abs(normals @ np.cross(M[0], M[1]))
+        lo = np.array([xy[:, 0].min(), xy[:, 1].min()])  # per column: ~20x min(axis=0)'s speed
+        hi = np.array([xy[:, 0].max(), xy[:, 1].max()])
+        for array in (xy, facing):
+            if array is not None:
+                array.setflags(write=False)
+        view = _ModelView(xy, facing, lo, hi, {})
+        if len(views) >= 8:  # a few views a model
+            views.clear()
+        views[key] = view
+    return view
+
+
+def _draw_model(canvas: _Canvas, panel: _Panel, view: _ModelView) -> None:
+    """The model raster of view in panel."""
+    key = (panel.data, panel.pixels)
+    raster = view.rasters.get(key)
+    if raster is None:
+        raster = _raster(panel, view.xy, view.facing)
+        if len(view.rasters) >= 4:
+            view.rasters.clear()
+        view.rasters[key] = raster
+    canvas.paste(raster, panel.pixels)
+
+
+def _raster(panel: _Panel, xy: np.ndarray, facing: np.ndarray | None) -> Image.Image:
     """The model's points (n, 2, in panel data units) as a grey raster: each cell shaded by
     how much its surface faces the viewer (``facing`` (n,) = |normal . view direction|, or
     by point density without normals). Cells are sized to the point count so a sparse mesh
-    still reads as a surface."""
+    still reads as a surface. Stretched over the panel (final px), bilinear."""
     left, top, right, bottom = panel.pixels
     cells_x = int(np.clip(0.9 * math.sqrt(len(xy)), 60, (right - left) / 1.5))
     cells_y = max(1, round(cells_x * (bottom - top) / (right - left)))
@@ -429,16 +485,9 @@ def _draw_model(canvas: _Canvas, panel: _Panel, xy: np.ndarray, facing: np.ndarr
     n_cov = sum(pad_cov[k] for k in near)
     fill = ~covered & (n_cov >= 3)
     dark = np.where(fill, sum(pad_dark[k] for k in near) / np.maximum(n_cov, 1), dark)
-    canvas.paste(1.0 - _MODEL_GREY * dark, panel.pixels)
-
-
-def _facing(normals: np.ndarray | None, R: np.ndarray, S: np.ndarray) -> np.ndarray | None:
-    """|normal . view direction| (n,) for normals in the model frame, R the view frame rows,
-    S the screen rows (the view direction is their cross product)."""
-    if normals is None:
-        return None
-    view = np.cross(S[0], S[1]) @ R
-    return np.abs(normals @ view)
+    grey = np.clip((1.0 - _MODEL_GREY * dark) * 255, 0, 255).astype(np.uint8)
+    x0, y0, x1, y1 = (round(v) for v in panel.pixels)
+    return Image.fromarray(grey, mode="L").resize((x1 - x0, y1 - y0), Image.Resampling.BILINEAR)
 
 
 def _scale_bar(canvas: _Canvas, panel: _Panel) -> None:
@@ -466,8 +515,6 @@ def registration_png(
     """
     curve = np.asarray(registered_curve, dtype=np.float64)
     centre, R = _view_frame(curve if fit is None else curve[~fit.outliers])
-    sample, sample_normals = _model_sample(model)
-    pts = (sample - centre) @ R.T
     view_curve = (curve - centre) @ R.T
     closed = np.vstack([view_curve, view_curve[:1]])
     canvas = _Canvas(1210, 572)
@@ -475,10 +522,10 @@ def registration_png(
     views = ((90.0, -90.0, "top (u right, v up)"), (15.0, -60.0, "oblique (elev 15°, azim -60°)"))
     for k, (elev, azim, label) in enumerate(views):
         S = _screen(elev, azim)
-        xy = pts @ S.T
+        view = _model_view(model, S @ R, centre)
         box = (20 + 600 * k, 62, 590 + 600 * k, 560)
-        panel = _equal_panel(np.vstack([xy, closed @ S.T]), box)
-        _draw_model(canvas, panel, xy, _facing(sample_normals, R, S))
+        panel = _equal_panel(np.vstack([view.lo, view.hi, closed @ S.T]), box)
+        _draw_model(canvas, panel, view)
         if fit is None:
             canvas.lines(panel.to_px(closed @ S.T), (255, 0, 0), 1.6)
         else:
@@ -622,9 +669,7 @@ def tool_frames_png(toolpath: ToolPath, model: Model | None = None, n_frames: in
     box = (20.0, 40.0, 860.0, 680.0)
     panel = _equal_panel(loop, box, pad=0.1)
     if model is not None:
-        sample, sample_normals = _model_sample(model)
-        facing = _facing(sample_normals, np.eye(3), S)
-        _draw_model(canvas, panel, (sample - centre) @ S.T, facing)
+        _draw_model(canvas, panel, _model_view(model, S, centre))
     canvas.lines(panel.to_px(loop), (0, 0, 0), 1.0)
     cut = np.array([k for k, kind in enumerate(toolpath.kinds) if kind == "cut"], dtype=np.int64)
     pick = cut[:: max(1, len(cut) // n_frames)]

@@ -12,9 +12,12 @@ bytes are the same in every round (they must be).
     .venv/bin/python bench/pictures.py [--baseline REF] [--rounds R] [--case DIR] [--out DIR]
 
 ``--case DIR``: a case made by ``aligner cases make`` (model.ply, curve.csv), read as the
-worker reads it; without it, iosseg_001_upper seed 7 is made in memory. ``--out DIR`` writes
-both versions' pictures (``base_*.png``, ``new_*.png``) to look at. The machine is shared:
-compare the ratios (the load averages are printed before and after).
+worker reads it; without it, iosseg_001_upper seed 7 is made in memory. The pictures of one
+Model object share its sample, projections and rasters: each picture is timed as a job's first
+("(fit, 2nd)": after the registration's own picture), the planning lap after the registration
+lap as in a worker process that runs both stages of a job, and "(alone)" without it.
+``--out DIR`` writes both versions' pictures (``base_*.png``, ``new_*.png``) to look at. The
+machine is shared: compare the ratios (the load averages are printed before and after).
 """
 
 from __future__ import annotations
@@ -115,37 +118,60 @@ def main() -> int:
     for p, _ in versions.values():
         p.warm_up()  # a worker warms up at start
 
-    def items(p: ModuleType, pl: ModuleType) -> dict[str, Callable[[], Any]]:
-        return {
-            "registration.png": lambda: pl.registration_picture(model, reg).data,
-            "registration.png (fit)": lambda: pl.registration_picture(model, reg, toolpath).data,
-            "zlayers.png": lambda: p.zlayers_png(layers, "z profile"),
-            "tool_frames.png": lambda: p.tool_frames_png(toolpath, model),
-            "joints.png": lambda: pl._joints_picture(toolpath, arm, cell),
-            "z_profile": lambda: pl.z_profile(model, reg.registered_curve),
-            "lap: registration_artifacts": lambda: pl.registration_artifacts(model, reg),
-        }
+    def forget(p: ModuleType) -> None:
+        # What plots remembers of a model (its sample, projections, rasters) forgotten: a new
+        # job's model. The registration's mesh tree stays: the worker registers that Model
+        # object just before (aligner_engine.surface.mesh_surface_of).
+        for memo in (getattr(p, "_VIEWS", None), getattr(p, "_model_sample", None)):
+            if memo is not None and hasattr(memo, "clear"):
+                memo.clear()
+
+    def plan_lap(pl: ModuleType) -> float:
+        path = pl.plan_and_post(model, reg.registered_curve, cell, info, reg, directions=directions)
+        return float(path.timings_s["pictures"])
+
+    # (name, what, forget first): each picture as the first of a job's; then a job's two laps
+    # in worker order (planning after registration in the same process), and planning alone.
+    def items(p: ModuleType, pl: ModuleType) -> list[tuple[str, Callable[[], Any], bool]]:
+        return [
+            ("registration.png", lambda: pl.registration_picture(model, reg).data, True),
+            (
+                "registration.png (fit)",
+                lambda: pl.registration_picture(model, reg, toolpath).data,
+                True,
+            ),
+            (
+                "registration.png (fit, 2nd)",
+                lambda: pl.registration_picture(model, reg, toolpath).data,
+                False,
+            ),
+            ("zlayers.png", lambda: p.zlayers_png(layers, "z profile"), True),
+            ("tool_frames.png", lambda: p.tool_frames_png(toolpath, model), True),
+            ("joints.png", lambda: pl._joints_picture(toolpath, arm, cell), True),
+            ("z_profile", lambda: pl.z_profile(model, reg.registered_curve), True),
+            ("lap: registration_artifacts", lambda: pl.registration_artifacts(model, reg), True),
+            ("lap: plan_and_post pictures", lambda: plan_lap(pl), False),
+            ("lap: plan_and_post pictures (alone)", lambda: plan_lap(pl), True),
+        ]
 
     times: dict[str, dict[str, list[float]]] = {v: {} for v in versions}
     outputs: dict[str, dict[str, set[bytes]]] = {v: {} for v in versions}
     load_before = os.getloadavg()
     for _ in range(args.rounds):
         for version, (p, pl) in versions.items():
-            for name, fn in items(p, pl).items():
+            for name, fn, first in items(p, pl):
+                if first:
+                    forget(p)
                 t, out = timed(fn)
+                if name.startswith("lap: plan_and_post"):
+                    t = out  # the lap as plan_and_post times it
                 times[version].setdefault(name, []).append(t)
                 if isinstance(out, bytes):
                     outputs[version].setdefault(name, set()).add(out)
-            path = pl.plan_and_post(
-                model, reg.registered_curve, cell, info, reg, directions=directions
-            )
-            times[version].setdefault("lap: plan_and_post pictures", []).append(
-                path.timings_s["pictures"]
-            )
     load_after = os.getloadavg()
 
     print(f"load average before {load_before[0]:.2f}, after {load_after[0]:.2f}")
-    print(f"{'':30s} {'base ms':>9s} {'new ms':>9s} {'ratio':>6s}   {'base B':>8s} {'new B':>8s}")
+    print(f"{'':36s} {'base ms':>9s} {'new ms':>9s} {'ratio':>6s}   {'base B':>8s} {'new B':>8s}")
     for name in times["new"]:
         b = statistics.median(times["base"][name]) * 1000
         n = statistics.median(times["new"][name]) * 1000
@@ -154,7 +180,7 @@ def main() -> int:
             (base_bytes, *_), new_set = outputs["base"][name], outputs["new"][name]
             same = "" if len(new_set) == 1 else "  NOT DETERMINISTIC"
             sizes = f"   {len(base_bytes):8d} {len(next(iter(new_set))):8d}{same}"
-        print(f"{name:30s} {b:9.1f} {n:9.1f} {b / n:6.2f}{sizes}")
+        print(f"{name:36s} {b:9.1f} {n:9.1f} {b / n:6.2f}{sizes}")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         for version in versions:
