@@ -125,3 +125,16 @@ def test_a_models_pictures_share_one_read_only_sample_of_it() -> None:
     assert len(points) == len(model.points) + len(model.triangles)  # vertices and centroids
     assert normals is not None and not points.flags.writeable and not normals.flags.writeable
     assert _model_sample(plane_model())[0] is not points  # another model, its own sample
+
+
+def test_the_same_bytes_whether_a_models_views_are_remembered_or_not() -> None:
+    from aligner_engine import plots
+
+    model = plane_model()
+    path = plan_toolpath(model, circle(), CellProfile())
+    first = registration_png(model, circle(), "fit", path.fit)  # builds the views
+    assert len(plots._VIEWS(model)) == 2  # top and oblique, kept with the model
+    again = registration_png(model, circle(), "fit", path.fit)
+    plots._VIEWS.clear()
+    plots._model_sample.clear()
+    assert again == first == registration_png(model, circle(), "fit", path.fit)
