@@ -38,6 +38,10 @@ _WINDOW = 16  # longest run of planned targets one thinned move may span (8 mm a
 # Among target choices of about the same time, the one with fewer targets: a target is worth
 # 1 ms (less load on the controller's planner, a shorter program).
 _TARGET_COST_S = 1e-3
+# Moves whose excess is certainly over 1 µm (the DP's resolution) are not measured in full
+# (see thin_targets); they get this excess instead.
+_PRUNE_MM = 1e-3
+_PRUNED_MM = 1e3
 
 
 @dataclass(frozen=True)
@@ -128,6 +132,18 @@ def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray
     return np.asarray(np.linalg.norm(p - foot, axis=-1))
 
 
+def _point_errors(
+    positions: np.ndarray, axes: np.ndarray, inner: np.ndarray, start: np.ndarray, end: np.ndarray
+) -> np.ndarray:
+    """Chord and axis error (2, m) of the targets ``inner`` for the moves start -> end (m,)."""
+    chord = _segment_distance(positions[inner], positions[start], positions[end])
+    s = (inner - start) / (end - start)
+    a = (1 - s)[:, None] * axes[start] + s[:, None] * axes[end]
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    cos = np.clip(np.einsum("ij,ij->i", a, axes[inner]), -1.0, 1.0)
+    return np.stack([chord, np.rad2deg(np.arccos(cos))])
+
+
 def _deviations(
     positions: np.ndarray, axes: np.ndarray, i: np.ndarray, j: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -139,12 +155,57 @@ def _deviations(
     offset = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
     inner = start + 1 + offset
     end = np.repeat(j, lengths)
-    chord = _segment_distance(positions[inner], positions[start], positions[end])
-    s = (inner - start) / (end - start)
-    a = (1 - s)[:, None] * axes[start] + s[:, None] * axes[end]
-    a /= np.linalg.norm(a, axis=1, keepdims=True)
-    cos = np.clip(np.einsum("ij,ij->i", a, axes[inner]), -1.0, 1.0)
-    return np.stack([chord, np.rad2deg(np.arccos(cos))]), np.stack([owner, inner])
+    return _point_errors(positions, axes, inner, start, end), np.stack([owner, inner])
+
+
+def _worst_deviations(
+    positions: np.ndarray, axes: np.ndarray, i: np.ndarray, j: np.ndarray
+) -> np.ndarray:
+    """The largest chord and axis error (2, m) of the targets strictly between i and j of each
+    move i -> j (0 for a move with none)."""
+    worst = np.zeros((2, len(i)))
+    spans = np.flatnonzero(j - i > 1)
+    if len(spans):
+        err, (owner, _) = _deviations(positions, axes, i[spans], j[spans])
+        # owner runs in order, one run per move: the max of each run
+        firsts = np.flatnonzero(np.diff(owner, prepend=-1))
+        worst[:, spans] = np.maximum.reduceat(err, firsts, axis=1)
+    return worst
+
+
+def _move_excess(
+    positions: np.ndarray,
+    axes: np.ndarray,
+    i: np.ndarray,
+    j: np.ndarray,
+    chord_tolerance_mm: float,
+    axis_tolerance_deg: float,
+    prune: bool,
+) -> np.ndarray:
+    """How far each move i -> j (m,) leaves the line beyond the tolerances (0 if within), in
+    mm (the axis error weighted by chord tolerance / axis tolerance).
+
+    prune : a move whose middle inner target alone is more than ``_PRUNE_MM`` beyond the
+    tolerances is not measured further; its excess is ``_PRUNED_MM`` (a lower bound of the
+    true excess, the middle target's, exceeds the µm the DP tells apart: see thin_targets).
+    """
+    scale = chord_tolerance_mm / max(axis_tolerance_deg, 1e-9)
+
+    def excess_of(worst: np.ndarray) -> np.ndarray:
+        return np.asarray(
+            np.maximum(worst[0] - chord_tolerance_mm, 0.0)
+            + np.maximum(worst[1] - axis_tolerance_deg, 0.0) * scale
+        )
+
+    measure = np.ones(len(i), dtype=bool)
+    if prune:
+        long = np.flatnonzero(j - i > 1)
+        mid = (i[long] + j[long]) // 2
+        bound = excess_of(_point_errors(positions, axes, mid, i[long], j[long]))
+        measure[long[bound > _PRUNE_MM]] = False  # NaN bounds are measured
+    out = np.full(len(i), _PRUNED_MM)
+    out[measure] = excess_of(_worst_deviations(positions, axes, i[measure], j[measure]))
+    return out
 
 
 def thin_targets(
@@ -182,27 +243,32 @@ def thin_targets(
         dst = src + np.tile(w, len(idx))
         valid = dst <= last
         src, dst = src[valid], dst[valid]
-        err, (owner, _) = _deviations(positions, axes, src, dst)
-        worst = np.zeros((2, len(src)))
-        np.maximum.at(worst[0], owner, err[0])
-        np.maximum.at(worst[1], owner, err[1])
-        # How far each candidate move leaves the line beyond the tolerances (0 if within).
-        excess = np.maximum(worst[0] - chord_tolerance_mm, 0.0) + np.maximum(
-            worst[1] - axis_tolerance_deg, 0.0
-        ) * (chord_tolerance_mm / max(axis_tolerance_deg, 1e-9))
         dist = np.linalg.norm(positions[dst] - positions[src], axis=1)
-        table_x = np.full((last - first, W), np.inf)  # excess of the move i -> i + w
         table_d = np.zeros((last - first, W))
         table_t = np.zeros((last - first, W))  # its time at the fastest speed it may have
-        table_x[src - first, dst - src - 1] = excess
         table_d[src - first, dst - src - 1] = dist
         table_t[src - first, dst - src - 1] = dist / limits.cap(dist) + _TARGET_COST_S
         stops = sorted({first, last, *([seam[0]] if seam else [])})
-        for start, stop in itertools.pairwise(stops):
-            for t in _quickest_targets(
-                table_x, table_d, table_t, first, start, stop, limits.min_spacing_mm
-            ):
-                keep[t] = True
+        # First with the moves far beyond the tolerances pruned: while every target the DP
+        # reaches is reached within the tolerances (to the µm its key resolves), a pruned
+        # move, whose excess is more than that, cannot have been chosen anywhere, so the
+        # result is the one with every move measured. Otherwise measure every move and plan
+        # again.
+        for prune in (True, False):
+            table_x = np.full((last - first, W), np.inf)  # excess of the move i -> i + w
+            table_x[src - first, dst - src - 1] = _move_excess(
+                positions, axes, src, dst, chord_tolerance_mm, axis_tolerance_deg, prune
+            )
+            chosen = [
+                _quickest_targets(
+                    table_x, table_d, table_t, first, start, stop, limits.min_spacing_mm
+                )
+                for start, stop in itertools.pairwise(stops)
+            ]
+            if all(within for _, within in chosen):
+                break
+        for targets, _ in chosen:
+            keep[targets] = True
         moving = np.array([kd in (CUT, OVERLAP) for kd in kinds])
         _split_ramps(positions, axes, keep, moving, limits, chord_tolerance_mm, axis_tolerance_deg)
     # Interpolated poses at dropped targets that interfere: keep those targets, again.
@@ -228,12 +294,13 @@ def _quickest_targets(
     start: int,
     stop: int,
     min_spacing_mm: float,
-) -> list[int]:
+) -> tuple[list[int], bool]:
     """The targets to keep from ``start`` to ``stop`` (both kept): by dynamic programming,
     the sequence whose worst move leaves the line least beyond the tolerances, and among
     those the quickest (table_t: each move's time, plus the cost of a target); every move at
     least ``min_spacing_mm`` long where the stretch allows it (a move may be shorter only when
-    no longer one reaches the stop)."""
+    no longer one reaches the stop). Also whether every target the DP reached, it reached
+    within the tolerances (to the µm the key resolves, in under 1e4 s)."""
     n = stop - start
     W = table_x.shape[1]
     # The candidate moves into each start + j (rows j - 1), from start + j - w for w = W..1
@@ -246,35 +313,52 @@ def _quickest_targets(
     move_x = np.where(exists, table_x[rows, cols], np.inf)
     move_t = table_t[rows, cols]
     long_x = np.where(table_d[rows, cols] < min_spacing_mm, np.inf, move_x)
-    src = np.maximum(src, 0)
-    worst = np.full(n + 1, np.inf)  # best worst-excess reaching start + j
-    elapsed = np.zeros(n + 1)  # the time of that sequence
-    prev = np.full(n + 1, -1, dtype=np.int64)
+    # The loop runs over Python floats: ~W candidates at each of a few hundred targets, where
+    # numpy's cost per call would dominate. The arithmetic is the vectorised one's, candidate
+    # for candidate: round() of a float is half-to-even like np.round, and the first least key
+    # wins like np.argmin.
+    inf = math.inf
+    worst = [inf] * (n + 1)  # best worst-excess reaching start + j
+    elapsed = [0.0] * (n + 1)  # the time of that sequence
+    prev = [-1] * (n + 1)
     worst[0] = 0.0
+    within = True
+    isfinite = math.isfinite
+    long_rows, move_rows, t_rows = long_x.tolist(), move_x.tolist(), move_t.tolist()
     for j in range(1, n + 1):
-        i = src[j - 1]
-        x = long_x[j - 1]
-        if j == n and not np.isfinite(np.maximum(worst[i], x)).any():
-            x = move_x[j - 1]  # into the stop: a short move only if nothing longer can end there
-        cand = np.maximum(worst[i], x)
-        # Lexicographic: least worst excess (to 1 µm), then least time (a program is minutes
-        # at most, far under the 1e4 s one µm of excess weighs).
-        key = np.round(cand * 1e3) * 1e4 + (elapsed[i] + move_t[j - 1])
-        key[~np.isfinite(cand)] = np.inf
-        best = int(np.argmin(key))
-        if np.isfinite(key[best]):
-            worst[j], elapsed[j], prev[j] = (
-                cand[best],
-                elapsed[i[best]] + move_t[j - 1, best],
-                i[best],
-            )
+        lo = max(0, W - j)  # candidates from before start do not exist
+        i0 = j - W  # the source of column 0
+        xs = long_rows[j - 1]
+        if j == n and not any(isfinite(worst[i0 + c]) and isfinite(xs[c]) for c in range(lo, W)):
+            xs = move_rows[
+                j - 1
+            ]  # into the stop: a short move only if nothing longer can end there
+        ts = t_rows[j - 1]
+        best_key, best_c = inf, -1
+        for c in range(lo, W):
+            wi, x = worst[i0 + c], xs[c]
+            cand = wi if wi >= x else x  # np.maximum: NaN if x is NaN
+            if not isfinite(cand):
+                continue
+            # Lexicographic: least worst excess (to 1 µm), then least time (a program is
+            # minutes at most, far under the 1e4 s one µm of excess weighs).
+            key = round(cand * 1e3) * 1e4 + (elapsed[i0 + c] + ts[c])
+            if key < best_key:
+                best_key, best_c = key, c
+        if best_c >= 0:
+            i = i0 + best_c
+            wi, x = worst[i], xs[best_c]
+            worst[j] = wi if wi >= x else x
+            elapsed[j] = elapsed[i] + ts[best_c]
+            prev[j] = i
+            within = within and best_key < 1e4
     if prev[n] < 0:  # no sequence of valid moves: keep every target of the stretch
-        return list(range(start, stop + 1))
+        return list(range(start, stop + 1)), within
     out, j = [], n
     while j > 0:
         out.append(start + j)
-        j = int(prev[j])
-    return [start, *out[::-1]]
+        j = prev[j]
+    return [start, *out[::-1]], within
 
 
 def _neighbours(keep: np.ndarray, dropped: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

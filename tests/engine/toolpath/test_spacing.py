@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from aligner_engine.toolpath import spacing
 from aligner_engine.toolpath.cycle_time import estimate_cycle_time
 from aligner_engine.toolpath.spacing import (
     FeedLimits,
+    _quickest_targets,
     cutting_speeds,
     slow_stretches,
     thin_targets,
@@ -218,3 +220,103 @@ def test_the_scalar_floor_is_the_array_floor() -> None:
         [np.linspace(-1.0, 30.0, 3101), [0.0, 1e-4, 0.2499, 0.25, 0.2501, 21.5, 22.0, 26.0]]
     )
     assert [limits.floor_of(float(x)) for x in v] == limits.floor(v).tolist()
+
+
+def _reference_quickest(
+    table_x: np.ndarray,
+    table_d: np.ndarray,
+    table_t: np.ndarray,
+    first: int,
+    start: int,
+    stop: int,
+    min_spacing_mm: float,
+) -> list[int]:
+    """The DP in numpy over the candidates of each target (the arithmetic the Python-float
+    loop in spacing._quickest_targets must reproduce)."""
+    n = stop - start
+    W = table_x.shape[1]
+    w = np.arange(W, 0, -1)
+    src = np.arange(1, n + 1)[:, None] - w[None, :]
+    exists = src >= 0
+    rows = np.where(exists, start + src - first, 0)
+    cols = np.broadcast_to(w - 1, src.shape)
+    move_x = np.where(exists, table_x[rows, cols], np.inf)
+    move_t = table_t[rows, cols]
+    long_x = np.where(table_d[rows, cols] < min_spacing_mm, np.inf, move_x)
+    src = np.maximum(src, 0)
+    worst = np.full(n + 1, np.inf)
+    elapsed = np.zeros(n + 1)
+    prev = np.full(n + 1, -1, dtype=np.int64)
+    worst[0] = 0.0
+    for j in range(1, n + 1):
+        i = src[j - 1]
+        x = long_x[j - 1]
+        if j == n and not np.isfinite(np.maximum(worst[i], x)).any():
+            x = move_x[j - 1]
+        cand = np.maximum(worst[i], x)
+        key = np.round(cand * 1e3) * 1e4 + (elapsed[i] + move_t[j - 1])
+        key[~np.isfinite(cand)] = np.inf
+        best = int(np.argmin(key))
+        if np.isfinite(key[best]):
+            worst[j], elapsed[j], prev[j] = (
+                cand[best],
+                elapsed[i[best]] + move_t[j - 1, best],
+                i[best],
+            )
+    if prev[n] < 0:
+        return list(range(start, stop + 1))
+    out, j = [], n
+    while j > 0:
+        out.append(start + j)
+        j = int(prev[j])
+    return [start, *out[::-1]]
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_quickest_targets_are_the_vectorised_dps(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rows, W = int(rng.integers(3, 60)), int(rng.integers(1, 17))
+    # Excess on a coarse µm grid (ties), some far beyond, some infinite or NaN; times with
+    # ties; distances on both sides of the minimum spacing.
+    table_x = rng.choice([0.0, 0.0, 0.0, 2e-4, 0.0012, 0.004, 0.3], size=(rows, W))
+    table_x[rng.random((rows, W)) < 0.1] = np.inf
+    table_x[rng.random((rows, W)) < 0.02] = np.nan
+    table_d = rng.choice([0.2, 0.5, 1.0, 3.0], size=(rows, W))
+    table_t = rng.choice([0.02, 0.041, 0.05], size=(rows, W))
+    start = int(rng.integers(0, rows - 1))
+    stop = int(rng.integers(start + 1, rows + 1))
+    got, _ = _quickest_targets(table_x, table_d, table_t, 0, start, stop, 0.32)
+    assert got == _reference_quickest(table_x, table_d, table_t, 0, start, stop, 0.32)
+
+
+@pytest.mark.parametrize(
+    ("limits", "flank_mm", "turn_deg"),
+    [
+        (LIMITS, 0.6, 140.0),
+        (LIMITS, 0.3, 100.0),
+        (FeedLimits(22.0, 0.1, 8.0, 4.0, 0.5), 0.3, 100.0),
+    ],
+)
+def test_pruning_far_moves_keeps_the_targets_of_measuring_every_move(
+    monkeypatch: pytest.MonkeyPatch, limits: FeedLimits, flank_mm: float, turn_deg: float
+) -> None:
+    line, _ = zigzag_between_straights(flank_mm=flank_mm, turn_deg=turn_deg)
+    positions, axes, kinds = program(line)
+    axes = axes + 0.02 * np.sin(np.arange(len(axes)) / 3.0)[:, None] * [1.0, 0.0, 0.0]
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    pruned: list[bool] = []
+    measure = spacing._move_excess
+
+    def recorded(*args: object) -> np.ndarray:
+        pruned.append(bool(args[-1]))
+        return measure(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(spacing, "_move_excess", recorded)
+    out = thin_targets(positions, axes, kinds, limits, 0.1, 1.0)
+    monkeypatch.setattr(spacing, "_move_excess", lambda *a: measure(*a[:-1], False))
+    full = thin_targets(positions, axes, kinds, limits, 0.1, 1.0)
+    assert np.array_equal(out.keep, full.keep)
+    assert np.array_equal(out.chord_error_mm, full.chord_error_mm)
+    assert pruned[0]
+    # Where even the slowest feed leaves a chord error, the pruned plan is not trusted.
+    assert (len(pruned) == 2) == (full.chord_error_mm.max() > 0.1 + 1e-3)
