@@ -91,17 +91,21 @@ class _Tok(NamedTuple):
     col: int
 
 
+# Whitespace is a token of its own, so m.start() and m.group() are the token's own (cheaper
+# than by group name); the commonest kinds come first. A number directly followed by a
+# letter or _ is a bad identifier: the atomic group keeps the number as long as it can be.
+_NUMBER = r"(?>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)"
 _TOKEN_RE = re.compile(
-    r"""[ \t\r]*(?:
-    (?P<nl>\n)
-  | (?P<comment>![^\n]*)
-  | (?P<num>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)(?P<numtail>[A-Za-z_]?)
-  | (?P<id>[A-Za-z_][A-Za-z0-9_]*)
-  | (?P<str>"[^"\n]*")
+    rf"""(?P<ws>[ \t\r]+)
+  | (?P<num>{_NUMBER})(?![A-Za-z_])
   | (?P<op>:=|[\[\](),;\\%+\-])
+  | (?P<id>[A-Za-z_][A-Za-z0-9_]*)
+  | (?P<nl>\n)
+  | (?P<comment>![^\n]*)
+  | (?P<badnum>{_NUMBER}[A-Za-z_])
+  | (?P<str>"[^"\n]*")
   | (?P<bad>.)
-  | (?P<end>$)
-    )""",
+    """,
     re.VERBOSE,
 )
 
@@ -113,17 +117,16 @@ def _tokenize(text: str, max_identifier_length: int) -> list[_Tok]:
     append = toks.append
     for m in _TOKEN_RE.finditer(text):
         kind = m.lastgroup
-        if kind == "numtail":
-            kind = "num" if not m.group("numtail") else "badnum"
-        start = m.start(kind) if kind not in (None, "badnum") else m.start("num")
-        col = start - line_start + 1
-        if kind == "nl":
+        if kind == "num" or kind == "op":
+            append(_new(_Tok, (kind, m.group(), line, m.start() - line_start + 1)))
+        elif kind == "ws" or kind == "comment":
+            continue
+        elif kind == "nl":
             line += 1
             line_start = m.end()
-        elif kind in ("num", "op"):
-            append(_new(_Tok, (kind, m.group(kind), line, col)))
         elif kind == "id":
-            value = m.group("id")
+            value = m.group()
+            col = m.start() - line_start + 1
             if value[0] == "_":
                 raise RapidSyntaxError(line, col, f"bad identifier {value!r}: starts with _")
             if len(value) > max_identifier_length:
@@ -132,19 +135,21 @@ def _tokenize(text: str, max_identifier_length: int) -> list[_Tok]:
                 )
             append(_new(_Tok, ("id", value, line, col)))
         elif kind == "str":
-            value = m.group("str")
+            value = m.group()
+            col = m.start() - line_start + 1
             if len(value) - 2 > 80:
                 raise RapidSyntaxError(line, col, "string longer than 80 characters")
             append(_new(_Tok, ("str", value[1:-1], line, col)))
         elif kind == "badnum":
-            raise RapidSyntaxError(line, col, "bad identifier: must start with a letter")
-        elif kind == "bad":
-            ch = m.group("bad")
+            raise RapidSyntaxError(
+                line, m.start() - line_start + 1, "bad identifier: must start with a letter"
+            )
+        else:
+            ch = m.group()
+            col = m.start() - line_start + 1
             if ch == '"':
                 raise RapidSyntaxError(line, col, "string not closed on its line")
             raise RapidSyntaxError(line, col, f"unexpected character {ch!r}")
-        elif kind == "end" or kind is None:
-            break
     toks.append(_new(_Tok, ("eof", "", line, len(text) - line_start + 1)))
     return toks
 
@@ -207,6 +212,12 @@ _SHAPES: dict[str, tuple[str, ...]] = {
 }
 _BUILTIN_SPEED = re.compile(r"^(v\d+|vmax)$")
 _BUILTIN_ZONE = re.compile(r"^(fine|z\d+)$")
+_BUILTINS = {
+    "speeddata": _BUILTIN_SPEED,
+    "zonedata": _BUILTIN_ZONE,
+    "tooldata": re.compile(r"^tool0$"),
+    "wobjdata": re.compile(r"^wobj0$"),
+}
 
 
 def _pos(v: _Value) -> tuple[int, int]:
@@ -235,6 +246,8 @@ def _check_shape(value: _Value, type_name: str, what: str, quat_tol: float) -> N
             f"{what}: {type_name} needs {len(shape)} components, got {len(value.items)}",
         )
     for k, (item, kind) in enumerate(zip(value.items, shape, strict=True)):
+        if kind == "num" and type(item) is _Num:
+            continue  # the commonest leaf, settled without the call
         _check_shape(item, kind, f"{what}[{k + 1}]", quat_tol)
     if type_name == "orient":
         norm = math.sqrt(sum(item.value**2 for item in value.items))
@@ -311,7 +324,10 @@ class _Parser:
         tok = self.toks[self.i]
         if tok.kind == "num":
             self.i += 1
-            return self._num(float(tok.text), tok)
+            v = float(tok.text)
+            if v <= SINGLE_MAX:  # unsigned: finite and in range (else _num raises)
+                return _new(_Num, (v, tok.line, tok.col))
+            return self._num(v, tok)
         if tok.kind == "op" and tok.text in ("-", "+"):
             self.advance()
             num = self.tok
@@ -332,15 +348,28 @@ class _Parser:
                 raise self.error(f"unexpected reserved word {tok.text!r}")
             self.advance()
             return _new(_Ident, (tok.text, tok.line, tok.col))
-        if self.is_op("["):
-            self.advance()
+        if tok.kind == "op" and tok.text == "[":
+            self.i += 1
             items = [self.value()]
-            while self.is_op(","):
-                self.advance()
-                items.append(self.value())
-            if not self.is_op("]"):
+            # Aggregates are mostly numbers: those are read here, the rest by value().
+            toks = self.toks
+            append = items.append
+            while True:
+                sep = toks[self.i]
+                if sep.kind != "op" or sep.text != ",":
+                    break
+                item = toks[self.i + 1]
+                if item.kind == "num":
+                    v = float(item.text)
+                    if v <= SINGLE_MAX:
+                        self.i += 2
+                        append(_new(_Num, (v, item.line, item.col)))
+                        continue
+                self.i += 1
+                append(self.value())
+            if not (sep.kind == "op" and sep.text == "]"):
                 raise self.error(f"expected ',' or ']' in aggregate, found {self.describe(tok)}")
-            self.advance()
+            self.i += 1
             return _new(_Agg, (tuple(items), tok.line, tok.col))
         raise self.error(f"expected a value, found {self.describe(tok)}")
 
@@ -535,12 +564,7 @@ def _fail(v: _Value | _Call, message: str) -> RapidSyntaxError:
 def _ref(v: _Value, type_name: str, values: dict[str, tuple[str, _Value | None]], what: str) -> str:
     if not isinstance(v, _Ident):
         raise _fail(v, f"{what}: expected the name of a {type_name}")
-    builtin = {
-        "speeddata": _BUILTIN_SPEED,
-        "zonedata": _BUILTIN_ZONE,
-        "tooldata": re.compile(r"^tool0$"),
-        "wobjdata": re.compile(r"^wobj0$"),
-    }.get(type_name)
+    builtin = _BUILTINS.get(type_name)
     if builtin is not None and builtin.match(v.name):
         return v.name
     declared = values.get(v.name.upper())
