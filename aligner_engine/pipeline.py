@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -25,6 +25,7 @@ import numpy as np
 from aligner_engine.cell import CellProfile
 from aligner_engine.errors import AlignerError, AlignerInputError, RobotReachError
 from aligner_engine.io import Model
+from aligner_engine.json_text import dumps_sorted
 from aligner_engine.pca import pca_frame
 from aligner_engine.plots import joints_png, registration_png, tool_frames_png, zlayers_png
 from aligner_engine.rapid.checker import RapidSyntaxError, check_module
@@ -255,26 +256,36 @@ def _path_tables(toolpath: ToolPath) -> tuple[bytes, dict[str, Any]]:
     )
     rows = [cols]
     targets = []
-    for k in range(len(toolpath)):
-        p, q = toolpath.positions[k], toolpath.quaternions[k]
-        a, nrm = toolpath.axes[k], toolpath.normals[k]
+    # Python floats (tolist): the same digits as the numpy scalars, without their cost per use.
+    columns = zip(
+        toolpath.kinds,
+        toolpath.positions.tolist(),
+        toolpath.quaternions.tolist(),
+        toolpath.axes.tolist(),
+        toolpath.normals.tolist(),
+        toolpath.curve_points.tolist(),
+        toolpath.tilt_deg.tolist(),
+        toolpath.speed_mm_s.tolist(),
+        strict=True,
+    )
+    for k, (kind, p, q, a, nrm, c, tilt, speed) in enumerate(columns):
         rows.append(
-            f"{k},{toolpath.kinds[k]},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f},"
+            f"{k},{kind},{p[0]:.4f},{p[1]:.4f},{p[2]:.4f},"
             f"{q[0]:.7f},{q[1]:.7f},{q[2]:.7f},{q[3]:.7f},"
             f"{a[0]:.6f},{a[1]:.6f},{a[2]:.6f},{nrm[0]:.6f},{nrm[1]:.6f},{nrm[2]:.6f},"
-            f"{toolpath.tilt_deg[k]:.3f},{toolpath.speed_mm_s[k]:.3f}"
+            f"{tilt:.3f},{speed:.3f}"
         )
         targets.append(
             {
                 "index": k,
-                "kind": toolpath.kinds[k],
-                "position_mm": [round(float(v), 4) for v in p],
-                "quaternion_wxyz": [round(float(v), 7) for v in q],
-                "axis": [round(float(v), 6) for v in a],
-                "normal": [round(float(v), 6) for v in nrm],
-                "curve_point_mm": [round(float(v), 4) for v in toolpath.curve_points[k]],
-                "tilt_deg": round(float(toolpath.tilt_deg[k]), 3),
-                "speed_mm_s": round(float(toolpath.speed_mm_s[k]), 3),
+                "kind": kind,
+                "position_mm": [round(v, 4) for v in p],
+                "quaternion_wxyz": [round(v, 7) for v in q],
+                "axis": [round(v, 6) for v in a],
+                "normal": [round(v, 6) for v in nrm],
+                "curve_point_mm": [round(v, 4) for v in c],
+                "tilt_deg": round(tilt, 3),
+                "speed_mm_s": round(speed, 3),
             }
         )
     return ("\n".join(rows) + "\n").encode("ascii"), {
@@ -284,7 +295,12 @@ def _path_tables(toolpath: ToolPath) -> tuple[bytes, dict[str, Any]]:
 
 
 def _rounded(values: np.ndarray, digits: int) -> list[float | None]:
-    return [None if not np.isfinite(v) else round(float(v), digits) for v in values]
+    isfinite = math.isfinite
+    return [round(v, digits) if isfinite(v) else None for v in np.asarray(values, float).tolist()]
+
+
+def _flags(values: np.ndarray) -> list[bool]:
+    return list(np.asarray(values, dtype=bool).tolist())
 
 
 def _design_table(toolpath: ToolPath) -> dict[str, Any]:
@@ -295,11 +311,11 @@ def _design_table(toolpath: ToolPath) -> dict[str, Any]:
     return {
         "tolerance_mm": toolpath.summary["deviation_tolerance_mm"],
         "deviation_mm": _rounded(fit.design_deviation_mm, 4),
-        "outlier": [bool(v) for v in fit.outliers],
+        "outlier": _flags(fit.outliers),
         "loop": {
-            "positions_mm": [[round(float(v), 4) for v in p] for p in fit.loop],
+            "positions_mm": [[round(v, 4) for v in p] for p in fit.loop.tolist()],
             "deviation_mm": _rounded(fit.loop_deviation_mm, 4),
-            "bridged": [bool(v) for v in fit.loop_bridged],
+            "bridged": _flags(fit.loop_bridged),
         },
     }
 
@@ -431,9 +447,12 @@ def plan_and_post(
     )
     csv_bytes, table = _path_tables(toolpath)
     for target, q, conf in zip(
-        table["targets"], arm.solution.joints_deg, arm.solution.confdata, strict=True
+        table["targets"],
+        np.asarray(arm.solution.joints_deg, float).tolist(),
+        np.asarray(arm.solution.confdata).tolist(),
+        strict=True,
     ):
-        target["joints_deg"] = [round(float(v), 4) for v in q]
+        target["joints_deg"] = [round(v, 4) for v in q]
         target["robconf"] = [int(c) for c in conf]
     path_json = {"summary": summary, "module": name, **table}
     artifacts = [Artifact(m.filename, "text/plain", m.text.encode("ascii")) for m in modules]
@@ -442,7 +461,7 @@ def plan_and_post(
         Artifact(
             "path.json",
             "application/json",
-            (json.dumps(path_json, sort_keys=True, indent=1) + "\n").encode("ascii"),
+            (dumps_sorted(path_json, indent=1) + "\n").encode("ascii"),
         ),
         Artifact("joints.csv", "text/csv", joints_csv_bytes(arm.solution.joints_deg)),
     ]
