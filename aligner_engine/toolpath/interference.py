@@ -147,6 +147,16 @@ def interfering_points(
         centres, owner = centres[outside], owner[outside]
         near = pset.may_hold(centres, ball)
         centres, owner = centres[near], owner[near]
+        useful = _may_hold_interference(
+            centres - cut_points[owner], cut_normals[owner], ball, margin_mm, kerf_radius_mm
+        )
+        centres, owner = centres[useful], owner[useful]
+        # Half the balls left (most of the holder's) are empty: a nearest-point query, cheaper
+        # than gathering a ball's points, drops them (grown a little: never one that holds one).
+        reach = ball * (1 + 1e-9) + 1e-9
+        nearest, _ = pset.tree.query(centres, k=1, distance_upper_bound=reach)
+        occupied = nearest <= reach
+        centres, owner = centres[occupied], owner[occupied]
         found = pset.tree.query_ball_point(centres, ball, return_sorted=False)
         lens = np.fromiter((len(f) for f in found), dtype=np.int64, count=len(found))
         if lens.sum() == 0:
@@ -170,3 +180,33 @@ def interfering_points(
             unit = radial[bad] / np.maximum(rho[bad, None], 1e-9)
             np.add.at(side, pose[bad], unit)
     return hit, depth, side
+
+
+def _may_hold_interference(
+    offsets: np.ndarray, normals: np.ndarray, ball: float, margin_mm: float, kerf_radius_mm: float
+) -> np.ndarray:
+    """(k,) bool: False where the ball of radius ``ball`` at offsets (k, 3) from its pose's cut
+    point surely holds no point that can interfere, i.e. rising more than margin_mm above the
+    tangent plane (normals (k, 3)) and farther than kerf_radius_mm from the cut point. Such a
+    ball holds only kerf: its tree query is skipped (what it would find is dropped anyway, so
+    the points found, in their order, are those of querying every ball less none that count).
+
+    The points of the ball above the plane (a cap) are all within the kerf sphere when the
+    farthest of them is: either the ball's own farthest point, if it is above the plane, or a
+    point of the rim where the plane cuts the ball (in the plane: the rim's centre's distance
+    plus its radius). Rounding: the ball is grown and the plane lowered by 1e-6 mm, the
+    distance must be 1e-6 mm under the kerf radius.
+    """
+    eps = 1e-6
+    norm = np.linalg.norm(normals, axis=1)
+    unit = normals / np.maximum(norm, 1e-12)[:, None]
+    m = margin_mm / np.maximum(norm, 1e-12) - eps  # the plane, along the unit normal
+    b = ball + eps
+    up = np.einsum("ij,ij->i", offsets, unit)
+    dist = np.linalg.norm(offsets, axis=1)
+    across = np.sqrt(np.maximum(dist**2 - up**2, 0.0))  # from the normal through the cut point
+    rim = np.sqrt(np.maximum(b**2 - (up - m) ** 2, 0.0))
+    farthest_up = up + b * up / np.maximum(dist, 1e-12)  # height of the ball's farthest point
+    farthest = np.where(farthest_up >= m, dist + b, np.sqrt(m**2 + (across + rim) ** 2))
+    below = up + b <= m  # no point of the ball rises above the plane
+    return np.asarray(~below & ~(farthest < kerf_radius_mm - eps))
