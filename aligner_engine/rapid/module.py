@@ -60,15 +60,20 @@ def wrap_statement(statement: str, indent: str, width: int) -> list[str]:
     if len(first) <= width or statement.startswith("!"):
         return [first]
     pieces: list[str] = []
-    start = 0
-    in_string = False
-    for i, ch in enumerate(statement):
-        if ch == '"':
-            in_string = not in_string
-        elif ch == "," and not in_string:
-            pieces.append(statement[start : i + 1])
-            start = i + 1
-    pieces.append(statement[start:])
+    if '"' not in statement:  # no string: every comma (the loop below, at C speed)
+        *heads, tail = statement.split(",")
+        pieces = [head + "," for head in heads]
+        pieces.append(tail)
+    else:
+        start = 0
+        in_string = False
+        for i, ch in enumerate(statement):
+            if ch == '"':
+                in_string = not in_string
+            elif ch == "," and not in_string:
+                pieces.append(statement[start : i + 1])
+                start = i + 1
+        pieces.append(statement[start:])
     lines: list[str] = []
     current = indent
     cont = indent + INDENT
