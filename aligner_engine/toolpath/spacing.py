@@ -325,18 +325,17 @@ def _quickest_targets(
     within = True
     isfinite = math.isfinite
     long_rows, move_rows, t_rows = long_x.tolist(), move_x.tolist(), move_t.tolist()
-    for j in range(1, n + 1):
-        lo = max(0, W - j)  # candidates from before start do not exist
-        i0 = j - W  # the source of column 0
-        xs = long_rows[j - 1]
-        if j == n and not any(isfinite(worst[i0 + c]) and isfinite(xs[c]) for c in range(lo, W)):
-            xs = move_rows[
-                j - 1
-            ]  # into the stop: a short move only if nothing longer can end there
-        ts = t_rows[j - 1]
+    nan_t = np.isnan(move_t).any(axis=1).tolist()
+
+    def least(i0: int, lo: int, xs: list[float], ts: list[float], skip: float) -> tuple[float, int]:
+        """The first least key of the candidates c = lo..W-1 (from i0 + c) and its c (-1:
+        none), leaving out those with x ≥ skip."""
         best_key, best_c = inf, -1
         for c in range(lo, W):
-            wi, x = worst[i0 + c], xs[c]
+            x = xs[c]
+            if x >= skip:
+                continue
+            wi = worst[i0 + c]
             cand = wi if wi >= x else x  # np.maximum: NaN if x is NaN
             if not isfinite(cand):
                 continue
@@ -345,6 +344,24 @@ def _quickest_targets(
             key = round(cand * 1e3) * 1e4 + (elapsed[i0 + c] + ts[c])
             if key < best_key:
                 best_key, best_c = key, c
+            elif key != key:  # np.argmin picks a NaN: no move is taken
+                return inf, -1
+        return best_key, best_c
+
+    for j in range(1, n + 1):
+        lo = max(0, W - j)  # candidates from before start do not exist
+        i0 = j - W  # the source of column 0
+        xs = long_rows[j - 1]
+        if j == n and not any(isfinite(worst[i0 + c]) and isfinite(xs[c]) for c in range(lo, W)):
+            xs = move_rows[j - 1]  # into the stop: short only if nothing longer ends there
+        ts = t_rows[j - 1]
+        # A move 0.1 m beyond the tolerances (the pruned ones) has a key of at least 1e9 (the
+        # times are ≥ 0): it can only be the least where no other key is under that, so it
+        # is looked at only then (and wherever a time is NaN, as np.argmin would).
+        skip = inf if nan_t[j - 1] else 1e2
+        best_key, best_c = least(i0, lo, xs, ts, skip)
+        if skip < inf and not best_key < 1e9:
+            best_key, best_c = least(i0, lo, xs, ts, inf)
         if best_c >= 0:
             i = i0 + best_c
             wi, x = worst[i], xs[best_c]

@@ -272,17 +272,20 @@ def _reference_quickest(
     return [start, *out[::-1]]
 
 
-@pytest.mark.parametrize("seed", range(40))
+@pytest.mark.parametrize("seed", range(80))
 def test_the_quickest_targets_are_the_vectorised_dps(seed: int) -> None:
     rng = np.random.default_rng(seed)
     rows, W = int(rng.integers(3, 60)), int(rng.integers(1, 17))
-    # Excess on a coarse µm grid (ties), some far beyond, some infinite or NaN; times with
-    # ties; distances on both sides of the minimum spacing.
-    table_x = rng.choice([0.0, 0.0, 0.0, 2e-4, 0.0012, 0.004, 0.3], size=(rows, W))
+    # Excess on a coarse µm grid (ties), some far beyond (as pruned moves are), some infinite
+    # or NaN; times with ties, in some tables a NaN; distances on both sides of the minimum
+    # spacing.
+    table_x = rng.choice([0.0, 0.0, 0.0, 2e-4, 0.0012, 0.004, 0.3, 150.0, 1e3], size=(rows, W))
     table_x[rng.random((rows, W)) < 0.1] = np.inf
     table_x[rng.random((rows, W)) < 0.02] = np.nan
     table_d = rng.choice([0.2, 0.5, 1.0, 3.0], size=(rows, W))
     table_t = rng.choice([0.02, 0.041, 0.05], size=(rows, W))
+    if seed % 4 == 0:
+        table_t[rng.random((rows, W)) < 0.02] = np.nan
     start = int(rng.integers(0, rows - 1))
     stop = int(rng.integers(start + 1, rows + 1))
     got, _ = _quickest_targets(table_x, table_d, table_t, 0, start, stop, 0.32)
