@@ -354,19 +354,22 @@ class _Parser:
             # Aggregates are mostly numbers: those are read here, the rest by value().
             toks = self.toks
             append = items.append
+            i = self.i
             while True:
-                sep = toks[self.i]
+                sep = toks[i]
                 if sep.kind != "op" or sep.text != ",":
                     break
-                item = toks[self.i + 1]
+                item = toks[i + 1]
                 if item.kind == "num":
                     v = float(item.text)
                     if v <= SINGLE_MAX:
-                        self.i += 2
+                        i += 2
                         append(_new(_Num, (v, item.line, item.col)))
                         continue
-                self.i += 1
+                self.i = i + 1
                 append(self.value())
+                i = self.i
+            self.i = i
             if not (sep.kind == "op" and sep.text == "]"):
                 raise self.error(f"expected ',' or ']' in aggregate, found {self.describe(tok)}")
             self.i += 1
