@@ -164,16 +164,20 @@ def interfering_points(
         pose = np.repeat(owner, lens)
         pidx = np.fromiter(chain.from_iterable(found), dtype=np.int64, count=int(lens.sum()))
         q = pset.points[pidx]
+        # The kerf tests first: most points found are kerf, the rest is measured on the others
+        # only (point by point, so the same numbers, in the same order).
+        from_cut = q - cut_points[pose]
+        rise = np.einsum("ij,ij->i", from_cut, cut_normals[pose])
+        far = np.einsum("ij,ij->i", from_cut, from_cut) > kerf_radius_mm**2
+        keep = np.flatnonzero((rise > margin_mm) & far)
+        q, pose = q[keep], pose[keep]
         d = q - tips[pose]
         a = axes[pose]
         h = np.einsum("ij,ij->i", d, a)
         radial = d - h[:, None] * a
         rho = np.linalg.norm(radial, axis=1)
         pen = R - rho
-        from_cut = q - cut_points[pose]
-        rise = np.einsum("ij,ij->i", from_cut, cut_normals[pose])
-        far = np.einsum("ij,ij->i", from_cut, from_cut) > kerf_radius_mm**2
-        bad = (h >= bottom) & (h <= top) & (pen > 0) & (rise > margin_mm) & far
+        bad = (h >= bottom) & (h <= top) & (pen > 0)
         if bad.any():
             np.maximum.at(depth, pose[bad], pen[bad])
             hit[pose[bad]] = True
