@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import io
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -25,7 +26,6 @@ import numpy as np
 from aligner_engine.cell import CellProfile
 from aligner_engine.errors import AlignerError, AlignerInputError, RobotReachError
 from aligner_engine.io import Model
-from aligner_engine.json_text import dumps_sorted
 from aligner_engine.pca import pca_frame
 from aligner_engine.plots import joints_png, registration_png, tool_frames_png, zlayers_png
 from aligner_engine.rapid.checker import RapidSyntaxError, check_module
@@ -461,7 +461,10 @@ def plan_and_post(
         Artifact(
             "path.json",
             "application/json",
-            (dumps_sorted(path_json, indent=1) + "\n").encode("ascii"),
+            # One line: the standard library's C encoder writes it (an indented text is
+            # written in pure Python, most of this stage's "tables" time); keys sorted, so the
+            # same path gives the same bytes.
+            (json.dumps(path_json, sort_keys=True) + "\n").encode("ascii"),
         ),
         Artifact("joints.csv", "text/csv", joints_csv_bytes(arm.solution.joints_deg)),
     ]
