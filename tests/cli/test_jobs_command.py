@@ -16,8 +16,8 @@ import pytest
 
 from aligner_cli import jobs_command
 from services.jobs.actions import ACTIONS
-from tests.support.chaos import Service, running_service
-from tests.support.processes import judged_curves, write_case
+from tests.support.chaos import running_service
+from tests.support.processes import Service, judged_curves, write_case
 
 
 @dataclass

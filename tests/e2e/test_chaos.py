@@ -35,7 +35,7 @@ def test_repeated_sigkills_of_pool_and_main_worker_processes_leave_no_job_stuck(
     with running_service(tmp_path, max_attempts=MAX_ATTEMPTS, **env) as service:
         report = run_chaos(service, *case, jobs=6, kills=6, every_s=1.0, main_every=3, settle_s=150)
         problems = check_report(report, max_attempts=MAX_ATTEMPTS)
-        assert problems == [], f"{problems}\nkills: {report.kills}\n{service.log()}"
+        assert problems == [], f"{problems}\nkills: {report.kills}\n{service.log(tail=6000)}"
         assert len(report.kills) == 6 and {k[1] for k in report.kills} == {"pool", "main"}
         assert "exited with signal 9" in service.log_path.read_text()  # the restart is logged
         assert service.ready() == 200

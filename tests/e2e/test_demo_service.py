@@ -16,8 +16,14 @@ import pytest
 from services.common import keys
 from services.common.db import make_engine, make_session_factory
 from tests.conftest import port_open
-from tests.support.chaos import processes_using
-from tests.support.processes import REPO_ROOT, interruptible, service_env, wait_for, write_case
+from tests.support.processes import (
+    REPO_ROOT,
+    interruptible,
+    processes_using,
+    service_env,
+    wait_for,
+    write_case,
+)
 
 SCRIPT = REPO_ROOT / "scripts" / "demo_service.sh"
 

@@ -9,8 +9,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.support.chaos import Service
-from tests.support.processes import service_env, wait_for, write_case
+from tests.support.processes import Service, service_env, wait_for, write_case
 
 
 def test_serve_embedded_from_post_to_the_module(dental_dir: Path, tmp_path: Path) -> None:

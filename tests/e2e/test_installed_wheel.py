@@ -17,8 +17,7 @@ from pathlib import Path
 import httpx
 
 from tests.support.build_context import copy_build_context
-from tests.support.chaos import Service
-from tests.support.processes import write_case
+from tests.support.processes import Service, write_case
 
 VENDOR = Path("services/api/static/vendor")
 
@@ -96,7 +95,7 @@ def test_the_wheel_installs_migrates_serves_and_runs_a_job(
              "--url", service.base_url, "--key", service.key, "--timeout", "300"],
             cwd=elsewhere, env=env, capture_output=True, text=True, timeout=360,
         )  # fmt: skip
-        assert job.returncode == 0, job.stderr + service.log()
+        assert job.returncode == 0, job.stderr + service.log(tail=6000)
         assert json.loads(job.stdout)["state"] == "done"
         # The dashboard's pages and its vendored 3D viewer come from the installed package.
         with httpx.Client(base_url=service.base_url, timeout=30) as client:

@@ -20,7 +20,7 @@ import httpx
 from tests.conftest import scan_paths
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, start_rig
 from tests.support.api import metric
-from tests.support.processes import EmbeddedService, service_env, wait_for, write_case
+from tests.support.processes import Service, service_env, wait_for, write_case
 
 JOB_LOGGERS = ("services.worker", "services.robot_gateway", "celery.app.trace")
 
@@ -38,11 +38,8 @@ def test_a_run_logs_no_secret_names_its_jobs_and_counts_its_work(tmp_path: Path)
         ALIGNER_ROBOT_WRONG_PASSWORD=wrong_password,
         ALIGNER_SWEEP_INTERVAL_S="0.5",
     )
-    service = EmbeddedService(tmp_path / "data", env, tmp_path / "serve.log")
-    keys = {
-        role: service.aligner("keys", "create", "--role", role, "--name", f"{role}-1").strip()
-        for role in ("mes", "operator", "admin")
-    }
+    service = Service(data_dir=tmp_path / "data", log_path=tmp_path / "serve.log", env=env)
+    keys = {role: service.create_key(role, f"{role}-1") for role in ("mes", "operator", "admin")}
     auth = {role: {"Authorization": f"Bearer {key}"} for role, key in keys.items()}
     scans = scan_paths()[:2]
     cases = [write_case(scan, tmp_path / f"case-{i}", seed=11 + i) for i, scan in enumerate(scans)]
@@ -50,7 +47,7 @@ def test_a_run_logs_no_secret_names_its_jobs_and_counts_its_work(tmp_path: Path)
     jobs: dict[str, dict[str, str]] = {}
     try:
         service.start()
-        with httpx.Client(base_url=service.url, timeout=30) as client:
+        with httpx.Client(base_url=service.base_url, timeout=30) as client:
             for name, password_env in (
                 ("cell-good", "ALIGNER_ROBOT_PASSWORD"),
                 ("cell-bad", "ALIGNER_ROBOT_WRONG_PASSWORD"),
@@ -139,7 +136,8 @@ def test_a_run_logs_no_secret_names_its_jobs_and_counts_its_work(tmp_path: Path)
 
     # --- logs: no secret anywhere, every job line names its job --------------------------
     log = service.log()
-    known = [*keys.values(), *(k.rsplit("_", 1)[-1] for k in keys.values()), PASSWORD,
+    every_key = [*keys.values(), service.key]  # and the one start() made
+    known = [*every_key, *(k.rsplit("_", 1)[-1] for k in every_key), PASSWORD,
              wrong_password, webhook_secret, session_secret]  # fmt: skip
     leaked = [secret for secret in known if secret in log]
     assert leaked == [], "secrets in the logs"

@@ -12,8 +12,6 @@ import contextlib
 import os
 import random
 import signal
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -21,111 +19,9 @@ from pathlib import Path
 
 import httpx
 
-from tests.support.processes import REPO_ROOT, free_port, service_env, wait_for
+from tests.support.processes import Service, service_env, wait_for
 
-ALIGNER = [sys.executable, "-m", "aligner_cli"]
 END_STATES = {"done", "failed", "needs_review", "cancelled"}
-WORKER_MARK = b"services.worker.main"
-
-
-def _children(pid: int) -> list[int]:
-    """Child processes of ``pid``, whichever of its threads forked them (billiard forks pool
-    processes from a thread of its own)."""
-    found = []
-    for task in Path(f"/proc/{pid}/task").glob("*"):
-        try:
-            found += [int(p) for p in (task / "children").read_text().split()]
-        except OSError:
-            continue
-    return found
-
-
-def _cmdline(pid: int) -> bytes:
-    try:
-        return Path(f"/proc/{pid}/cmdline").read_bytes()
-    except OSError:
-        return b""
-
-
-@dataclass
-class Service:
-    """``aligner serve`` with its own data dir (embedded), or on PostgreSQL + Redis. ``argv``
-    runs the command (default: this interpreter on the source tree), from ``cwd``."""
-
-    data_dir: Path
-    log_path: Path
-    env: dict[str, str]
-    argv: list[str] = field(default_factory=lambda: list(ALIGNER))
-    cwd: Path = REPO_ROOT
-    proc: subprocess.Popen[bytes] | None = None
-    key: str = ""
-    base_url: str = ""
-    leftovers: list[int] = field(default_factory=list)  # what stop() had to kill
-
-    def aligner(self, *args: str) -> subprocess.CompletedProcess[str]:
-        """``aligner ARGS --data-dir`` on the service's data dir, checked."""
-        done = subprocess.run(
-            [*self.argv, *args, "--data-dir", str(self.data_dir)],
-            cwd=self.cwd, env=self.env, capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-        assert done.returncode == 0, done.stdout + done.stderr
-        return done
-
-    def create_key(self, role: str, name: str) -> str:
-        return self.aligner("keys", "create", "--role", role, "--name", name).stdout.strip()
-
-    def start(self) -> None:
-        self.key = self.create_key("operator", "chaos")
-        port = free_port()
-        self.base_url = f"http://127.0.0.1:{port}"
-        with self.log_path.open("ab") as log:
-            self.proc = subprocess.Popen(
-                [*self.argv, "serve", "--port", str(port), "--data-dir", str(self.data_dir)],
-                cwd=self.cwd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
-                start_new_session=True,
-            )  # fmt: skip
-        wait_for(lambda: self.ready() == 200, 120, "aligner serve ready", step=0.5)
-
-    def client(self) -> httpx.Client:
-        return httpx.Client(base_url=self.base_url, headers={"X-API-Key": self.key}, timeout=30)
-
-    def ready(self) -> int:
-        try:
-            return httpx.get(self.base_url + "/readyz", timeout=5).status_code
-        except httpx.HTTPError:
-            return 0
-
-    def compute_worker(self) -> int | None:
-        """The compute worker's main process (a child of serve)."""
-        assert self.proc is not None
-        for pid in _children(self.proc.pid):
-            line = _cmdline(pid)
-            if WORKER_MARK in line and b"compute" in line:
-                return pid
-        return None
-
-    def pool(self) -> list[int]:
-        main = self.compute_worker()
-        return _children(main) if main else []
-
-    def stop(self) -> None:
-        if self.proc is None:
-            return
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait()
-        self.leftovers = processes_using(self.data_dir)
-        for pid in self.leftovers:  # never leave a worker behind
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(pid, signal.SIGKILL)
-        self.proc = None
-
-    def log(self, tail: int = 6000) -> str:
-        return self.log_path.read_text(errors="replace")[-tail:]
 
 
 @contextlib.contextmanager
@@ -149,22 +45,6 @@ def running_service(
         yield service
     finally:
         service.stop()
-
-
-def processes_using(data_dir: Path) -> list[int]:
-    """Live processes whose environment names this data dir (the workers serve started)."""
-    marker = f"ALIGNER_DATA_DIR={data_dir.resolve()}".encode()
-    found = []
-    for proc in Path("/proc").iterdir():
-        if not proc.name.isdigit():
-            continue
-        try:
-            mine = marker in (proc / "environ").read_bytes().split(b"\0")
-            if mine and "State:\tZ" not in (proc / "status").read_text():
-                found.append(int(proc.name))
-        except OSError:
-            continue
-    return found
 
 
 @dataclass

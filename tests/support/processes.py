@@ -13,8 +13,10 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 
+import httpx
 import psycopg
 from sqlalchemy.engine import make_url
 
@@ -167,65 +169,133 @@ def write_case(scan: Path, out_dir: Path, seed: int = 7, **spec: float) -> tuple
     return model_path, curve_path
 
 
-class EmbeddedService:
-    """``aligner serve`` on a free port with a data dir of its own, in its own process group;
-    its output and its workers' (they inherit it) in ``log_path``."""
+ALIGNER = [sys.executable, "-m", "aligner_cli"]
+WORKER_MARK = b"services.worker.main"
 
-    def __init__(self, data_dir: Path, env: dict[str, str], log_path: Path) -> None:
-        self.data_dir, self.env, self.log_path = data_dir, env, log_path
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.proc: subprocess.Popen[bytes] | None = None
 
-    def aligner(self, *argv: str) -> str:
-        """``aligner ARGV --data-dir DIR`` (e.g. ``keys create``): its standard output."""
+@dataclass
+class Service:
+    """``aligner serve`` on a free port with a data dir of its own (embedded, or on PostgreSQL +
+    Redis through ``env``), in its own process group; its output and its workers' (they
+    inherit it) in ``log_path``, and the stderr of every ``aligner`` command run on its data
+    dir too. ``argv`` runs the command (default: this interpreter on the source tree), from
+    ``cwd``. ``start`` makes an operator key first (``key``, which ``client`` sends)."""
+
+    data_dir: Path
+    log_path: Path
+    env: dict[str, str]
+    argv: list[str] = field(default_factory=lambda: list(ALIGNER))
+    cwd: Path = REPO_ROOT
+    proc: subprocess.Popen[bytes] | None = None
+    key: str = ""
+    base_url: str = ""
+    leftovers: list[int] = field(default_factory=list)  # what stop() had to kill
+
+    def aligner(self, *args: str) -> subprocess.CompletedProcess[str]:
+        """``aligner ARGS --data-dir`` on the service's data dir, checked."""
         done = subprocess.run(
-            [sys.executable, "-m", "aligner_cli", *argv, "--data-dir", str(self.data_dir)],
-            cwd=REPO_ROOT, env=self.env, capture_output=True, text=True, timeout=120,
+            [*self.argv, *args, "--data-dir", str(self.data_dir)],
+            cwd=self.cwd, env=self.env, capture_output=True, text=True, timeout=120,
         )  # fmt: skip
-        assert done.returncode == 0, done.stderr
         with self.log_path.open("a") as log:
             log.write(done.stderr)
-        return done.stdout
+        assert done.returncode == 0, done.stdout + done.stderr
+        return done
 
-    def start(self, timeout: float = 90) -> None:
-        import httpx
+    def create_key(self, role: str, name: str) -> str:
+        return self.aligner("keys", "create", "--role", role, "--name", name).stdout.strip()
 
+    def start(self, timeout: float = 120) -> None:
+        self.key = self.create_key("operator", "suite-operator")
+        port = free_port()
+        self.base_url = f"http://127.0.0.1:{port}"
         with self.log_path.open("ab") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "aligner_cli", "serve", "--port", str(self.port),
-                 "--data-dir", str(self.data_dir)],
-                cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT,
+                [*self.argv, "serve", "--port", str(port), "--data-dir", str(self.data_dir)],
+                cwd=self.cwd, env=self.env, stdout=log, stderr=subprocess.STDOUT,
                 start_new_session=True,
             )  # fmt: skip
+        wait_for(lambda: self.ready() == 200, timeout, "aligner serve ready", step=0.25)
 
-        def ready() -> bool:
-            try:
-                return httpx.get(f"{self.url}/readyz", timeout=5).status_code == 200
-            except httpx.HTTPError:
-                return False
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.base_url, headers={"X-API-Key": self.key}, timeout=30)
 
-        wait_for(ready, timeout, "aligner serve to be ready", step=0.5)
+    def ready(self) -> int:
+        try:
+            return httpx.get(self.base_url + "/readyz", timeout=5).status_code
+        except httpx.HTTPError:
+            return 0
+
+    def compute_worker(self) -> int | None:
+        """The compute worker's main process (a child of serve)."""
+        assert self.proc is not None
+        for pid in _children(self.proc.pid):
+            line = _cmdline(pid)
+            if WORKER_MARK in line and b"compute" in line:
+                return pid
+        return None
+
+    def pool(self) -> list[int]:
+        main = self.compute_worker()
+        return _children(main) if main else []
 
     def stop(self) -> list[int]:
-        """SIGTERM, SIGKILL after a minute; the processes left running (killed), if any."""
-        from tests.support.chaos import processes_using
-
-        if self.proc is not None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
+        """SIGTERM, the process group SIGKILLed after a minute; then every process still
+        naming the data dir is killed: those are returned (and kept in ``leftovers``)."""
+        if self.proc is None:
+            return self.leftovers
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.proc.pid, signal.SIGKILL)
-                self.proc.wait()
-        leftovers = processes_using(self.data_dir)
-        for pid in leftovers:
+            self.proc.wait()
+        self.leftovers = processes_using(self.data_dir)
+        for pid in self.leftovers:  # never leave a worker behind
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
-        return leftovers
+        self.proc = None
+        return self.leftovers
 
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace")
+    def log(self, tail: int | None = None) -> str:
+        text = self.log_path.read_text(errors="replace")
+        return text[-tail:] if tail else text
+
+
+def _children(pid: int) -> list[int]:
+    """Child processes of ``pid``, whichever of its threads forked them (billiard forks pool
+    processes from a thread of its own)."""
+    found = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            found += [int(p) for p in (task / "children").read_text().split()]
+        except OSError:
+            continue
+    return found
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
+
+
+def processes_using(data_dir: Path) -> list[int]:
+    """Live processes whose environment names this data dir (the workers serve started)."""
+    marker = f"ALIGNER_DATA_DIR={data_dir.resolve()}".encode()
+    found = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            mine = marker in (proc / "environ").read_bytes().split(b"\0")
+            if mine and "State:\tZ" not in (proc / "status").read_text():
+                found.append(int(proc.name))
+        except OSError:
+            continue
+    return found
 
 
 def judged_curves(case_dir: Path, curve: Path) -> dict[str, Path]:
