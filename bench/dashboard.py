@@ -34,7 +34,7 @@ from services.api.app import create_app  # noqa: E402
 from services.api.dashboard.routes import DashboardConfig  # noqa: E402
 from services.api.settings import ApiSettings  # noqa: E402
 from services.common import keys as keys_service  # noqa: E402
-from services.common.db import make_engine, make_session_factory  # noqa: E402
+from services.common.db import make_engine, make_session_factory, upgrade_to_head  # noqa: E402
 from services.common.models import (  # noqa: E402
     Controller,
     Job,
@@ -44,7 +44,7 @@ from services.common.models import (  # noqa: E402
     Upload,
 )
 from tests.services.api.dashboard.conftest import csrf_of  # noqa: E402
-from tests.support.processes import fresh_postgres_database, upgrade_to_head  # noqa: E402
+from tests.support.processes import fresh_postgres_database  # noqa: E402
 
 POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 TARGET_MS = 200.0

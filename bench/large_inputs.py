@@ -32,10 +32,10 @@ from sqlalchemy import text  # noqa: E402
 from services.api.app import create_app  # noqa: E402
 from services.api.settings import ApiSettings  # noqa: E402
 from services.common import keys as keys_service  # noqa: E402
-from services.common.db import make_engine, make_session_factory  # noqa: E402
+from services.common.db import make_engine, make_session_factory, upgrade_to_head  # noqa: E402
 from services.common.storage import LocalArtifactStore  # noqa: E402
 from tests.support import jobs as seed  # noqa: E402
-from tests.support.processes import fresh_postgres_database, upgrade_to_head  # noqa: E402
+from tests.support.processes import fresh_postgres_database  # noqa: E402
 
 POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 

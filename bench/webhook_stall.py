@@ -26,14 +26,14 @@ sys.path.insert(0, str(REPO_ROOT))
 
 from sqlalchemy import update  # noqa: E402
 
-from services.common.db import make_engine, make_session_factory  # noqa: E402
+from services.common.db import make_engine, make_session_factory, upgrade_to_head  # noqa: E402
 from services.common.models import Job, utcnow  # noqa: E402
 from services.common.settings import BaseServiceSettings  # noqa: E402
 from services.common.storage import LocalArtifactStore  # noqa: E402
 from services.jobs import messages, sweep  # noqa: E402
 from tests.support import jobs as factory  # noqa: E402
 from tests.support.fixtures import Sent  # noqa: E402
-from tests.support.processes import upgrade_to_head, wait_for  # noqa: E402
+from tests.support.processes import wait_for  # noqa: E402
 from tests.support.receivers import DrippingReceiver, Receiver  # noqa: E402
 
 
