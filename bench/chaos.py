@@ -49,6 +49,7 @@ def main() -> int:
             problems = check_report(report, max_attempts=args.max_attempts)
             mains = sum(1 for k in report.kills if k[1] == "main")
             print(f"jobs {len(report.submitted)}; kills {len(report.kills)} ({mains} main)")
+            print(f"jobs a kill landed on (taken over or failed at the cap): {len(report.hit())}")
             print(f"end states {report.counts()}; {report.elapsed_s:.0f} s in all")
             print(f"/readyz after: {service.ready()}")
             for problem in problems:

@@ -54,7 +54,17 @@ class ChaosReport:
     states: dict[str, str] = field(default_factory=dict)
     errors: dict[str, str | None] = field(default_factory=dict)
     end_events: dict[str, int] = field(default_factory=dict)
+    redelivered: dict[str, int] = field(default_factory=dict)  # stages taken over after a kill
     elapsed_s: float = 0.0
+
+    def hit(self) -> list[str]:
+        """The jobs a kill landed on: a stage of theirs was taken over, or they failed at the
+        attempt cap (which ``check_report`` holds to that reason)."""
+        return [
+            job_id
+            for job_id in self.submitted
+            if self.redelivered.get(job_id) or self.states.get(job_id) == "failed"
+        ]
 
     def counts(self) -> dict[str, int]:
         out: dict[str, int] = {}
@@ -134,6 +144,9 @@ def run_chaos(
                 1
                 for e in events
                 if e["to_state"] in END_STATES and e["from_state"] != e["to_state"]
+            )
+            report.redelivered[job_id] = sum(
+                1 for e in events if (e["reason"] or "").startswith("redelivered")
             )
     report.elapsed_s = time.monotonic() - started
     return report
