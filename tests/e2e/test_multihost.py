@@ -1,13 +1,17 @@
 """A rehearsal of the multi-host layout: the API, two compute workers and the robot gateway as
 separate processes, each with its own data directory, sharing only PostgreSQL, Redis and an
-S3 API server (moto's, on loopback, spoken to over HTTP by the production client). 50 jobs are
+S3 API server (moto's, on loopback, spoken to over HTTP by the production client). 14 jobs are
 submitted over HTTP; one worker is killed with SIGKILL while it holds a job. Every job ends
 once, the killed worker's job completes on the other, artifacts come from the bucket, and
-every module reaches the mocked controller through the gateway."""
+every module reaches the mocked controller through the gateway.
+
+The suite runs it short; ``bench/multihost.py`` runs this same test with 50 jobs (or
+``ALIGNER_REHEARSAL_JOBS=N``)."""
 
 from __future__ import annotations
 
 import contextlib
+import os
 import subprocess
 import sys
 import time
@@ -27,7 +31,10 @@ from tests.conftest import REPO_ROOT, S3_TEST_ENV, scan_paths
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, Rig, start_rig
 from tests.support.processes import WorkerProcess, free_port, service_env, wait_for, write_case
 
-N_JOBS = 50
+# Enough for the kill to land while both workers are busy and the survivor to take over with
+# work still queued behind it; the long rehearsal sets more (the job list is read in one page).
+N_JOBS = int(os.environ.get("ALIGNER_REHEARSAL_JOBS", "14"))
+assert 2 <= N_JOBS <= 200, N_JOBS
 ACTIVE = ("registering", "planning")
 ENDED = ("done", "failed", "cancelled")
 
@@ -116,11 +123,11 @@ def test_api_two_workers_and_the_gateway_on_separate_hosts_share_only_db_broker_
             tmp_path / "api.log",
         )  # fmt: skip
         started.append(api)
-        for name in ("worker-a", "worker-b"):
+        for name in ("worker-a", "worker-b"):  # all four hosts boot at once; ready below
             worker = WorkerProcess(
                 host_env(name, ALIGNER_QUEUES="compute"), tmp_path / f"{name}.log"
             )
-            worker.start()
+            worker.start(wait=False)
             workers.append(worker)
         gateway = Process(
             "gateway",
@@ -129,7 +136,9 @@ def test_api_two_workers_and_the_gateway_on_separate_hosts_share_only_db_broker_
             tmp_path / "gateway.log",
         )
         started.append(gateway)
-        wait_for(lambda: b"ready." in gateway.log_path.read_bytes(), 60, "gateway worker ready")
+        for worker in workers:
+            worker.wait_ready(90)
+        wait_for(lambda: b"ready." in gateway.log_path.read_bytes(), 90, "gateway worker ready")
         client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30)
 
         def ready() -> bool:

@@ -111,7 +111,9 @@ class WorkerProcess:
         self.queues = queues
         self.proc: subprocess.Popen[bytes] | None = None
 
-    def start(self) -> None:
+    def start(self, wait: bool = True) -> None:
+        """Start the worker; unless ``wait`` is false (then see ``wait_ready``), until it is
+        ready."""
         log = self.log_path.open("ab")
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "services.worker.main", "worker",
@@ -121,7 +123,11 @@ class WorkerProcess:
             cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip
         log.close()
-        wait_for(lambda: b"ready." in self.log_path.read_bytes(), 60, "celery worker ready")
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self, timeout: float = 60) -> None:
+        wait_for(lambda: b"ready." in self.log_path.read_bytes(), timeout, "celery worker ready")
 
     def children(self) -> list[int]:
         assert self.proc is not None
