@@ -10,11 +10,18 @@ It also runs a crippled robust search (one upright start at the PCA pose) to mak
 on purpose, and reports how the trust figures separate right from wrong.
 
     .venv/bin/python bench/registration_accuracy.py [--seeds 7] [--paper-every 4]
+
+The suite's accuracy test (tests/engine/test_registration_accuracy.py) runs a subset of its
+sweep; its whole sweep (104 clean and noisy + 40 damaged cases, the same rate checks) is
+
+    .venv/bin/python bench/registration_accuracy.py --test-sweep
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -111,11 +118,24 @@ def _row(label: str, runs: list[Run]) -> str:
     )
 
 
+def _test_sweep() -> int:
+    env = {**os.environ, "ALIGNER_FULL_SWEEP": "1"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
+    test = "tests/engine/test_registration_accuracy.py"
+    command = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--durations=2"]
+    return subprocess.call([*command, test], cwd=REPO, env=env)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=7, help="cases per scan and group")
     parser.add_argument("--paper-every", type=int, default=4, help="paper mode on every k-th case")
+    parser.add_argument(
+        "--test-sweep", action="store_true", help="run the suite's accuracy test on every case"
+    )
     args = parser.parse_args()
+    if args.test_sweep:
+        raise SystemExit(_test_sweep())
     scans = [load_scan(p) for p in scan_paths()]
     runs: list[Run] = []
     started = time.perf_counter()
