@@ -137,7 +137,7 @@ def test_a_run_logs_no_secret_names_its_jobs_and_counts_its_work(tmp_path: Path)
     # --- logs: no secret anywhere, every job line names its job --------------------------
     log = service.log()
     every_key = [*keys.values(), service.key]  # and the one start() made
-    known = [*every_key, *(k.rsplit("_", 1)[-1] for k in every_key), PASSWORD,
+    known = [*every_key, *(k.split("_", 2)[2] for k in every_key), PASSWORD,
              wrong_password, webhook_secret, session_secret]  # fmt: skip
     leaked = [secret for secret in known if secret in log]
     assert leaked == [], "secrets in the logs"

@@ -39,7 +39,7 @@ def test_commands_share_one_embedded_database(tmp_path: Path) -> None:
     with make_session_factory(engine)() as session:
         row = session.scalars(select(ApiKey)).one()
         assert (row.name, row.role) == ("ann", "operator")
-        assert key.rsplit("_", 1)[1] not in row.secret_sha256
+        assert key.split("_", 2)[2] not in row.secret_sha256
         assert session.scalars(select(Cell.name)).all() == ["cell-a"]
     engine.dispose()
 
