@@ -33,11 +33,12 @@ def test_repeated_sigkills_of_pool_and_main_worker_processes_leave_no_job_stuck(
         # Embedded, the supervisor hands them out again at once.
         env["ALIGNER_REQUEUE_AFTER_S"] = "10"
     with running_service(tmp_path, max_attempts=MAX_ATTEMPTS, **env) as service:
-        # Short: two pool and two main-process kills over four jobs (bench/chaos.py: 40, 30).
-        report = run_chaos(service, *case, jobs=4, kills=4, every_s=1.0, main_every=2, settle_s=150)
+        # Short (bench/chaos.py: 40 jobs, 30 kills); fewer than 6 jobs and 6 kills saved next
+        # to nothing here, the service's start, stop and lease waits are most of the time.
+        report = run_chaos(service, *case, jobs=6, kills=6, every_s=1.0, main_every=3, settle_s=150)
         problems = check_report(report, max_attempts=MAX_ATTEMPTS)
         assert problems == [], f"{problems}\nkills: {report.kills}\n{service.log(tail=6000)}"
-        assert len(report.kills) == 4 and {k[1] for k in report.kills} == {"pool", "main"}
+        assert len(report.kills) == 6 and {k[1] for k in report.kills} == {"pool", "main"}
         # the kills landed on work in progress, which was taken over (else nothing was tested)
         assert report.hit(), f"no job was hit: kills {report.kills}, {report.redelivered}"
         assert "exited with signal 9" in service.log_path.read_text()  # the restart is logged
