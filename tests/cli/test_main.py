@@ -53,3 +53,9 @@ def test_a_command_that_logs_nothing_never_loads_the_log_pipeline() -> None:
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines() == ["[]", "['services.common.settings', 'structlog']"]
     assert "one record" in done.stderr and "below the level" not in done.stderr
+
+
+def test_version_is_printed_on_standard_output() -> None:
+    done = aligner("--version")
+    assert done.returncode == 0 and done.stderr == ""
+    assert done.stdout.startswith("aligner ") and len(done.stdout.split()) == 2
