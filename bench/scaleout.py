@@ -237,6 +237,26 @@ def stage_steps(worker_log: Path) -> dict[str, float]:
     return {f"step:{k}": statistics.median(v) for k, v in steps.items()}
 
 
+def split_table(
+    results: dict[tuple[str, int], list[dict[str, float]]],
+    counts: list[int],
+    kind: str,
+    title: str,
+    scale: float,
+    fmt: str,
+) -> None:
+    """The first round's ``kind:NAME`` figures, local/S3 side by side, per worker count."""
+    print(f"\n{title} (local/S3; first round)")
+    for workers in counts:
+        local, s3 = results[("local", workers)][0], results[("s3", workers)][0]
+        names = sorted(k for k in local.keys() | s3.keys() if k.startswith(f"{kind}:"))
+        pairs = (
+            f"{n.split(':', 1)[1]} {scale * local.get(n, 0):{fmt}}/{scale * s3.get(n, 0):{fmt}}"
+            for n in names
+        )
+        print(f"{workers} workers: " + ", ".join(pairs))
+
+
 def cpu_seconds(pid: int) -> float:
     """User + system CPU time of a process so far (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -310,25 +330,10 @@ def main() -> int:
         )
         print(f"{workers} workers: S3 / local jobs/min {speed:.3f} (median of {len(pairs)});"
               f" S3 / local CPU per job, the S3 server's included, {cpu:.3f}")  # fmt: skip
-    print("\nstack CPU per job by process, s (local/S3; first round)")
-    for workers in counts:
-        local, s3 = results[("local", workers)][0], results[("s3", workers)][0]
-        names = sorted(k for k in local.keys() | s3.keys() if k.startswith("cpu:"))
-        print(
-            f"{workers} workers: "
-            + ", ".join(f"{n[4:]} {local.get(n, 0):.3f}/{s3.get(n, 0):.3f}" for n in names)
-        )
-    print("\nmedian step times, ms (worker's stage timings; first round, each worker count)")
-    for workers in counts:
-        local, s3 = results[("local", workers)][0], results[("s3", workers)][0]
-        names = sorted(k for k in local.keys() | s3.keys() if k.startswith("step:"))
-        print(
-            f"{workers} workers: "
-            + ", ".join(
-                f"{n[5:]} {1000 * local.get(n, 0):.0f}/{1000 * s3.get(n, 0):.0f}" for n in names
-            )
-            + "  (local/S3)"
-        )
+    split_table(results, counts, "cpu", "stack CPU per job by process, s", 1.0, ".3f")
+    split_table(
+        results, counts, "step", "median step times, ms (worker's stage timings)", 1e3, ".0f"
+    )
     return 0
 
 
