@@ -94,6 +94,13 @@ class Model:
     triangles: np.ndarray | None
     name: str
 
+    def __post_init__(self) -> None:
+        # What the engine derives from a model is remembered by the object (aligner_engine.memo):
+        # its arrays are read-only, so nothing can change under what was derived.
+        for array in (self.points, self.normals, self.triangles):
+            if isinstance(array, np.ndarray):
+                array.flags.writeable = False
+
     @property
     def is_mesh(self) -> bool:
         return self.triangles is not None

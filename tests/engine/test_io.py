@@ -16,6 +16,7 @@ import trimesh
 from aligner_engine.errors import AlignerInputError, InputTooLargeError
 from aligner_engine.io import (
     InputLimits,
+    Model,
     PointCounter,
     read_curve,
     read_labels,
@@ -669,3 +670,12 @@ def test_stl_header_count_is_checked_for_ascii_looking_binary(tmp_path: Path) ->
     model = read_model(tmp_path / "tricky.stl")
     assert len(model.points) == len(mesh.vertices)
     assert struct.unpack("<I", bytes(data[80:84]))[0] == len(mesh.faces)
+
+
+def test_a_models_arrays_are_read_only_so_what_was_derived_from_it_stays_true() -> None:
+    """The engine remembers what it derives from a Model by the object (aligner_engine.memo)."""
+    model = Model(np.zeros((3, 3)), np.ones((3, 3)), np.array([[0, 1, 2]]), "m")
+    for array in (model.points, model.normals, model.triangles):
+        assert array is not None
+        with pytest.raises(ValueError, match="read-only"):
+            array[0, 0] = 1

@@ -51,6 +51,10 @@ def _b64(array: np.ndarray, dtype: str) -> str:
 def _decimate(points: np.ndarray, triangles: np.ndarray | None, cfg: SceneConfig) -> dict[str, Any]:
     import open3d as o3d
 
+    # Open3D's vectors take writeable arrays only; a model's are read-only (they copy anyway)
+    points = np.array(points, dtype=np.float64)
+    triangles = None if triangles is None else np.array(triangles)
+
     if triangles is not None and len(triangles):
         mesh = o3d.geometry.TriangleMesh(
             o3d.utility.Vector3dVector(points), o3d.utility.Vector3iVector(triangles)
