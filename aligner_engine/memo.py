@@ -2,8 +2,8 @@
 
 A job hands the same ``Model`` object from registration to its pictures (and, in one worker
 process, to planning): what they derive from it (the mesh's AABB tree, the pictures' sample of
-the model) need not be built again. The inputs are immutable (frozen dataclasses whose arrays
-nobody writes), so the object itself is the key; entries are weak (they go with the object)
+the model) need not be built again. The inputs are immutable (frozen dataclasses; a Model's
+arrays are read-only), so the object itself is the key; entries are weak (they go with the object)
 and few (the ``size`` most recently used). No locks: two threads may both build a value, never get
 another object's.
 """
