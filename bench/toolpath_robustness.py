@@ -12,9 +12,13 @@ measures the decimation, not us), the bridge error (largest distance of the true
 stretch from the bridged loop), and whether any ``ok`` exceeds the tolerance.
 
 Then the time of path + post for an 826-point line per scan, compared with bench/toolpath.py's
-measurement (the generator's line) in the same run.
+measurement (the generator's line) in the same run. With ``--generator-seeds K``, also the
+engine's own case generator over the scans × seeds 0..K-1: status counts, the failures' first
+words, and how many cuts start elsewhere than the sent line's first point (its approach or
+retract would run into the model there).
 
     .venv/bin/python bench/toolpath_robustness.py [--scans N] [--kinds a,b] [--repeat R]
+        [--generator-seeds K]
 """
 
 from __future__ import annotations
@@ -161,12 +165,36 @@ def timing(scans: list[Path], surfaces: dict[str, Surface], repeat: int) -> None
     )
 
 
+def generator_survey(scans: list[Path], surfaces: dict[str, Surface], seeds: int) -> None:
+    cell = CellProfile()
+    counts: dict[str, int] = {"ok": 0, "needs_review": 0, "failed": 0}
+    errors: dict[str, int] = {}
+    moved = 0
+    for scan in scans:
+        mesh, labels = load_scan(scan)
+        for seed in range(seeds):
+            curve = make_case(mesh, labels, CaseSpec(seed=seed), name=scan.stem).curve_on_model
+            try:
+                path = plan_toolpath(surfaces[scan.stem], curve, cell)
+            except AlignerError as exc:
+                counts["failed"] += 1
+                key = str(exc).split(":")[0][:70]
+                errors[key] = errors.get(key, 0) + 1
+                continue
+            counts[design_verdict(path.summary)[0]] += 1
+            moved += path.summary["start_loop_index"] != 0
+    total = sum(counts.values())
+    print(f"\ngenerator's lines, {len(scans)} scans x seeds 0..{seeds - 1}: {total} lines,"
+          f" {counts}; cut starts moved {moved}; failures {errors or 'none'}")  # fmt: skip
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--scans", type=int, default=8)
     parser.add_argument("--kinds", default=",".join(KINDS))
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--verbose", action="store_true", help="one row per line too")
+    parser.add_argument("--generator-seeds", type=int, default=0, help="the generator's lines too")
     args = parser.parse_args()
     scans = sorted(DENTAL.glob("iosseg_*_*.ply"))[: args.scans]
     if not scans:
@@ -200,6 +228,8 @@ def main() -> int:
         " true: from the design line before damage; bridge: largest distance of the removed"
         " stretch from the loop; outl: outliers found/sent; good-: good points dropped"
     )
+    if args.generator_seeds > 0:
+        generator_survey(scans, surfaces, args.generator_seeds)
     if args.repeat > 0:
         timing(scans, surfaces, args.repeat)
     return 0
