@@ -71,8 +71,14 @@ def _resampled_826(line: np.ndarray) -> np.ndarray:
     return resample_closed(line, float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum()) / 826)
 
 
-def run_kind(kind: str, spec: FactoryLineSpec, scans: list[Path], surfaces: dict[str, Surface]):
-    cell, cfg = CellProfile(), ToolpathConfig()
+def run_kind(
+    kind: str,
+    spec: FactoryLineSpec,
+    scans: list[Path],
+    surfaces: dict[str, Surface],
+    cell: CellProfile,
+):
+    cfg = ToolpathConfig()
     rows: list[dict[str, Any]] = []
     for i, scan in enumerate(scans):
         fl = factory_line(scan, dataclasses.replace(spec, seed=100 + i))
@@ -85,6 +91,7 @@ def run_kind(kind: str, spec: FactoryLineSpec, scans: list[Path], surfaces: dict
             continue
         status, reasons, _ = design_verdict(path.summary)
         s = path.summary
+        row["cycle_s"] = s["cycle_time_s"]
         dense = resample_closed(path.loop_points, 0.02)
         tree = cKDTree(dense)
         true = tree.query(fl.line_on_model)[0]
@@ -129,6 +136,7 @@ def summarise(kind: str, rows: list[dict[str, Any]]) -> str:
         f"{agg('true_max', max):>9}{agg('true_p95', statistics.median):>9}"
         f"{agg('bridge_err', max):>9}{f'{out_f}/{out_s}':>9}{good:>6}"
         f"{sum(bool(r.get('ok_beyond')) for r in rows):>7}"
+        f"{sum(r.get('cycle_s', 0.0) for r in got):>9.1f}"
     )
 
 
@@ -195,25 +203,44 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--verbose", action="store_true", help="one row per line too")
     parser.add_argument("--generator-seeds", type=int, default=0, help="the generator's lines too")
+    parser.add_argument(
+        "--chord-tolerance", type=float, help="the cell's chord tolerance, mm (default cell's)"
+    )
+    parser.add_argument(
+        "--interval", type=float, help="the controller's min target interval, s (default cell's)"
+    )
     args = parser.parse_args()
     scans = sorted(DENTAL.glob("iosseg_*_*.ply"))[: args.scans]
     if not scans:
         print(f"no scans in {DENTAL}", file=sys.stderr)
         return 1
     surfaces = {s.stem: Surface(load_scan(s)[0]) for s in scans}
+    cell = CellProfile()
+    if args.chord_tolerance is not None:
+        cell = dataclasses.replace(
+            cell, process=dataclasses.replace(cell.process, chord_tolerance_mm=args.chord_tolerance)
+        )
+    if args.interval is not None:
+        controller = dataclasses.replace(cell.controller, min_target_interval_s=args.interval)
+        cell = dataclasses.replace(cell, controller=controller)
     _ = ProgramInfo  # the same planner plan_and_post calls; verdict by pipeline.design_verdict
-    print(f"tolerance {ToolpathConfig().design_tolerance_mm} mm; {len(scans)} scans per kind")
+    print(
+        f"tolerance {ToolpathConfig().design_tolerance_mm} mm; {len(scans)} scans per kind; chord"
+        f" tolerance {cell.process.chord_tolerance_mm} mm, min target interval"
+        f" {cell.controller.min_target_interval_s} s"
+    )
     header = (
         f"{'kind':<25}{'path':<6}{'ok':>4}{'review':>6}{'failed':>6}{'dev max':>9}"
         f"{'dev p95':>9}{'p95 max':>9}{'pl max':>9}{'pl p95':>9}{'pl p95 ^':>9}{'true max':>9}"
         f"{'true p95':>9}{'bridge':>9}{'outl':>9}"
         f"{'good-':>6}"
         f"{'ok>tol':>7}"
+        f"{'cycle s':>9}"
     )
     print(header)
     print("-" * len(header))
     for kind in args.kinds.split(","):
-        rows = run_kind(kind, KINDS[kind], scans, surfaces)
+        rows = run_kind(kind, KINDS[kind], scans, surfaces, cell)
         print(summarise(kind, rows), flush=True)
         if args.verbose:
             for r in rows:
@@ -226,7 +253,8 @@ def main() -> int:
         " controller's spacing; the verdict's), max over lines, median and max of the p95s;"
         " pl: the same from the planned loop before thinning;"
         " true: from the design line before damage; bridge: largest distance of the removed"
-        " stretch from the loop; outl: outliers found/sent; good-: good points dropped"
+        " stretch from the loop; outl: outliers found/sent; good-: good points dropped;"
+        " cycle s: the cuts' estimated cycle times, summed over the lines"
     )
     if args.generator_seeds > 0:
         generator_survey(scans, surfaces, args.generator_seeds)
