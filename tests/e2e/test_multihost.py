@@ -25,7 +25,7 @@ from sqlalchemy import func, select
 
 from services.common import keys
 from services.common.db import make_engine, make_session_factory
-from services.common.models import JobEvent, RegistrationRecord, ToolpathRecord, Upload
+from services.common.models import Job, JobEvent, RegistrationRecord, ToolpathRecord, Upload
 from services.common.storage import s3_client
 from tests.conftest import REPO_ROOT, S3_TEST_ENV, scan_paths
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, Rig, start_rig
@@ -171,8 +171,16 @@ def test_api_two_workers_and_the_gateway_on_separate_hosts_share_only_db_broker_
             page = client.get("/api/v1/jobs", params={"limit": 200}, headers=operator).json()
             return {j["id"]: j["state"] for j in page["items"]}
 
-        # Kill worker A while both workers hold a job: the one A held must finish on B.
-        wait_for(lambda: sum(s in ACTIVE for s in states().values()) >= 2, 120, "both busy")
+        # Kill worker A while both workers hold a claimed stage (one each: a pool of one), so
+        # the kill lands on work in progress: the one A held must finish on B. (The job list's
+        # states lag by a poll; a job takes half a second.)
+        def claimed() -> int:
+            with sessions() as session:
+                return len(session.scalars(
+                    select(Job.id).where(Job.claim_token.is_not(None), Job.state.in_(ACTIVE))
+                ).all())  # fmt: skip
+
+        wait_for(lambda: claimed() >= 2, 120, "both workers holding a stage")
         workers[0].kill()
         killed_at = time.monotonic()
 
