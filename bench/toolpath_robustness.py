@@ -81,8 +81,8 @@ def run_kind(
     scans: list[Path],
     surfaces: dict[str, Surface],
     cell: CellProfile,
+    cfg: ToolpathConfig,
 ):
-    cfg = ToolpathConfig()
     rows: list[dict[str, Any]] = []
     for i, scan in enumerate(scans):
         fl = factory_line(scan, dataclasses.replace(spec, seed=100 + i))
@@ -213,6 +213,9 @@ def main() -> int:
     parser.add_argument(
         "--interval", type=float, help="the controller's min target interval, s (default cell's)"
     )
+    parser.add_argument(
+        "--no-straddle", action="store_true", help="every target on the planned line"
+    )
     args = parser.parse_args()
     scans = sorted(DENTAL.glob("iosseg_*_*.ply"))[: args.scans]
     if not scans:
@@ -227,11 +230,13 @@ def main() -> int:
     if args.interval is not None:
         controller = dataclasses.replace(cell.controller, min_target_interval_s=args.interval)
         cell = dataclasses.replace(cell, controller=controller)
+    config = ToolpathConfig(straddle_line=not args.no_straddle)
     _ = ProgramInfo  # the same planner plan_and_post calls; verdict by pipeline.design_verdict
     print(
-        f"tolerance {ToolpathConfig().design_tolerance_mm} mm; {len(scans)} scans per kind; chord"
+        f"tolerance {config.design_tolerance_mm} mm; {len(scans)} scans per kind; chord"
         f" tolerance {cell.process.chord_tolerance_mm} mm, min target interval"
-        f" {cell.controller.min_target_interval_s} s"
+        f" {cell.controller.min_target_interval_s} s; moves "
+        + ("on the planned line" if args.no_straddle else "straddling the planned line")
     )
     header = (
         f"{'kind':<25}{'path':<6}{'ok':>4}{'review':>6}{'failed':>6}{'dev max':>9}"
@@ -244,7 +249,7 @@ def main() -> int:
     print(header)
     print("-" * len(header))
     for kind in args.kinds.split(","):
-        rows = run_kind(kind, KINDS[kind], scans, surfaces, cell)
+        rows = run_kind(kind, KINDS[kind], scans, surfaces, cell, config)
         print(summarise(kind, rows), flush=True)
         if args.verbose:
             for r in rows:

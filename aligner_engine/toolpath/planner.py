@@ -122,6 +122,9 @@ class ToolpathConfig:
         chip load changes by under a fifth per target instead of halving at once.
     feed_step_mm_s : programmed cutting speeds are the feed minus whole steps of this (a few
         named speeddata in the module instead of one per move).
+    straddle_line : move the kept cutting targets out of the curve by half their moves'
+        sagitta, so the moves straddle the planned line (spacing.straddle): the same targets
+        and time, about a quarter less deviation. False: every target on the planned line.
     """
 
     design: DesignConfig = field(default_factory=DesignConfig)
@@ -148,6 +151,7 @@ class ToolpathConfig:
     min_feed_mm_s: float = 8.0
     max_feed_change_mm_s: float = 4.0
     feed_step_mm_s: float = 0.5
+    straddle_line: bool = True
 
 
 @dataclass(frozen=True)
@@ -156,7 +160,8 @@ class ToolPath:
 
     positions : (k, 3) TCP positions; quaternions : (k, 4) TCP frame [w, x, y, z] (z = -axis);
     axes : (k, 3) tool axis e1 (out of the surface); normals : (k, 3) surface normal at the cut
-    point; curve_points : (k, 3) the cut point p_h on the smoothed loop; tilt_deg : (k,) angle
+    point; curve_points : (k, 3) the cut point p_h (on the smoothed loop; a cutting target's
+    moved with it so the moves straddle the loop, see spacing.straddle); tilt_deg : (k,) angle
     between axis and normal; kinds : role of each target (approach, plunge, cut, overlap,
     retract); speed_mm_s : (k,) speed of the move ending at each target; loop_index : (k,) loop
     pose of each target (from summary["start_loop_index"] round the loop, mod n). loop_points :
@@ -551,7 +556,10 @@ def _plan_loop(
         positions, axes[li], loop[li], normals[li], kinds, cell, config, surface, shape, limits
     )
     thin_keep = thinning.keep
-    li, positions = li[thin_keep], positions[thin_keep]
+    # The kept targets where the thinning moved them (the moves straddle the line).
+    moved = loop[li] + thinning.shift
+    li, positions = li[thin_keep], (positions + thinning.shift)[thin_keep]
+    cut_points = moved[thin_keep]
     kinds = tuple(kd for kd, k in zip(kinds, thin_keep, strict=True) if k)
     R = R_loop[li]
     quats = rotations_to_quaternions(R)
@@ -568,7 +576,7 @@ def _plan_loop(
     # What is cut is the programmed (thinned) loop: the deviation from the design is measured
     # against it.
     planned = deviation_report(fit, curve, config.design_tolerance_mm)
-    programmed = loop[li[[k for k, kd in enumerate(kinds) if kd in (PLUNGE, CUT)]]]
+    programmed = cut_points[[k for k, kd in enumerate(kinds) if kd in (PLUNGE, CUT)]]
     fit = against_programmed(fit, programmed, curve)
     summary: dict[str, Any] = {
         "n_input_points": len(curve),
@@ -635,7 +643,7 @@ def _plan_loop(
         quaternions=quats,
         axes=axes[li],
         normals=normals[li],
-        curve_points=loop[li],
+        curve_points=cut_points,
         tilt_deg=tilt[li],
         kinds=kinds,
         speed_mm_s=speed,
@@ -740,6 +748,7 @@ def _thin_for_controller(
         cell.process.chord_tolerance_mm,
         config.axis_interpolation_tolerance_deg,
         interferes,
+        config.straddle_line,
     )
 
 

@@ -21,6 +21,13 @@ does not slow a whole 8 mm move). The approach, plunge, the return to the
 plunge point, the last overlap (fine point) and the retract targets are always kept. Where
 even the minimum feed does not let targets be close enough for the tolerance, the longer move
 is kept and the larger chord error reported (the caller decides what that means).
+
+The moves then straddle the line (``straddle``): a straight move between two targets on a
+curve lies inside it, up to its sagitta s at the middle. Each kept target is moved out of the
+curve by half its moves' sagitta, so a move leaves the line by s/2 on either side instead of
+s on one (the inner and outer tolerance band of APT's INTOL/OUTTOL). The same targets, the
+same time, half the deviation; a shift that would take a move further from the line than it
+was, or a pose into the model, is not made.
 """
 
 from __future__ import annotations
@@ -114,22 +121,29 @@ class FeedLimits:
 
 @dataclass(frozen=True)
 class Thinning:
-    """keep : (k,) bool over the planned targets. chord_error_mm : (k,) distance of each
-    target from the programmed move that passes it (0 for kept ones). axis_error_deg : (k,)
-    the same for the interpolated tool axis."""
+    """keep : (k,) bool over the planned targets. shift : (k, 3) how far each kept target is
+    moved off its planned position so the moves straddle the line (0 for the others; see
+    ``straddle``). chord_error_mm : (k,) distance of each planned target from the programmed
+    move that passes it (for a kept one, its shift). axis_error_deg : (k,) the same for the
+    interpolated tool axis."""
 
     keep: np.ndarray
     chord_error_mm: np.ndarray
     axis_error_deg: np.ndarray
+    shift: np.ndarray
 
 
-def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _segment_offset(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """p (..., 3) less its closest point on the segment a -> b (..., 3)."""
     ab = b - a
     t = np.einsum("...j,...j->...", p - a, ab) / np.maximum(
         np.einsum("...j,...j->...", ab, ab), 1e-12
     )
-    foot = a + np.clip(t, 0.0, 1.0)[..., None] * ab
-    return np.asarray(np.linalg.norm(p - foot, axis=-1))
+    return np.asarray(p - (a + np.clip(t, 0.0, 1.0)[..., None] * ab))
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.asarray(np.linalg.norm(_segment_offset(p, a, b), axis=-1))
 
 
 def _point_errors(
@@ -149,13 +163,17 @@ def _deviations(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Chord and axis error (m,) of every target strictly between i and j (flattened), with
     its index, for moves i -> j."""
+    owner, inner = _inner_targets(i, j)
+    return _point_errors(positions, axes, inner, i[owner], j[owner]), np.stack([owner, inner])
+
+
+def _inner_targets(i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every target strictly inside the moves i -> j (m,), in order: (owner, index), the move
+    (row of i) each lies in and its own index."""
     lengths = j - i - 1
     owner = np.repeat(np.arange(len(i)), lengths)
-    start = np.repeat(i, lengths)
     offset = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    inner = start + 1 + offset
-    end = np.repeat(j, lengths)
-    return _point_errors(positions, axes, inner, start, end), np.stack([owner, inner])
+    return owner, np.repeat(i, lengths) + 1 + offset
 
 
 def _worst_deviations(
@@ -216,14 +234,18 @@ def thin_targets(
     chord_tolerance_mm: float,
     axis_tolerance_deg: float,
     interferes: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
+    straddle_line: bool = True,
 ) -> Thinning:
-    """Choose the cutting targets to keep (see the module docstring).
+    """Choose the cutting targets to keep, and how far to move each (see the module
+    docstring).
 
     positions : (k, 3), axes : (k, 3) of the planned program targets in order; kinds their
     roles. limits : the feed and the controller's interval (a move shorter than
     ``limits.min_spacing_mm`` is not taken where a longer one can be). interferes(indices,
-    positions, axes) -> bool per dropped target, for the pose the controller will pass there
-    (interpolated); an interfering one is kept.
+    positions, axes) -> bool per planned target, for the pose the controller will pass there
+    (interpolated at a dropped one, moved at a kept one); a dropped one that interferes is
+    kept, a kept one is not moved. straddle_line : move the kept targets so the moves
+    straddle the line (False: every target where it was planned).
     """
     k = len(positions)
     cut = np.array([kd in (PLUNGE, CUT, OVERLAP) for kd in kinds])
@@ -271,19 +293,90 @@ def thin_targets(
             keep[targets] = True
         moving = np.array([kd in (CUT, OVERLAP) for kd in kinds])
         _split_ramps(positions, axes, keep, moving, limits, chord_tolerance_mm, axis_tolerance_deg)
-    # Interpolated poses at dropped targets that interfere: keep those targets, again.
+    # The loop's fixed points stay where they were planned: the leads, the plunge point and
+    # the return to it, the fine point at the end of the overlap.
+    fixed = ~np.array([kd in (CUT, OVERLAP) for kd in kinds])
+    fixed[[first, last, *seam[:1]]] = True
+    # Interpolated poses at dropped targets that interfere: keep those targets; moved kept
+    # targets that interfere: leave them where they were planned. Again, until none does.
+    shift = np.zeros_like(positions)
     for _ in range(10):
-        chord, axis_err = _errors(positions, axes, keep)
+        shift = straddle(positions, keep, fixed, chord_tolerance_mm) if straddle_line else shift
+        moved = positions + shift
         dropped = np.flatnonzero(~keep)
-        if interferes is None or len(dropped) == 0:
+        shifted = np.flatnonzero(keep & np.any(shift != 0.0, axis=1))
+        if interferes is None or len(dropped) + len(shifted) == 0:
             break
-        p_i, a_i = _interpolated(positions, axes, keep, dropped)
-        hit = interferes(dropped, p_i, a_i)
+        p_i, a_i = _interpolated(moved, axes, keep, dropped)
+        idx = np.concatenate([dropped, shifted])
+        hit = interferes(
+            idx, np.concatenate([p_i, moved[shifted]]), np.concatenate([a_i, axes[shifted]])
+        )
         if not hit.any():
             break
-        keep[dropped[hit]] = True
-    chord, axis_err = _errors(positions, axes, keep)
-    return Thinning(keep, chord, axis_err)
+        keep[dropped[hit[: len(dropped)]]] = True
+        fixed[shifted[hit[len(dropped) :]]] = True
+    chord, axis_err = _errors(positions + shift, axes, keep)
+    chord[keep] = np.linalg.norm(shift[keep], axis=1)
+    return Thinning(keep, chord, axis_err, shift)
+
+
+def straddle(
+    positions: np.ndarray, keep: np.ndarray, fixed: np.ndarray, tolerance_mm: float
+) -> np.ndarray:
+    """How far (k, 3) to move each kept target of the planned ones positions : (k, 3) (keep,
+    fixed : (k,) bool) so the straight moves between them straddle the planned line.
+
+    Each move's worst dropped target lies off it by a vector e (on a curve: its sagitta,
+    towards the outside); a kept target moves by a quarter of each of its two moves' e, so on
+    an arc both ends of a move go out by s/2 and the move leaves the line by s/2 at its middle
+    and at its ends. The shift is undone at both ends of any move it takes further from the
+    line (its targets, inner and ends) than tolerance_mm, or than the move was unmoved if that
+    is more (a turn the other way: an S bend), until none does. Fixed targets do not move.
+    """
+    kept = np.flatnonzero(keep)
+    shift = np.zeros_like(positions)
+    if len(kept) < 3:
+        return shift
+    a, b = kept[:-1], kept[1:]
+    offsets, owner = _offsets(positions, a, b, np.zeros((len(kept), 3)))
+    if len(owner) == 0:
+        return shift
+    norm = np.linalg.norm(offsets, axis=1)
+    worst = np.zeros((len(a), 3))
+    order = np.lexsort((norm, owner))  # by move, the largest last
+    ends = np.flatnonzero(np.diff(owner[order], append=len(a)))
+    worst[owner[order][ends]] = offsets[order][ends]
+    before = np.zeros(len(a))
+    np.maximum.at(before, owner, norm)
+    s = np.zeros((len(kept), 3))
+    s[1:] += worst / 4
+    s[:-1] += worst / 4
+    s[fixed[kept]] = 0.0
+    for _ in range(len(kept)):
+        after_offsets, _ = _offsets(positions, a, b, s)
+        after = np.zeros(len(a))
+        np.maximum.at(after, owner, np.linalg.norm(after_offsets, axis=1))
+        ends_moved = np.maximum(np.linalg.norm(s[:-1], axis=1), np.linalg.norm(s[1:], axis=1))
+        worse = np.maximum(after, ends_moved) > np.maximum(before, tolerance_mm) + 1e-9
+        if not worse.any():
+            break
+        s[:-1][worse] = 0.0
+        s[1:][worse] = 0.0
+    shift[kept] = s
+    return shift
+
+
+def _offsets(
+    positions: np.ndarray, a: np.ndarray, b: np.ndarray, end_shift: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Offset (m, 3) from its move of every target strictly inside the moves a -> b (n,),
+    whose ends are moved by end_shift (n + 1, 3) (move i runs from end i to end i + 1), and
+    the move (m,) each lies in."""
+    owner, inner = _inner_targets(a, b)
+    start = positions[a][owner] + end_shift[:-1][owner]
+    end = positions[b][owner] + end_shift[1:][owner]
+    return _segment_offset(positions[inner], start, end), owner
 
 
 def _quickest_targets(

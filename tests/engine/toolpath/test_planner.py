@@ -415,3 +415,23 @@ def test_a_bridge_under_material_no_tilt_clears_is_moved_aside() -> None:
     # the sent line is not moved: the loop stays on the circle off the bridge
     assert np.abs(radius[~bridged] - 15.0).max() < 0.05
     assert s["deviation_max_mm"] < 0.2
+
+
+def test_the_cut_straddles_the_designed_circle_at_the_same_targets() -> None:
+    design = circle(radius_mm=3.0, n=60)
+    on_line = plan_toolpath(plane_model(), design, CELL, ToolpathConfig(straddle_line=False))
+    path = plan_toolpath(plane_model(), design, CELL)
+    assert len(path.positions) == len(on_line.positions)
+    assert path.kinds == on_line.kinds
+    s, s0 = path.summary, on_line.summary
+    # about half everywhere but next to the plunge point, which stays on the line
+    assert s["deviation_mean_mm"] < 0.6 * s0["deviation_mean_mm"]
+    assert s["deviation_p95_mm"] < 0.75 * s0["deviation_p95_mm"]
+    assert s["deviation_max_mm"] < 0.85 * s0["deviation_max_mm"]
+    assert s["max_chord_error_mm"] <= CELL.process.chord_tolerance_mm + 1e-9
+    # what the cut passes moves with its target: the cut points are the programmed targets'
+    cut = [k for k, kd in enumerate(path.kinds) if kd == "cut"]
+    offset = path.positions[cut] - path.curve_points[cut]
+    assert np.allclose(offset, offset[0], atol=1e-9)
+    radius = np.linalg.norm(path.curve_points[cut, :2], axis=1)
+    assert (radius > np.linalg.norm(on_line.curve_points[cut, :2], axis=1)).all()

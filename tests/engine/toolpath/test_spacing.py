@@ -77,6 +77,70 @@ def test_a_dropped_target_whose_interpolated_pose_interferes_is_kept() -> None:
     assert 7 in np.concatenate(seen)
 
 
+def arc(radius_mm: float = 5.0, turn_deg: float = 300.0, step_mm: float = 0.5) -> np.ndarray:
+    """Points (n, 3) step_mm apart on a circle's arc in the xy plane, centred on the origin."""
+    t = np.arange(0.0, np.deg2rad(turn_deg), step_mm / radius_mm)
+    return np.column_stack([radius_mm * np.cos(t), radius_mm * np.sin(t), 0 * t])
+
+
+def test_on_an_arc_the_moves_straddle_the_line_and_leave_it_by_half_as_much() -> None:
+    positions, axes, kinds = program(arc())
+    on_line = thin_targets(positions, axes, kinds, LIMITS, 0.1, 1.0, straddle_line=False)
+    out = thin_targets(positions, axes, kinds, LIMITS, 0.1, 1.0)
+    assert (out.keep == on_line.keep).all()  # the same targets, so the same time
+    assert not on_line.shift.any()
+    assert 0.08 < on_line.chord_error_mm.max() <= 0.1 + 1e-9
+    # Both ends of a move out by half its sagitta: the worst planned target is half as far.
+    interior = np.flatnonzero(out.keep)[2:-3]  # past the plunge, before the overlap's end
+    assert out.chord_error_mm[interior[0] : interior[-1]].max() < 0.6 * on_line.chord_error_mm.max()
+    assert out.chord_error_mm.max() <= 0.1 + 1e-9
+    # Out of the curve (away from the centre), in its plane.
+    radial = positions[interior] / np.linalg.norm(positions[interior], axis=1, keepdims=True)
+    outward = np.einsum("ij,ij->i", out.shift[interior], radial)
+    assert (outward > 0.03).all()
+    assert np.allclose(out.shift[interior, 2], 0.0)
+    # The leads, the plunge point and the fine point at the overlap's end stay where planned.
+    fixed = [0, 1, len(kinds) - 2, len(kinds) - 1]
+    assert not out.shift[fixed].any()
+    assert not out.shift[~out.keep].any()
+    assert np.allclose(out.chord_error_mm[out.keep], np.linalg.norm(out.shift[out.keep], axis=1))
+
+
+def test_straddling_never_takes_a_move_beyond_the_tolerance() -> None:
+    # S bends of changing size: neighbouring moves bulge to opposite sides.
+    s = np.arange(0.0, 60.0, 0.5)
+    wave = np.column_stack([s, (0.5 + s / 30) * np.sin(s * (0.6 + s / 60)), 0 * s])
+    positions, axes, kinds = program(wave)
+    on_line = thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0, straddle_line=False)
+    out = thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0)
+    assert out.shift.any()
+    assert out.chord_error_mm.max() <= max(0.1, on_line.chord_error_mm.max()) + 1e-9
+    # measured independently: each planned target from the programmed polyline
+    kept = np.flatnonzero(out.keep)
+    moved = positions + out.shift
+    for k in np.flatnonzero(~out.keep):
+        a, b = kept[kept < k][-1], kept[kept > k][0]
+        ab = moved[b] - moved[a]
+        t = np.clip(np.dot(positions[k] - moved[a], ab) / np.dot(ab, ab), 0.0, 1.0)
+        assert np.linalg.norm(positions[k] - moved[a] - t * ab) <= 0.1 + 1e-9
+
+
+def test_a_moved_target_whose_pose_interferes_stays_where_it_was_planned() -> None:
+    positions, axes, kinds = program(arc())
+    free = thin_targets(positions, axes, kinds, LIMITS, 0.1, 1.0)
+    blocked = int(np.flatnonzero(free.keep & np.any(free.shift != 0, axis=1))[3])
+
+    def interferes(idx: np.ndarray, p: np.ndarray, a: np.ndarray) -> np.ndarray:
+        # the pose at `blocked` interferes anywhere but where it was planned
+        return (idx == blocked) & (np.linalg.norm(p - positions[idx], axis=1) > 1e-9)
+
+    out = thin_targets(positions, axes, kinds, LIMITS, 0.1, 1.0, interferes)
+    assert out.keep[blocked]
+    assert not out.shift[blocked].any()
+    assert out.shift[free.keep].any()  # the others still move
+    assert out.chord_error_mm.max() <= 0.1 + 1e-9
+
+
 def zigzag_between_straights(
     flank_mm: float = 0.6, turn_deg: float = 140.0, n_teeth: int = 10, straight_mm: float = 20.0
 ) -> tuple[np.ndarray, slice]:
