@@ -2,6 +2,12 @@
 ``heartbeat_interval_s`` while its consumer is connected and its pool has a live process;
 /readyz answers 503 while a queue has no fresh heartbeat (no worker would run its tasks).
 
+A worker that stops cleanly deletes its row. One that is killed leaves it: the row ages past
+``heartbeat_max_age_s``, or, when the worker is restarted under the same name sooner, its
+first beat finds the row of another process and keeps that one's last beat as a row of its
+own (``name#pid``). Those rows are the lost workers (:func:`lost_workers`): the sweep sends
+again what they may have held without having claimed it yet.
+
 The heartbeat is a Celery consumer bootstep, so it runs in the worker's main process on the
 worker's own timer, for the compute worker and the gateway alike.
 """
@@ -14,7 +20,7 @@ import os
 from typing import Any, ClassVar
 
 from celery import Celery, bootsteps
-from sqlalchemy import delete, select
+from sqlalchemy import delete, or_, select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
@@ -25,11 +31,19 @@ from services.common.settings import BaseServiceSettings
 log = logging.getLogger(__name__)
 
 
-def beat(session: Session, name: str, queues: list[str], pid: int) -> None:
+def beat(session: Session, name: str, queues: list[str], pid: int, first: bool = False) -> None:
+    """This worker process is alive. first : its first beat (a row of another process under
+    this name is then one that was killed: kept as ``name#pid`` for the sweep)."""
     row = session.get(WorkerHeartbeat, name)
     if row is None:
         row = WorkerHeartbeat(name=name, queues=",".join(queues), pid=pid)
         session.add(row)
+    elif first and row.pid != pid:
+        session.merge(
+            WorkerHeartbeat(
+                name=f"{name}#{row.pid}"[:255], queues=row.queues, pid=row.pid, seen_at=row.seen_at
+            )
+        )
     row.queues, row.pid, row.seen_at = ",".join(queues), pid, utcnow()
     session.commit()
 
@@ -45,6 +59,19 @@ def consumed_queues(session: Session, *, max_age_s: float) -> set[str]:
     since = utcnow() - dt.timedelta(seconds=max_age_s)
     rows = session.scalars(select(WorkerHeartbeat.queues).where(WorkerHeartbeat.seen_at >= since))
     return {queue for queues in rows for queue in queues.split(",") if queue}
+
+
+def lost_workers(session: Session, *, max_age_s: float) -> list[WorkerHeartbeat]:
+    """The rows of workers that stopped without saying so: no beat within ``max_age_s``, or
+    a process of the same name has started since (``name#pid``)."""
+    since = utcnow() - dt.timedelta(seconds=max_age_s)
+    return list(
+        session.scalars(
+            select(WorkerHeartbeat).where(
+                or_(WorkerHeartbeat.seen_at < since, WorkerHeartbeat.name.contains("#"))
+            )
+        )
+    )
 
 
 def _pool_alive(pool: Any) -> bool:
@@ -65,6 +92,7 @@ def install(app: Celery, settings: BaseServiceSettings) -> None:
             super().__init__(consumer, **kwargs)
             self.timer_ref: Any = None
             self.sessions: Any = None
+            self.first = True
 
         def start(self, consumer: Any) -> None:
             self.sessions = make_session_factory(make_engine(settings.db_url))
@@ -82,7 +110,8 @@ def install(app: Celery, settings: BaseServiceSettings) -> None:
             queues = [q.name for q in consumer.task_consumer.queues]
             try:
                 with self.sessions() as session:
-                    beat(session, consumer.hostname, queues, os.getpid())
+                    beat(session, consumer.hostname, queues, os.getpid(), self.first)
+                self.first = False
             except SQLAlchemyError as exc:
                 log.warning("heartbeat not written: %s", exc.__class__.__name__)
 

@@ -6,7 +6,12 @@ the next step of every such job through ``messages`` (the job's priority, its qu
 
 - ``queued``, or ``ready`` waiting for an upload, long after the last enqueue;
 - ``registering`` / ``planning`` / ``uploading`` as soon as the holder's lease expired (its
-  worker died), so the next live worker takes the job.
+  worker died), so the next live worker takes the job;
+- all of those that were sent before a worker was lost (its heartbeat stopped, or it was
+  restarted without stopping cleanly), at once: a worker holds the messages it has received
+  but not yet claimed (one waiting for each busy pool process), and a killed one takes them
+  with it. Which ones is not known, so every unclaimed job sent before its last beat is sent
+  again (once per lost worker).
 
 Duplicates are harmless: every task claims its step in the database first. The sweep runs as
 a daemon thread in the API process (it never forks); several API processes may each run one.
@@ -22,7 +27,7 @@ import threading
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common import webhooks
+from services.common import heartbeats, webhooks
 from services.common.models import utcnow
 from services.common.settings import BaseServiceSettings
 from services.jobs import messages
@@ -32,13 +37,34 @@ log = logging.getLogger(__name__)
 
 
 def requeue_stale(
-    session: Session, *, requeue_after_s: float, dispatch: messages.Dispatch
+    session: Session,
+    *,
+    requeue_after_s: float,
+    dispatch: messages.Dispatch,
+    heartbeat_max_age_s: float | None = None,
+    heartbeat_interval_s: float = 0.0,
 ) -> list[str]:
-    """Re-send the step of every job whose message may be lost; the ids re-sent."""
+    """Re-send the step of every job whose message may be lost; the ids re-sent.
+
+    heartbeat_max_age_s : a worker not heard from for this long is lost (None: workers are
+    not looked at); heartbeat_interval_s : how often they beat (a message sent up to one beat
+    after a lost worker's last may have reached it).
+    """
     now = utcnow()
-    stale = jobs_repo.stale(
-        session, now=now, enqueued_before=now - dt.timedelta(seconds=requeue_after_s)
-    )
+    enqueued_before = now - dt.timedelta(seconds=requeue_after_s)
+    if heartbeat_max_age_s is not None:
+        lost = heartbeats.lost_workers(session, max_age_s=heartbeat_max_age_s)
+        if lost:
+            last_seen = max(row.seen_at for row in lost)
+            reach = last_seen + dt.timedelta(seconds=heartbeat_interval_s)
+            enqueued_before = max(enqueued_before, min(reach, now))
+            log.warning(
+                "worker(s) lost: %s; sending again what they may have held",
+                ", ".join(row.name for row in lost),
+            )
+            for row in lost:
+                session.delete(row)
+    stale = jobs_repo.stale(session, now=now, enqueued_before=enqueued_before)
     for job in stale:
         job.enqueued_at = now
     session.commit()
@@ -57,7 +83,11 @@ def sweep_once(
     sender's threads: a slow receiver never holds the sweep."""
     with factory() as session:
         requeued = requeue_stale(
-            session, requeue_after_s=settings.requeue_after_s, dispatch=dispatch
+            session,
+            requeue_after_s=settings.requeue_after_s,
+            dispatch=dispatch,
+            heartbeat_max_age_s=settings.heartbeat_max_age_s,
+            heartbeat_interval_s=settings.heartbeat_interval_s,
         )
     started = sender.send_due()
     return requeued, len(started)

@@ -110,6 +110,8 @@ class WorkerProcess:
         self.log_path = log_path
         self.queues = queues
         self.proc: subprocess.Popen[bytes] | None = None
+        # Its node name, kept across restarts (as a supervisor restarts a worker on its host).
+        self.name = f"t{secrets.token_hex(3)}@{socket.gethostname()}"
 
     def start(self, wait: bool = True) -> None:
         """Start the worker; unless ``wait`` is false (then see ``wait_ready``), until it is
@@ -118,7 +120,7 @@ class WorkerProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "celery", "-A", "services.worker.main", "worker",
              "-Q", self.queues, "-c", "1", "--pool", "prefork", "--without-gossip",
-             "--without-mingle", "--without-heartbeat", "-n", f"t{secrets.token_hex(3)}@%h",
+             "--without-mingle", "--without-heartbeat", "-n", self.name,
              "--loglevel", "INFO"],
             cwd=REPO_ROOT, env=self.env, stdout=log, stderr=subprocess.STDOUT,
         )  # fmt: skip

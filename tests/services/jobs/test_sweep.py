@@ -15,8 +15,9 @@ import redis
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
+from services.common import heartbeats
 from services.common.celery_app import create_celery, make_dispatch
-from services.common.models import Job, WebhookDelivery, utcnow
+from services.common.models import Job, WebhookDelivery, WorkerHeartbeat, utcnow
 from services.common.settings import BaseServiceSettings
 from services.common.storage import LocalArtifactStore
 from services.jobs import messages, sweep, transfers
@@ -218,3 +219,87 @@ def test_a_slow_receiver_holds_neither_the_sweep_nor_the_other_webhooks(
     cut = rows[slow.url]
     assert (cut.state, cut.attempts) == ("pending", 1)  # retried later with backoff
     assert cut.last_error is not None and "3 s deadline" in cut.last_error
+
+
+def sweep_watching_workers(
+    sessions: sessionmaker[Session], dispatch: messages.Dispatch
+) -> list[str]:
+    with sessions() as s:
+        return sweep.requeue_stale(
+            s,
+            requeue_after_s=300,
+            dispatch=dispatch,
+            heartbeat_max_age_s=10,
+            heartbeat_interval_s=2,
+        )
+
+
+def heartbeat_rows(sessions: sessionmaker[Session]) -> dict[str, int]:
+    with sessions() as s:
+        return {row.name: row.pid for row in s.scalars(select(WorkerHeartbeat))}
+
+
+def test_what_a_killed_worker_held_unclaimed_is_sent_again_once_its_heartbeat_stops(
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
+    broker: tuple[messages.Dispatch, redis.Redis],
+) -> None:
+    dispatch, client = broker
+    with sessions() as s:
+        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=11)
+        heartbeats.beat(s, "compute@b", [messages.COMPUTE_QUEUE], pid=12)
+    held = factory.submit(sessions, store, priority=PRIORITY, dispatch=dispatch)
+    client.delete(f"{messages.COMPUTE_QUEUE}:{PRIORITY}")  # received by A, not yet claimed
+    assert sweep_watching_workers(sessions, dispatch) == []  # every worker beats
+    with sessions() as s:  # A was killed 11 s ago: it beat then and never again; B beats
+        s.execute(
+            update(WorkerHeartbeat)
+            .where(WorkerHeartbeat.name == "compute@a")
+            .values(seen_at=utcnow() - dt.timedelta(seconds=11))
+        )
+        s.commit()
+    age(sessions, held, 12)  # sent before that beat
+    # A job sent after A's last beat (and its interval) cannot have reached it.
+    later = factory.submit(sessions, store, order_id="ORD-LATER", priority=PRIORITY)
+    assert sweep_watching_workers(sessions, dispatch) == [held]  # no 300 s wait
+    assert queued(client, messages.COMPUTE_QUEUE) == [(messages.REGISTER_TASK, held)]
+    assert heartbeat_rows(sessions) == {"compute@b": 12}  # A is handled once
+    assert sweep_watching_workers(sessions, dispatch) == []
+    assert later not in sweep_now(sessions, dispatch)
+
+
+def test_a_worker_restarted_after_a_kill_has_what_its_last_process_held_sent_again(
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
+    broker: tuple[messages.Dispatch, redis.Redis],
+) -> None:
+    dispatch, client = broker
+    with sessions() as s:
+        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=11, first=True)
+    held = factory.submit(sessions, store, priority=PRIORITY, dispatch=dispatch)
+    client.delete(f"{messages.COMPUTE_QUEUE}:{PRIORITY}")
+    with sessions() as s:
+        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=11)  # still process 11
+    assert sweep_watching_workers(sessions, dispatch) == []
+    with sessions() as s:  # restarted at once (a supervisor), before the row could age
+        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=21, first=True)
+    assert heartbeat_rows(sessions) == {"compute@a": 21, "compute@a#11": 11}
+    assert sweep_watching_workers(sessions, dispatch) == [held]
+    assert queued(client, messages.COMPUTE_QUEUE) == [(messages.REGISTER_TASK, held)]
+    assert heartbeat_rows(sessions) == {"compute@a": 21}
+
+
+def test_a_worker_that_stopped_cleanly_is_not_lost(
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
+    broker: tuple[messages.Dispatch, redis.Redis],
+) -> None:
+    dispatch, _ = broker
+    with sessions() as s:
+        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=11, first=True)
+    factory.submit(sessions, store, priority=PRIORITY, dispatch=dispatch)
+    with sessions() as s:
+        heartbeats.forget(s, "compute@a")  # it gave its unclaimed messages back
+        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=21, first=True)
+    assert sweep_watching_workers(sessions, dispatch) == []
+    assert heartbeat_rows(sessions) == {"compute@a": 21}

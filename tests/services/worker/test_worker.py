@@ -3,14 +3,22 @@ a case made from a real scan; redelivery after kill -9; a Redis restart with job
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 from sqlalchemy import func, select
 
 from aligner_engine.io import read_curve, write_curve_json
-from services.common.models import Artifact, JobEvent, RegistrationRecord, ToolpathRecord
+from services.common.models import (
+    Artifact,
+    JobEvent,
+    RegistrationRecord,
+    ToolpathRecord,
+    WorkerHeartbeat,
+)
 from tests.services.worker.conftest import Stack
 from tests.support.processes import wait_for
 
@@ -171,6 +179,30 @@ def test_kill_9_mid_job_is_redelivered_and_completes_exactly_once(stack: Stack) 
             select(JobEvent.job_id).where(JobEvent.reason.like("redelivered%"))
         ).all()
     assert redelivered, "the killed stage was not run again"
+
+
+def test_a_worker_killed_and_restarted_under_its_name_is_seen_as_lost_once(
+    stack: Stack, caplog: pytest.LogCaptureFixture
+) -> None:
+    # What a killed worker had received but not claimed went with it; when a supervisor
+    # restarts it at once its heartbeat row never ages, so its new process leaves the old
+    # one's last beat behind for the sweep, which sends again what may have been held.
+    name = stack.worker.name
+
+    def rows() -> dict[str, int]:
+        with stack.sessions() as session:
+            return {r.name: r.pid for r in session.scalars(select(WorkerHeartbeat))}
+
+    wait_for(lambda: name in rows(), 30, "the worker's heartbeat")
+    old_pid = rows()[name]
+    stack.worker.kill()
+    caplog.set_level(logging.WARNING, logger="services.jobs.sweep")
+    stack.worker.start()
+    wait_for(lambda: f"{name}#{old_pid}" in caplog.text, 30, "the sweep finding the lost process")
+    wait_for(lambda: set(rows()) == {name}, 30, "the lost process's row handled")
+    assert rows()[name] != old_pid
+    job_id = submit(stack, "ORD-AFTER-RESTART")
+    assert wait_end(stack, [job_id], timeout=120)[job_id]["state"] == "done"
 
 
 def test_restart_of_redis_with_jobs_queued_loses_nothing(stack: Stack) -> None:
