@@ -17,7 +17,10 @@ job's two stages wait half a second on average before it started).
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Sequence
+from queue import Empty
+from typing import Any
 
 from celery import Celery, Task
 from celery.signals import task_postrun, task_prerun
@@ -31,12 +34,48 @@ from services.jobs.messages import COMPUTE_QUEUE, QUEUES, UPLOAD_QUEUE, Dispatch
 log = logging.getLogger(__name__)
 
 
+# While every pool process is busy (the prefetch window is full) a poll of the embedded broker
+# asks nothing of the database, so the worker looks again this often: the next message is
+# taken within milliseconds of a pool process coming free, not up to a poll interval later.
+BUSY_POLL_S = 0.005
+
+
+class _EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
+    """kombu's SQLAlchemy transport, polling the database every ``polling_interval`` while a
+    consumer could take a message, and every ``BUSY_POLL_S`` while none can (no query then:
+    the channel refuses before it reads). kombu sleeps the full interval either way."""
+
+    # kombu's stubs give its two base classes different signatures; this is the virtual one's.
+    def drain_events(self, connection: Any, timeout: Any = None) -> None:  # type: ignore[override]
+        started = time.monotonic()
+        interval = self.polling_interval
+        if timeout and interval and interval > timeout:
+            interval = timeout
+        cycle = self.cycle
+        assert cycle is not None  # set when the transport is made
+        while True:
+            try:
+                cycle.get(self._deliver, timeout=timeout)
+                return
+            except Empty:
+                if timeout is not None and time.monotonic() - started >= timeout:
+                    raise TimeoutError() from None
+                if interval is not None:
+                    time.sleep(interval if self._may_take_one() else min(interval, BUSY_POLL_S))
+
+    def _may_take_one(self) -> bool:
+        """Whether a channel with consumers has room in its prefetch window (a sender-only
+        connection: True, it polls as kombu does)."""
+        consuming = [ch for ch in self.channels if ch._consumers]
+        return not consuming or any(ch.qos.can_consume() for ch in consuming)
+
+
 def _embedded_transport(poll_interval_s: float) -> type:
-    """kombu's SQLAlchemy transport polling every ``poll_interval_s`` (its transport options go
-    to create_engine, so the interval cannot be passed as one)."""
+    """The embedded broker's transport polling every ``poll_interval_s`` (its transport
+    options go to create_engine, so the interval cannot be passed as one)."""
     return type(
         "EmbeddedBrokerTransport",
-        (kombu_sqlalchemy.Transport,),
+        (_EmbeddedBrokerTransport,),
         {"polling_interval": poll_interval_s, "__module__": __name__},
     )
 
