@@ -239,17 +239,32 @@ def heartbeat_rows(sessions: sessionmaker[Session]) -> dict[str, int]:
         return {row.name: row.pid for row in s.scalars(select(WorkerHeartbeat))}
 
 
+def beat(sessions: sessionmaker[Session], name: str, pid: int, first: bool = False) -> None:
+    with sessions() as s:
+        heartbeats.beat(s, name, [messages.COMPUTE_QUEUE], pid=pid, first=first)
+
+
+def received_not_claimed(
+    sessions: sessionmaker[Session],
+    store: LocalArtifactStore,
+    broker: tuple[messages.Dispatch, redis.Redis],
+) -> str:
+    """A job whose message a worker has taken from the broker and not claimed yet."""
+    dispatch, client = broker
+    job_id = factory.submit(sessions, store, priority=PRIORITY, dispatch=dispatch)
+    client.delete(f"{messages.COMPUTE_QUEUE}:{PRIORITY}")
+    return job_id
+
+
 def test_what_a_killed_worker_held_unclaimed_is_sent_again_once_its_heartbeat_stops(
     sessions: sessionmaker[Session],
     store: LocalArtifactStore,
     broker: tuple[messages.Dispatch, redis.Redis],
 ) -> None:
     dispatch, client = broker
-    with sessions() as s:
-        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=11)
-        heartbeats.beat(s, "compute@b", [messages.COMPUTE_QUEUE], pid=12)
-    held = factory.submit(sessions, store, priority=PRIORITY, dispatch=dispatch)
-    client.delete(f"{messages.COMPUTE_QUEUE}:{PRIORITY}")  # received by A, not yet claimed
+    beat(sessions, "compute@a", 11)
+    beat(sessions, "compute@b", 12)
+    held = received_not_claimed(sessions, store, broker)  # by A
     assert sweep_watching_workers(sessions, dispatch) == []  # every worker beats
     with sessions() as s:  # A was killed 11 s ago: it beat then and never again; B beats
         s.execute(
@@ -274,15 +289,11 @@ def test_a_worker_restarted_after_a_kill_has_what_its_last_process_held_sent_aga
     broker: tuple[messages.Dispatch, redis.Redis],
 ) -> None:
     dispatch, client = broker
-    with sessions() as s:
-        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=11, first=True)
-    held = factory.submit(sessions, store, priority=PRIORITY, dispatch=dispatch)
-    client.delete(f"{messages.COMPUTE_QUEUE}:{PRIORITY}")
-    with sessions() as s:
-        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=11)  # still process 11
+    beat(sessions, "compute@a", 11, first=True)
+    held = received_not_claimed(sessions, store, broker)
+    beat(sessions, "compute@a", 11)  # still process 11
     assert sweep_watching_workers(sessions, dispatch) == []
-    with sessions() as s:  # restarted at once (a supervisor), before the row could age
-        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=21, first=True)
+    beat(sessions, "compute@a", 21, first=True)  # restarted at once, before the row could age
     assert heartbeat_rows(sessions) == {"compute@a": 21, "compute@a#11": 11}
     assert sweep_watching_workers(sessions, dispatch) == [held]
     assert queued(client, messages.COMPUTE_QUEUE) == [(messages.REGISTER_TASK, held)]
@@ -295,11 +306,10 @@ def test_a_worker_that_stopped_cleanly_is_not_lost(
     broker: tuple[messages.Dispatch, redis.Redis],
 ) -> None:
     dispatch, _ = broker
-    with sessions() as s:
-        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=11, first=True)
+    beat(sessions, "compute@a", 11, first=True)
     factory.submit(sessions, store, priority=PRIORITY, dispatch=dispatch)
     with sessions() as s:
         heartbeats.forget(s, "compute@a")  # it gave its unclaimed messages back
-        heartbeats.beat(s, "compute@a", [messages.COMPUTE_QUEUE], pid=21, first=True)
+    beat(sessions, "compute@a", 21, first=True)
     assert sweep_watching_workers(sessions, dispatch) == []
     assert heartbeat_rows(sessions) == {"compute@a": 21}
