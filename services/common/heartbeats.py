@@ -50,7 +50,7 @@ def beat(session: Session, name: str, queues: list[str], pid: int, first: bool =
 
 def forget(session: Session, name: str) -> None:
     """A worker stopping cleanly says so (readiness does not wait for the row to age)."""
-    session.execute(delete(WorkerHeartbeat).where(WorkerHeartbeat.name == name))
+    drop(session, [name])
     session.commit()
 
 
@@ -72,6 +72,12 @@ def lost_workers(session: Session, *, max_age_s: float) -> list[WorkerHeartbeat]
             )
         )
     )
+
+
+def drop(session: Session, names: list[str]) -> None:
+    """Delete the rows of ``names`` (in the caller's transaction; a row another sweep has
+    deleted already is no error)."""
+    session.execute(delete(WorkerHeartbeat).where(WorkerHeartbeat.name.in_(names)))
 
 
 def _pool_alive(pool: Any) -> bool:

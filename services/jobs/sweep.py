@@ -62,8 +62,7 @@ def requeue_stale(
                 "worker(s) lost: %s; sending again what they may have held",
                 ", ".join(row.name for row in lost),
             )
-            for row in lost:
-                session.delete(row)
+            heartbeats.drop(session, [row.name for row in lost])
     stale = jobs_repo.stale(session, now=now, enqueued_before=enqueued_before)
     for job in stale:
         job.enqueued_at = now
