@@ -161,11 +161,13 @@ def _store_artifacts(
     artifacts = list(items)
     # the stage's artifacts as one blob (put_many): one S3 request or one fsync, not one each
     blobs = store.put_many([item.data for item in artifacts])
+    # A stage run again replaces its rows: the old ones found in one query, deleted first.
+    replaced = artifacts_repo.named(session, job.id, (item.name for item in artifacts))
+    for existing in replaced:
+        session.delete(existing)
+    if replaced:
+        session.flush()
     for item, blob in zip(artifacts, blobs, strict=True):
-        existing = artifacts_repo.get(session, job.id, item.name)
-        if existing is not None:
-            session.delete(existing)
-            session.flush()
         session.add(
             Artifact(
                 job_id=job.id,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
@@ -12,6 +14,15 @@ def get(session: Session, job_id: str, name: str) -> Artifact | None:
     return session.scalars(
         select(Artifact).where(Artifact.job_id == job_id, Artifact.name == name)
     ).first()
+
+
+def named(session: Session, job_id: str, names: Iterable[str]) -> list[Artifact]:
+    """The job's artifacts of these names (those that exist)."""
+    return list(
+        session.scalars(
+            select(Artifact).where(Artifact.job_id == job_id, Artifact.name.in_(list(names)))
+        )
+    )
 
 
 def for_job(session: Session, job_id: str) -> list[Artifact]:

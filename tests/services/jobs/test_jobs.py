@@ -402,3 +402,34 @@ def test_requeue_stale_sends_again_jobs_the_broker_lost(
         # Enqueued again just now: not again at the next sweep.
         assert sweep.requeue_stale(session, requeue_after_s=60, dispatch=sent) == []
     assert sent.count((messages.REGISTER_TASK, job.id, "compute")) == 2
+
+
+def test_a_stage_stored_again_replaces_its_rows_of_the_same_names(
+    sessions: sessionmaker[Session], store: LocalArtifactStore
+) -> None:
+    from aligner_engine.pipeline import Artifact as EngineArtifact
+    from services.common.models import Artifact
+
+    job_id = factory.submit(sessions, store)
+
+    def names_and_bytes() -> dict[str, bytes]:
+        with sessions() as s:
+            rows = s.scalars(
+                select(Artifact).where(Artifact.job_id == job_id, Artifact.kind == "result")
+            ).all()
+            return {row.name: store.get(row.storage_key) for row in rows}
+
+    first = [
+        EngineArtifact("a.json", "application/json", b"1"),
+        EngineArtifact("b.png", "image/png", b"2"),
+    ]
+    again = [
+        EngineArtifact("a.json", "application/json", b"3"),
+        EngineArtifact("c.csv", "text/csv", b"4"),
+    ]
+    for items in (first, again):
+        with sessions() as s:
+            job = jobs_repo.require(s, job_id)
+            stages._store_artifacts(s, store, job, "result", items)
+            s.commit()
+    assert names_and_bytes() == {"a.json": b"3", "b.png": b"2", "c.csv": b"4"}
