@@ -34,7 +34,7 @@ from services.api.routes import cells, controllers, health, jobs, keys
 from services.api.routes import metrics as metrics_routes
 from services.api.settings import ApiSettings
 from services.common import logs, metrics
-from services.common.celery_app import create_celery, make_dispatch
+from services.common.celery_app import broker_instance, create_celery, make_dispatch
 from services.common.db import make_engine, make_session_factory
 from services.common.storage import open_store
 from services.jobs.sweep import Sweeper
@@ -100,7 +100,12 @@ def create_app(
         _fill_pool(engine, settings)
         sweeper = None
         if settings.run_sweeper:
-            sweeper = Sweeper(context.sessions, settings, context.dispatch)
+            sweeper = Sweeper(
+                context.sessions,
+                settings,
+                context.dispatch,
+                broker_instance=lambda: broker_instance(celery_app),
+            )
             sweeper.start()
         try:
             yield

@@ -165,6 +165,20 @@ def make_dispatch(app: Celery) -> Dispatch:
     return dispatch
 
 
+def broker_instance(app: Celery) -> str | None:
+    """What tells the running broker server from the next one: Redis's ``run_id``, new at
+    every start. None for the embedded broker (its messages are rows in a file: a restart
+    loses none) and while the broker cannot be reached."""
+    if app.conf.broker_url is None or not app.conf.broker_url.startswith(("redis", "rediss")):
+        return None
+    try:
+        with app.connection_for_read() as conn:
+            conn.ensure_connection(max_retries=1, timeout=2)
+            return str(conn.default_channel.client.info("server")["run_id"])
+    except Exception:
+        return None
+
+
 def queue_depths(app: Celery) -> dict[str, int]:
     """Messages waiting in each queue (raises when the broker is unreachable)."""
     depths: dict[str, int] = {}

@@ -7,6 +7,8 @@ the next step of every such job through ``messages`` (the job's priority, its qu
 - ``queued``, or ``ready`` waiting for an upload, long after the last enqueue;
 - ``registering`` / ``planning`` / ``uploading`` as soon as the holder's lease expired (its
   worker died), so the next live worker takes the job;
+- all of those at once when the broker was restarted (Redis keeps nothing on disk here: a
+  new server, a new ``run_id``, has lost every message the old one held);
 - all of those that were sent before a worker was lost (its heartbeat stopped, or it was
   restarted without stopping cleanly), at once: a worker holds the messages it has received
   but not yet claimed (one waiting for each busy pool process), and a killed one takes them
@@ -23,6 +25,7 @@ from __future__ import annotations
 import datetime as dt
 import logging
 import threading
+from collections.abc import Callable
 
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
@@ -77,13 +80,15 @@ def sweep_once(
     settings: BaseServiceSettings,
     dispatch: messages.Dispatch,
     sender: webhooks.WebhookSender,
+    broker_restarted: bool = False,
 ) -> tuple[list[str], int]:
     """(job ids enqueued again, webhook deliveries started). The deliveries run on the
-    sender's threads: a slow receiver never holds the sweep."""
+    sender's threads: a slow receiver never holds the sweep. broker_restarted : every
+    message sent so far is lost, so every job waiting on one is sent again now."""
     with factory() as session:
         requeued = requeue_stale(
             session,
-            requeue_after_s=settings.requeue_after_s,
+            requeue_after_s=0.0 if broker_restarted else settings.requeue_after_s,
             dispatch=dispatch,
             heartbeat_max_age_s=settings.heartbeat_max_age_s,
             heartbeat_interval_s=settings.heartbeat_interval_s,
@@ -99,10 +104,15 @@ class Sweeper:
         settings: BaseServiceSettings,
         dispatch: messages.Dispatch,
         sender: webhooks.WebhookSender | None = None,
+        broker_instance: Callable[[], str | None] | None = None,
     ) -> None:
+        """broker_instance : the running broker server's id (celery_app.broker_instance), or
+        None where a restart loses nothing."""
         self._factory = factory
         self._settings = settings
         self._dispatch = dispatch
+        self._broker_instance = broker_instance
+        self._last_broker: str | None = None
         self._sender = sender or webhooks.WebhookSender(factory, settings)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="sweeper", daemon=True)
@@ -115,11 +125,25 @@ class Sweeper:
         self._thread.join(timeout=10)
         self._sender.close()
 
+    def _broker_restarted(self) -> bool:
+        """Whether the broker is another server than at the last look (an unreachable one is
+        no answer: the next look that reaches it tells)."""
+        if self._broker_instance is None:
+            return False
+        current = self._broker_instance()
+        if current is None:
+            return False
+        previous, self._last_broker = self._last_broker, current
+        return previous is not None and previous != current
+
     def _run(self) -> None:
         while not self._stop.wait(self._settings.sweep_interval_s):
             try:
+                restarted = self._broker_restarted()
+                if restarted:
+                    log.warning("the broker was restarted: sending again every waiting job")
                 requeued, _ = sweep_once(
-                    self._factory, self._settings, self._dispatch, self._sender
+                    self._factory, self._settings, self._dispatch, self._sender, restarted
                 )
                 if requeued:
                     log.warning("enqueued again (message lost?): %s", ", ".join(requeued))

@@ -9,13 +9,14 @@ import datetime as dt
 import json
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import redis
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common import heartbeats
+from services.common import celery_app, heartbeats
 from services.common.celery_app import create_celery, make_dispatch
 from services.common.models import Job, WebhookDelivery, WorkerHeartbeat, utcnow
 from services.common.settings import BaseServiceSettings
@@ -24,7 +25,7 @@ from services.jobs import messages, sweep, transfers
 from services.jobs import repository as jobs_repo
 from tests.support import jobs as factory
 from tests.support.fixtures import Sent
-from tests.support.processes import wait_for
+from tests.support.processes import PrivateRedis, wait_for
 from tests.support.receivers import DrippingReceiver, Receiver
 
 PRIORITY = 3
@@ -313,3 +314,49 @@ def test_a_worker_that_stopped_cleanly_is_not_lost(
     beat(sessions, "compute@a", 21, first=True)
     assert sweep_watching_workers(sessions, dispatch) == []
     assert heartbeat_rows(sessions) == {"compute@a": 21}
+
+
+def test_what_a_restarted_broker_lost_is_sent_again_at_once(
+    sessions: sessionmaker[Session], store: LocalArtifactStore, tmp_path: Path
+) -> None:
+    server = PrivateRedis(tmp_path)
+    server.start()
+    settings = BaseServiceSettings(
+        broker_url=server.url,
+        data_dir=tmp_path,  # type: ignore[arg-type]
+        requeue_after_s=300,
+        sweep_interval_s=0.1,
+    )
+    app = create_celery(settings)
+    dispatch = make_dispatch(app)
+    sweeper = sweep.Sweeper(
+        sessions, settings, dispatch, broker_instance=lambda: celery_app.broker_instance(app)
+    )
+    try:
+        job_id = factory.submit(sessions, store, priority=PRIORITY, dispatch=dispatch)
+        first = celery_app.broker_instance(app)
+        assert first is not None
+        sweeper.start()
+        wait_for(lambda: sweeper._last_broker == first, 10, "the sweep's first look")
+        server.stop()  # keeps nothing on disk: the message is gone
+        server.start()
+        client = redis.Redis.from_url(server.url)
+        try:
+            wait_for(
+                lambda: (
+                    queued(client, messages.COMPUTE_QUEUE) == [(messages.REGISTER_TASK, job_id)]
+                ),
+                10,
+                "the job sent again (not after requeue_after_s)",
+            )
+        finally:
+            client.close()
+        assert celery_app.broker_instance(app) not in (None, first)
+    finally:
+        sweeper.stop()
+        server.stop()
+
+
+def test_the_embedded_broker_has_no_instance_to_watch(tmp_path: Path) -> None:
+    app = create_celery(BaseServiceSettings(data_dir=tmp_path))  # type: ignore[arg-type]
+    assert celery_app.broker_instance(app) is None
