@@ -557,9 +557,8 @@ def _plan_loop(
     )
     thin_keep = thinning.keep
     # The kept targets where the thinning moved them (the moves straddle the line).
-    moved = loop[li] + thinning.shift
+    cut_points = (loop[li] + thinning.shift)[thin_keep]
     li, positions = li[thin_keep], (positions + thinning.shift)[thin_keep]
-    cut_points = moved[thin_keep]
     kinds = tuple(kd for kd, k in zip(kinds, thin_keep, strict=True) if k)
     R = R_loop[li]
     quats = rotations_to_quaternions(R)

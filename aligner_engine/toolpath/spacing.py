@@ -24,10 +24,12 @@ is kept and the larger chord error reported (the caller decides what that means)
 
 The moves then straddle the line (``straddle``): a straight move between two targets on a
 curve lies inside it, up to its sagitta s at the middle. Each kept target is moved out of the
-curve by half its moves' sagitta, so a move leaves the line by s/2 on either side instead of
-s on one (the inner and outer tolerance band of APT's INTOL/OUTTOL). The same targets, the
-same time, half the deviation; a shift that would take a move further from the line than it
-was, or a pose into the model, is not made.
+curve by half its moves' sagitta, so on an arc a move leaves the line by s/2 on either side
+instead of s on one (the inner and outer tolerance band of APT's INTOL/OUTTOL): the same
+targets and time. A shift that would take a move beyond the chord tolerance (or beyond its own
+unmoved error), or a pose into the model, is not made; where neighbouring moves bulge to
+opposite sides (from tooth to gap) a shared target cannot serve both, so on real trim lines
+the gain is about a quarter of the deviation, not half.
 """
 
 from __future__ import annotations
@@ -250,6 +252,7 @@ def thin_targets(
     k = len(positions)
     cut = np.array([kd in (PLUNGE, CUT, OVERLAP) for kd in kinds])
     first, last = int(np.argmax(cut)), int(k - 1 - np.argmax(cut[::-1]))
+    moving = np.array([kd in (CUT, OVERLAP) for kd in kinds])
     keep = ~cut
     keep[first] = keep[last] = True
     # The return to the plunge point closes the loop exactly where it began: always a target.
@@ -291,11 +294,10 @@ def thin_targets(
                 break
         for targets, _ in chosen:
             keep[targets] = True
-        moving = np.array([kd in (CUT, OVERLAP) for kd in kinds])
         _split_ramps(positions, axes, keep, moving, limits, chord_tolerance_mm, axis_tolerance_deg)
     # The loop's fixed points stay where they were planned: the leads, the plunge point and
     # the return to it, the fine point at the end of the overlap.
-    fixed = ~np.array([kd in (CUT, OVERLAP) for kd in kinds])
+    fixed = ~moving
     fixed[[first, last, *seam[:1]]] = True
     # Interpolated poses at dropped targets that interfere: keep those targets; moved kept
     # targets that interfere: leave them where they were planned. Again, until none does.
@@ -339,24 +341,13 @@ def straddle(
     if len(kept) < 3:
         return shift
     a, b = kept[:-1], kept[1:]
-    offsets, owner = _offsets(positions, a, b, np.zeros((len(kept), 3)))
-    if len(owner) == 0:
-        return shift
-    norm = np.linalg.norm(offsets, axis=1)
-    worst = np.zeros((len(a), 3))
-    order = np.lexsort((norm, owner))  # by move, the largest last
-    ends = np.flatnonzero(np.diff(owner[order], append=len(a)))
-    worst[owner[order][ends]] = offsets[order][ends]
-    before = np.zeros(len(a))
-    np.maximum.at(before, owner, norm)
     s = np.zeros((len(kept), 3))
+    before, worst = _largest_offsets(positions, a, b, s)
     s[1:] += worst / 4
     s[:-1] += worst / 4
     s[fixed[kept]] = 0.0
     for _ in range(len(kept)):
-        after_offsets, _ = _offsets(positions, a, b, s)
-        after = np.zeros(len(a))
-        np.maximum.at(after, owner, np.linalg.norm(after_offsets, axis=1))
+        after, _ = _largest_offsets(positions, a, b, s)
         ends_moved = np.maximum(np.linalg.norm(s[:-1], axis=1), np.linalg.norm(s[1:], axis=1))
         worse = np.maximum(after, ends_moved) > np.maximum(before, tolerance_mm) + 1e-9
         if not worse.any():
@@ -367,16 +358,22 @@ def straddle(
     return shift
 
 
-def _offsets(
+def _largest_offsets(
     positions: np.ndarray, a: np.ndarray, b: np.ndarray, end_shift: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Offset (m, 3) from its move of every target strictly inside the moves a -> b (n,),
-    whose ends are moved by end_shift (n + 1, 3) (move i runs from end i to end i + 1), and
-    the move (m,) each lies in."""
+    """For each of the moves a -> b (n,), whose ends are moved by end_shift (n + 1, 3) (move
+    i runs from end i to end i + 1): the largest distance (n,) of a target strictly inside it
+    from it, and that target's offset (n, 3) from it (0 for a move with none)."""
     owner, inner = _inner_targets(a, b)
     start = positions[a][owner] + end_shift[:-1][owner]
     end = positions[b][owner] + end_shift[1:][owner]
-    return _segment_offset(positions[inner], start, end), owner
+    offsets = _segment_offset(positions[inner], start, end)
+    norm = np.linalg.norm(offsets, axis=1)
+    largest, vector = np.zeros(len(a)), np.zeros((len(a), 3))
+    order = np.lexsort((norm, owner))  # by move, the largest last
+    last = order[np.flatnonzero(np.diff(owner[order], append=len(a)))]
+    largest[owner[last]], vector[owner[last]] = norm[last], offsets[last]
+    return largest, vector
 
 
 def _quickest_targets(

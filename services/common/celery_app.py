@@ -169,7 +169,7 @@ def broker_instance(app: Celery) -> str | None:
     """What tells the running broker server from the next one: Redis's ``run_id``, new at
     every start. None for the embedded broker (its messages are rows in a file: a restart
     loses none) and while the broker cannot be reached."""
-    if app.conf.broker_url is None or not app.conf.broker_url.startswith(("redis", "rediss")):
+    if not str(app.conf.broker_url or "").startswith("redis"):  # redis:// and rediss://
         return None
     try:
         with app.connection_for_read() as conn:
