@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 EXTAX_UNUSED = 9e9
 POSITION_DECIMALS = 3
@@ -106,7 +107,13 @@ class ExtJoint:
     values: tuple[float, float, float, float, float, float] = (EXTAX_UNUSED,) * 6
 
     def render(self) -> str:
-        return "[" + ",".join(render_number(v) for v in self.values) + "]"
+        return _extjoint_text(self.values)
+
+
+@lru_cache(maxsize=64)
+def _extjoint_text(values: tuple[float, ...]) -> str:
+    # Every robtarget of a program carries the same external axes (all unused).
+    return "[" + ",".join(render_number(v) for v in values) + "]"
 
 
 @dataclass(frozen=True)

@@ -46,9 +46,9 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from aligner_engine.errors import AlignerInputError
+from aligner_engine.nearest import nearest
 from aligner_engine.toolpath.smoothing import (
     closed_arc_length,
     periodic_window,
@@ -506,7 +506,7 @@ def fit_loop(
     step = 0.1
     dense = resample_closed(design, step)
     step = closed_arc_length(dense)[-1] / len(dense)
-    near = cKDTree(design).query(dense)[1]
+    near = nearest(design, dense)[1]
     dense_bridged = design_bridged[near]
     corners = _corners(dense, step, config)
     # bridge ends are kept too, so a bridge never smooths into the designed line
@@ -586,9 +586,9 @@ def _deviations(
     design_dev = np.full(len(points), np.nan)
     design_dev[kept_idx] = _distance_to_closed(points[kept_idx], resample_closed(loop, 0.05))
     ref = _dense_polyline_without(design, ~design_bridged, 0.02)
-    loop_dev = np.asarray(cKDTree(ref).query(loop)[0])
+    loop_dev = nearest(ref, loop)[0]
     loop_dev[loop_bridged] = np.nan
-    loop_source = kept_idx[cKDTree(points[kept_idx]).query(loop)[1]]
+    loop_source = kept_idx[nearest(points[kept_idx], loop)[1]]
     return design_dev, loop_dev, loop_source
 
 
@@ -657,7 +657,7 @@ def detour(
 def _distance_to_closed(query: np.ndarray, dense: np.ndarray) -> np.ndarray:
     """Exact distance (k,) of query points to the closed polyline ``dense`` (n, 3) whose
     vertices are close together: the nearest vertex, then its two segments."""
-    j = cKDTree(dense).query(query)[1]
+    j = nearest(dense, query)[1]
     prev, nxt = dense[(j - 1) % len(dense)], dense[(j + 1) % len(dense)]
     return np.asarray(
         np.minimum(

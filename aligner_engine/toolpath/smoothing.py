@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+
+from aligner_engine.nearest import nearest
 
 
 def closed_arc_length(points: np.ndarray) -> np.ndarray:
@@ -100,4 +101,4 @@ def polyline_deviation(points: np.ndarray, reference: np.ndarray, step_mm: float
     smoothing does not follow do not count."""
     a = resample_closed(points, step_mm)
     b = resample_closed(reference, step_mm)
-    return float(cKDTree(b).query(a)[0].max())
+    return float(nearest(b, a)[0].max())
