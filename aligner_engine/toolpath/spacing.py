@@ -28,8 +28,9 @@ curve by half its moves' sagitta, so on an arc a move leaves the line by s/2 on 
 instead of s on one (the inner and outer tolerance band of APT's INTOL/OUTTOL): the same
 targets and time. A shift that would take a move beyond the chord tolerance (or beyond its own
 unmoved error), or a pose into the model, is not made; where neighbouring moves bulge to
-opposite sides (from tooth to gap) a shared target cannot serve both, so on real trim lines
-the gain is about a quarter of the deviation, not half.
+opposite sides (from tooth to gap) a shared target cannot serve both fully, and further damped
+passes balance the two, so on real trim lines the gain is about a third of the deviation,
+not half.
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ _TARGET_COST_S = 1e-3
 # (see thin_targets); they get this excess instead.
 _PRUNE_MM = 1e-3
 _PRUNED_MM = 1e3
+# Passes of the straddle (see straddle). On the factory lines one pass takes the deviation's
+# p95 from 0.104 to 0.081 mm, six to 0.071; more gain nothing.
+_STRADDLE_SWEEPS = 6
 
 
 @dataclass(frozen=True)
@@ -332,9 +336,14 @@ def straddle(
     Each move's worst dropped target lies off it by a vector e (on a curve: its sagitta,
     towards the outside); a kept target moves by a quarter of each of its two moves' e, so on
     an arc both ends of a move go out by s/2 and the move leaves the line by s/2 at its middle
-    and at its ends. The shift is undone at both ends of any move it takes further from the
-    line (its targets, inner and ends) than tolerance_mm, or than the move was unmoved if that
-    is more (a turn the other way: an S bend), until none does. Fixed targets do not move.
+    and at its ends. Where neighbouring moves bulge to opposite sides the two quarters cancel
+    and leave each move off the line by most of its e, so the pass is repeated on what is
+    left (``_STRADDLE_SWEEPS`` in all): each move's band runs from its ends' planned positions
+    to its worst inner target, and each end moves by half of what would bring each of its two
+    moves to the middle of its band (on an arc, after the first pass, nothing: it is balanced).
+    The shift is undone at both ends of any move it takes further from the line (its targets,
+    inner and ends) than tolerance_mm, or than the move was unmoved if that is more (a turn the
+    other way: an S bend), until none does. Fixed targets do not move.
     """
     kept = np.flatnonzero(keep)
     shift = np.zeros_like(positions)
@@ -342,38 +351,58 @@ def straddle(
         return shift
     a, b = kept[:-1], kept[1:]
     s = np.zeros((len(kept), 3))
-    before, worst = _largest_offsets(positions, a, b, s)
-    s[1:] += worst / 4
-    s[:-1] += worst / 4
-    s[fixed[kept]] = 0.0
+    offsets_for = _largest_offsets(positions, a, b)
+    before, worst = offsets_for(s)
+    still = fixed[kept]
+    # A move's band reaches its ends' planned positions: on average, half of both shifts; next
+    # to a fixed end, the whole shift of the other (the fixed one has none).
+    end_share = np.where(still[:-1] | still[1:], 1.0, 0.5)[:, None]
+    for _ in range(_STRADDLE_SWEEPS):
+        centre = (worst - (s[:-1] + s[1:]) * end_share) / 2
+        s[1:] += centre / 2
+        s[:-1] += centre / 2
+        s[still] = 0.0
+        after, worst = offsets_for(s)
     for _ in range(len(kept)):
-        after, _ = _largest_offsets(positions, a, b, s)
         ends_moved = np.maximum(np.linalg.norm(s[:-1], axis=1), np.linalg.norm(s[1:], axis=1))
         worse = np.maximum(after, ends_moved) > np.maximum(before, tolerance_mm) + 1e-9
         if not worse.any():
             break
         s[:-1][worse] = 0.0
         s[1:][worse] = 0.0
+        after, _ = offsets_for(s)
     shift[kept] = s
     return shift
 
 
 def _largest_offsets(
-    positions: np.ndarray, a: np.ndarray, b: np.ndarray, end_shift: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """For each of the moves a -> b (n,), whose ends are moved by end_shift (n + 1, 3) (move
-    i runs from end i to end i + 1): the largest distance (n,) of a target strictly inside it
-    from it, and that target's offset (n, 3) from it (0 for a move with none)."""
+    positions: np.ndarray, a: np.ndarray, b: np.ndarray
+) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """For the moves a -> b (n,): a function of end_shift (n + 1, 3), how far their ends are
+    moved (move i runs from end i to end i + 1), giving the largest distance (n,) of a target
+    strictly inside each move from it, and that target's offset (n, 3) from it (0 for a move
+    with none). The moves' inner targets are found once: the straddle asks for every pass."""
     owner, inner = _inner_targets(a, b)
-    start = positions[a][owner] + end_shift[:-1][owner]
-    end = positions[b][owner] + end_shift[1:][owner]
-    offsets = _segment_offset(positions[inner], start, end)
-    norm = np.linalg.norm(offsets, axis=1)
-    largest, vector = np.zeros(len(a)), np.zeros((len(a), 3))
-    order = np.lexsort((norm, owner))  # by move, the largest last
-    last = order[np.flatnonzero(np.diff(owner[order], append=len(a)))]
-    largest[owner[last]], vector[owner[last]] = norm[last], offsets[last]
-    return largest, vector
+    points = positions[inner]
+    starts, ends = positions[a][owner], positions[b][owner]
+    firsts = np.flatnonzero(np.diff(owner, prepend=-1))  # owner runs in order, one per move
+    moves = owner[firsts]
+
+    def offsets_for(end_shift: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        largest, vector = np.zeros(len(a)), np.zeros((len(a), 3))
+        if len(inner) == 0:
+            return largest, vector
+        offsets = _segment_offset(
+            points, starts + end_shift[:-1][owner], ends + end_shift[1:][owner]
+        )
+        norm = np.linalg.norm(offsets, axis=1)
+        largest[moves] = np.maximum.reduceat(norm, firsts)
+        at = np.flatnonzero(norm == largest[owner])
+        at = at[np.diff(owner[at], prepend=-1) != 0]  # the first of equals, one per move
+        vector[owner[at]] = offsets[at]
+        return largest, vector
+
+    return offsets_for
 
 
 def _quickest_targets(

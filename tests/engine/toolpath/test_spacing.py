@@ -92,8 +92,11 @@ def test_on_an_arc_the_moves_straddle_the_line_and_leave_it_by_half_as_much() ->
     assert 0.08 < on_line.chord_error_mm.max() <= 0.1 + 1e-9
     # Both ends of a move out by half its sagitta: the worst planned target is half as far.
     interior = np.flatnonzero(out.keep)[2:-3]  # past the plunge, before the overlap's end
-    assert out.chord_error_mm[interior[0] : interior[-1]].max() < 0.6 * on_line.chord_error_mm.max()
-    assert out.chord_error_mm.max() <= 0.1 + 1e-9
+    worst = on_line.chord_error_mm.max()
+    assert out.chord_error_mm[interior[1] : interior[-1]].max() < 0.6 * worst
+    # Next to a fixed target a move has one end to shift: it balances that end against its
+    # middle, both at about 2/3 of the sagitta.
+    assert out.chord_error_mm.max() < 0.7 * worst
     # Out of the curve (away from the centre), in its plane.
     radial = positions[interior] / np.linalg.norm(positions[interior], axis=1, keepdims=True)
     outward = np.einsum("ij,ij->i", out.shift[interior], radial)
@@ -123,6 +126,19 @@ def test_straddling_never_takes_a_move_beyond_the_tolerance() -> None:
         ab = moved[b] - moved[a]
         t = np.clip(np.dot(positions[k] - moved[a], ab) / np.dot(ab, ab), 0.0, 1.0)
         assert np.linalg.norm(positions[k] - moved[a] - t * ab) <= 0.1 + 1e-9
+
+
+def test_where_neighbouring_moves_bulge_to_opposite_sides_the_straddle_balances_them() -> None:
+    # One pass of quarter shifts leaves the wave's p95 at 0.78 of the moves on the line (they
+    # cancel from bend to bend); the passes after it take it to 0.65.
+    s = np.arange(0.0, 60.0, 0.5)
+    wave = np.column_stack([s, (0.5 + s / 30) * np.sin(s * (0.6 + s / 60)), 0 * s])
+    positions, axes, kinds = program(wave)
+    on_line = thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0, straddle_line=False)
+    out = thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0)
+    assert (out.keep == on_line.keep).all()
+    p95 = np.percentile(out.chord_error_mm, 95)
+    assert p95 < 0.7 * np.percentile(on_line.chord_error_mm, 95)
 
 
 def test_a_moved_target_whose_pose_interferes_stays_where_it_was_planned() -> None:
