@@ -48,9 +48,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from aligner_engine.errors import AlignerInputError
-from aligner_engine.nearest import nearest
+from aligner_engine.nearest import distance_to_closed, nearest, segment_distance
 from aligner_engine.toolpath.smoothing import (
     closed_arc_length,
+    densify_closed,
     periodic_window,
     resample_closed,
     smooth_closed,
@@ -157,12 +158,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return np.asarray(v / np.maximum(n, 1e-12))
 
 
-def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ab = b - a
-    t = np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12)
-    return np.asarray(np.linalg.norm(p - (a + np.clip(t, 0.0, 1.0)[:, None] * ab), axis=1))
-
-
 def _ray_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance of p from the ray that starts at b and continues the step a -> b for two more
     such steps or 1 mm, whichever is longer (a line goes on about as it came, and a scallop
@@ -180,7 +175,7 @@ def line_residuals(points: np.ndarray) -> np.ndarray:
     before it, the ray continuing the two after it."""
     prev1, prev2 = np.roll(points, 1, axis=0), np.roll(points, 2, axis=0)
     next1, next2 = np.roll(points, -1, axis=0), np.roll(points, -2, axis=0)
-    chord = _segment_distance(points, prev1, next1)
+    chord = segment_distance(points, prev1, next1)
     left = _ray_distance(points, prev2, prev1)
     right = _ray_distance(points, next2, next1)
     return np.asarray(np.minimum(chord, np.minimum(left, right)))
@@ -197,7 +192,7 @@ def _residuals_against(
     prev1, prev2 = kept[(pos - 1) % m], kept[(pos - 2) % m]
     next1, next2 = kept[pos % m], kept[(pos + 1) % m]
     p = points[at]
-    chord = _segment_distance(p, points[prev1], points[next1])
+    chord = segment_distance(p, points[prev1], points[next1])
     left = _ray_distance(p, points[prev2], points[prev1])
     right = _ray_distance(p, points[next2], points[next1])
     span = np.linalg.norm(points[next1] - points[prev1], axis=1)
@@ -584,8 +579,8 @@ def _deviations(
     to the designed line (NaN on bridges), and per loop point its nearest kept sent point."""
     kept_idx = np.flatnonzero(kept)
     design_dev = np.full(len(points), np.nan)
-    design_dev[kept_idx] = _distance_to_closed(points[kept_idx], resample_closed(loop, 0.05))
-    ref = _dense_polyline_without(design, ~design_bridged, 0.02)
+    design_dev[kept_idx] = distance_to_closed(points[kept_idx], densify_closed(loop, 0.25))
+    ref = densify_closed(design, 0.02, ~design_bridged & np.roll(~design_bridged, -1))
     loop_dev = nearest(ref, loop)[0]
     loop_dev[loop_bridged] = np.nan
     loop_source = kept_idx[nearest(points[kept_idx], loop)[1]]
@@ -598,7 +593,7 @@ def against_programmed(fit: LoopFit, programmed: np.ndarray, points: np.ndarray)
     after thinning to the controller's spacing), so chord errors count too."""
     kept = np.flatnonzero(~fit.outliers)
     design_dev = np.full(len(points), np.nan)
-    design_dev[kept] = _distance_to_closed(points[kept], resample_closed(programmed, 0.05))
+    design_dev[kept] = distance_to_closed(points[kept], densify_closed(programmed, 0.25))
     return dataclasses.replace(fit, design_deviation_mm=design_dev)
 
 
@@ -652,31 +647,6 @@ def detour(
     shift *= np.minimum(1.0, step_mm / np.maximum(size, 1e-12))[:, None]  # spots close together
     moved = np.asarray(surface.project(loop + shift).points)
     return dataclasses.replace(_with_loop(fit, moved, points), n_detours=fit.n_detours + 1)
-
-
-def _distance_to_closed(query: np.ndarray, dense: np.ndarray) -> np.ndarray:
-    """Exact distance (k,) of query points to the closed polyline ``dense`` (n, 3) whose
-    vertices are close together: the nearest vertex, then its two segments."""
-    j = nearest(dense, query)[1]
-    prev, nxt = dense[(j - 1) % len(dense)], dense[(j + 1) % len(dense)]
-    return np.asarray(
-        np.minimum(
-            _segment_distance(query, prev, dense[j]), _segment_distance(query, dense[j], nxt)
-        )
-    )
-
-
-def _dense_polyline_without(points: np.ndarray, real: np.ndarray, step: float) -> np.ndarray:
-    """Dense samples (k, 3) of the closed polyline's segments whose both ends are real."""
-    a, b = points, np.roll(points, -1, axis=0)
-    ok = real & np.roll(real, -1)
-    a, b = a[ok], b[ok]
-    length = np.linalg.norm(b - a, axis=1)
-    counts = np.maximum(1, np.ceil(length / step).astype(np.int64))
-    seg = np.repeat(np.arange(len(a)), counts)
-    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    t = (offsets / counts[seg])[:, None]
-    return np.asarray(a[seg] + t * (b[seg] - a[seg]))
 
 
 def deviation_report(fit: LoopFit, points: np.ndarray, tolerance_mm: float) -> dict[str, Any]:

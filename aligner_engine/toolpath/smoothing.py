@@ -28,6 +28,23 @@ def resample_closed(points: np.ndarray, spacing_mm: float) -> np.ndarray:
     return np.column_stack([np.interp(t, s, closed[:, k]) for k in range(3)])
 
 
+def densify_closed(
+    points: np.ndarray, step_mm: float, segments: np.ndarray | None = None
+) -> np.ndarray:
+    """The closed polyline points (n, 3) with every segment cut into pieces of at most
+    step_mm: its own vertices kept (unlike resample_closed, which cuts corners), then the
+    inserted ones, in order. segments : (n,) bool, keep only the segments i -> i + 1 marked."""
+    a, b = points, np.roll(points, -1, axis=0)
+    if segments is not None:
+        a, b = a[segments], b[segments]
+    length = np.linalg.norm(b - a, axis=1)
+    counts = np.maximum(1, np.ceil(length / step_mm).astype(np.int64))
+    seg = np.repeat(np.arange(len(a)), counts)
+    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    t = (offsets / counts[seg])[:, None]
+    return np.asarray(a[seg] + t * (b[seg] - a[seg]))
+
+
 def periodic_window(values: np.ndarray, half: int) -> np.ndarray:
     """values (n, ...) seen through a window of 2 half + 1 samples around each sample of a
     closed loop: (n, 2 half + 1, ...), entry [i, half + k] = values[(i + k) mod n]."""
@@ -96,9 +113,8 @@ def smooth_directions_along(vectors: np.ndarray, arc: np.ndarray, sigma_mm: floa
 
 def polyline_deviation(points: np.ndarray, reference: np.ndarray, step_mm: float = 0.05) -> float:
     """Largest distance (mm) from the closed polyline ``points`` to the closed polyline
-    ``reference`` (directed Hausdorff distance, on a dense resampling of both): how far the
-    smoothed loop departs from the line it was given. Input noise or stray points the
-    smoothing does not follow do not count."""
-    a = resample_closed(points, step_mm)
-    b = resample_closed(reference, step_mm)
-    return float(nearest(b, a)[0].max())
+    ``reference`` (directed Hausdorff distance, between points every step_mm along both, their
+    vertices included): how far the smoothed loop departs from the line it was given.
+    Input noise or stray points the smoothing does not follow do not count."""
+    a = densify_closed(points, step_mm)
+    return float(nearest(densify_closed(reference, step_mm), a)[0].max())

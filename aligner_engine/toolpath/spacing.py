@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aligner_engine.nearest import segment_distance, segment_offset
 from aligner_engine.toolpath.leads import CUT, OVERLAP, PLUNGE
 
 _WINDOW = 16  # longest run of planned targets one thinned move may span (8 mm at 0.5 mm)
@@ -139,24 +140,11 @@ class Thinning:
     shift: np.ndarray
 
 
-def _segment_offset(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """p (..., 3) less its closest point on the segment a -> b (..., 3)."""
-    ab = b - a
-    t = np.einsum("...j,...j->...", p - a, ab) / np.maximum(
-        np.einsum("...j,...j->...", ab, ab), 1e-12
-    )
-    return np.asarray(p - (a + np.clip(t, 0.0, 1.0)[..., None] * ab))
-
-
-def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.asarray(np.linalg.norm(_segment_offset(p, a, b), axis=-1))
-
-
 def _point_errors(
     positions: np.ndarray, axes: np.ndarray, inner: np.ndarray, start: np.ndarray, end: np.ndarray
 ) -> np.ndarray:
     """Chord and axis error (2, m) of the targets ``inner`` for the moves start -> end (m,)."""
-    chord = _segment_distance(positions[inner], positions[start], positions[end])
+    chord = segment_distance(positions[inner], positions[start], positions[end])
     s = (inner - start) / (end - start)
     a = (1 - s)[:, None] * axes[start] + s[:, None] * axes[end]
     a /= np.linalg.norm(a, axis=1, keepdims=True)
@@ -392,7 +380,7 @@ def _largest_offsets(
         largest, vector = np.zeros(len(a)), np.zeros((len(a), 3))
         if len(inner) == 0:
             return largest, vector
-        offsets = _segment_offset(
+        offsets = segment_offset(
             points, starts + end_shift[:-1][owner], ends + end_shift[1:][owner]
         )
         norm = np.linalg.norm(offsets, axis=1)
@@ -523,7 +511,7 @@ def _errors(
     dropped = np.flatnonzero(~keep)
     if len(dropped):
         a, b = _neighbours(keep, dropped)
-        chord[dropped] = _segment_distance(positions[dropped], positions[a], positions[b])
+        chord[dropped] = segment_distance(positions[dropped], positions[a], positions[b])
         _, ax = _interpolated(positions, axes, keep, dropped)
         cos = np.clip(np.einsum("ij,ij->i", ax, axes[dropped]), -1.0, 1.0)
         axis_err[dropped] = np.rad2deg(np.arccos(cos))
