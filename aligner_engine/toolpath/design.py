@@ -41,7 +41,6 @@
 from __future__ import annotations
 
 import dataclasses
-import itertools
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -55,7 +54,6 @@ from aligner_engine.toolpath.smoothing import (
     periodic_window,
     resample_closed,
     smooth_closed,
-    smooth_open,
 )
 
 
@@ -350,19 +348,46 @@ def _merge_close(pins: np.ndarray, n: int, step: float, min_mm: float = 0.4) -> 
     return np.asarray(kept, dtype=np.int64)
 
 
-def _smooth_piece(piece: np.ndarray, sigma: float) -> np.ndarray:
-    """Gaussian smoothing of an open piece (k, 3) with both ends held (point-symmetric
-    extension at the ends keeps them and any straight run in place)."""
-    k = len(piece)
-    if k < 3 or sigma <= 0:
-        return piece.copy()
-    w = min(k - 1, int(np.ceil(4 * sigma)))
-    head = 2 * piece[0] - piece[w:0:-1]
-    tail = 2 * piece[-1] - piece[-2 : -w - 2 : -1]
-    ext = np.vstack([head, piece, tail])
-    out = smooth_open(ext, sigma)[w : w + k]
-    out[0], out[-1] = piece[0], piece[-1]
-    return np.asarray(out)
+def _smooth_pieces(dense: np.ndarray, pins: np.ndarray, sigma: float) -> np.ndarray:
+    """The closed polyline dense (n, 3) Gaussian-smoothed (sigma in samples) piece by piece
+    between the pins (sorted indices), each pin held: every open piece is extended beyond
+    its ends point-symmetrically (which keeps its ends and any straight run in place) and
+    smoothed with its end values repeated beyond that, as ``smooth_open``; all pieces in one
+    pass."""
+    n = len(dense)
+    bounds = np.r_[pins, pins[0] + n]
+    first, length = bounds[:-1], np.diff(bounds) + 1  # each piece runs pin to pin, both in
+    out = dense.copy()
+    long = length >= 3
+    if sigma <= 0 or not long.any():
+        return out
+    first, length = first[long], length[long]
+    w = np.minimum(length - 1, int(np.ceil(4 * sigma)))
+    ext_len = length + 2 * w
+    piece = np.repeat(np.arange(len(first)), ext_len)
+    ext_start = np.cumsum(ext_len) - ext_len
+    j = np.arange(ext_len.sum()) - ext_start[piece] - w[piece]  # position in the piece
+    last = length[piece] - 1
+    # Beyond an end e the extension is 2·e minus the mirror image across it.
+    end = np.where(j < 0, 0, np.where(j > last, last, j))
+    mirror = np.where(j < 0, -j, np.where(j > last, 2 * last - j, j))
+    outside = (j < 0) | (j > last)
+    at = (first[piece][:, None] + np.stack([end, mirror], axis=1)) % n
+    ext = np.where(outside[:, None], 2 * dense[at[:, 0]] - dense[at[:, 1]], dense[at[:, 0]])
+    half = int(4.0 * sigma + 0.5)
+    weights = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma) ** 2)
+    weights /= weights.sum()
+    # The piece's own points, each smoothed over its extended piece (ends repeated beyond).
+    inside = np.flatnonzero(~outside)
+    lo, hi = ext_start[piece[inside]], ext_start[piece[inside]] + ext_len[piece[inside]] - 1
+    window = np.clip(
+        inside[:, None] + np.arange(-half, half + 1)[None, :], lo[:, None], hi[:, None]
+    )
+    smoothed = np.tensordot(weights, ext[window], axes=(0, 1))
+    # Interior points only: the ends are the pins, held where they are.
+    interior = (j[inside] > 0) & (j[inside] < last[inside])
+    out[at[inside, 0][interior]] = smoothed[interior]
+    return out
 
 
 def _resample_pieces(
@@ -509,16 +534,7 @@ def fit_loop(
     pins = _merge_close(np.concatenate([ends, corners]).astype(np.int64), len(dense), step)
     sigma_mm = min(config.curve_smoothing_sigma_mm, max(0.1, config.smoothing_per_noise * noise))
     sigma = sigma_mm / step
-    if len(pins) == 0:
-        smooth = smooth_closed(dense, sigma)
-    else:
-        smooth = dense.copy()
-        rolled = np.roll(np.arange(len(dense)), -int(pins[0]))
-        local = (pins - pins[0]) % len(dense)
-        bounds = np.r_[local, len(dense)]
-        for a, b in itertools.pairwise(bounds):
-            idx = rolled[np.arange(a, b + 1) % len(dense)]
-            smooth[idx] = _smooth_piece(dense[idx], sigma)
+    smooth = smooth_closed(dense, sigma) if len(pins) == 0 else _smooth_pieces(dense, pins, sigma)
     smooth = np.asarray(surface.project(smooth).points)
     loop, loop_bridged = _resample_pieces(smooth, dense_bridged, pins, config.spacing_mm)
     radius = (
