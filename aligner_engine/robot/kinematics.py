@@ -34,6 +34,7 @@ N_BRANCHES = 8
 # it, so it is given an empty window for every joint: every branch is "outside", no SVD is
 # done; the joints are returned as without limits (limits are never applied to them).
 _SKIP_CONDITIONING = [(1.0, -1.0)] * 6
+_BLOCK_POSES = 256  # inverse_all's post-processing: 256 · 48 values (96 kB) at a time
 
 
 @lru_cache(maxsize=16)
@@ -54,7 +55,7 @@ def forward(model: RobotModel, joints_deg: np.ndarray) -> np.ndarray:
 
 def wrap_deg(angles: np.ndarray) -> np.ndarray:
     """Angles wrapped to [-180, 180] (the nearest value modulo a turn)."""
-    # In one buffer: the IK's (n, 8, 6) joints are wrapped whole, the temporaries cost.
+    # In one buffer: large temporaries cost (fresh pages).
     wrapped = np.asarray(np.divide(angles, 360.0))
     np.round(wrapped, out=wrapped)
     wrapped *= 360.0
@@ -71,8 +72,23 @@ def inverse_all(model: RobotModel, T_base_flange: np.ndarray) -> np.ndarray:
     """
     T = np.ascontiguousarray(np.asarray(T_base_flange, dtype=np.float64).reshape(-1, 16))
     joints = library_robot(model).reach(T, _SKIP_CONDITIONING, None, 1)[0]
-    J = wrap_deg(np.asarray(joints, dtype=np.float64).reshape(-1, N_BRANCHES, 6))
-    J[np.isnan(J).any(axis=-1)] = np.nan
+    J = np.asarray(joints, dtype=np.float64).reshape(-1, N_BRANCHES, 6)
+    # Wrapped (as wrap_deg) in the library's array, block by block: a temporary as large as
+    # J (MB for the search) costs more in fresh pages than the arithmetic does.
+    tmp = np.empty((min(len(J), _BLOCK_POSES), N_BRANCHES, 6))
+    ones = np.ones(6)
+    for i in range(0, len(J), _BLOCK_POSES):
+        block = J[i : i + _BLOCK_POSES]
+        t = tmp[: len(block)]
+        np.divide(block, 360.0, out=t)
+        np.round(t, out=t)
+        t *= 360.0
+        np.subtract(block, t, out=block)
+        # A branch with any NaN joint is NaN whole. A row's sum is NaN iff one of its joints
+        # is (no inf is left: wrapping makes it NaN): cheaper than a reduction over six.
+        missing = np.isnan(block @ ones)
+        if missing.any():
+            block[missing] = np.nan
     return J
 
 

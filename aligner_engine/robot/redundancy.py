@@ -21,8 +21,9 @@ is dropped before the search), then picks ψ along the path:
 
 The chosen ψ staircase (10° steps) is smoothed along the path and solved again exactly for the
 chosen branch; the smoothed result is kept when it is as good (it is what the program carries).
-Everything is arrays: the IK of ~150 targets × 36 rotations takes ~0.02 s (without the
-library's Jacobian conditioning, see kinematics.py), the DP about as long (bench/robot.py).
+Everything is arrays: the IK of ~200 targets × 36 rotations takes ~0.015 s (without the
+library's Jacobian conditioning, see kinematics.py), the DP about a third of that, a loop
+over the targets whose time is its numpy calls (bench/robot.py).
 """
 
 from __future__ import annotations
@@ -151,7 +152,21 @@ def flange_poses(
     """Flange poses (k, m, 4, 4) in the base frame for targets (k, 3) / (k, 3, 3) turned by
     each ψ (m,) about their TCP z axis."""
     T = _target_matrices(positions, rotations)
-    return _compose(frames, T[:, None] @ _rz(np.asarray(psi_rad, dtype=np.float64))[None])
+    Rz = _rz(np.asarray(psi_rad, dtype=np.float64))
+    k, m = len(T), len(Rz)
+    # The factors of one target and of one ψ are multiplied out first (k + m small products),
+    # then all k · m pairs at once: one (4 · m, 4) @ (4, 4 · k) matrix product (or k and m
+    # swapped), its blocks reordered to (k, m, 4, 4).
+    if frames.invert_target:
+        # left · (T · Rz)⁻¹ · right = (left · Rz⁻¹) · (T⁻¹ · right)
+        per_psi = frames.left @ _rigid_inverse(Rz)  # (m, 4, 4)
+        per_target = _rigid_inverse(T) @ frames.right  # (k, 4, 4)
+        pairs = per_psi.reshape(4 * m, 4) @ per_target.transpose(1, 0, 2).reshape(4, 4 * k)
+        return np.ascontiguousarray(pairs.reshape(m, 4, k, 4).transpose(2, 0, 1, 3))
+    per_target = frames.left @ T  # (k, 4, 4)
+    per_psi = Rz @ frames.right  # (m, 4, 4)
+    pairs = per_target.reshape(4 * k, 4) @ per_psi.transpose(1, 0, 2).reshape(4, 4 * m)
+    return np.ascontiguousarray(pairs.reshape(k, 4, m, 4).transpose(0, 2, 1, 3))
 
 
 def _limits(model: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -159,24 +174,61 @@ def _limits(model: RobotModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return lo, hi, (hi - lo) > 360.0
 
 
+def _usable(J: np.ndarray, lo: np.ndarray, hi: np.ndarray, multi: np.ndarray) -> np.ndarray:
+    """States (...,) bool of joint states J (..., 6) from inverse_all that the search may use:
+    a solution (inverse_all makes a missing one NaN in every joint, which fails the
+    comparisons) inside every single-turn limit."""
+    # Joint by joint on the strided columns: no (..., 6) temporaries and no reduction over six.
+    ok = np.ones(J.shape[:-1], dtype=bool)
+    for j in np.flatnonzero(~multi):  # J2, J3 and J5 at least
+        ok &= J[..., j] >= lo[j]
+        ok &= J[..., j] <= hi[j]
+    return ok
+
+
 def _state_cost(
-    J: np.ndarray, lo: np.ndarray, hi: np.ndarray, multi: np.ndarray, margin: float, sing: float
+    J: np.ndarray,
+    usable: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    multi: np.ndarray,
+    margin: float,
+    sing: float,
 ) -> np.ndarray:
-    """Cost (...,) of joint states J (..., 6): inf outside a single-turn limit or without a
-    solution, a penalty per degree inside the margins."""
-    single = ~multi
-    q = J[..., single]
-    m = np.minimum(q - lo[single], hi[single] - q)  # (..., n_single) to the nearer limit
-    abs_j5 = np.abs(J[..., 4])
-    # The temporaries are (k, M, 8, n_single): each is reused in place.
-    inside = np.subtract(margin, m)
-    cost = _PENALTY * np.maximum(inside, 0.0, out=inside).sum(axis=-1)
-    cost += _PENALTY * np.clip(sing - abs_j5, 0.0, None)
-    comfort = np.subtract(3 * margin, m, out=inside)
-    cost += _COMFORT * np.maximum(comfort, 0.0, out=comfort).sum(axis=-1)
-    cost += _COMFORT * np.clip(3 * sing - abs_j5, 0.0, None)
-    cost[(m < 0).any(axis=-1) | np.isnan(J).any(axis=-1)] = _FORBIDDEN
-    return np.asarray(cost)
+    """Cost (...,) of joint states J (..., 6): inf where not ``usable`` (...,) (outside a
+    single-turn limit or without a solution, see _usable), a penalty per degree inside the
+    margins."""
+    # Joint by joint into (...,) buffers, no (..., n_single) temporaries; the degrees are
+    # summed axis after axis.
+    shape = J.shape[:-1]
+    inside = np.zeros(shape)  # degrees inside the limit margin, summed over the axes
+    comfort = np.zeros(shape)  # the same for three margins
+    m = np.empty(shape)
+    tmp = np.empty(shape)
+    for j in np.flatnonzero(~multi):
+        q = J[..., j]
+        np.subtract(q, lo[j], out=m)
+        np.subtract(hi[j], q, out=tmp)
+        np.minimum(m, tmp, out=m)  # to the nearer limit
+        np.subtract(margin, m, out=tmp)
+        inside += np.maximum(tmp, 0.0, out=tmp)
+        np.subtract(3 * margin, m, out=tmp)
+        comfort += np.maximum(tmp, 0.0, out=tmp)
+    abs_j5 = np.abs(J[..., 4], out=m)
+    cost = np.multiply(inside, _PENALTY, out=inside)
+    cost += _weighted_gap(sing, abs_j5, _PENALTY, tmp)
+    cost += np.multiply(comfort, _COMFORT, out=comfort)
+    cost += _weighted_gap(3 * sing, abs_j5, _COMFORT, tmp)
+    cost[~usable] = _FORBIDDEN
+    return cost
+
+
+def _weighted_gap(zone: float, v: np.ndarray, weight: float, out: np.ndarray) -> np.ndarray:
+    """weight · max(zone - v, 0), elementwise into ``out``."""
+    np.subtract(zone, v, out=out)
+    np.clip(out, 0.0, None, out=out)
+    out *= weight
+    return out
 
 
 def resolve(
@@ -205,18 +257,22 @@ def resolve(
     speed = np.asarray(model.max_speed_deg_s)
     J = inverse_all(model, flange_poses(frames, positions, rotations, psi).reshape(-1, 4, 4))
     J = J.reshape(k, M, 8, 6)
-    cost = _state_cost(J, lo, hi, multi, limit_margin_deg, singularity_margin_deg)
-    reachable = np.isfinite(cost).any(axis=(1, 2))
+    ok = _usable(J, lo, hi, multi)  # (k, M, 8)
+    reachable = ok.any(axis=(1, 2))
     if not reachable.all():
         t = int(np.argmin(reachable))
         raise ArmReachError(_unreachable_message(model, J[t], t, lo, hi, multi), t)
     # One configuration for the whole program: a branch with no usable state at some target
-    # cannot be it, so the search runs over the others only (usually one or two of eight).
-    usable = np.isfinite(cost).any(axis=1)  # (k, 8)
+    # cannot be it, so the search runs over the others only (usually one or two of eight),
+    # and only their states are costed.
+    usable = np.asarray(ok.any(axis=1))  # (k, 8)
     branches = np.flatnonzero(usable.all(axis=0))
     if len(branches) == 0:
         raise ArmReachError(_no_single_branch_message(usable), _first_gap(usable))
-    J, cost = J[:, :, branches], cost[:, :, branches]
+    J = J[:, :, branches]
+    cost = _state_cost(
+        J, ok[:, :, branches], lo, hi, multi, limit_margin_deg, singularity_margin_deg
+    )
     NB = len(branches)
     moves = _moves(J, multi, speed, feed_time_s, fixed_rotation_after, config)
     start_multi = J[0][..., multi].reshape(M * NB, -1).T
@@ -271,12 +327,13 @@ def resolve(
 class _Moves:
     """Every move of the search between neighbouring targets, by state: a state is a sample
     of ψ in one branch, s = sample · NB + branch (S = M · NB states per target), and a move
-    into state s comes from one of D shifts of ψ; (d, s) is flattened to d · S + s.
+    into state s comes from one of D shifts of ψ; (s, d) is flattened to s · D + d (the D
+    moves into a state side by side, for the search's argmin over them).
 
-    source : (D · S,) the state each move starts from (same branch, ψ shifted by d).
-    cost : (k - 1, D · S) seconds, the move from target t to t + 1 (inf for a flip or a turn
+    source : (S · D,) the state each move starts from (same branch, ψ shifted by d).
+    cost : (k - 1, S · D) seconds, the move from target t to t + 1 (inf for a flip or a turn
         of ψ on a move that must keep it; NaN where either state has no solution).
-    dq_multi : (k - 1, n_multi, D · S) degrees the multi-turn axes turn on it (the short way).
+    dq_multi : (k - 1, n_multi, S · D) degrees the multi-turn axes turn on it (the short way).
     """
 
     source: np.ndarray
@@ -298,33 +355,49 @@ def _moves(
     ``motion_weight`` times the summed joint times (joint speeds (6,) deg/s), in float32.
     """
     k, M, NB, _ = J.shape
+    S = M * NB
     shifts = np.arange(-config.max_rotation_step, config.max_rotation_step + 1)
-    src_of = (np.arange(M)[None, :] - shifts[:, None]) % M  # (D, M) predecessor sample
     D = len(shifts)
-    # Joint-major layout (6, k, M, NB): the reductions over the joints are then elementwise.
-    Jt = np.ascontiguousarray(J.transpose(3, 0, 1, 2), dtype=np.float32)
-    t_max = np.zeros((k - 1, D, M, NB), dtype=np.float32)
-    t_sum = np.zeros((k - 1, D, M, NB), dtype=np.float32)
-    jump = np.zeros((k - 1, D, M, NB), dtype=bool)
-    dq_multi = np.zeros((k - 1, int(multi.sum()), D, M, NB))
+    src_of = (np.arange(M)[:, None] - shifts[None, :]) % M  # (M, D) predecessor sample
+    source = (src_of[:, None, :] * NB + np.arange(NB)[:, None]).reshape(S, D)
+    into = np.repeat(np.arange(S), D).reshape(S, D)
+    # Joint-major layout (6, k, S): the reductions over the joints are then elementwise.
+    Jt = np.ascontiguousarray(J.reshape(k, S, 6).transpose(2, 0, 1), dtype=np.float32)
+    shape = (k - 1, S, D)
+    t_max = np.zeros(shape, dtype=np.float32)
+    t_sum = np.zeros(shape, dtype=np.float32)
+    jump = np.zeros(shape, dtype=bool)
+    dq_multi = np.zeros((k - 1, int(multi.sum()), S, D))
+    # One set of buffers for every joint: fresh pages for each temporary cost more than the
+    # arithmetic on them.
+    dq = np.empty(shape, dtype=np.float32)
+    tmp = np.empty(shape, dtype=np.float32)
+    over = np.empty(shape, dtype=bool)
     i_multi = 0
     for j in range(6):
-        dq = Jt[j, 1:, None] - Jt[j, :-1][:, src_of]  # (k - 1, D, M, NB)
+        # dq = the state's joint - its predecessor's, (k - 1, S, D); both gathered, as a
+        # subtraction broadcast over the short last axis runs slowly
+        Jt[j, 1:].take(into, axis=1, out=dq, mode="clip")
+        dq -= Jt[j, :-1].take(source, axis=1, out=tmp, mode="clip")
         if multi[j]:
-            dq -= np.float32(360.0) * np.round(dq / np.float32(360.0))
+            np.divide(dq, np.float32(360.0), out=tmp)
+            np.round(tmp, out=tmp)
+            tmp *= np.float32(360.0)
+            dq -= tmp
             dq_multi[:, i_multi] = dq
             i_multi += 1
-        adq = np.abs(dq)
-        jump |= adq > np.float32(config.max_joint_step_deg)
+        adq = np.abs(dq, out=dq)
+        jump |= np.greater(adq, np.float32(config.max_joint_step_deg), out=over)
         adq /= np.float32(speed[j])
         np.maximum(t_max, adq, out=t_max)
         t_sum += adq
-    trans = np.clip(t_max - feed_time_s[:, None, None, None].astype(np.float32), 0.0, None)
-    trans += np.float32(config.motion_weight) * t_sum
+    trans = np.subtract(t_max, feed_time_s[:, None, None].astype(np.float32), out=t_max)
+    np.clip(trans, 0.0, None, out=trans)
+    t_sum *= np.float32(config.motion_weight)
+    trans += t_sum
     cost = trans.astype(np.float64)
     cost[jump] = np.inf
-    cost[np.ix_(fixed_rotation_after, shifts != 0)] = np.inf
-    source = src_of[:, :, None] * NB + np.arange(NB)  # (D, M, NB)
+    cost[np.ix_(fixed_rotation_after, np.arange(S), shifts != 0)] = np.inf
     return _Moves(
         source=source.reshape(-1),
         cost=cost.reshape(k - 1, -1),
@@ -358,44 +431,63 @@ def _best_path(
     that fits only without the margin costs ``margin`` degrees of penalty. Raises _DeadEndError
     where no state is left.
     """
+    # A loop over the targets on arrays of a few hundred values: its time is the number of
+    # numpy calls, so every step is one call into a preallocated buffer where it can be, by
+    # method (np.take's wrapper costs more than the gather) and without bounds checks
+    # (mode="clip": every index is in range).
     k, S = state_cost.shape
     D = len(moves.source) // S
-    totals = np.empty((D, S))
-    into = np.arange(S)  # the state each best move ends in, offset by its shift below
+    n = len(start_multi)
+    source = moves.source
+    first = np.arange(S) * D  # the first move into each state
+    totals = np.empty(S * D)
+    by_state = totals.reshape(S, D)
+    move = np.empty(S, dtype=np.intp)  # the best move into each state, flat (s, d)
+    src = np.empty(S, dtype=np.intp)
     acc = state_cost[0].copy()  # (S,) cost of the best path to each state
     # Unwrapped value and running extremes of the multi-turn axes along each state's best
-    # path, side by side: Q[0] current, 1 min, 2 max; axis-major (n_multi, S), so the
-    # reductions over the axes are elementwise.
-    Q = np.repeat(start_multi[None], 3, axis=0)  # (3, n_multi, S)
-    back = np.zeros((k, S), dtype=np.int8)  # the shift each state is reached by
+    # path, side by side: Q[0] current, 1 min, 2 max; (3, n_multi, 2, S), each value twice, for
+    # the hard and the margin test below, so that no step broadcasts.
+    Q = np.repeat(np.repeat(start_multi[None, :, None], 2, axis=2), 3, axis=0)
+    back = np.zeros((k, S), dtype=np.intp)  # the shift each state is reached by
     # Turn fit as a bound on the span: for a range [lo, hi] the travel [qmin, qmax] fits some
-    # whole number of turns iff qmax + 360·ceil((lo + g - qmin) / 360) <= hi - g; (2, n_multi,
-    # 1) for g = 0 (hard) and g = margin.
-    lo_g = np.stack([lo_multi, lo_multi + margin])[..., None]
-    hi_g = np.stack([hi_multi, hi_multi - margin])[..., None] + 1e-9
+    # whole number of turns iff qmax + 360·ceil((lo + g - qmin) / 360) <= hi - g; (n_multi, 2,
+    # S) for g = 0 (hard) and g = margin.
+    lo_g = np.repeat(np.stack([lo_multi, lo_multi + margin], axis=1)[..., None], S, axis=2)
+    hi_g = np.repeat(np.stack([hi_multi, hi_multi - margin], axis=1)[..., None] + 1e-9, S, axis=2)
+    span = np.empty((n, 2, S))
+    fits = np.empty((n, 2, S), dtype=bool)
     margin_cost = _PENALTY * margin
     for t in range(1, k):
-        # np.take: a gather along one axis, cheaper than fancy indexing on arrays this small
-        np.add(np.take(acc, moves.source), moves.cost[t - 1], out=totals.reshape(-1))
-        arg = totals.argmin(axis=0)
-        move = arg * S + into  # (S,) the best move into each state, flat (d, s)
-        src = np.take(moves.source, move)
-        Q = np.take(Q, src, axis=2)
-        Q[0] += np.take(moves.dq_multi[t - 1], move, axis=1)
-        np.minimum(Q[1], Q[0], out=Q[1])
-        np.maximum(Q[2], Q[0], out=Q[2])
-        turns = np.ceil((lo_g - Q[1]) / 360.0 - 1e-9)  # (2, n_multi, S)
-        fit = (Q[2] + 360.0 * turns <= hi_g).all(axis=1)  # (2, S)
-        step = np.take(totals, move) + state_cost[t]
-        acc = np.where(fit[1], step, step + margin_cost)
-        acc[~fit[0]] = np.inf
-        back[t] = arg
-        if not np.isfinite(acc).any():
-            raise _DeadEndError(t, np.isfinite(step), Q[1].T, Q[2].T)
+        acc.take(source, out=totals, mode="clip")
+        totals += moves.cost[t - 1]
+        arg = back[t]
+        by_state.argmin(axis=1, out=arg)
+        np.add(first, arg, out=move)
+        source.take(move, out=src, mode="clip")
+        Q = Q.take(src, axis=3, mode="clip")
+        q, qmin, qmax = Q[0], Q[1], Q[2]
+        q += moves.dq_multi[t - 1].take(move, axis=1, mode="clip")[:, None]
+        np.minimum(qmin, q, out=qmin)
+        np.maximum(qmax, q, out=qmax)
+        np.subtract(lo_g, qmin, out=span)
+        span /= 360.0
+        span -= 1e-9
+        np.ceil(span, out=span)  # the turns
+        span *= 360.0
+        span += qmax
+        np.less_equal(span, hi_g, out=fits)
+        fit = np.logical_and.reduce(fits, axis=0)  # (2, S)
+        step = totals.take(move, mode="clip")
+        step += state_cost[t]
+        acc = np.where(fit[0], np.where(fit[1], step, step + margin_cost), np.inf)
+        # fmin skips NaN: not below inf where every state is inf or NaN
+        if not np.fmin.reduce(acc) < np.inf:
+            raise _DeadEndError(t, np.isfinite(step), qmin[:, 0].T, qmax[:, 0].T)
     states = np.zeros(k, dtype=np.int64)
     states[-1] = np.argmin(acc)
     for t in range(k - 1, 0, -1):
-        states[t - 1] = moves.source[int(back[t, states[t]]) * S + states[t]]
+        states[t - 1] = source[states[t] * D + int(back[t, states[t]])]
     return states
 
 

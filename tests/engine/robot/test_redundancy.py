@@ -95,9 +95,9 @@ def test_the_search_picks_the_states_a_plain_search_picks(seed: int) -> None:
     D = len(moves.source) // (M * NB)
     want = _plain_best_path(
         cost.reshape(k, -1),
-        moves.source.reshape(D, -1),
-        moves.cost.reshape(k - 1, D, -1),
-        np.moveaxis(moves.dq_multi.reshape(k - 1, 2, D, -1), 1, -1),
+        moves.source.reshape(-1, D).T,  # the moves are flat (s, d)
+        moves.cost.reshape(k - 1, -1, D).transpose(0, 2, 1),
+        moves.dq_multi.reshape(k - 1, 2, -1, D).transpose(0, 3, 2, 1),
         start,
         lo,
         hi,
