@@ -114,11 +114,13 @@ def rotations_to_quaternions(R: np.ndarray) -> np.ndarray:
     the same hemisphere (q and -q are the same rotation; no sign flips along the path)."""
     xyzw = Rotation.from_matrix(R).as_quat()
     q = np.column_stack([xyzw[:, 3], xyzw[:, :3]])
-    if q[0, 0] < 0:
-        q[0] = -q[0]
-    for i in range(1, len(q)):
-        if np.dot(q[i], q[i - 1]) < 0:
-            q[i] = -q[i]
+    # Each quaternion keeps the sign of the one before it (q0 with w >= 0): it flips where
+    # it turned against its predecessor as given, so the signs are a running product.
+    sign = np.ones(len(q))
+    if len(q):
+        sign[0] = -1.0 if q[0, 0] < 0 else 1.0
+        sign[1:] = np.where(np.einsum("ij,ij->i", q[1:], q[:-1]) < 0, -1.0, 1.0)
+    q *= np.cumprod(sign)[:, None]
     return np.asarray(q / np.linalg.norm(q, axis=1, keepdims=True))
 
 
