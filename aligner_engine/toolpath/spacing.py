@@ -579,56 +579,57 @@ def _split_ramps(
         d = np.linalg.norm(positions[ends] - positions[starts], axis=1)
         cap = limits.cap(d)
         v = _ramped(cap, limits)
-        added = False
-        for m in np.flatnonzero(v < cap):
-            a, b = int(starts[m]), int(ends[m])
-            if b - a < 2:
-                continue
-            before = v[m - 1] if m > 0 else np.inf
-            after = v[m + 1] if m + 1 < len(v) else np.inf
-            inner = np.arange(a + 1, b)
-            if before <= after:  # slow at the start: split just past a
-                far = np.linalg.norm(positions[inner] - positions[a], axis=1)
-                rest = np.linalg.norm(positions[b] - positions[inner], axis=1)
-            else:  # slow at the end: split just before b
-                far = np.linalg.norm(positions[inner] - positions[b], axis=1)
-                rest = np.linalg.norm(positions[a] - positions[inner], axis=1)
-                inner, far, rest = inner[::-1], far[::-1], rest[::-1]
-            ok = (far >= v[m] * T) & (rest >= (v[m] + limits.max_change_mm_s) * T)
-            if ok.any():
-                ok &= _split_within(
-                    positions, axes, a, b, inner, chord_tolerance_mm, axis_tolerance_deg
-                )
-            if ok.any():
-                keep[inner[int(np.argmax(ok))]] = True
-                added = True
-        if not added:
+        # The moves are independent within a round (each looks only at its own targets and
+        # the speeds at the round's start): all of them at once.
+        slow = np.flatnonzero((v < cap) & (ends - starts >= 2))
+        if len(slow) == 0:
             return
+        before = np.where(slow > 0, v[np.maximum(slow - 1, 0)], np.inf)
+        after = np.where(slow + 1 < len(v), v[np.minimum(slow + 1, len(v) - 1)], np.inf)
+        at_start = before <= after  # slow at the start: split just past a, else before b
+        a, b = starts[slow], ends[slow]
+        owner, inner = _inner_targets(a, b)
+        near_end = np.where(at_start[owner], a[owner], b[owner])
+        far_end = np.where(at_start[owner], b[owner], a[owner])
+        far = np.linalg.norm(positions[inner] - positions[near_end], axis=1)
+        rest = np.linalg.norm(positions[far_end] - positions[inner], axis=1)
+        speed = v[slow][owner]
+        ok = (far >= speed * T) & (rest >= (speed + limits.max_change_mm_s) * T)
+        cand = np.flatnonzero(ok)
+        ok[cand] = _split_within(
+            positions, axes, a, b, owner[cand], inner[cand], chord_tolerance_mm, axis_tolerance_deg
+        )
+        found = np.flatnonzero(ok)
+        if len(found) == 0:
+            return
+        # Per move, the candidate nearest its slow end.
+        key = np.where(at_start[owner[found]], inner[found], -inner[found])
+        order = np.lexsort((key, owner[found]))
+        first = order[np.diff(owner[found][order], prepend=-1) != 0]
+        keep[inner[found[first]]] = True
 
 
 def _split_within(
     positions: np.ndarray,
     axes: np.ndarray,
-    a: int,
-    b: int,
+    a: np.ndarray,
+    b: np.ndarray,
+    move: np.ndarray,
     split: np.ndarray,
     chord_tolerance_mm: float,
     axis_tolerance_deg: float,
 ) -> np.ndarray:
-    """For each candidate split target (m,) of the move a -> b: whether the moves a -> t and
-    t -> b stay within the tolerances, or within the move's own errors if those are larger."""
-    own, _ = _deviations(positions, axes, np.array([a]), np.array([b]))
-    chord_lim = max(chord_tolerance_mm, float(own[0].max(initial=0.0))) + 1e-9
-    axis_lim = max(axis_tolerance_deg, float(own[1].max(initial=0.0))) + 1e-9
-    m = len(split)
-    i = np.concatenate([np.full(m, a), split])
-    j = np.concatenate([split, np.full(m, b)])
-    err, (owner, _) = _deviations(positions, axes, i, j)
-    worst = np.zeros((2, 2 * m))
-    np.maximum.at(worst[0], owner, err[0])
-    np.maximum.at(worst[1], owner, err[1])
-    w = np.maximum(worst[:, :m], worst[:, m:])
-    return np.asarray((w[0] <= chord_lim) & (w[1] <= axis_lim))
+    """For each candidate split target split (m,) of the move a[move] -> b[move] (moves a -> b
+    (n,)): whether the moves a -> t and t -> b stay within the tolerances, or within the
+    move's own errors if those are larger."""
+    own = _worst_deviations(positions, axes, a, b)
+    chord_lim = np.maximum(chord_tolerance_mm, own[0]) + 1e-9
+    axis_lim = np.maximum(axis_tolerance_deg, own[1]) + 1e-9
+    w = np.maximum(
+        _worst_deviations(positions, axes, a[move], split),
+        _worst_deviations(positions, axes, split, b[move]),
+    )
+    return np.asarray((w[0] <= chord_lim[move]) & (w[1] <= axis_lim[move]))
 
 
 @dataclass(frozen=True)
