@@ -55,6 +55,9 @@ class ToolShape:
         )
 
 
+_GRID_SPLIT = 2  # may_hold's cells per ball radius
+
+
 @dataclass(frozen=True)
 class PointSet:
     """Model sample points (m, 3) and their KD-tree (plus, per ball radius asked for, the
@@ -68,38 +71,42 @@ class PointSet:
 
     def may_hold(self, centres: np.ndarray, radius: float) -> np.ndarray:
         """(k,) bool: False where the ball of ``radius`` about each of centres (k, 3) surely
-        holds no point. Conservative: a point within radius of a centre lies in the centre's
-        grid cell (of size radius) or a neighbour, so the occupied cells grown by one cell
-        cover every ball that holds one. Most of the holder's balls are in the air above the
-        model; this skips their tree queries."""
+        holds no point. Conservative: on a grid of cells of half the radius, a point within
+        radius of a centre lies at most two cells from the centre's along each axis, so the
+        occupied cells grown by two cover every ball that holds one (0.6 of the volume that
+        cells of the radius grown by one cover). Most of the holder's balls are in the air above the
+        model, and many of the cutter's beside it; this skips their tree queries."""
+        size = radius / _GRID_SPLIT
         grid = self._grids.get(radius)
         if grid is None:
-            origin = self.points.min(axis=0) - radius  # a free cell below every point
-            cell = np.floor((self.points - origin) / radius).astype(np.int64)
-            occupied = np.zeros(cell.max(axis=0) + 3, dtype=bool)  # and one above
+            # free cells below and above every point, as far as the growth reaches
+            origin = self.points.min(axis=0) - radius - size
+            cell = np.floor((self.points - origin) / size).astype(np.int64)
+            occupied = np.zeros(cell.max(axis=0) + 2 * _GRID_SPLIT + 2, dtype=bool)
             occupied[tuple(cell.T)] = True
-            grid = (origin, _grown_by_one_cell(occupied))
+            grid = (origin, _grown(occupied, _GRID_SPLIT))
             self._grids[radius] = grid
         origin, grown = grid
-        cell = np.floor((centres - origin) / radius).astype(np.int64)
+        cell = np.floor((centres - origin) / size).astype(np.int64)
         inside = ((cell >= 0) & (cell < np.asarray(grown.shape))).all(axis=1)
         out = np.zeros(len(centres), dtype=bool)
         out[inside] = grown[tuple(cell[inside].T)]
         return out
 
 
-def _grown_by_one_cell(occupied: np.ndarray) -> np.ndarray:
-    """A 3D bool grid grown by one cell in every direction (diagonals too): the 3×3×3 cube is
-    three passes of one cell along each axis. In numpy, so the path stage imports no
-    scipy.ndimage (tens of milliseconds of every CLI start)."""
+def _grown(occupied: np.ndarray, cells: int) -> np.ndarray:
+    """A 3D bool grid grown by ``cells`` cells in every direction (diagonals too): the cube is
+    one pass per axis of the shifts up to ``cells`` each way. In numpy, so the path stage
+    imports no scipy.ndimage (tens of milliseconds of every CLI start)."""
     grown = occupied
     for axis in range(3):
         step = grown.copy()
-        up = [slice(None)] * 3
-        down = [slice(None)] * 3
-        up[axis], down[axis] = slice(1, None), slice(None, -1)
-        step[tuple(up)] |= grown[tuple(down)]
-        step[tuple(down)] |= grown[tuple(up)]
+        for k in range(1, cells + 1):
+            up = [slice(None)] * 3
+            down = [slice(None)] * 3
+            up[axis], down[axis] = slice(k, None), slice(None, -k)
+            step[tuple(up)] |= grown[tuple(down)]
+            step[tuple(down)] |= grown[tuple(up)]
         grown = step
     return grown
 

@@ -25,14 +25,16 @@ def test_may_hold_never_misses_a_ball_with_a_point_and_skips_far_ones() -> None:
 def test_the_occupancy_grid_grows_as_a_full_cube_dilation() -> None:
     from scipy.ndimage import binary_dilation
 
-    from aligner_engine.toolpath.interference import _grown_by_one_cell
+    from aligner_engine.toolpath.interference import _grown
 
     rng = np.random.default_rng(3)
-    for shape in ((1, 1, 1), (2, 5, 3), (7, 4, 9), (9, 9, 9)):
-        occupied = rng.random(shape) < 0.05
-        occupied[tuple(s - 1 for s in shape)] = True  # a corner: the border is free space
-        expected = binary_dilation(occupied, np.ones((3, 3, 3), dtype=bool))
-        assert (_grown_by_one_cell(occupied) == expected).all()
+    for cells in (1, 2, 3):
+        cube = np.ones((2 * cells + 1,) * 3, dtype=bool)
+        for shape in ((1, 1, 1), (2, 5, 3), (7, 4, 9), (9, 9, 9)):
+            occupied = rng.random(shape) < 0.05
+            occupied[tuple(s - 1 for s in shape)] = True  # a corner: the border is free space
+            expected = binary_dilation(occupied, cube)
+            assert (_grown(occupied, cells) == expected).all()
 
 
 def _kerf_ball_points(
