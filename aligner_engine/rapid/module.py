@@ -11,6 +11,8 @@ motion continuous between parts (a ``Load`` between moves would stop the robot o
 
 from __future__ import annotations
 
+import bisect
+import re
 import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,6 +28,7 @@ from aligner_engine.rapid.types import (
 )
 
 INDENT = "  "
+_COMMA = re.compile(",")
 
 
 @dataclass(frozen=True)
@@ -54,38 +57,32 @@ def wrap_statement(statement: str, indent: str, width: int) -> list[str]:
     """Break one statement after commas (never inside a string) so each line fits ``width``.
 
     Continuation lines are indented two more spaces; RAPID is free-format, a statement may run
-    over several lines.
+    over several lines. Each line takes as much as fits (up to its last comma that does).
     """
     first = indent + statement
     if len(first) <= width or statement.startswith("!"):
         return [first]
-    pieces: list[str] = []
-    if '"' not in statement:  # no string: every comma (the loop below, at C speed)
-        *heads, tail = statement.split(",")
-        pieces = [head + "," for head in heads]
-        pieces.append(tail)
+    if '"' not in statement:  # no string: after every comma (found at C speed)
+        breaks = [m.end() for m in _COMMA.finditer(statement)]
     else:
-        start = 0
-        in_string = False
+        breaks, in_string = [], False
         for i, ch in enumerate(statement):
             if ch == '"':
                 in_string = not in_string
             elif ch == "," and not in_string:
-                pieces.append(statement[start : i + 1])
-                start = i + 1
-        pieces.append(statement[start:])
+                breaks.append(i + 1)
     lines: list[str] = []
-    current = indent
-    cont = indent + INDENT
-    for piece in pieces:
-        if len(current) + len(piece) > width and current.strip():
-            lines.append(current)
-            current = cont
-        current += piece
-    lines.append(current)
-    too_long = [line for line in lines if len(line) > width]
-    if too_long:
-        raise ValueError(f"cannot wrap RAPID statement to {width} chars: {too_long[0]!r}")
+    start, lead = 0, indent
+    while len(lead) + len(statement) - start > width:
+        k = bisect.bisect_right(breaks, start + width - len(lead)) - 1
+        if k < 0 or breaks[k] <= start:  # not even the next piece fits
+            k = bisect.bisect_right(breaks, start)
+            end = breaks[k] if k < len(breaks) else len(statement)
+            line = lead + statement[start:end]
+            raise ValueError(f"cannot wrap RAPID statement to {width} chars: {line!r}")
+        lines.append(lead + statement[start : breaks[k]])
+        start, lead = breaks[k], indent + INDENT
+    lines.append(lead + statement[start:])
     return lines
 
 

@@ -25,6 +25,7 @@ are whole steps below the feed), the same text for the same path.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 
@@ -66,6 +67,7 @@ def _pose(p: CellPose) -> Pose:
     return Pose(Pos(*p.xyz_mm), Orient(*p.quat_wxyz))
 
 
+@lru_cache(maxsize=256)  # a program names a few speeds, once or twice per target
 def cut_speed_name(speed_mm_s: float, feed_mm_s: float) -> str:
     """``vTrim`` at the feed, ``vTrim_<speed>`` below it (12.5 -> ``vTrim_12_5``)."""
     if render_number(speed_mm_s) == render_number(feed_mm_s):

@@ -29,11 +29,13 @@ def render_number(value: float, decimals: int = 3) -> str:
     return "0" if text in ("-0", "") else text
 
 
-def _fixed(value: float, decimals: int) -> str:
-    if not math.isfinite(value):
-        raise ValueError(f"RAPID numbers must be finite, got {value}")
-    text = f"{value:.{decimals}f}"
-    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
+def _fixed(values: Sequence[float], decimals: int) -> str:
+    """``values`` with ``decimals`` decimals each (>= 1), comma-separated, no "-0.000"."""
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(f"RAPID numbers must be finite, got {tuple(values)}")
+    zero = "0." + "0" * decimals
+    # Every number has exactly `decimals` decimals, so "-0.000" can only be a whole number.
+    return ",".join([f"{v:.{decimals}f}" for v in values]).replace("-" + zero, zero)
 
 
 def _bool(value: bool) -> str:
@@ -49,7 +51,7 @@ class Pos:
     z: float
 
     def render(self) -> str:
-        return "[" + ",".join(_fixed(v, POSITION_DECIMALS) for v in (self.x, self.y, self.z)) + "]"
+        return "[" + _fixed((self.x, self.y, self.z), POSITION_DECIMALS) + "]"
 
 
 @dataclass(frozen=True)
@@ -72,7 +74,7 @@ class Orient:
         return (self.q1 / n, self.q2 / n, self.q3 / n, self.q4 / n)
 
     def render(self) -> str:
-        return "[" + ",".join(_fixed(v, QUATERNION_DECIMALS) for v in self.normalised()) + "]"
+        return "[" + _fixed(self.normalised(), QUATERNION_DECIMALS) + "]"
 
 
 @dataclass(frozen=True)
