@@ -9,6 +9,7 @@ from aligner_engine.toolpath import spacing
 from aligner_engine.toolpath.cycle_time import estimate_cycle_time
 from aligner_engine.toolpath.spacing import (
     FeedLimits,
+    Thinning,
     _quickest_targets,
     cutting_speeds,
     slow_stretches,
@@ -109,13 +110,18 @@ def test_on_an_arc_the_moves_straddle_the_line_and_leave_it_by_half_as_much() ->
     assert np.allclose(out.chord_error_mm[out.keep], np.linalg.norm(out.shift[out.keep], axis=1))
 
 
-def test_straddling_never_takes_a_move_beyond_the_tolerance() -> None:
-    # S bends of changing size: neighbouring moves bulge to opposite sides.
+def thinned_wave() -> tuple[np.ndarray, Thinning, Thinning]:
+    """S bends of changing size (neighbouring moves bulge to opposite sides), thinned at
+    0.1 mm: the planned positions, the moves on the line, the moves straddling it."""
     s = np.arange(0.0, 60.0, 0.5)
     wave = np.column_stack([s, (0.5 + s / 30) * np.sin(s * (0.6 + s / 60)), 0 * s])
     positions, axes, kinds = program(wave)
     on_line = thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0, straddle_line=False)
-    out = thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0)
+    return positions, on_line, thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0)
+
+
+def test_straddling_never_takes_a_move_beyond_the_tolerance() -> None:
+    positions, on_line, out = thinned_wave()
     assert out.shift.any()
     assert out.chord_error_mm.max() <= max(0.1, on_line.chord_error_mm.max()) + 1e-9
     # measured independently: each planned target from the programmed polyline
@@ -131,11 +137,7 @@ def test_straddling_never_takes_a_move_beyond_the_tolerance() -> None:
 def test_where_neighbouring_moves_bulge_to_opposite_sides_the_straddle_balances_them() -> None:
     # One pass of quarter shifts leaves the wave's p95 at 0.78 of the moves on the line (they
     # cancel from bend to bend); the passes after it take it to 0.65.
-    s = np.arange(0.0, 60.0, 0.5)
-    wave = np.column_stack([s, (0.5 + s / 30) * np.sin(s * (0.6 + s / 60)), 0 * s])
-    positions, axes, kinds = program(wave)
-    on_line = thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0, straddle_line=False)
-    out = thin_targets(positions, axes, kinds, NO_INTERVAL, 0.1, 1.0)
+    _, on_line, out = thinned_wave()
     assert (out.keep == on_line.keep).all()
     p95 = np.percentile(out.chord_error_mm, 95)
     assert p95 < 0.7 * np.percentile(on_line.chord_error_mm, 95)
