@@ -74,8 +74,8 @@ class PointSet:
         holds no point. Conservative: on a grid of cells of half the radius, a point within
         radius of a centre lies at most two cells from the centre's along each axis, so the
         occupied cells grown by two cover every ball that holds one (0.6 of the volume that
-        cells of the radius grown by one cover). Most of the holder's balls are in the air above the
-        model, and many of the cutter's beside it; this skips their tree queries."""
+        cells of the radius grown by one cover). Most of the holder's balls are in the air
+        above the model, and many of the cutter's beside it; this skips their tree queries."""
         size = radius / _GRID_SPLIT
         grid = self._grids.get(radius)
         if grid is None:

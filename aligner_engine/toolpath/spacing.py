@@ -28,7 +28,7 @@ curve by half its moves' sagitta, so on an arc a move leaves the line by s/2 on 
 instead of s on one (the inner and outer tolerance band of APT's INTOL/OUTTOL): the same
 targets and time. A shift that would take a move beyond the chord tolerance (or beyond its own
 unmoved error), or a pose into the model, is not made; where neighbouring moves bulge to
-opposite sides (from tooth to gap) a shared target cannot serve both fully, and further damped
+opposite sides (from tooth to gap) a shared target cannot serve both fully, and further
 passes balance the two, so on real trim lines the gain is about a third of the deviation,
 not half.
 """
