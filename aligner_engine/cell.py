@@ -166,8 +166,10 @@ class ProcessProfile:
     offset_normal_mm: float = -1.25
     offset_lateral_mm: float = 0.0
     # Largest distance the programmed (straight) moves may leave the planned cutting line
-    # when targets are thinned out to the controller's spacing.
-    chord_tolerance_mm: float = 0.1
+    # when targets are thinned out to the controller's spacing. 0.07 mm keeps the p95 of the
+    # cut's deviation from smooth designs within 0.05 mm; 0.1 mm is an 8 % shorter cycle at
+    # a p95 of 0.065 mm (docs/toolpath_and_rapid.md).
+    chord_tolerance_mm: float = 0.07
 
 
 @dataclass(frozen=True)

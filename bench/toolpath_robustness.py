@@ -46,6 +46,7 @@ from aligner_engine.cell import CellProfile  # noqa: E402
 from aligner_engine.errors import AlignerError  # noqa: E402
 from aligner_engine.pipeline import ProgramInfo, design_verdict  # noqa: E402
 from aligner_engine.toolpath import ToolpathConfig, plan_toolpath  # noqa: E402
+from aligner_engine.toolpath.design import DesignConfig  # noqa: E402
 from aligner_engine.toolpath.smoothing import resample_closed  # noqa: E402
 from aligner_engine.toolpath.surface import Surface  # noqa: E402
 from bench.toolpath import post  # noqa: E402
@@ -144,8 +145,7 @@ def summarise(kind: str, rows: list[dict[str, Any]]) -> str:
     )
 
 
-def timing(scans: list[Path], surfaces: dict[str, Surface], repeat: int) -> None:
-    cell = CellProfile()
+def timing(scans: list[Path], surfaces: dict[str, Surface], repeat: int, cell: CellProfile) -> None:
     print(f"\npath + post, {N_CURVE_POINTS}-point line, best of {repeat}, target {TARGET_S} s")
     print(f"{'scan':<18}{'factory s':>10}{'generator s':>12}{'ratio':>7}")
     ours, base = [], []
@@ -214,7 +214,7 @@ def main() -> int:
         "--interval", type=float, help="the controller's min target interval, s (default cell's)"
     )
     parser.add_argument(
-        "--no-straddle", action="store_true", help="every target on the planned line"
+        "--no-straddle", action="store_true", help="every target and loop point on the line"
     )
     args = parser.parse_args()
     scans = sorted(DENTAL.glob("iosseg_*_*.ply"))[: args.scans]
@@ -230,7 +230,10 @@ def main() -> int:
     if args.interval is not None:
         controller = dataclasses.replace(cell.controller, min_target_interval_s=args.interval)
         cell = dataclasses.replace(cell, controller=controller)
-    config = ToolpathConfig(straddle_line=not args.no_straddle)
+    config = ToolpathConfig(
+        design=DesignConfig(straddle_loop=not args.no_straddle),
+        straddle_line=not args.no_straddle,
+    )
     _ = ProgramInfo  # the same planner plan_and_post calls; verdict by pipeline.design_verdict
     print(
         f"tolerance {config.design_tolerance_mm} mm; {len(scans)} scans per kind; chord"
@@ -268,7 +271,7 @@ def main() -> int:
     if args.generator_seeds > 0:
         generator_survey(scans, surfaces, args.generator_seeds)
     if args.repeat > 0:
-        timing(scans, surfaces, args.repeat)
+        timing(scans, surfaces, args.repeat, cell)
     return 0
 
 

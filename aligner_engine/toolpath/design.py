@@ -24,8 +24,11 @@
    ``corner_scale_mm`` either side: scallop tips, cusps) are found and pinned; the stretches
    between them are smoothed by a Gaussian as wide as the noise read from the line asks,
    put back on the surface, and resampled at ``spacing_mm`` or closer so every corner is a
-   loop point. The cutter centre follows the line; the controller's corner zone rounds what
-   the robot cannot turn sharply (within its zone radius).
+   loop point. A step on a curve lies inside it by its sagitta, so each loop point moves out
+   by a quarter of each of its steps' (``straddle_loop``): the steps straddle the smoothed
+   line, as the thinned moves straddle the loop (spacing.straddle). The cutter centre
+   follows the line; the controller's corner zone rounds what the robot cannot turn sharply
+   (within its zone radius).
 5. **Where the line turns tighter than the cutter allows**: with a lateral offset y of the
    tool centre from the line (the cutter's side on the line), a stretch whose radius of
    curvature is below |y| has no offset curve the tool centre can follow; there the line is
@@ -55,6 +58,7 @@ from aligner_engine.toolpath.smoothing import (
     resample_closed,
     smooth_closed,
 )
+from aligner_engine.toolpath.spacing import largest_offsets
 
 
 class _Projects(Protocol):
@@ -77,6 +81,8 @@ class DesignConfig:
         jitter, between corners: ``smoothing_per_noise`` × the noise read from the line, at
         least 0.1 mm, at most ``curve_smoothing_sigma_mm`` (a clean line is barely touched).
     min_turn_radius_mm : tightest radius the tool centre may follow; None: |lateral offset|.
+    straddle_loop : move the loop's points so its steps straddle the smoothed line (False:
+        every loop point on it).
     """
 
     spacing_mm: float = 0.5
@@ -92,6 +98,7 @@ class DesignConfig:
     curve_smoothing_sigma_mm: float = 0.3
     smoothing_per_noise: float = 3.0
     min_turn_radius_mm: float | None = None
+    straddle_loop: bool = True
 
 
 @dataclass(frozen=True)
@@ -392,11 +399,11 @@ def _smooth_pieces(dense: np.ndarray, pins: np.ndarray, sigma: float) -> np.ndar
 
 def _resample_pieces(
     dense: np.ndarray, flags: np.ndarray, corners: np.ndarray, spacing: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Points (n, 3) along the closed polyline ``dense`` with every corner (indices) among them
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (m, 3) along the closed polyline ``dense`` with every corner (indices) among them
     and, between corners, even steps of about ``spacing`` (arc length; the planner's axis
-    smoothing counts in steps, so they stay close to even); and the flag of the nearest dense
-    point of each."""
+    smoothing counts in steps, so they stay close to even); the flag of the nearest dense
+    point of each; and their arc positions (m,) along dense, increasing from the first."""
     s = closed_arc_length(dense)
     total = s[-1]
     marks = np.sort(corners) if len(corners) else np.array([0])
@@ -406,11 +413,32 @@ def _resample_pieces(
         end = s[marks[j + 1]] if j + 1 < len(marks) else s[marks[0]] + total
         k = max(1, round((end - start) / spacing))
         targets.append(start + (end - start) * np.arange(k) / k)
-    t = np.concatenate(targets) % total
+    at = np.concatenate(targets)
+    t = at % total
     closed = np.vstack([dense, dense[:1]])
     pts = np.column_stack([np.interp(t, s, closed[:, d]) for d in range(3)])
     near = np.clip(np.searchsorted(s, t), 0, len(dense) - 1)
-    return pts, flags[near]
+    return pts, flags[near], at
+
+
+def _straddled(dense: np.ndarray, loop: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The loop (m, 3), points on the closed polyline dense (n, 3) at the arc positions at (m,)
+    (increasing from the first), each moved out by a quarter of the largest offset of dense
+    from each of its two steps, so the steps straddle dense (the first pass of
+    ``spacing.straddle``): a 0.5 mm step on a curve lies inside it by up to its sagitta s,
+    and the sent points between two loop points were off the loop by up to s on one side;
+    now s/2 on either. Corners move too, by at most half the sagitta of a step beside them."""
+    s = closed_arc_length(dense)
+    vertex_at = (s[:-1] - at[0]) % s[-1] + at[0]
+    # Dense vertices where loop points are would count as offsets of the steps they start.
+    ends = np.r_[at, at[0] + s[-1]]
+    idx = np.clip(np.searchsorted(ends, vertex_at), 1, len(at))
+    inner = np.minimum(vertex_at - ends[idx - 1], ends[idx] - vertex_at) > 1e-9
+    order = np.argsort(np.concatenate([at, vertex_at[inner]]), kind="stable")
+    positions = np.vstack([np.concatenate([loop, dense[inner]])[order], loop[:1]])
+    kept = np.flatnonzero(np.r_[order < len(loop), True])  # the loop, back to its first point
+    _, worst = largest_offsets(positions, kept[:-1], kept[1:])(np.zeros((len(kept), 3)))
+    return loop + (worst + np.roll(worst, 1, axis=0)) / 4
 
 
 def _limit_curvature(
@@ -536,7 +564,9 @@ def fit_loop(
     sigma = sigma_mm / step
     smooth = smooth_closed(dense, sigma) if len(pins) == 0 else _smooth_pieces(dense, pins, sigma)
     smooth = np.asarray(surface.project(smooth).points)
-    loop, loop_bridged = _resample_pieces(smooth, dense_bridged, pins, config.spacing_mm)
+    loop, loop_bridged, loop_at = _resample_pieces(smooth, dense_bridged, pins, config.spacing_mm)
+    if config.straddle_loop:
+        loop = _straddled(smooth, loop, loop_at)
     radius = (
         config.min_turn_radius_mm
         if config.min_turn_radius_mm is not None

@@ -54,7 +54,8 @@ _TARGET_COST_S = 1e-3
 _PRUNE_MM = 1e-3
 _PRUNED_MM = 1e3
 # Passes of the straddle (see straddle). On the factory lines one pass takes the deviation's
-# p95 from 0.104 to 0.081 mm, six to 0.071; more gain nothing.
+# p95 from 0.104 to 0.081 mm, six to 0.071 (0.1 mm chord, the loop on the line); more gain
+# nothing.
 _STRADDLE_SWEEPS = 6
 
 
@@ -339,7 +340,7 @@ def straddle(
         return shift
     a, b = kept[:-1], kept[1:]
     s = np.zeros((len(kept), 3))
-    offsets_for = _largest_offsets(positions, a, b)
+    offsets_for = largest_offsets(positions, a, b)
     before, worst = offsets_for(s)
     still = fixed[kept]
     # A move's band reaches its ends' planned positions: on average, half of both shifts; next
@@ -363,7 +364,7 @@ def straddle(
     return shift
 
 
-def _largest_offsets(
+def largest_offsets(
     positions: np.ndarray, a: np.ndarray, b: np.ndarray
 ) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """For the moves a -> b (n,): a function of end_shift (n + 1, 3), how far their ends are

@@ -47,8 +47,11 @@ def test_closed_factory_lines_get_a_module(
     path = result["path"]
     assert code in (EXIT_OK, EXIT_NEEDS_REVIEW), path.get("error")
     assert list((tmp_path / "out").glob("*.mod"))
-    # the verdict follows the deviation: ok only within the tolerance
-    assert (path["status"] == "ok") == (path["deviation_max_mm"] <= path["deviation_tolerance_mm"])
+    # the verdict follows the deviation: ok only within the tolerance, both of the sent points
+    # from the cut and of the cut from the sent line (where sent points are 5 mm apart, the
+    # cut follows the curve through them, not the straight line between)
+    within = max(path["deviation_max_mm"], path["max_programmed_deviation_mm"])
+    assert (path["status"] == "ok") == (within <= path["deviation_tolerance_mm"])
     assert path["planned_deviation_p95_mm"] <= 0.15
     # outliers found (most of them: one that lands on the continuation of its neighbours
     # is indistinguishable from a scallop tip), genuine points kept

@@ -110,7 +110,11 @@ def test_program_structure(small_path: ToolPath) -> None:
     assert len(checked.joint_moves) == 1
     assert np.abs(np.array(checked.joint_moves[0]) - arm.solution.joints_deg[0]).max() < 1e-4
     assert speeds[0] == "vAir" and speeds[1] == "vPlunge" and speeds[-1] == "vAir"
-    assert set(speeds[2:-1]) == {"vTrim"}
+    # The loop at the feed; where the last overlap move is short (it ends exactly at the
+    # overlap's end, a fine point) the feed ramps down into it over the last few targets.
+    loop_speeds = speeds[2:-1]
+    at_feed = next(i for i in range(len(loop_speeds), 0, -1) if loop_speeds[i - 1] == "vTrim")
+    assert set(loop_speeds[:at_feed]) == {"vTrim"} and len(loop_speeds) - at_feed <= 3
     assert all(m.wobj == "wModel" and m.tool == "tSpindle" for m in moves)
     assert "LOCAL CONST speeddata vTrim:=[22,500,5000,1000];" in module.text
 
