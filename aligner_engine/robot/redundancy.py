@@ -24,6 +24,13 @@ chosen branch; the smoothed result is kept when it is as good (it is what the pr
 Everything is arrays: the IK of ~200 targets × 36 rotations takes ~0.015 s (without the
 library's Jacobian conditioning, see kinematics.py), the DP about a third of that, a loop
 over the targets whose time is its numpy calls (bench/robot.py).
+
+The search runs first on every third target (``target_stride``; ψ may change three samples
+on such a move, a joint three times as far), ψ in between interpolated and solved exactly:
+the targets of a trimming program are a millimetre or two apart and the joints change
+smoothly between them. That solution is kept when it lies inside the limits and margins at
+every target with no flip; otherwise the search runs on every target (a tight cell decides,
+and reports, on the full search). A third of the IK and of the DP's steps.
 """
 
 from __future__ import annotations
@@ -48,6 +55,8 @@ class RedundancyConfig:
     """Tunables of the tool-rotation search (the margins are the cell's, see RobotProfile).
 
     rotation_samples : angles ψ tried per target (360° / samples apart).
+    target_stride : the search runs first on every this-many-th target (1: on every one; see
+        resolve).
     max_rotation_step : samples ψ may change between neighbouring targets.
     max_joint_step_deg : a move turning any joint more than this between two neighbouring
         targets is a flip, not a move, and is forbidden.
@@ -57,6 +66,7 @@ class RedundancyConfig:
     """
 
     rotation_samples: int = 36
+    target_stride: int = 3
     max_rotation_step: int = 1
     max_joint_step_deg: float = 30.0
     motion_weight: float = 0.05
@@ -249,7 +259,80 @@ def resolve(
     approach and retract moves). feed_time_s : (k - 1,) time of each move at its programmed
     speed. Raises ArmReachError naming the first target and axis that no rotation and no
     configuration can run.
+
+    First on every ``target_stride``-th target (ψ between them interpolated, then solved at
+    every target): the targets are a millimetre or two apart and the arm's joints change
+    smoothly between them, so that solution is kept when it is inside the limits and margins
+    everywhere. Otherwise (a tight cell, a path near a limit) the search is run on every
+    target, which also names what fails.
     """
+    k = len(positions)
+    margins = (limit_margin_deg, singularity_margin_deg)
+    stride = config.target_stride
+    if stride > 1 and k > 4 * stride:
+        picked = _sparse_targets(k, fixed_rotation_after, stride)
+        try:
+            psi, _, b = _search(
+                model,
+                frames,
+                positions[picked],
+                rotations[picked],
+                fixed_rotation_after[picked[:-1]] & (np.diff(picked) == 1),
+                np.add.reduceat(feed_time_s, picked[:-1]),
+                np.diff(picked),
+                margins,
+                config,
+            )
+        except ArmReachError:
+            pass
+        else:
+            psi_all = np.interp(np.arange(k), picked, np.unwrap(psi))
+            q = inverse_all(model, _flanges_at(frames, positions, rotations, psi_all))[:, b]
+            if not np.isnan(q).any():
+                sparse = _settled(
+                    model, frames, positions, rotations, fixed_rotation_after, psi_all, q, b,
+                    margins, config,
+                )  # fmt: skip
+                if sparse.within_margins and _steps(sparse) <= config.max_joint_step_deg:
+                    return sparse
+    psi, q, b = _search(
+        model,
+        frames,
+        positions,
+        rotations,
+        fixed_rotation_after,
+        feed_time_s,
+        np.ones(k - 1, dtype=np.int64),
+        margins,
+        config,
+    )
+    return _settled(
+        model, frames, positions, rotations, fixed_rotation_after, psi, q, b, margins, config
+    )
+
+
+def _sparse_targets(k: int, fixed_rotation_after: np.ndarray, stride: int) -> np.ndarray:
+    """Every stride-th of k targets, the last, and both ends of every move that must keep ψ
+    (so those moves stay single moves), sorted."""
+    fixed = np.flatnonzero(fixed_rotation_after)
+    return np.unique(np.r_[np.arange(0, k, stride), k - 1, fixed, fixed + 1])
+
+
+def _search(
+    model: RobotModel,
+    frames: Frames,
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    fixed_rotation_after: np.ndarray,
+    feed_time_s: np.ndarray,
+    spans: np.ndarray,
+    margins: tuple[float, float],
+    config: RedundancyConfig,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """The dynamic programming over ψ samples and branches (see the module docstring) on the
+    targets given; spans : (k - 1,) how many program moves each move between them stands for
+    (ψ and every joint may turn that many times as far on it). Returns ψ (k,) radians, the
+    joints (k, 6) there (wrapped) and the IK slot of the branch."""
     k = len(positions)
     M = config.rotation_samples
     psi = np.arange(M) * (2 * np.pi / M)
@@ -270,15 +353,13 @@ def resolve(
     if len(branches) == 0:
         raise ArmReachError(_no_single_branch_message(usable), _first_gap(usable))
     J = J[:, :, branches]
-    cost = _state_cost(
-        J, ok[:, :, branches], lo, hi, multi, limit_margin_deg, singularity_margin_deg
-    )
+    cost = _state_cost(J, ok[:, :, branches], lo, hi, multi, *margins)
     NB = len(branches)
-    moves = _moves(J, multi, speed, feed_time_s, fixed_rotation_after, config)
+    moves = _moves(J, multi, speed, feed_time_s, fixed_rotation_after, spans, config)
     start_multi = J[0][..., multi].reshape(M * NB, -1).T
     try:
         states = _best_path(
-            cost.reshape(k, M * NB), moves, start_multi, lo[multi], hi[multi], limit_margin_deg
+            cost.reshape(k, M * NB), moves, start_multi, lo[multi], hi[multi], margins[0]
         )
     except _DeadEndError as end:
         raise ArmReachError(
@@ -297,30 +378,43 @@ def resolve(
         ) from None
     samples, branches_along = np.divmod(states, NB)
     branch = int(branches_along[0])  # one branch along the whole path
-    psi_path = psi[samples]
-    b = int(branches[branch])  # the IK slot
-    stair = _candidate(J[np.arange(k), samples, branch], psi_path, rotations, b, multi)
-    chosen = _finish(model, stair, lo, hi, multi, limit_margin_deg, singularity_margin_deg)
-    smooth_psi = _smoothed(psi_path, fixed_rotation_after, config.smoothing_sigma_targets)
+    return psi[samples], J[np.arange(k), samples, branch], int(branches[branch])
+
+
+def _settled(
+    model: RobotModel,
+    frames: Frames,
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    fixed_rotation_after: np.ndarray,
+    psi: np.ndarray,
+    q: np.ndarray,
+    b: int,
+    margins: tuple[float, float],
+    config: RedundancyConfig,
+) -> ArmSolution:
+    """The solution for ψ (k,) and its joints q (k, 6) in IK slot b, or, when as good, for ψ
+    smoothed along the path and solved again exactly (it is what the program carries)."""
+    lo, hi, multi = _limits(model)
+    chosen = _finish(model, _candidate(q, psi, rotations, b, multi), lo, hi, multi, *margins)
+    smooth_psi = _smoothed(psi, fixed_rotation_after, config.smoothing_sigma_targets)
     q = inverse_all(model, _flanges_at(frames, positions, rotations, smooth_psi))[:, b]
     if not np.isnan(q).any():
         smooth = _finish(
-            model,
-            _candidate(q, smooth_psi, rotations, b, multi),
-            lo,
-            hi,
-            multi,
-            limit_margin_deg,
-            singularity_margin_deg,
+            model, _candidate(q, smooth_psi, rotations, b, multi), lo, hi, multi, *margins
         )
-        steps = np.abs(np.diff(smooth.joints_deg, axis=0)).max(initial=0.0)
         if (
             smooth.feasible
             and smooth.within_margins >= chosen.within_margins
-            and steps <= config.max_joint_step_deg
+            and _steps(smooth) <= config.max_joint_step_deg
         ):
             chosen = smooth
     return chosen
+
+
+def _steps(solution: ArmSolution) -> float:
+    """The largest turn of any joint between neighbouring targets (degrees)."""
+    return float(np.abs(np.diff(solution.joints_deg, axis=0)).max(initial=0.0))
 
 
 @dataclass(frozen=True)
@@ -347,16 +441,21 @@ def _moves(
     speed: np.ndarray,
     feed_time_s: np.ndarray,
     fixed_rotation_after: np.ndarray,
+    spans: np.ndarray,
     config: RedundancyConfig,
 ) -> _Moves:
     """Every move's cost for every shift of ψ at once, from joints J (k, M, NB, 6) degrees.
 
     A move costs the time its slowest joint needs beyond the feed time (k - 1,) plus
     ``motion_weight`` times the summed joint times (joint speeds (6,) deg/s), in float32.
+    spans : (k - 1,) program moves each move stands for: ψ may shift by up to
+    ``max_rotation_step`` samples, and a joint turn by up to ``max_joint_step_deg``, per
+    program move.
     """
     k, M, NB, _ = J.shape
     S = M * NB
-    shifts = np.arange(-config.max_rotation_step, config.max_rotation_step + 1)
+    reach = config.max_rotation_step * int(spans.max(initial=1))
+    shifts = np.arange(-reach, reach + 1)
     D = len(shifts)
     src_of = (np.arange(M)[:, None] - shifts[None, :]) % M  # (M, D) predecessor sample
     source = (src_of[:, None, :] * NB + np.arange(NB)[:, None]).reshape(S, D)
@@ -373,6 +472,7 @@ def _moves(
     dq = np.empty(shape, dtype=np.float32)
     tmp = np.empty(shape, dtype=np.float32)
     over = np.empty(shape, dtype=bool)
+    flip = (config.max_joint_step_deg * spans).astype(np.float32)[:, None, None]
     i_multi = 0
     for j in range(6):
         # dq = the state's joint - its predecessor's, (k - 1, S, D); both gathered, as a
@@ -387,7 +487,7 @@ def _moves(
             dq_multi[:, i_multi] = dq
             i_multi += 1
         adq = np.abs(dq, out=dq)
-        jump |= np.greater(adq, np.float32(config.max_joint_step_deg), out=over)
+        jump |= np.greater(adq, flip, out=over)
         adq /= np.float32(speed[j])
         np.maximum(t_max, adq, out=t_max)
         t_sum += adq
@@ -398,6 +498,9 @@ def _moves(
     cost = trans.astype(np.float64)
     cost[jump] = np.inf
     cost[np.ix_(fixed_rotation_after, np.arange(S), shifts != 0)] = np.inf
+    too_far = np.abs(shifts)[None, :] > config.max_rotation_step * spans[:, None]  # (k - 1, D)
+    if too_far.any():
+        cost[np.broadcast_to(too_far[:, None, :], shape)] = np.inf
     return _Moves(
         source=source.reshape(-1),
         cost=cost.reshape(k - 1, -1),

@@ -1,19 +1,26 @@
-"""The tool-rotation search's dynamic programme against a plain one, state by state."""
+"""The tool-rotation search's dynamic programme against a plain one, state by state; the
+search on every third target against the search on every one."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+from aligner_engine.cell import CellProfile
+from aligner_engine.robot.arm import plan_arm
 from aligner_engine.robot.redundancy import (
     _PENALTY,
     RedundancyConfig,
     _best_path,
     _DeadEndError,
     _moves,
+    _sparse_targets,
 )
+from aligner_engine.toolpath import plan_toolpath
+from tests.engine.toolpath.synthetic import circle, plane_model
 
 
 def _plain_best_path(
@@ -83,12 +90,20 @@ def _random_search(seed: int, k: int = 30, M: int = 12, NB: int = 2):
     return J, cost, multi, feed, fixed
 
 
-@pytest.mark.parametrize("seed", range(6))
-def test_the_search_picks_the_states_a_plain_search_picks(seed: int) -> None:
+def _single_moves(k: int) -> np.ndarray:
+    return np.ones(k - 1, dtype=np.int64)
+
+
+@pytest.mark.parametrize(("seed", "sparse"), [(s, s >= 4) for s in range(6)])
+def test_the_search_picks_the_states_a_plain_search_picks(seed: int, sparse: bool) -> None:
+    """Sparse: moves standing for 1-3 program moves, as on every third target, where ψ may
+    shift by as many samples."""
     J, cost, multi, feed, fixed = _random_search(seed)
     k, M, NB, _ = J.shape
     speed = np.array([180.0, 180.0, 185.0, 385.0, 400.0, 460.0])
-    moves = _moves(J, multi, speed, feed, fixed, RedundancyConfig())
+    spans = np.random.default_rng(seed).integers(1, 4, k - 1) if sparse else _single_moves(k)
+    spans[fixed] = 1
+    moves = _moves(J, multi, speed, feed, fixed, spans, RedundancyConfig())
     lo, hi = np.array([-200.0, -400.0]), np.array([200.0, 400.0])
     start = J[0][..., multi].reshape(M * NB, -1)
     got = _best_path(cost.reshape(k, -1), moves, start.T, lo, hi, 5.0)
@@ -106,14 +121,19 @@ def test_the_search_picks_the_states_a_plain_search_picks(seed: int) -> None:
     assert got.tolist() == want
     assert len(set((got % NB).tolist())) == 1  # one branch along the path
     steps = np.diff(got // NB)
-    assert (np.minimum(steps % M, -steps % M) <= 1).all()  # ψ moves a sample at most
+    assert (np.minimum(steps % M, -steps % M) <= spans).all()  # ψ: a sample per program move
+    D = len(moves.source) // (M * NB)
+    shift = np.arange(D) - D // 2
+    allowed = (np.abs(shift)[None, :] <= spans[:, None]) & ~(fixed[:, None] & (shift != 0))
+    cost_by_shift = moves.cost.reshape(k - 1, M * NB, D)
+    assert np.isinf(cost_by_shift.transpose(0, 2, 1)[~allowed]).all()
 
 
 def test_the_search_stops_where_no_travel_fits() -> None:
     J, cost, multi, feed, fixed = _random_search(0)
     k, M, NB, _ = J.shape
     speed = np.full(6, 400.0)
-    moves = _moves(J, multi, speed, feed, fixed, RedundancyConfig())
+    moves = _moves(J, multi, speed, feed, fixed, _single_moves(k), RedundancyConfig())
     lo, hi = np.array([-60.0, -400.0]), np.array([60.0, 400.0])  # J4 winds 150°: no fit
     start = J[0][..., multi].reshape(M * NB, -1).T
     with pytest.raises(_DeadEndError) as info:
@@ -125,3 +145,30 @@ def test_the_search_stops_where_no_travel_fits() -> None:
     qmin, qmax = end.qmin[end.moves, 0], end.qmax[end.moves, 0]
     placed = (qmin + turns >= -60.0) & (qmax + turns <= 60.0)  # (turns, states reached)
     assert len(qmin) and not placed.any()  # J4's travel fits its range by no whole turn
+
+
+def test_the_sparse_targets_keep_every_move_that_keeps_its_rotation_whole() -> None:
+    fixed = np.zeros(20, dtype=bool)
+    fixed[[0, 19]] = True  # the approach and the retract
+    picked = _sparse_targets(21, fixed, 3)
+    assert picked.tolist() == [0, 1, 3, 6, 9, 12, 15, 18, 19, 20]
+
+
+def test_the_search_on_every_third_target_is_kept_only_inside_the_margins() -> None:
+    path = plan_toolpath(plane_model(), circle(radius_mm=15.0), CellProfile())
+    every, third = RedundancyConfig(target_stride=1), RedundancyConfig(target_stride=3)
+    fast, full = plan_arm(path, CellProfile(), third), plan_arm(path, CellProfile(), every)
+    assert fast.solution.within_margins and full.solution.within_margins
+    assert not np.array_equal(fast.solution.joints_deg, full.solution.joints_deg)
+    # The joints change as smoothly: no larger turn between neighbouring targets.
+    steps = [np.abs(np.diff(a.solution.joints_deg, axis=0)).max() for a in (fast, full)]
+    assert steps[0] <= 1.5 * steps[1]
+    # Margins no layout keeps: the search on every target decides (and reports).
+    tight = CellProfile()
+    tight = dataclasses.replace(
+        tight, robot=dataclasses.replace(tight.robot, limit_margin_deg=45.0)
+    )
+    fast, full = plan_arm(path, tight, third), plan_arm(path, tight, every)
+    assert not full.solution.within_margins
+    np.testing.assert_array_equal(fast.solution.joints_deg, full.solution.joints_deg)
+    assert fast.solution.problems == full.solution.problems

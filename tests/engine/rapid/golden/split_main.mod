@@ -15,18 +15,18 @@ MODULE TRIM_X
     Load \Dynamic,"HOME:/trim/TRIM_X_P01.mod";
     Load \Dynamic,"HOME:/trim/TRIM_X_P02.mod";
     ConfL \On;
-    MoveAbsJ [[-0.1142,1.2294,7.8943,0,-99.1238,150.1142],[9E9,9E9,9E9,9E9,9E9,
-      9E9]],vAir,fine,tSpindle\WObj:=wModel;
-    MoveL [[3.001,0.000,8.750],[0.000000,0.965926,0.258819,0.000000],[-1,0,1,1],
-      [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
+    MoveAbsJ [[-0.1142,1.2294,7.8943,-180,99.1238,-29.8858],[9E9,9E9,9E9,9E9,
+      9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
+    MoveL [[3.001,0.000,8.750],[0.000000,0.965926,0.258819,0.000000],[-1,-2,-1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,1;
     WaitTime 2;
-    MoveL [[3.001,0.000,-1.250],[0.000000,0.965926,0.258819,0.000000],[-1,0,1,
-      1],[9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
+    MoveL [[3.001,0.000,-1.250],[0.000000,0.965926,0.258819,0.000000],[-1,-2,-1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vPlunge,fine,tSpindle\WObj:=wModel;
     %"TRIM_X_R01"%;
     %"TRIM_X_R02"%;
-    MoveL [[1.205,2.748,8.750],[0.000000,0.965926,0.258819,0.000000],[0,0,1,1],
-      [9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
+    MoveL [[1.205,2.748,8.750],[0.000000,0.965926,0.258819,0.000000],[0,-2,-1,
+      0],[9E9,9E9,9E9,9E9,9E9,9E9]],vAir,fine,tSpindle\WObj:=wModel;
     SetDO doSpindleOn,0;
     UnLoad "HOME:/trim/TRIM_X_P01.mod";
     UnLoad "HOME:/trim/TRIM_X_P02.mod";
