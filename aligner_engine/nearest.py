@@ -20,6 +20,24 @@ def nearest(reference: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.nd
     return np.asarray(distance), np.asarray(index)
 
 
+def largest_nearest_distance(reference: np.ndarray, line: np.ndarray, stride: int = 5) -> float:
+    """The largest distance from a point of ``line`` (k, 3), points in order along a line, to
+    the nearest of reference (n, 3): max of nearest(reference, line)[0], without measuring
+    every point. Every stride-th point is measured first; a point's distance is at most that
+    of the measured one nearest along the line plus the distance between them, so only the
+    points where that bound exceeds the largest found are measured too (the same answer)."""
+    tree = cKDTree(reference, balanced_tree=False, compact_nodes=False)
+    measured = np.arange(0, len(line), stride)
+    d = np.asarray(tree.query(line[measured])[0])
+    largest = float(d.max())
+    by = np.minimum(np.round(np.arange(len(line)) / stride).astype(np.int64), len(measured) - 1)
+    bound = d[by] + np.linalg.norm(line - line[measured[by]], axis=1)
+    rest = np.flatnonzero(bound > largest)
+    if len(rest):
+        largest = max(largest, float(np.asarray(tree.query(line[rest])[0]).max()))
+    return largest
+
+
 def segment_offset(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """p (..., 3) less its closest point on the segment a -> b (..., 3)."""
     ab = b - a

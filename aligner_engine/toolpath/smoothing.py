@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from aligner_engine.nearest import nearest
+from aligner_engine.nearest import largest_nearest_distance
 
 
 def closed_arc_length(points: np.ndarray) -> np.ndarray:
@@ -116,5 +116,5 @@ def polyline_deviation(points: np.ndarray, reference: np.ndarray, step_mm: float
     ``reference`` (directed Hausdorff distance, between points every step_mm along both, their
     vertices included): how far the smoothed loop departs from the line it was given.
     Input noise or stray points the smoothing does not follow do not count."""
-    a = densify_closed(points, step_mm)
-    return float(nearest(densify_closed(reference, step_mm), a)[0].max())
+    dense = densify_closed(points, step_mm)
+    return largest_nearest_distance(densify_closed(reference, step_mm), dense)

@@ -4,7 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from aligner_engine.nearest import distance_to_closed, nearest, segment_distance
+from aligner_engine.nearest import (
+    distance_to_closed,
+    largest_nearest_distance,
+    nearest,
+    segment_distance,
+)
 from aligner_engine.toolpath.smoothing import densify_closed
 
 
@@ -48,3 +53,16 @@ def test_densifying_keeps_every_vertex_and_the_shape() -> None:
     assert brute_distance_to_closed(dense, loop).max() < 1e-9  # every point on the polyline
     only = densify_closed(loop, 0.25, np.arange(len(loop)) % 2 == 0)
     assert len(only) < 0.6 * len(dense)
+
+
+def test_the_largest_distance_along_a_line_is_that_of_every_point() -> None:
+    """Measured on every fifth point and, where the bound asks, the others: a sharp peak
+    between two measured points (a spike of the line off the reference) is still found."""
+    rng = np.random.default_rng(2)
+    reference = densify_closed(wavy_loop(), 0.05)
+    for spike_at in (3, 1234, 2001):
+        line = densify_closed(wavy_loop() + rng.normal(0.0, 0.01, (400, 3)), 0.05)
+        line[spike_at] += [0.0, 0.0, 0.4]  # one point, not on the first stride's grid
+        every = float(nearest(reference, line)[0].max())
+        assert largest_nearest_distance(reference, line) == every
+        assert every > 0.39
