@@ -219,7 +219,9 @@ def _descendants(pid: int) -> list[int]:
     return found
 
 
-def wait_done(sessions: Any, runs: list[JobRun], timeout: float = 300) -> None:
+def wait_done(
+    sessions: Any, runs: list[JobRun], timeout: float = 300, every_s: float = 0.05
+) -> None:
     """Poll the database (cheap; the figure comes from finished_at, not from the poll)."""
     deadline = time.monotonic() + timeout
     pending = {r.job_id: r for r in runs}
@@ -235,7 +237,7 @@ def wait_done(sessions: Any, runs: list[JobRun], timeout: float = 300) -> None:
                 if finished_at.tzinfo is None:
                     finished_at = finished_at.replace(tzinfo=dt.UTC)
                 run.done_s = finished_at.timestamp() - run.sent_at
-        time.sleep(0.05)
+        time.sleep(every_s)
     if pending:
         raise SystemExit(f"jobs not finished after {timeout} s: {sorted(pending)}")
 
@@ -346,7 +348,8 @@ def throughput(env: dict[str, str], data_dir: Path, cases: list, n: int, log: Pa
         cpu_start = _cpu_s(pids)
         t0 = time.time()
         runs = [service.submit(Path(m), Path(c), f"TP-{k}") for k, (m, c) in enumerate(work)]
-        wait_done(sessions, runs, timeout=600)
+        # Seldom: the bench's own queries would take CPU from the workers it measures.
+        wait_done(sessions, runs, timeout=600, every_s=0.5)
         last = max(r.sent_at + r.done_s for r in runs)
         cpu_end = _cpu_s(pids)
         served = n / (last - t0) * 60
@@ -359,12 +362,14 @@ def throughput(env: dict[str, str], data_dir: Path, cases: list, n: int, log: Pa
     bare_cpu = (bare_cpu_before + bare_cpu_after) / 2
     used = {pid: cpu_end.get(pid, 0.0) - cpu_start.get(pid, 0.0) for pid in cpu_start}
     worker_cpu = sum(v for pid, v in used.items() if pid in workers) / n
+    main_cpu = used.get(workers[0], 0.0) / n if workers else 0.0  # the pool's parent
     other_cpu = sum(v for pid, v in used.items() if pid not in workers) / n
     print(
         f"\nthroughput, {n} jobs at once, 2 worker processes (embedded): service "
         f"{served:.1f} jobs/min; bare engine in 2 processes {before:.1f} before, {after:.1f} "
         f"after: service = {100 * served / bare:.0f} % of their mean (target >= 90 %)\n"
-        f"CPU per job: worker processes {worker_cpu:.3f} s (API, gateway, serve "
+        f"CPU per job: worker processes {worker_cpu:.3f} s (of it the worker's main process "
+        f"{main_cpu:.3f} s; API, gateway, serve "
         f"{other_cpu:.3f} s), bare engine {bare_cpu:.3f} s: the worker's work is "
         f"{100 * bare_cpu / worker_cpu:.0f} % engine\n"
         f"worker processes' peak RSS {', '.join(f'{r:.0f}' for r in sorted(rss))} MB "
