@@ -266,73 +266,75 @@ def resolve(
     everywhere. Otherwise (a tight cell, a path near a limit) the search is run on every
     target, which also names what fails.
     """
-    k = len(positions)
     margins = (limit_margin_deg, singularity_margin_deg)
+    program = _Targets(
+        positions,
+        rotations,
+        np.asarray(fixed_rotation_after, dtype=bool),
+        np.asarray(feed_time_s, dtype=np.float64),
+        np.ones(len(positions) - 1, dtype=np.int64),
+    )
     stride = config.target_stride
-    if stride > 1 and k > 4 * stride:
-        picked = _sparse_targets(k, fixed_rotation_after, stride)
+    if stride > 1 and len(positions) > 4 * stride:
+        sparse, picked = program.every(stride)
         try:
-            psi, _, b = _search(
-                model,
-                frames,
-                positions[picked],
-                rotations[picked],
-                fixed_rotation_after[picked[:-1]] & (np.diff(picked) == 1),
-                np.add.reduceat(feed_time_s, picked[:-1]),
-                np.diff(picked),
-                margins,
-                config,
-            )
+            psi, _, b = _search(model, frames, sparse, margins, config)
         except ArmReachError:
             pass
         else:
-            psi_all = np.interp(np.arange(k), picked, np.unwrap(psi))
+            psi_all = np.interp(np.arange(len(positions)), picked, np.unwrap(psi))
             q = inverse_all(model, _flanges_at(frames, positions, rotations, psi_all))[:, b]
             if not np.isnan(q).any():
-                sparse = _settled(
-                    model, frames, positions, rotations, fixed_rotation_after, psi_all, q, b,
-                    margins, config,
-                )  # fmt: skip
-                if sparse.within_margins and _steps(sparse) <= config.max_joint_step_deg:
-                    return sparse
-    psi, q, b = _search(
-        model,
-        frames,
-        positions,
-        rotations,
-        fixed_rotation_after,
-        feed_time_s,
-        np.ones(k - 1, dtype=np.int64),
-        margins,
-        config,
-    )
-    return _settled(
-        model, frames, positions, rotations, fixed_rotation_after, psi, q, b, margins, config
-    )
+                solution = _settled(model, frames, program, psi_all, q, b, margins, config)
+                if solution.within_margins and _steps(solution) <= config.max_joint_step_deg:
+                    return solution
+    psi, q, b = _search(model, frames, program, margins, config)
+    return _settled(model, frames, program, psi, q, b, margins, config)
 
 
-def _sparse_targets(k: int, fixed_rotation_after: np.ndarray, stride: int) -> np.ndarray:
-    """Every stride-th of k targets, the last, and both ends of every move that must keep ψ
-    (so those moves stay single moves), sorted."""
-    fixed = np.flatnonzero(fixed_rotation_after)
-    return np.unique(np.r_[np.arange(0, k, stride), k - 1, fixed, fixed + 1])
+@dataclass(frozen=True)
+class _Targets:
+    """The targets a search runs on: positions (k, 3), rotations (k, 3, 3),
+    fixed_rotation_after (k - 1,) bool, feed_time_s (k - 1,) and spans (k - 1,) int, how many
+    program moves each move between them stands for (ψ and every joint may turn that many
+    times as far on it)."""
+
+    positions: np.ndarray
+    rotations: np.ndarray
+    fixed_rotation_after: np.ndarray
+    feed_time_s: np.ndarray
+    spans: np.ndarray
+
+    def every(self, stride: int) -> tuple[_Targets, np.ndarray]:
+        """Every stride-th target, the last, and both ends of every move that must keep ψ (so
+        those moves stay single moves); and their indices (sorted)."""
+        k = len(self.positions)
+        fixed = np.flatnonzero(self.fixed_rotation_after)
+        picked = np.unique(np.r_[np.arange(0, k, stride), k - 1, fixed, fixed + 1])
+        spans = np.diff(picked)
+        return (
+            _Targets(
+                self.positions[picked],
+                self.rotations[picked],
+                self.fixed_rotation_after[picked[:-1]] & (spans == 1),
+                np.add.reduceat(self.feed_time_s, picked[:-1]),
+                spans,
+            ),
+            picked,
+        )
 
 
 def _search(
     model: RobotModel,
     frames: Frames,
-    positions: np.ndarray,
-    rotations: np.ndarray,
-    fixed_rotation_after: np.ndarray,
-    feed_time_s: np.ndarray,
-    spans: np.ndarray,
+    targets: _Targets,
     margins: tuple[float, float],
     config: RedundancyConfig,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """The dynamic programming over ψ samples and branches (see the module docstring) on the
-    targets given; spans : (k - 1,) how many program moves each move between them stands for
-    (ψ and every joint may turn that many times as far on it). Returns ψ (k,) radians, the
-    joints (k, 6) there (wrapped) and the IK slot of the branch."""
+    targets given. Returns ψ (k,) radians, the joints (k, 6) there (wrapped) and the IK slot
+    of the branch."""
+    positions, rotations = targets.positions, targets.rotations
     k = len(positions)
     M = config.rotation_samples
     psi = np.arange(M) * (2 * np.pi / M)
@@ -355,7 +357,9 @@ def _search(
     J = J[:, :, branches]
     cost = _state_cost(J, ok[:, :, branches], lo, hi, multi, *margins)
     NB = len(branches)
-    moves = _moves(J, multi, speed, feed_time_s, fixed_rotation_after, spans, config)
+    moves = _moves(
+        J, multi, speed, targets.feed_time_s, targets.fixed_rotation_after, targets.spans, config
+    )
     start_multi = J[0][..., multi].reshape(M * NB, -1).T
     try:
         states = _best_path(
@@ -384,9 +388,7 @@ def _search(
 def _settled(
     model: RobotModel,
     frames: Frames,
-    positions: np.ndarray,
-    rotations: np.ndarray,
-    fixed_rotation_after: np.ndarray,
+    targets: _Targets,
     psi: np.ndarray,
     q: np.ndarray,
     b: int,
@@ -396,9 +398,11 @@ def _settled(
     """The solution for ψ (k,) and its joints q (k, 6) in IK slot b, or, when as good, for ψ
     smoothed along the path and solved again exactly (it is what the program carries)."""
     lo, hi, multi = _limits(model)
+    rotations = targets.rotations
     chosen = _finish(model, _candidate(q, psi, rotations, b, multi), lo, hi, multi, *margins)
-    smooth_psi = _smoothed(psi, fixed_rotation_after, config.smoothing_sigma_targets)
-    q = inverse_all(model, _flanges_at(frames, positions, rotations, smooth_psi))[:, b]
+    smooth_psi = _smoothed(psi, targets.fixed_rotation_after, config.smoothing_sigma_targets)
+    flanges = _flanges_at(frames, targets.positions, rotations, smooth_psi)
+    q = inverse_all(model, flanges)[:, b]
     if not np.isnan(q).any():
         smooth = _finish(
             model, _candidate(q, smooth_psi, rotations, b, multi), lo, hi, multi, *margins

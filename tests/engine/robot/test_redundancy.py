@@ -17,7 +17,7 @@ from aligner_engine.robot.redundancy import (
     _best_path,
     _DeadEndError,
     _moves,
-    _sparse_targets,
+    _Targets,
 )
 from aligner_engine.toolpath import plan_toolpath
 from tests.engine.toolpath.synthetic import circle, plane_model
@@ -147,11 +147,17 @@ def test_the_search_stops_where_no_travel_fits() -> None:
     assert len(qmin) and not placed.any()  # J4's travel fits its range by no whole turn
 
 
-def test_the_sparse_targets_keep_every_move_that_keeps_its_rotation_whole() -> None:
+def test_every_third_target_keeps_every_move_that_keeps_its_rotation_whole() -> None:
     fixed = np.zeros(20, dtype=bool)
     fixed[[0, 19]] = True  # the approach and the retract
-    picked = _sparse_targets(21, fixed, 3)
+    feed = np.arange(1.0, 21.0)
+    program = _Targets(np.zeros((21, 3)), np.zeros((21, 3, 3)), fixed, feed, np.ones(20, int))
+    sparse, picked = program.every(3)
     assert picked.tolist() == [0, 1, 3, 6, 9, 12, 15, 18, 19, 20]
+    assert sparse.spans.tolist() == [1, 2, 3, 3, 3, 3, 3, 1, 1]
+    assert sparse.fixed_rotation_after.tolist() == [True] + [False] * 7 + [True]
+    # each move takes as long as the program moves it stands for
+    assert sparse.feed_time_s.tolist() == [1.0, 5.0, 15.0, 24.0, 33.0, 42.0, 51.0, 19.0, 20.0]
 
 
 def test_the_search_on_every_third_target_is_kept_only_inside_the_margins() -> None:
