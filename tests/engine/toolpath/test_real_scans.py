@@ -154,3 +154,16 @@ def test_factory_lines_the_tool_first_could_not_follow_get_a_path(
     assert s["deviation_max_mm"] <= CONFIG.design_tolerance_mm
     if spec.missing_fraction:
         assert s["bridged_length_mm"] > 0 and s["n_bridge_detours"] > 0
+
+
+@pytest.mark.parametrize(("i", "scan"), [(0, "iosseg_001_upper"), (7, "iosseg_076_lower")])
+def test_the_cut_follows_a_smooth_factory_line_within_five_hundredths(
+    dental_dir: Path, i: int, scan: str
+) -> None:
+    # bench/toolpath_robustness.py's smooth kind (the same line: seed 100 + the scan's place),
+    # the worst of its 8 lines and another: the p95 target of the cut's deviation.
+    path_to_scan = dental_dir / f"{scan}.ply"
+    line = factory_line(path_to_scan, FactoryLineSpec(smoothing_steps=4, seed=100 + i))
+    path = plan_toolpath(Surface(load_scan(path_to_scan)[0]), line.curve_on_model, CELL)
+    assert path.summary["deviation_p95_mm"] <= 0.05
+    assert path.summary["max_chord_error_mm"] <= CELL.process.chord_tolerance_mm + 1e-9
