@@ -283,8 +283,8 @@ def resolve(
             pass
         else:
             psi_all = np.interp(np.arange(len(positions)), picked, np.unwrap(psi))
-            q = inverse_all(model, _flanges_at(frames, positions, rotations, psi_all))[:, b]
-            if not np.isnan(q).any():
+            q = _solved_at(model, frames, program, psi_all, b)
+            if q is not None:
                 solution = _settled(model, frames, program, psi_all, q, b, margins, config)
                 if solution.within_margins and _steps(solution) <= config.max_joint_step_deg:
                     return solution
@@ -401,11 +401,10 @@ def _settled(
     rotations = targets.rotations
     chosen = _finish(model, _candidate(q, psi, rotations, b, multi), lo, hi, multi, *margins)
     smooth_psi = _smoothed(psi, targets.fixed_rotation_after, config.smoothing_sigma_targets)
-    flanges = _flanges_at(frames, targets.positions, rotations, smooth_psi)
-    q = inverse_all(model, flanges)[:, b]
-    if not np.isnan(q).any():
+    q_smooth = _solved_at(model, frames, targets, smooth_psi, b)
+    if q_smooth is not None:
         smooth = _finish(
-            model, _candidate(q, smooth_psi, rotations, b, multi), lo, hi, multi, *margins
+            model, _candidate(q_smooth, smooth_psi, rotations, b, multi), lo, hi, multi, *margins
         )
         if (
             smooth.feasible
@@ -414,6 +413,15 @@ def _settled(
         ):
             chosen = smooth
     return chosen
+
+
+def _solved_at(
+    model: RobotModel, frames: Frames, targets: _Targets, psi: np.ndarray, b: int
+) -> np.ndarray | None:
+    """The joints (k, 6) of IK slot b with each target turned by its ψ (k,), or None where
+    the slot has no solution at some target."""
+    q = inverse_all(model, _flanges_at(frames, targets.positions, targets.rotations, psi))[:, b]
+    return None if np.isnan(q).any() else q
 
 
 def _steps(solution: ArmSolution) -> float:
