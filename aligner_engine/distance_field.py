@@ -51,22 +51,36 @@ class DistanceField:
         """Nearest voxel index (n, 3) int64 of points (n, 3), not clipped."""
         return np.floor((points - self.origin) / self.voxel_mm + 0.5).astype(np.int64)
 
-    def lookup_shifted(
-        self, base: np.ndarray, shifts_x: np.ndarray, shifts_y: np.ndarray, shifts_z: np.ndarray
-    ) -> np.ndarray:
-        """Distances of points at voxel ``base`` (m, 3) shifted by whole voxels.
+    def windows(self, shifts: tuple[np.ndarray, np.ndarray, np.ndarray], cap_mm: float) -> Windows:
+        """The distances capped at ``cap_mm`` around any voxel, at whole-voxel ``shifts``.
 
-        shifts_* : (kx,), (ky,), (kz,) int64. Returns (kx, ky, kz, m) float32; indices off the
-        grid are clamped to its border, where the distance is at least the build margin.
+        shifts : (kx,), (ky,), (kz,) int64 per axis. ``cap_mm`` must not exceed the build
+        margin: off the grid reads as the cap, as the border (at least the margin) would.
         """
-        nx, ny, nz = self.values.shape
-        # int32 indices: half the memory traffic of int64 (a field has far fewer than 2^31 cells)
-        b = base.astype(np.int32)
-        ix = np.clip(b[None, :, 0] + shifts_x[:, None].astype(np.int32), 0, nx - 1) * (ny * nz)
-        iy = np.clip(b[None, :, 1] + shifts_y[:, None].astype(np.int32), 0, ny - 1) * nz
-        iz = np.clip(b[None, :, 2] + shifts_z[:, None].astype(np.int32), 0, nz - 1)
-        flat = ix[:, None, None, :] + iy[None, :, None, :] + iz[None, None, :, :]
-        return self.values.ravel()[flat]
+        reach = np.array([int(np.abs(s).max()) for s in shifts])
+        pad = 2 * reach + 1  # a base clamped to reach + 1 off the grid sees only padding
+        capped = np.pad(
+            np.minimum(self.values, np.float32(cap_mm)),
+            [(p, p) for p in pad],
+            constant_values=np.float32(cap_mm),
+        )
+        strides = np.array(capped.strides, dtype=np.int64) // capped.itemsize
+        offsets = sum(
+            np.asarray(s, dtype=np.int64).reshape([-1 if a == axis else 1 for a in range(3)])
+            * strides[axis]
+            for axis, s in enumerate(shifts)
+        )
+        return Windows(
+            flat=capped.ravel(),
+            origin=self.origin,
+            voxel_mm=self.voxel_mm,
+            low=-reach - 1,
+            high=np.array(self.values.shape) + reach,
+            start=int(pad @ strides),
+            strides=strides,
+            offsets=np.asarray(offsets, dtype=np.intp).ravel(),
+            shape=tuple(len(s) for s in shifts),
+        )
 
     def sample(self, points: np.ndarray) -> np.ndarray:
         """Trilinear distance at points (n, 3); (n,) float64, border-clamped."""
@@ -83,6 +97,34 @@ class DistanceField:
             weight = np.prod([f[:, a] if pick[a] else 1 - f[:, a] for a in range(3)], axis=0)
             out += weight * self.values[idx]
         return out
+
+
+@dataclass(frozen=True)
+class Windows:
+    """A field's capped distances on a fixed grid of whole-voxel shifts around any voxel
+    (:meth:`DistanceField.windows`): built once, then one gather per pose.
+
+    flat : the padded, capped field, raveled; offsets : (kx * ky * kz,) flat offsets of the
+    shifts; low / high : (3,) the voxel index range outside which every shift is padding.
+    """
+
+    flat: np.ndarray
+    origin: np.ndarray
+    voxel_mm: float
+    low: np.ndarray
+    high: np.ndarray
+    start: int
+    strides: np.ndarray
+    offsets: np.ndarray
+    shape: tuple[int, ...]
+
+    def mean_at(self, points: np.ndarray) -> np.ndarray:
+        """Mean over points (m, 3) of the capped distance at each point's voxel shifted by
+        every shift; (kx, ky, kz) float64."""
+        ijk = np.floor((points - self.origin) / self.voxel_mm + 0.5).astype(np.int64)
+        starts = np.clip(ijk, self.low, self.high) @ self.strides + self.start
+        values = np.take(self.flat, starts[:, None] + self.offsets)
+        return (values.sum(axis=0, dtype=np.float64) / len(points)).reshape(self.shape)
 
 
 def _window_min_plus_squares(squared: np.ndarray, axis: int, reach: int) -> np.ndarray:

@@ -75,16 +75,27 @@ class IcpResult:
 
 
 def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Rigid T (4, 4) minimising sum w |T source - target|²; source, target : (n, 3)."""
-    w = np.ones(len(source)) if weights is None else weights
-    w_sum = float(w.sum())
-    cs = (w[:, None] * source).sum(axis=0) / w_sum
-    ct = (w[:, None] * target).sum(axis=0) / w_sum
-    H = ((source - cs) * w[:, None]).T @ (target - ct)
+    """Rigid T minimising sum w |T source - target|².
+
+    source, target : (..., n, 3); weights : (..., n) or None (all 1). Returns (..., 4, 4):
+    with leading dimensions, one transform per stack of pairs.
+    """
+    w = np.ones(source.shape[:-1]) if weights is None else weights
+    w_sum = w.sum(axis=-1)[..., None]
+    cs = (w[..., None] * source).sum(axis=-2) / w_sum
+    ct = (w[..., None] * target).sum(axis=-2) / w_sum
+    weighted = (source - cs[..., None, :]) * w[..., None]
+    H = np.swapaxes(weighted, -1, -2) @ (target - ct[..., None, :])
     U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return make_T(R, ct - R @ cs)
+    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
+    # A reflection is turned into the nearest rotation (flip the least singular direction).
+    V[..., :, 2] *= np.sign(np.linalg.det(V @ Ut))[..., None]
+    R = V @ Ut
+    T = np.zeros((*R.shape[:-2], 4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = ct - (R @ cs[..., None])[..., 0]
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def icp_point_to_point(
@@ -159,40 +170,56 @@ def huber_weights(residuals: np.ndarray, scale: float) -> np.ndarray:
 def icp_trimmed(
     target: PointTarget,
     curve: np.ndarray,
-    T_start: np.ndarray,
+    T_starts: np.ndarray,
     iterations: int,
     max_correspondence_mm: float,
     final_correspondence_mm: float,
     convergence_mm: float,
-) -> IcpResult:
-    """Point-to-point ICP whose correspondence limit shrinks from a coarse start.
+) -> list[IcpResult]:
+    """Point-to-point ICP whose correspondence limit shrinks from a coarse start, run from
+    every start at once.
 
+    curve : (n, 3) float64 in the curve frame; T_starts : (k, 4, 4) start T_model_curve.
     The limit falls geometrically from ``max_correspondence_mm`` to
     ``final_correspondence_mm`` over the iterations, so a start a few mm off is pulled in
-    while outliers and missing stretches do not drag the pose.
+    while outliers and missing stretches do not drag the pose. Each start stops on its own
+    (converged, or fewer than 6 pairs); the others go on. Returns one result per start, in
+    order. The starts share each nearest-point query and Kabsch solve (one call for all of
+    them rather than one per start: the per-call overhead was most of the work).
     """
-    T = T_start.copy()
-    moved = apply_T(T, curve)
+    T = np.array(T_starts, dtype=np.float64).reshape(-1, 4, 4)
+    k, n = len(T), len(curve)
+    moved = apply_T(T, np.broadcast_to(curve, (k, n, 3)))
     limits = np.geomspace(max_correspondence_mm, final_correspondence_mm, max(iterations, 1))
-    used = 0
-    converged = False
+    used = np.zeros(k, dtype=np.int64)
+    converged = np.zeros(k, dtype=bool)
+    last = np.full((k, n), np.inf)  # each start's distances at its last query
+    running = np.arange(k)
     for limit in limits[:iterations]:
-        used += 1
-        distances, indices = target.nearest(moved, within_mm=limit)
+        if not len(running):
+            break
+        used[running] += 1
+        distances, indices = target.nearest(moved[running].reshape(-1, 3), within_mm=limit)
+        distances, indices = distances.reshape(-1, n), indices.reshape(-1, n)
+        last[running] = distances
         weights = (distances <= limit).astype(np.float64)
-        if weights.sum() < 6:
-            break
-        step = kabsch(moved, target.points[indices], weights)
-        new_moved = apply_T(step, moved)
-        T = step @ T
-        shift = float(np.max(np.linalg.norm(new_moved - moved, axis=1)))
-        moved = new_moved
-        if shift < convergence_mm and limit <= final_correspondence_mm * 1.001:
-            converged = True
-            break
-    # Scores of the last correspondences (within the last limit; the caller ranks results).
-    used_d = distances[np.isfinite(distances)] if used else np.zeros(1)
-    return IcpResult(T, used, float(used_d.mean()), float(used_d.max()), converged)
+        enough = weights.sum(axis=1) >= 6
+        running, weights, indices = running[enough], weights[enough], indices[enough]
+        step = kabsch(moved[running], target.points[indices], weights)
+        new_moved = apply_T(step, moved[running])
+        T[running] = step @ T[running]
+        shift = np.linalg.norm(new_moved - moved[running], axis=2).max(axis=1)
+        moved[running] = new_moved
+        done = (shift < convergence_mm) & (limit <= final_correspondence_mm * 1.001)
+        converged[running[done]] = True
+        running = running[~done]
+    results = []
+    for s in range(k):
+        # Scores of the last correspondences (within the last limit; the caller ranks).
+        found = last[s][np.isfinite(last[s])] if used[s] else np.zeros(1)
+        mean, worst = (float(found.mean()), float(found.max())) if len(found) else (np.inf, np.inf)
+        results.append(IcpResult(T[s], int(used[s]), mean, worst, bool(converged[s])))
+    return results
 
 
 def icp_point_to_plane(

@@ -344,19 +344,20 @@ def _robust(
     )
     watch.lap("search")
     sub = _subsample(curve, ic.max_points)
-    coarse: list[tuple[float, int, np.ndarray]] = []
-    for i, h in enumerate(hypotheses):
-        r = icp_trimmed(
-            prepared.target,
-            sub,
-            h.T_model_curve,
-            ic.point_iterations,
-            ic.max_correspondence_mm,
-            ic.final_correspondence_mm,
-            ic.convergence_mm,
-        )
-        coarse.append((_target_score(prepared.target, sub, r.T_model_curve), i, r.T_model_curve))
-        report("icp", 0.7 * (i + 1) / len(hypotheses))
+    trimmed = icp_trimmed(
+        prepared.target,
+        sub,
+        np.array([h.T_model_curve for h in hypotheses]).reshape(-1, 4, 4),
+        ic.point_iterations,
+        ic.max_correspondence_mm,
+        ic.final_correspondence_mm,
+        ic.convergence_mm,
+    )
+    coarse = [
+        (_target_score(prepared.target, sub, r.T_model_curve), i, r.T_model_curve)
+        for i, r in enumerate(trimmed)
+    ]
+    report("icp", 0.7)
     coarse.sort(key=lambda x: x[0])
     candidates: list[_Candidate] = []
     for k, (_, i, T) in enumerate(coarse[: ic.finalists]):

@@ -30,9 +30,13 @@ def invert_T(T: np.ndarray) -> np.ndarray:
 
 
 def apply_T(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply T : (4, 4) to points : (n, 3) float64; returns (n, 3) float64."""
+    """Apply T : (..., 4, 4) to points : (..., n, 3) float64; returns (..., n, 3) float64.
+
+    With leading dimensions, each stack of points is moved by its own transform.
+    """
     points = np.asarray(points, dtype=np.float64)
-    return points @ T[:3, :3].T + T[:3, 3]
+    R = T[..., :3, :3]
+    return points @ (R.T if R.ndim == 2 else np.swapaxes(R, -1, -2)) + T[..., None, :3, 3]
 
 
 def rotate_vectors(T: np.ndarray, vectors: np.ndarray) -> np.ndarray:

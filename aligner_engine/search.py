@@ -115,12 +115,11 @@ def global_search(
     angles = np.arange(0.0, 360.0, config.angle_step_deg)
     flips = (False, True) if config.both_z_signs else (False,)
     rotations = [(a, f) for f in flips for a in angles]
-    scores = np.empty((len(rotations), len(shifts_xy), len(shifts_xy), len(shifts_z)), np.float32)
+    windows = field.windows((shifts_xy, shifts_xy, shifts_z), config.truncation_mm)
+    scores = np.empty((len(rotations), len(shifts_xy), len(shifts_xy), len(shifts_z)))
     for i, (angle, flipped) in enumerate(rotations):
         R = rot_z(angle) @ (rot_x(180.0) if flipped else np.eye(3))
-        base = field.voxel_index(curve_in_pca @ R.T)
-        distances = field.lookup_shifted(base, shifts_xy, shifts_xy, shifts_z)
-        scores[i] = np.minimum(distances, config.truncation_mm).mean(axis=-1)
+        scores[i] = windows.mean_at(curve_in_pca @ R.T)
         if progress is not None and (i % 8 == 7 or i == len(rotations) - 1):
             progress("search", (i + 1) / len(rotations))
     order = np.argsort(scores, axis=None)

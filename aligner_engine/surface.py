@@ -144,14 +144,15 @@ class Surface:
             else:
                 w = 1.0 / (d + INVERSE_DISTANCE_SOFTENING_MM)
             w /= w.sum(axis=1, keepdims=True)
+            # Weighted sums as batched matmuls: several times faster than einsum here.
             nb = self._cloud.points[idx]
-            closest = np.einsum("ij,ijk->ik", w, nb)
+            closest = (w[:, None, :] @ nb)[:, 0]
             assert self._cloud.normals is not None
-            normals = np.einsum("ij,ijk->ik", w, self._cloud.normals[idx])
+            normals = (w[:, None, :] @ self._cloud.normals[idx])[:, 0]
             normals /= np.linalg.norm(normals, axis=1, keepdims=True)
             if self.fit in ("plane", "quadric"):
                 centred = nb - closest[:, None, :]
-                cov = np.einsum("ij,ijk,ijl->ikl", w, centred, centred)
+                cov = np.swapaxes(centred * w[:, :, None], 1, 2) @ centred
                 _, vecs = np.linalg.eigh(cov)
                 fitted = vecs[:, :, 0]
                 sign = np.sign((fitted * normals).sum(axis=1, keepdims=True))
@@ -210,8 +211,8 @@ def _quadric_foot(
     v = np.einsum("ijk,ik->ij", rel, e2)
     h = np.einsum("ijk,ik->ij", rel, normals)
     basis = np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], axis=2)  # (n, k, 6)
-    A = np.einsum("ij,ijk,ijl->ikl", w, basis, basis) + 1e-9 * np.eye(6)
-    b = np.einsum("ij,ijk,ij->ik", w, basis, h)
+    A = np.swapaxes(basis * w[:, :, None], 1, 2) @ basis + 1e-9 * np.eye(6)
+    b = ((w * h)[:, None, :] @ basis)[:, 0]
     c = np.linalg.solve(A, b[:, :, None])[:, :, 0]
     q = query - centre
     uq = np.einsum("ij,ij->i", q, e1)

@@ -51,6 +51,41 @@ def test_kabsch_recovers_a_rigid_transform_exactly() -> None:
     np.testing.assert_allclose(kabsch(source, apply_T(T, source)), T, atol=1e-12)
 
 
+def test_kabsch_solves_each_stack_of_pairs_on_its_own() -> None:
+    rng = np.random.default_rng(1)
+    source = rng.normal(size=(3, 40, 3)) * 10
+    Ts = [make_T(rot_z(10.0 * k) @ rot_x(-30.0 * k), [k, 2.0, -k]) for k in range(3)]
+    target = np.stack([apply_T(T, s) for T, s in zip(Ts, source, strict=True)])
+    weights = rng.uniform(0.5, 1.0, (3, 40))
+    stacked = kabsch(source, target, weights)
+    for k in range(3):
+        np.testing.assert_allclose(stacked[k], Ts[k], atol=1e-12)
+        np.testing.assert_allclose(stacked[k], kabsch(source[k], target[k], weights[k]), atol=1e-13)
+
+
+def test_trimmed_icp_from_several_starts_is_each_start_run_alone() -> None:
+    points, normals, _ = _wavy_grid()
+    target = PointTarget.build(points, normals)
+    curve = apply_T(np.linalg.inv(T_SMALL), _curve_on(_wavy_grid(0.1)[0])[::2])
+    # Starts that converge at different iterations, and one too far off to find 6 pairs.
+    starts = np.stack(
+        [
+            np.eye(4),
+            make_T(rot_z(3.0), [0.5, 0.0, 0.2]),
+            make_T(np.eye(3), [0.0, 0.0, 40.0]),
+            make_T(rot_x(2.0), [-1.0, 1.0, 0.0]),
+        ]
+    )
+    together = icp_trimmed(target, curve, starts, 20, 3.0, 1.0, 1e-6)
+    assert [r.iterations for r in together] != [together[0].iterations] * 4
+    assert together[2].iterations == 1 and together[2].mean_mm == np.inf
+    for start, result in zip(starts, together, strict=True):
+        (alone,) = icp_trimmed(target, curve, start[None], 20, 3.0, 1.0, 1e-6)
+        np.testing.assert_allclose(result.T_model_curve, alone.T_model_curve, atol=1e-12)
+        assert (result.iterations, result.converged) == (alone.iterations, alone.converged)
+        assert result.mean_mm == pytest.approx(alone.mean_mm, abs=1e-12)
+
+
 def test_point_to_point_and_point_to_plane_pull_a_small_offset_back() -> None:
     points, normals, _ = _wavy_grid()
     target = PointTarget.build(points, normals)
@@ -62,7 +97,7 @@ def test_point_to_point_and_point_to_plane_pull_a_small_offset_back() -> None:
     p2p = icp_point_to_point(target, curve, np.eye(4), 60, 1e-7)
     # Point-to-point snaps to samples: better than the start, not exact.
     assert pose_error(p2p.T_model_curve, T_true, curve).max_point_error_mm < start_error / 2
-    trimmed = icp_trimmed(target, curve, np.eye(4), 20, 3.0, 1.0, 1e-6)
+    (trimmed,) = icp_trimmed(target, curve, np.eye(4)[None], 20, 3.0, 1.0, 1e-6)
     plane = icp_point_to_plane(target, curve, trimmed.T_model_curve, 20, 1.0, 0.1, 1e-7)
     assert plane.converged
     # Point-to-plane is exact on the sampled points' own tangent planes.

@@ -28,19 +28,28 @@ def test_distance_field_matches_kdtree_distances_to_half_a_voxel() -> None:
     assert np.all(np.abs(sampled - exact) <= 0.5 * np.sqrt(3) * 0.5 + 1e-6)
 
 
-def test_shifted_lookups_equal_lookups_of_shifted_points() -> None:
+def test_shift_windows_average_the_capped_lookups_of_shifted_points() -> None:
     rng = np.random.default_rng(1)
     points = rng.uniform(-10, 10, (3000, 3))
     field = DistanceField.build(points, voxel_mm=1.0, margin_mm=4.0)
-    query = rng.uniform(-5, 5, (7, 3))
+    # Some queries near the grid's edge or beyond it, where shifts leave the grid.
+    query = np.vstack([rng.uniform(-5, 5, (7, 3)), [[13.0, 0.0, 0.0], [-40.0, 2.0, 30.0]]])
+    shifts = (np.array([-4, 0, 3]), np.array([-2, 0, 2]), np.array([-1, 5]))
+    means = field.windows(shifts, cap_mm=3.0).mean_at(query)
+    assert means.shape == (3, 3, 2)
+    top = np.array(field.values.shape) - 1
     base = field.voxel_index(query)
-    shifts = np.array([-2, 0, 3])
-    table = field.lookup_shifted(base, shifts, shifts, shifts)
-    for a, sx in enumerate(shifts):
-        for b, sy in enumerate(shifts):
-            for c, sz in enumerate(shifts):
+    for a, sx in enumerate(shifts[0]):
+        for b, sy in enumerate(shifts[1]):
+            for c, sz in enumerate(shifts[2]):
                 idx = base + np.array([sx, sy, sz])
-                np.testing.assert_array_equal(table[a, b, c], field.values[tuple(idx.T)])
+                inside = np.all((idx >= 0) & (idx <= top), axis=1)
+                # Off the grid reads as the cap (the border is at least the margin away).
+                looked_up = np.where(
+                    inside, field.values[tuple(np.clip(idx, 0, top).T)], np.float32(4.0)
+                )
+                expected = np.minimum(looked_up, 3.0).astype(np.float64).mean()
+                assert means[a, b, c] == pytest.approx(expected, abs=1e-6)
 
 
 def test_paper_z_layers_are_minus_to_plus_7_5_mm_in_0_25_mm_steps() -> None:
