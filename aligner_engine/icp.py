@@ -7,13 +7,14 @@ the curve frame with a start ``T_model_curve``; it returns the improved ``T_mode
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 from pykdtree.kdtree import KDTree
 
-from aligner_engine.se3 import apply_T, make_T, rotvec_to_matrix
+from aligner_engine.se3 import apply_T, rotvec_to_matrix
 
 
 @dataclass(frozen=True)
@@ -139,25 +140,41 @@ def point_to_plane_step(
 ) -> tuple[np.ndarray, np.ndarray]:
     """One Gauss-Newton step of weighted point-to-plane.
 
-    moved, closest, normals : (n, 3); weights : (n,). Returns the incremental T (4, 4) and
-    the 6x6 normal matrix (rotation about the points' centroid, scaled to mm by their RMS
-    radius, so its eigenvalues compare rotation with translation).
+    moved, closest, normals : (..., n, 3); weights : (..., n). Returns the incremental T
+    (..., 4, 4) and the 6x6 normal matrix (..., 6, 6) (rotation about the points' centroid,
+    scaled to mm by their RMS radius, so its eigenvalues compare rotation with translation).
+    With leading dimensions, one step per stack of points.
     """
-    centroid = moved.mean(axis=0)
-    p = moved - centroid
-    radius = float(np.sqrt((p**2).sum(axis=1).mean())) or 1.0
-    J = np.hstack([np.cross(p, normals) * radius, normals])  # rotation part in mm units
-    r = ((moved - closest) * normals).sum(axis=1)
-    JW = J * weights[:, None]
-    A = JW.T @ J
-    b = -JW.T @ r
-    try:
-        x = np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(6), b)
-    except np.linalg.LinAlgError:
-        x = np.zeros(6)
-    R = rotvec_to_matrix(x[:3] * radius)
+    # Sums over the points as matmuls and the cross product by components: numpy's
+    # reductions and np.cross over (n, 3) arrays cost several times more here.
+    n = moved.shape[-2]
+    centroid = (np.full((1, n), 1.0 / n) @ moved)[..., 0, :]
+    p = moved - centroid[..., None, :]
+    radius = np.sqrt((p * p).reshape(*p.shape[:-2], 3 * n).sum(axis=-1) / n)
+    radius = np.where(radius > 0, radius, 1.0)[..., None]
+    J = np.empty((*p.shape[:-1], 6))
+    px, py, pz = p[..., 0], p[..., 1], p[..., 2]
+    nx, ny, nz = normals[..., 0], normals[..., 1], normals[..., 2]
+    J[..., 0] = (py * nz - pz * ny) * radius
+    J[..., 1] = (pz * nx - px * nz) * radius
+    J[..., 2] = (px * ny - py * nx) * radius
+    J[..., 3:] = normals
+    r = np.einsum("...j,...j->...", moved - closest, normals)
+    JW = J * weights[..., None]
+    JWt = np.swapaxes(JW, -1, -2)
+    A = JWt @ J
+    b = -(JWt @ r[..., None])[..., 0]
+    damped = A + 1e-9 * np.trace(A, axis1=-2, axis2=-1)[..., None, None] * np.eye(6)
+    x = np.zeros(b.shape)
+    for at in np.ndindex(b.shape[:-1]):  # one system at a time: a singular one moves nothing
+        with contextlib.suppress(np.linalg.LinAlgError):
+            x[at] = np.linalg.solve(damped[at], b[at])
+    R = rotvec_to_matrix(x[..., :3] * radius)
     # Rotate about the centroid, then translate.
-    step = make_T(R, centroid - R @ centroid + x[3:])
+    step = np.zeros((*R.shape[:-2], 4, 4))
+    step[..., :3, :3] = R
+    step[..., :3, 3] = centroid - (R @ centroid[..., None])[..., 0] + x[..., 3:]
+    step[..., 3, 3] = 1.0
     return step, A
 
 
@@ -213,50 +230,70 @@ def icp_trimmed(
         done = (shift < convergence_mm) & (limit <= final_correspondence_mm * 1.001)
         converged[running[done]] = True
         running = running[~done]
-    results = []
-    for s in range(k):
-        # Scores of the last correspondences (within the last limit; the caller ranks).
-        found = last[s][np.isfinite(last[s])] if used[s] else np.zeros(1)
-        mean, worst = (float(found.mean()), float(found.max())) if len(found) else (np.inf, np.inf)
-        results.append(IcpResult(T[s], int(used[s]), mean, worst, bool(converged[s])))
-    return results
+    return _results(T, used, last, converged)
 
 
 def icp_point_to_plane(
     target: PointTarget,
     curve: np.ndarray,
-    T_start: np.ndarray,
+    T_starts: np.ndarray,
     iterations: int,
     max_correspondence_mm: float,
     huber_mm: float,
     convergence_mm: float,
-) -> IcpResult:
-    """Huber-weighted point-to-plane ICP against the target's points and normals."""
+) -> list[IcpResult]:
+    """Huber-weighted point-to-plane ICP against the target's points and normals, run from
+    every start at once.
+
+    curve : (n, 3) float64 in the curve frame; T_starts : (k, 4, 4). Each start stops on its
+    own (converged, or fewer than 6 pairs); returns one result per start, in order.
+    """
     assert target.normals is not None
-    T = T_start.copy()
-    moved = apply_T(T, curve)
-    used = 0
-    converged = False
-    for used in range(1, iterations + 1):  # noqa: B007 - the count is reported
-        distances, indices = target.nearest(moved, within_mm=max_correspondence_mm)
-        keep = distances <= max_correspondence_mm
-        if keep.sum() < 6:
+    T = np.array(T_starts, dtype=np.float64).reshape(-1, 4, 4)
+    k, n = len(T), len(curve)
+    moved = apply_T(T, np.broadcast_to(curve, (k, n, 3)))
+    used = np.zeros(k, dtype=np.int64)
+    converged = np.zeros(k, dtype=bool)
+    last = np.full((k, n), np.inf)  # each start's distances at its last query
+    running = np.arange(k)
+    for _ in range(iterations):
+        if not len(running):
             break
+        used[running] += 1
+        distances, indices = target.nearest(
+            moved[running].reshape(-1, 3), within_mm=max_correspondence_mm
+        )
+        distances, indices = distances.reshape(-1, n), indices.reshape(-1, n)
+        last[running] = distances
+        keep = distances <= max_correspondence_mm
+        enough = keep.sum(axis=1) >= 6
+        running, keep, indices = running[enough], keep[enough], indices[enough]
         closest = target.points[indices]
         normals = target.normals[indices]
-        residuals = ((moved - closest) * normals).sum(axis=1)
+        residuals = ((moved[running] - closest) * normals).sum(axis=-1)
         weights = keep * huber_weights(residuals, huber_mm)
-        step, _ = point_to_plane_step(moved, closest, normals, weights)
-        new_moved = apply_T(step, moved)
-        T = step @ T
-        shift = float(np.max(np.linalg.norm(new_moved - moved, axis=1)))
-        moved = new_moved
-        if shift < convergence_mm:
-            converged = True
-            break
-    # Scores of the last correspondences (within the limit; the caller ranks results).
-    used_d = distances[np.isfinite(distances)] if used else np.zeros(1)
-    return IcpResult(T, used, float(used_d.mean()), float(used_d.max()), converged)
+        step, _ = point_to_plane_step(moved[running], closest, normals, weights)
+        new_moved = apply_T(step, moved[running])
+        T[running] = step @ T[running]
+        shift = np.linalg.norm(new_moved - moved[running], axis=2).max(axis=1)
+        moved[running] = new_moved
+        done = shift < convergence_mm
+        converged[running[done]] = True
+        running = running[~done]
+    return _results(T, used, last, converged)
+
+
+def _results(
+    T: np.ndarray, used: np.ndarray, last: np.ndarray, converged: np.ndarray
+) -> list[IcpResult]:
+    """One IcpResult per start, scored by the distances of its last correspondences (those
+    found within the limit; the caller ranks results)."""
+    results = []
+    for s in range(len(T)):
+        found = last[s][np.isfinite(last[s])] if used[s] else np.zeros(1)
+        mean, worst = (float(found.mean()), float(found.max())) if len(found) else (np.inf, np.inf)
+        results.append(IcpResult(T[s], int(used[s]), mean, worst, bool(converged[s])))
+    return results
 
 
 class SurfaceMatchLike(Protocol):
@@ -276,35 +313,52 @@ class MatchesSurface(Protocol):
     def match(self, query: np.ndarray) -> SurfaceMatchLike: ...
 
 
+@dataclass(frozen=True)
+class RefineResult:
+    """T_model_curve : (4, 4); normal_matrix : (6, 6) of the last step (zeros if none)."""
+
+    T_model_curve: np.ndarray
+    iterations: int
+    normal_matrix: np.ndarray
+
+
 def refine_on_surface(
     surface: MatchesSurface,
     curve: np.ndarray,
-    T_start: np.ndarray,
+    T_starts: np.ndarray,
     iterations: int,
     convergence_mm: float,
     huber_mm: float,
     reject_mm: float,
-) -> tuple[np.ndarray, int, np.ndarray]:
-    """Huber-weighted point-to-plane (point-to-triangle on a mesh) against the full surface.
+) -> list[RefineResult]:
+    """Huber-weighted point-to-plane (point-to-triangle on a mesh) against the full surface,
+    from every start at once.
 
-    Points farther than ``reject_mm`` from the surface get no weight (outliers). Returns
-    T_model_curve (4, 4), the iterations used and the final 6x6 normal matrix.
+    curve : (n, 3) float64 in the curve frame; T_starts : (k, 4, 4). Points farther than
+    ``reject_mm`` from the surface get no weight (outliers). Each start stops on its own
+    (converged, or fewer than 6 weighted points); returns one result per start, in order.
     """
-    T = T_start.copy()
-    moved = apply_T(T, curve)
-    A = np.zeros((6, 6))
-    used = 0
-    for used in range(1, iterations + 1):  # noqa: B007 - the count is reported
-        match = surface.match(moved)
-        residuals = ((moved - match.closest) * match.normals).sum(axis=1)
-        weights = (match.distances <= reject_mm) * huber_weights(residuals, huber_mm)
-        if np.count_nonzero(weights) < 6:
+    T = np.array(T_starts, dtype=np.float64).reshape(-1, 4, 4)
+    k, n = len(T), len(curve)
+    moved = apply_T(T, np.broadcast_to(curve, (k, n, 3)))
+    A = np.zeros((k, 6, 6))
+    used = np.zeros(k, dtype=np.int64)
+    running = np.arange(k)
+    for _ in range(iterations):
+        if not len(running):
             break
-        step, A = point_to_plane_step(moved, match.closest, match.normals, weights)
-        new_moved = apply_T(step, moved)
-        T = step @ T
-        shift = float(np.max(np.linalg.norm(new_moved - moved, axis=1)))
-        moved = new_moved
-        if shift < convergence_mm:
-            break
-    return T, used, A
+        used[running] += 1
+        match = surface.match(moved[running].reshape(-1, 3))
+        closest = match.closest.reshape(-1, n, 3)
+        normals = match.normals.reshape(-1, n, 3)
+        residuals = np.einsum("...j,...j->...", moved[running] - closest, normals)
+        weights = (match.distances.reshape(-1, n) <= reject_mm) * huber_weights(residuals, huber_mm)
+        enough = np.count_nonzero(weights, axis=1) >= 6
+        running, closest, normals = running[enough], closest[enough], normals[enough]
+        step, A[running] = point_to_plane_step(moved[running], closest, normals, weights[enough])
+        new_moved = apply_T(step, moved[running])
+        T[running] = step @ T[running]
+        shift = np.linalg.norm(new_moved - moved[running], axis=2).max(axis=1)
+        moved[running] = new_moved
+        running = running[shift >= convergence_mm]
+    return [RefineResult(T[s], int(used[s]), A[s]) for s in range(k)]

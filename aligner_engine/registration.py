@@ -28,6 +28,7 @@ from aligner_engine.distance_field import DistanceField
 from aligner_engine.errors import AlignerInputError
 from aligner_engine.icp import (
     PointTarget,
+    RefineResult,
     icp_point_to_plane,
     icp_point_to_point,
     icp_trimmed,
@@ -205,7 +206,8 @@ def register(
     T, A = best.T_model_curve, np.zeros((6, 6))
     surface = prepared.surface_near(apply_T(T, curve), config)
     if config.method == "robust" or config.paper.refine_on_surface:
-        T, _, A = _refine(surface, curve, T, noise, config)
+        (refined,) = _refine(surface, curve, T[None], noise, config)
+        T, A = refined.T_model_curve, refined.normal_matrix
     watch.lap("refine")
     report("refine", 1.0)
 
@@ -359,22 +361,23 @@ def _robust(
     ]
     report("icp", 0.7)
     coarse.sort(key=lambda x: x[0])
+    finalists = coarse[: ic.finalists]
+    planed = icp_point_to_plane(
+        prepared.target,
+        sub,
+        np.array([T for _, _, T in finalists]).reshape(-1, 4, 4),
+        ic.plane_iterations,
+        ic.final_correspondence_mm,
+        ic.huber_mm,
+        ic.convergence_mm,
+    )
     candidates: list[_Candidate] = []
-    for k, (_, i, T) in enumerate(coarse[: ic.finalists]):
+    for (_, i, _), r in zip(finalists, planed, strict=True):
         h = hypotheses[i]
-        r = icp_point_to_plane(
-            prepared.target,
-            sub,
-            T,
-            ic.plane_iterations,
-            ic.final_correspondence_mm,
-            ic.huber_mm,
-            ic.convergence_mm,
-        )
         label = f"{'flipped' if h.flipped else 'upright'} {h.angle_deg:g}deg"
         score = _target_score(prepared.target, sub, r.T_model_curve)
         candidates.append(_Candidate(r.T_model_curve, score, label, float(h.offset_mm[2])))
-        report("icp", 0.7 + 0.3 * (k + 1) / min(ic.finalists, len(coarse)))
+    report("icp", 1.0)
     # The starts that did not make the final round still count as (unrefined) rivals.
     for score, i, T in coarse[ic.finalists :]:
         candidates.append(_Candidate(T, score, f"start {i}", float(hypotheses[i].offset_mm[2])))
@@ -446,26 +449,36 @@ def _paper(
 def _refine(
     surface: Surface,
     curve: np.ndarray,
-    T: np.ndarray,
+    T_starts: np.ndarray,
     noise: float,
     config: RegistrationConfig,
     fine: bool = True,
-) -> tuple[np.ndarray, int, np.ndarray]:
-    """Converge on the cheap surface first, then (``fine``) finish on the fitted one."""
+) -> list[RefineResult]:
+    """Converge on the cheap surface first, then (``fine``) finish on the fitted one; from
+    every start (k, 4, 4) at once."""
     r = config.refine
     huber_mm = max(r.huber_noise_factor * noise, r.huber_min_mm)
     reject_mm = max(r.reject_mm, inlier_threshold_mm(noise, config.trust))
     coarse = surface.coarse()
     first_tolerance = r.convergence_mm if coarse is surface else r.coarse_convergence_mm
-    T, used, A = refine_on_surface(
-        coarse, curve, T, r.iterations, first_tolerance, huber_mm, reject_mm
+    results = refine_on_surface(
+        coarse, curve, T_starts, r.iterations, first_tolerance, huber_mm, reject_mm
     )
     if fine and coarse is not surface:
-        T, more, A = refine_on_surface(
-            surface, curve, T, r.fine_iterations, r.convergence_mm, huber_mm, reject_mm
+        finer = refine_on_surface(
+            surface,
+            curve,
+            np.array([x.T_model_curve for x in results]),
+            r.fine_iterations,
+            r.convergence_mm,
+            huber_mm,
+            reject_mm,
         )
-        used += more
-    return T, used, A
+        results = [
+            RefineResult(b.T_model_curve, a.iterations + b.iterations, b.normal_matrix)
+            for a, b in zip(results, finer, strict=True)
+        ]
+    return results
 
 
 def _rival_score(
@@ -488,15 +501,19 @@ def _rival_score(
     for c in sorted(candidates, key=lambda c: c.score_mm):
         if all(_other_basin(c.T_model_curve, T, sub, t.basin_mm, t.basin_deg) for T in basins):
             basins.append(c.T_model_curve)
-    scores = []
     rival_config = replace(config, refine=replace(config.refine, iterations=t.rival_iterations))
-    for T in basins[1 : 1 + t.rivals_refined]:
-        # Refined on the ICP subsample (cheap), scored on every point like the best.
-        T_refined, _, _ = _refine(prepared.coarse_surface, sub, T, noise, rival_config, False)
-        if not _other_basin(T_refined, T_best, sub, t.basin_mm, t.basin_deg):
-            continue  # refinement pulled it into the best basin: not a rival
-        d = prepared.coarse_surface.match(apply_T(T_refined, curve)).distances
-        scores.append(trimmed_score_mm(d))
+    rivals = np.array(basins[1 : 1 + t.rivals_refined]).reshape(-1, 4, 4)
+    # Refined on the ICP subsample (cheap), scored on every point like the best.
+    refined = _refine(prepared.coarse_surface, sub, rivals, noise, rival_config, False)
+    # A rival that refinement pulled into the best basin is not a rival.
+    kept = [
+        x.T_model_curve
+        for x in refined
+        if _other_basin(x.T_model_curve, T_best, sub, t.basin_mm, t.basin_deg)
+    ]
+    on_rivals = apply_T(np.array(kept).reshape(-1, 4, 4), curve).reshape(-1, 3)
+    distances = prepared.coarse_surface.match(on_rivals).distances.reshape(-1, len(curve))
+    scores = [trimmed_score_mm(d) for d in distances]
     return (min(scores) if scores else None), len(basins)
 
 

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,14 +88,26 @@ def rotation_angle_deg(R: np.ndarray) -> float:
 
 
 def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
-    """Rotation (3, 3) of the rotation vector (3,) (axis times angle in radians), Rodrigues."""
+    """Rotation (..., 3, 3) of rotation vectors (..., 3) (axis times angle in radians),
+    Rodrigues; below 1e-12 rad, the first-order I + K."""
     w = np.asarray(rotvec, dtype=np.float64)
-    angle = float(np.sqrt(w @ w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    # In plain floats, one vector at a time: a 3x3 is far below numpy's per-call cost.
+    rows = [_rodrigues(*v) for v in w.reshape(-1, 3).tolist()]
+    return np.array(rows, dtype=np.float64).reshape(*w.shape[:-1], 3, 3)
+
+
+def _rodrigues(x: float, y: float, z: float) -> list[list[float]]:
+    angle = math.sqrt(x * x + y * y + z * z)
     if angle < 1e-12:
-        return np.eye(3) + K
-    K /= angle
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+        return [[1.0, -z, y], [z, 1.0, -x], [-y, x, 1.0]]
+    kx, ky, kz = x / angle, y / angle, z / angle
+    c, s = math.cos(angle), math.sin(angle)
+    v = 1.0 - c
+    return [
+        [c + kx * kx * v, kx * ky * v - kz * s, kx * kz * v + ky * s],
+        [ky * kx * v + kz * s, c + ky * ky * v, ky * kz * v - kx * s],
+        [kz * kx * v - ky * s, kz * ky * v + kx * s, c + kz * kz * v],
+    ]
 
 
 @dataclass(frozen=True)

@@ -63,7 +63,8 @@ def test_kabsch_solves_each_stack_of_pairs_on_its_own() -> None:
         np.testing.assert_allclose(stacked[k], kabsch(source[k], target[k], weights[k]), atol=1e-13)
 
 
-def test_trimmed_icp_from_several_starts_is_each_start_run_alone() -> None:
+@pytest.mark.parametrize("variant", ["trimmed", "point_to_plane"])
+def test_icp_from_several_starts_is_each_start_run_alone(variant: str) -> None:
     points, normals, _ = _wavy_grid()
     target = PointTarget.build(points, normals)
     curve = apply_T(np.linalg.inv(T_SMALL), _curve_on(_wavy_grid(0.1)[0])[::2])
@@ -76,11 +77,17 @@ def test_trimmed_icp_from_several_starts_is_each_start_run_alone() -> None:
             make_T(rot_x(2.0), [-1.0, 1.0, 0.0]),
         ]
     )
-    together = icp_trimmed(target, curve, starts, 20, 3.0, 1.0, 1e-6)
-    assert [r.iterations for r in together] != [together[0].iterations] * 4
+
+    def run(T_starts: np.ndarray) -> list:  # type: ignore[type-arg]
+        if variant == "trimmed":
+            return icp_trimmed(target, curve, T_starts, 20, 3.0, 1.0, 1e-6)
+        return icp_point_to_plane(target, curve, T_starts, 20, 3.0, 0.1, 1e-6)
+
+    together = run(starts)
+    assert len({r.iterations for r in together}) > 1
     assert together[2].iterations == 1 and together[2].mean_mm == np.inf
     for start, result in zip(starts, together, strict=True):
-        (alone,) = icp_trimmed(target, curve, start[None], 20, 3.0, 1.0, 1e-6)
+        (alone,) = run(start[None])
         np.testing.assert_allclose(result.T_model_curve, alone.T_model_curve, atol=1e-12)
         assert (result.iterations, result.converged) == (alone.iterations, alone.converged)
         assert result.mean_mm == pytest.approx(alone.mean_mm, abs=1e-12)
@@ -98,7 +105,7 @@ def test_point_to_point_and_point_to_plane_pull_a_small_offset_back() -> None:
     # Point-to-point snaps to samples: better than the start, not exact.
     assert pose_error(p2p.T_model_curve, T_true, curve).max_point_error_mm < start_error / 2
     (trimmed,) = icp_trimmed(target, curve, np.eye(4)[None], 20, 3.0, 1.0, 1e-6)
-    plane = icp_point_to_plane(target, curve, trimmed.T_model_curve, 20, 1.0, 0.1, 1e-7)
+    (plane,) = icp_point_to_plane(target, curve, trimmed.T_model_curve[None], 20, 1.0, 0.1, 1e-7)
     assert plane.converged
     # Point-to-plane is exact on the sampled points' own tangent planes.
     assert pose_error(plane.T_model_curve, T_true, curve).max_point_error_mm < 0.02
@@ -118,7 +125,8 @@ def test_surface_refinement_ignores_outliers() -> None:
         Surface(points, None, triangles),
         Surface(points, normals, None, 12, "quadric"),
     ):
-        T, used, A = refine_on_surface(surface, curve, start, 30, 1e-8, 0.05, 0.5)
+        (result,) = refine_on_surface(surface, curve, start[None], 30, 1e-8, 0.05, 0.5)
+        T, used, A = result.T_model_curve, result.iterations, result.normal_matrix
         error = pose_error(T, T_SMALL, curve[inliers])
         tolerance = 1e-4 if surface.is_mesh else 0.02
         assert error.max_point_error_mm < tolerance, (surface.is_mesh, error)
