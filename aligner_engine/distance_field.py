@@ -119,12 +119,13 @@ class Windows:
     shape: tuple[int, ...]
 
     def mean_at(self, points: np.ndarray) -> np.ndarray:
-        """Mean over points (m, 3) of the capped distance at each point's voxel shifted by
-        every shift; (kx, ky, kz) float64."""
+        """Mean over points (..., m, 3) of the capped distance at each point's voxel shifted
+        by every shift; (..., kx, ky, kz) float64 (one table per stack of points)."""
         ijk = np.floor((points - self.origin) / self.voxel_mm + 0.5).astype(np.int64)
         starts = np.clip(ijk, self.low, self.high) @ self.strides + self.start
-        values = np.take(self.flat, starts[:, None] + self.offsets)
-        return (values.sum(axis=0, dtype=np.float64) / len(points)).reshape(self.shape)
+        values = np.take(self.flat, starts[..., None] + self.offsets)
+        means = values.sum(axis=-2, dtype=np.float64) / points.shape[-2]
+        return means.reshape(*points.shape[:-2], *self.shape)
 
 
 def _window_min_plus_squares(squared: np.ndarray, axis: int, reach: int) -> np.ndarray:

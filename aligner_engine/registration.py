@@ -61,6 +61,8 @@ __all__ = ["LayerScore", "RegistrationResult", "RegistrationScores", "TrustFigur
 
 Progress = Callable[[str, float], None]
 DEFAULT_CONFIG = RegistrationConfig()
+# Voxels looked for in a ball around each curve point (enough for 1 mm balls of 1 mm voxels).
+_BALL_VOXELS = 16
 
 
 @dataclass(frozen=True)
@@ -156,16 +158,23 @@ class _Prepared:
         those points only is several times cheaper to build than over the whole cloud)."""
         if self.mesh_surface is not None:
             return self.mesh_surface
-        # The voxels within the radius of some curve point: a tree over the curve, queried
-        # by the voxels (the same set as a ball query around every curve point).
-        to_curve, _ = PointTarget.build(curve_in_model).nearest(
-            self.target.points, within_mm=config.refine.local_radius_mm
-        )
-        keep = np.isfinite(to_curve)[self.voxel_of_point]
-        if keep.sum() < config.refine.cloud_neighbours:
-            keep[:] = True  # nothing near the curve: the scores will say so
+        # The voxels within the radius of some curve point: a ball around every curve point,
+        # as the k nearest voxels within it (a ball holds a few voxels); a ball that fills all
+        # k may hold more, and then a tree over the curve is queried by every voxel instead.
+        radius = config.refine.local_radius_mm
+        d, idx = self.target.neighbours(curve_in_model, _BALL_VOXELS, within_mm=radius)
+        near = np.zeros(len(self.target.points), dtype=bool)
+        if np.isfinite(d[:, -1]).any():
+            to_curve, _ = PointTarget.build(curve_in_model).nearest(self.target.points, radius)
+            near = np.isfinite(to_curve)
+        else:
+            near[idx[np.isfinite(d)]] = True
+        keep = np.flatnonzero(near[self.voxel_of_point])  # rows: a mask of (n, 3) is slower
         r = config.refine
-        return Surface(self.points[keep], self.normals[keep], None, r.cloud_neighbours, r.cloud_fit)
+        if len(keep) < r.cloud_neighbours:  # nothing near the curve: the scores will say so
+            return Surface(self.points, self.normals, None, r.cloud_neighbours, r.cloud_fit)
+        points, normals = np.take(self.points, keep, axis=0), np.take(self.normals, keep, axis=0)
+        return Surface(points, normals, None, r.cloud_neighbours, r.cloud_fit)
 
 
 @dataclass

@@ -8,7 +8,7 @@ distance field of the model, and returns the best few distinct hypotheses as ICP
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +19,7 @@ from aligner_engine.icp import PointTarget, icp_point_to_point
 from aligner_engine.se3 import apply_T, make_T, rot_x, rot_z
 
 Progress = Callable[[str, float], None]
+_ROTATIONS_PER_GATHER = 8
 
 
 @dataclass(frozen=True)
@@ -116,27 +117,43 @@ def global_search(
     flips = (False, True) if config.both_z_signs else (False,)
     rotations = [(a, f) for f in flips for a in angles]
     windows = field.windows((shifts_xy, shifts_xy, shifts_z), config.truncation_mm)
+    R_all = np.array([rot_z(a) @ (rot_x(180.0) if f else np.eye(3)) for a, f in rotations])
     scores = np.empty((len(rotations), len(shifts_xy), len(shifts_xy), len(shifts_z)))
-    for i, (angle, flipped) in enumerate(rotations):
-        R = rot_z(angle) @ (rot_x(180.0) if flipped else np.eye(3))
-        scores[i] = windows.mean_at(curve_in_pca @ R.T)
-        if progress is not None and (i % 8 == 7 or i == len(rotations) - 1):
-            progress("search", (i + 1) / len(rotations))
-    order = np.argsort(scores, axis=None)
+    # A few rotations per gather: fewer calls, while the gathered block stays in cache.
+    for i in range(0, len(rotations), _ROTATIONS_PER_GATHER):
+        chunk = R_all[i : i + _ROTATIONS_PER_GATHER]
+        scores[i : i + len(chunk)] = windows.mean_at(curve_in_pca @ np.swapaxes(chunk, 1, 2))
+        if progress is not None:
+            progress("search", (i + len(chunk)) / len(rotations))
     chosen: list[Hypothesis] = []
-    for flat in order:
+    for flat in _best_first(scores.ravel()):
         r, ix, iy, iz = np.unravel_index(flat, scores.shape)
         angle, flipped = rotations[r]
         # A shift of whole voxels moves every scoring point by the same vector.
         offset = np.array([shifts_xy[ix], shifts_xy[iy], shifts_z[iz]], float) * field.voxel_mm
         if any(_close(angle, flipped, offset, h, config) for h in chosen):
             continue
-        R = rot_z(angle) @ (rot_x(180.0) if flipped else np.eye(3))
-        T = T_model_mpca @ make_T(R, offset) @ T_cpca_curve
+        T = T_model_mpca @ make_T(R_all[r], offset) @ T_cpca_curve
         chosen.append(Hypothesis(float(angle), flipped, offset, float(scores.flat[flat]), T))
         if len(chosen) >= config.n_starts:
             break
     return chosen
+
+
+def _best_first(scores: np.ndarray, head: int = 1024) -> Iterator[int]:
+    """Every index of scores (k,), lowest score first: the best ``head`` sorted first (a full
+    sort of a search's scores costs more than the rest of its bookkeeping), the rest only if
+    the caller reads past them, which it rarely does."""
+    if len(scores) <= head:
+        yield from np.argsort(scores, kind="stable").tolist()
+        return
+    best = np.argpartition(scores, head)[:head]
+    best = best[np.lexsort((best, scores[best]))]
+    yield from best.tolist()
+    rest = np.ones(len(scores), dtype=bool)
+    rest[best] = False
+    others = np.flatnonzero(rest)
+    yield from others[np.argsort(scores[others], kind="stable")].tolist()
 
 
 def _close(angle: float, flipped: bool, offset: np.ndarray, h: Hypothesis, c: SearchConfig) -> bool:

@@ -14,7 +14,7 @@ from aligner_engine.distance_field import DistanceField
 from aligner_engine.icp import PointTarget
 from aligner_engine.pca import pca_frame
 from aligner_engine.se3 import apply_T, invert_T, make_T, pose_error, rot_z
-from aligner_engine.search import global_search, z_layer_offsets, z_layer_search
+from aligner_engine.search import _best_first, global_search, z_layer_offsets, z_layer_search
 
 
 def test_distance_field_matches_kdtree_distances_to_half_a_voxel() -> None:
@@ -50,6 +50,14 @@ def test_shift_windows_average_the_capped_lookups_of_shifted_points() -> None:
                 )
                 expected = np.minimum(looked_up, 3.0).astype(np.float64).mean()
                 assert means[a, b, c] == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("head", [1, 7, 1024])
+def test_best_first_yields_every_index_lowest_score_first(head: int) -> None:
+    scores = np.random.default_rng(3).integers(0, 40, 300).astype(float)  # with ties
+    order = list(_best_first(scores, head))
+    assert sorted(order) == list(range(300))
+    assert np.all(np.diff(scores[order]) >= 0)
 
 
 def test_paper_z_layers_are_minus_to_plus_7_5_mm_in_0_25_mm_steps() -> None:
