@@ -26,8 +26,10 @@ from celery import Celery, Task
 from celery.signals import task_postrun, task_prerun
 from kombu import Queue
 from kombu.transport import sqlalchemy as kombu_sqlalchemy
+from sqlalchemy import Engine
 
 from services.common import heartbeats, logs, metrics
+from services.common.db import make_engine
 from services.common.settings import BaseServiceSettings
 from services.jobs.messages import COMPUTE_QUEUE, QUEUES, UPLOAD_QUEUE, Dispatch
 
@@ -40,10 +42,21 @@ log = logging.getLogger(__name__)
 BUSY_POLL_S = 0.005
 
 
+class _EmbeddedBrokerChannel(kombu_sqlalchemy.Channel):
+    """kombu's SQLAlchemy channel on an engine made as the database's is (WAL, a busy
+    timeout). In SQLite's default rollback journal every poll's write lock blocks the
+    publishers and every commit costs several fsyncs; in WAL one, and readers wait for no one."""
+
+    def _engine_from_config(self) -> Engine:
+        return make_engine(self.connection.client.hostname)
+
+
 class _EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
     """kombu's SQLAlchemy transport, polling the database every ``polling_interval`` while a
     consumer could take a message, and every ``BUSY_POLL_S`` while none can (no query then:
     the channel refuses before it reads). kombu sleeps the full interval either way."""
+
+    Channel = _EmbeddedBrokerChannel
 
     # kombu's stubs give its two base classes different signatures; this is the virtual one's.
     def drain_events(self, connection: Any, timeout: Any = None) -> None:  # type: ignore[override]
@@ -139,9 +152,7 @@ task_postrun.connect(_task_ended, weak=False, dispatch_uid="aligner.task_ended")
 
 def _transport_options(settings: BaseServiceSettings) -> dict[str, object]:
     if settings.is_embedded_broker:
-        # kombu's SQLAlchemy transport hands its options to create_engine: engine options only
-        # (a busy timeout, so the API and the worker processes can share the SQLite file).
-        return {"connect_args": {"timeout": 30}}
+        return {}  # the channel makes its engine as the database's (make_engine)
     return {
         "visibility_timeout": settings.task_hard_time_limit_s + 300,
         # One step per API priority (kombu's default is 4 coarse steps, 0 3 6 9).

@@ -283,10 +283,17 @@ def record_registration(
     elapsed_s: float,
     dispatch: messages.Dispatch,
     actor: str = "worker",
+    plan_lease_s: float | None = None,
 ) -> Job | None:
     """Write the registration (one row per job: the summary), its artifacts (the whole
     result among them) and the next state in one transaction; then enqueue planning. None
-    when this claim no longer owns the job."""
+    when this claim no longer owns the job.
+
+    With ``plan_lease_s`` the plan stage is not enqueued but claimed for the caller in the
+    same transaction, under a lease of that many seconds (:func:`plan_claim` gives it): the
+    caller plans at once with the model and result it holds. If it dies, the lease runs out
+    and the sweep sends the plan stage to another worker.
+    """
     from aligner_engine.pipeline import Artifact as EngineArtifact
 
     job = _owned(session, claim)
@@ -325,14 +332,29 @@ def record_registration(
         session.commit()
         return job
     transition(session, job, "planning", f"registration {outcome.status}; planning the path", actor)
+    now = utcnow()
+    job.progress_stage = "plan"
+    job.enqueued_at = now
+    if plan_lease_s is not None:  # claimed here, as claim_stage would
+        job.attempts = 1
+        job.claim_token = secrets.token_hex(16)
+        job.lease_expires_at = now + dt.timedelta(seconds=plan_lease_s)
+        session.commit()
+        return job
     job.attempts = 0
     job.claim_token = None
     job.lease_expires_at = None
-    job.progress_stage = "plan"
-    job.enqueued_at = utcnow()
     session.commit()
     messages.send_plan(dispatch, job)
     return job
+
+
+def plan_claim(job: Job) -> Claim | None:
+    """The plan stage's claim that :func:`record_registration` handed to its caller; None
+    when planning was enqueued (or the registration failed)."""
+    if job.state != "planning" or job.claim_token is None:
+        return None
+    return Claim(job_id=job.id, token=job.claim_token, attempt=job.attempts)
 
 
 def record_toolpath(

@@ -13,7 +13,7 @@ class WorkerSettings(BaseServiceSettings):
     concurrency: int = Field(default=1, ge=1)
     queues: str = "compute"  # comma-separated; the embedded `aligner serve` adds `upload`
     # Seconds between database progress writes during registration (the z-layer search
-    # reports many small steps).
+    # reports many small steps); the first comes one interval after the start.
     progress_interval_s: float = Field(default=0.5, ge=0)
     # Niceness of the task processes: registrations are batch work that may wait a few
     # milliseconds, the API's answers to the MES and the robot uploads on the same machine

@@ -230,13 +230,15 @@ class _Lease:
 def _progress_writer(
     ctx: WorkerContext, claim: stages.Claim, lease: _Lease, lo: float, hi: float
 ) -> Callable[[str, float], None]:
-    last = [0.0]
+    # The first write one interval after the start: a registration quicker than that (the
+    # usual case) writes none, its record follows at once and says more.
+    last = [time.monotonic()]
 
     def progress(stage: str, fraction: float) -> None:
         if lease.lost.is_set():
             raise StageAbandonedError(claim.job_id)
         now = time.monotonic()
-        if now - last[0] < ctx.settings.progress_interval_s and fraction < 1.0:
+        if now - last[0] < ctx.settings.progress_interval_s:
             return
         last[0] = now
         pct = lo + (hi - lo) * min(max(float(fraction), 0.0), 1.0)
@@ -376,15 +378,27 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
         store = _TimedStore(ctx.store)
         elapsed = time.monotonic() - started
         with ctx.sessions() as session:
+            # The plan stage is handed to this task, not enqueued: it starts at once, with
+            # the model and the result in memory (no broker round trip, no second read).
             recorded = stages.record_registration(
-                session, store, claim, outcome, artifacts, elapsed_s=elapsed, dispatch=ctx.dispatch
+                session,
+                store,
+                claim,
+                outcome,
+                artifacts,
+                elapsed_s=elapsed,
+                dispatch=ctx.dispatch,
+                plan_lease_s=ctx.settings.job_lease_s,
             )
         clock.lap("store_commit")
         _split_store(clock, store.seconds)
         _log_timings(job_id, "register", {"queue_wait": queue_wait, **clock.timings, **engine})
-        if recorded is not None:
-            _ended("registration", elapsed, outcome.status, clock.timings)
-        return "recorded" if recorded is not None else "abandoned"
+        if recorded is None:
+            return "abandoned"
+        _ended("registration", elapsed, outcome.status, clock.timings)
+        plan = stages.plan_claim(recorded)
+        if plan is None:
+            return "recorded"
     except AlignerError as exc:
         kind = "input" if isinstance(exc, AlignerInputError) else "engine"
         _fail(ctx, claim, "registration", kind, str(exc))
@@ -397,9 +411,27 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
     except OperationalError as exc:
         _transient(ctx, task, claim, "registration", exc)
         return "retrying"
+    return _plan(ctx, task, plan, registered=result, handed=recorded)
 
 
 def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
+    claim = _claim(ctx, task, job_id, "plan")
+    if claim is None:
+        return "skipped"
+    return _plan(ctx, task, claim)
+
+
+def _plan(
+    ctx: WorkerContext,
+    task: Task,
+    claim: stages.Claim,
+    *,
+    registered: Any = None,
+    handed: Job | None = None,
+) -> str:
+    """The plan stage under ``claim``. Straight after this process registered the job
+    (``handed``: the job as recorded) it takes that RegistrationResult (``registered``) and
+    finds the model in this process's cache; otherwise it reads what it lacks."""
     import aligner_engine
     from aligner_engine import pipeline, registration
     from aligner_engine.cell import CellProfile, parse_cell_profile
@@ -411,9 +443,7 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
     )
     from aligner_engine.io import read_curve_directions, read_model
 
-    claim = _claim(ctx, task, job_id, "plan")
-    if claim is None:
-        return "skipped"
+    job_id = claim.job_id
     lease = _Lease(ctx, claim)
     started = time.monotonic()
     clock = Stopwatch()
@@ -426,9 +456,10 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
                 model = _models.get(model_key)
                 model_path, curve_path = _input_files(ctx, job, Path(tmp))
-                registered = registration.RegistrationResult.from_dict(
-                    stages.registration_result(session, ctx.store, job)
-                )
+                if registered is None:
+                    registered = registration.RegistrationResult.from_dict(
+                        stages.registration_result(session, ctx.store, job)
+                    )
                 cell_row = cells_repo.get(session, job.cell) if job.cell else None
                 info = pipeline.ProgramInfo(
                     job_id=job.id,
@@ -496,8 +527,23 @@ def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
         _fail(ctx, claim, "planning", "time_limit", "path planning exceeded the task time limit")
         return "failed"
     except OperationalError as exc:
-        _transient(ctx, task, claim, "planning", exc)
-        return "retrying"
+        if handed is None:
+            _transient(ctx, task, claim, "planning", exc)
+            return "retrying"
+        # This task is the registration's: a retry of it would find the job planning and do
+        # nothing. The stage goes back and to the queue, where the plan task retries it.
+        _hand_back(ctx, claim, handed, exc)
+        return "enqueued"
+
+
+def _hand_back(ctx: WorkerContext, claim: stages.Claim, job: Job, exc: Exception) -> None:
+    log.warning("job %s: planning here failed (%s); enqueued instead", claim.job_id, exc)
+    try:
+        with ctx.sessions() as session:
+            stages.release_claim(session, claim)
+    except OperationalError:
+        log.exception("could not release job %s", claim.job_id)  # the lease runs out
+    messages.send_plan(ctx.dispatch, job)
 
 
 def register_tasks(app: Celery, ctx: WorkerContext) -> None:

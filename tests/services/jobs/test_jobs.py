@@ -325,6 +325,54 @@ def test_a_second_claim_is_refused_while_the_lease_lives_and_taken_over_after(
     assert ("registering", "registering") in events(sessions, job.id)
 
 
+def test_a_registration_hands_the_plan_stage_to_its_worker_and_the_sweep_takes_it_back(
+    sessions: sessionmaker[Session], store: LocalArtifactStore, sent: Sent
+) -> None:
+    job = submit(sessions, store, sent)
+    sent.clear()
+    won = factory.claim(sessions, job.id, "register")
+    with sessions() as session:
+        recorded = stages.record_registration(
+            session, store, won, outcome(), [], elapsed_s=1, dispatch=sent, plan_lease_s=0.5
+        )
+    assert recorded is not None and sent == []  # nothing enqueued: the worker plans at once
+    handed = stages.plan_claim(recorded)
+    assert handed is not None and handed.attempt == 1
+    with sessions() as session:
+        other = stages.claim_stage(session, job.id, "plan", lease_s=30, max_attempts=3)
+    assert isinstance(other, stages.ClaimRefused) and other.retry_in_s is not None
+    # The worker died: once the lease runs out the sweep sends the plan stage once.
+    with sessions() as session:
+        assert sweep.requeue_stale(session, requeue_after_s=60, dispatch=sent) == []
+    time.sleep(0.6)
+    with sessions() as session:
+        assert sweep.requeue_stale(session, requeue_after_s=60, dispatch=sent) == [job.id]
+        assert sweep.requeue_stale(session, requeue_after_s=60, dispatch=sent) == []
+    assert sent == [(messages.PLAN_TASK, job.id, "compute")]
+    taken = factory.claim(sessions, job.id, "plan")
+    assert taken.attempt == 2
+    assert finish_plan(sessions, store, sent, taken).state == "done"
+    # The dead worker's late result is discarded.
+    with sessions() as session:
+        late = stages.record_toolpath(
+            session, store, handed, factory.path_outcome(job.id), elapsed_s=1.0, dispatch=sent
+        )
+    assert late is None
+
+
+def test_a_failed_registration_hands_no_plan_stage(
+    sessions: sessionmaker[Session], store: LocalArtifactStore, sent: Sent
+) -> None:
+    job = submit(sessions, store, sent)
+    won = factory.claim(sessions, job.id, "register")
+    with sessions() as session:
+        recorded = stages.record_registration(
+            session, store, won, outcome("failed"), [], elapsed_s=1, dispatch=sent, plan_lease_s=30
+        )
+    assert recorded is not None and recorded.state == "failed"
+    assert stages.plan_claim(recorded) is None
+
+
 def test_the_attempt_cap_ends_a_crashing_job_failed(
     sessions: sessionmaker[Session], store: LocalArtifactStore, sent: Sent
 ) -> None:

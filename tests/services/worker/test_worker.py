@@ -94,6 +94,9 @@ def test_a_real_scan_goes_from_post_to_the_rapid_module(stack: Stack) -> None:
     assert "ConfL \\On;" in module.text
     events = stack.client.get(f"/api/v1/jobs/{job_id}/events", headers=stack.headers).json()
     assert [e["to_state"] for e in events] == ["queued", "registering", "planning", "ready", "done"]
+    # The task that registered the job planned it too: no plan message went through the broker.
+    log = stack.worker.log_path.read_text(errors="replace")
+    assert f'"job": "{job_id}", "stage": "plan"' in log and "Task aligner.plan_job[" not in log
 
 
 def test_a_model_the_engine_rejects_ends_failed_with_the_engine_message(
