@@ -48,7 +48,7 @@ class DistanceField:
         return cls(values=values, origin=lo, voxel_mm=float(voxel_mm))
 
     def voxel_index(self, points: np.ndarray) -> np.ndarray:
-        """Nearest voxel index (n, 3) int64 of points (n, 3), not clipped."""
+        """Nearest voxel index (..., 3) int64 of points (..., 3), not clipped."""
         return np.floor((points - self.origin) / self.voxel_mm + 0.5).astype(np.int64)
 
     def windows(self, shifts: tuple[np.ndarray, np.ndarray, np.ndarray], cap_mm: float) -> Windows:
@@ -71,9 +71,8 @@ class DistanceField:
             for axis, s in enumerate(shifts)
         )
         return Windows(
+            field=self,
             flat=capped.ravel(),
-            origin=self.origin,
-            voxel_mm=self.voxel_mm,
             low=-reach - 1,
             high=np.array(self.values.shape) + reach,
             start=int(pad @ strides),
@@ -108,9 +107,8 @@ class Windows:
     shifts; low / high : (3,) the voxel index range outside which every shift is padding.
     """
 
+    field: DistanceField
     flat: np.ndarray
-    origin: np.ndarray
-    voxel_mm: float
     low: np.ndarray
     high: np.ndarray
     start: int
@@ -121,7 +119,7 @@ class Windows:
     def mean_at(self, points: np.ndarray) -> np.ndarray:
         """Mean over points (..., m, 3) of the capped distance at each point's voxel shifted
         by every shift; (..., kx, ky, kz) float64 (one table per stack of points)."""
-        ijk = np.floor((points - self.origin) / self.voxel_mm + 0.5).astype(np.int64)
+        ijk = self.field.voxel_index(points)
         starts = np.clip(ijk, self.low, self.high) @ self.strides + self.start
         values = np.take(self.flat, starts[..., None] + self.offsets)
         means = values.sum(axis=-2, dtype=np.float64) / points.shape[-2]

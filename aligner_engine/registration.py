@@ -371,7 +371,7 @@ def _robust(
     report("icp", 0.7)
     coarse.sort(key=lambda x: x[0])
     finalists = coarse[: ic.finalists]
-    planed = icp_point_to_plane(
+    plane_results = icp_point_to_plane(
         prepared.target,
         sub,
         np.array([T for _, _, T in finalists]).reshape(-1, 4, 4),
@@ -381,7 +381,7 @@ def _robust(
         ic.convergence_mm,
     )
     candidates: list[_Candidate] = []
-    for (_, i, _), r in zip(finalists, planed, strict=True):
+    for (_, i, _), r in zip(finalists, plane_results, strict=True):
         h = hypotheses[i]
         label = f"{'flipped' if h.flipped else 'upright'} {h.angle_deg:g}deg"
         score = _target_score(prepared.target, sub, r.T_model_curve)

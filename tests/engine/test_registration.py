@@ -71,6 +71,20 @@ def test_the_cloud_refined_on_is_every_point_of_the_voxels_near_the_curve(
     np.testing.assert_array_equal(surface._cloud.points, expected)
 
 
+def test_a_registration_with_one_start_has_no_rival_and_says_so(
+    dental_cases: list[DentalCase],
+) -> None:
+    case = dental_cases[0]
+    one = RegistrationConfig(
+        search=SearchConfig(n_starts=1),
+        icp=dataclasses.replace(RegistrationConfig().icp, finalists=1),
+    )
+    result = register(case.model_cloud, case.curve, one)
+    assert _right(result, case)
+    assert result.trust.rival_score_mm is None and result.trust.ambiguity_ratio is None
+    assert result.trust.n_solutions == 1 and result.status == "ok", result.reasons
+
+
 def test_paper_mode_is_the_papers_z_layer_search(
     make_dental_case: Callable[..., DentalCase],
 ) -> None:
