@@ -17,6 +17,7 @@ job's two stages wait half a second on average before it started).
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Sequence
 from queue import Empty
@@ -36,27 +37,41 @@ from services.jobs.messages import COMPUTE_QUEUE, QUEUES, UPLOAD_QUEUE, Dispatch
 log = logging.getLogger(__name__)
 
 
-# While every pool process is busy (the prefetch window is full) a poll of the embedded broker
-# asks nothing of the database, so the worker looks again this often: the next message is
-# taken within milliseconds of a pool process coming free, not up to a poll interval later.
-BUSY_POLL_S = 0.005
-
-
 class _EmbeddedBrokerChannel(kombu_sqlalchemy.Channel):
     """kombu's SQLAlchemy channel on an engine made as the database's is (WAL, a busy
     timeout). In SQLite's default rollback journal every poll's write lock blocks the
-    publishers and every commit costs several fsyncs; in WAL one, and readers wait for no one."""
+    publishers and every commit costs several fsyncs; in WAL one, and readers wait for no one.
+    Whatever makes room in its prefetch window (an ack, a reject, a larger window) wakes the
+    transport's wait for room."""
 
     def _engine_from_config(self) -> Engine:
         return make_engine(self.connection.client.hostname)
 
+    def basic_ack(self, delivery_tag: Any, multiple: bool = False) -> None:
+        super().basic_ack(delivery_tag, multiple)
+        self.connection.room.set()
+
+    def basic_reject(self, delivery_tag: Any, requeue: bool = False) -> None:
+        super().basic_reject(delivery_tag, requeue)
+        self.connection.room.set()
+
+    def basic_qos(self, *args: Any, **kwargs: Any) -> None:
+        super().basic_qos(*args, **kwargs)
+        self.connection.room.set()
+
 
 class _EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
     """kombu's SQLAlchemy transport, polling the database every ``polling_interval`` while a
-    consumer could take a message, and every ``BUSY_POLL_S`` while none can (no query then:
-    the channel refuses before it reads). kombu sleeps the full interval either way."""
+    consumer could take a message. While none can (every pool process busy: the prefetch
+    window is full) it asks nothing of the database and waits for room instead: the ack of
+    the finished task (from the pool's result thread) wakes it, so the next message goes to
+    the freed process at once. kombu sleeps the full interval either way."""
 
     Channel = _EmbeddedBrokerChannel
+
+    def __init__(self, client: Any, **kwargs: Any) -> None:
+        super().__init__(client, **kwargs)
+        self.room = threading.Event()
 
     # kombu's stubs give its two base classes different signatures; this is the virtual one's.
     def drain_events(self, connection: Any, timeout: Any = None) -> None:  # type: ignore[override]
@@ -67,14 +82,20 @@ class _EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
         cycle = self.cycle
         assert cycle is not None  # set when the transport is made
         while True:
-            try:
-                cycle.get(self._deliver, timeout=timeout)
-                return
-            except Empty:
-                if timeout is not None and time.monotonic() - started >= timeout:
-                    raise TimeoutError() from None
-                if interval is not None:
-                    time.sleep(interval if self._may_take_one() else min(interval, BUSY_POLL_S))
+            self.room.clear()
+            full = not self._may_take_one()
+            if not full:
+                try:
+                    cycle.get(self._deliver, timeout=timeout)
+                    return
+                except Empty:
+                    pass  # room, nothing queued
+            if timeout is not None and time.monotonic() - started >= timeout:
+                raise TimeoutError()
+            if full:  # an interval at most: room made some other way is seen then
+                self.room.wait(interval)
+            elif interval is not None:
+                time.sleep(interval)
 
     def _may_take_one(self) -> bool:
         """Whether a channel with consumers has room in its prefetch window (a sender-only

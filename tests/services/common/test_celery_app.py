@@ -1,10 +1,12 @@
 """The embedded broker's transport (kombu's SQLAlchemy transport on a SQLite file): it polls
-the database at its interval while a consumer could take a message, and looks again every few
-milliseconds while every pool process is busy (a full prefetch window asks nothing of the
-database), so a freed process gets the next message at once."""
+the database at its interval while a consumer could take a message; while every pool process
+is busy (a full prefetch window asks nothing of the database) it waits for room, and the ack
+of the finished task wakes it, so a freed process gets the next message at once."""
 
 from __future__ import annotations
 
+import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,7 +15,8 @@ from kombu import Connection, Consumer, Exchange, Producer, Queue
 
 from services.common import celery_app
 
-INTERVAL_S = 0.2
+# Long enough that a delivery within it can only come from the ack waking the transport.
+INTERVAL_S = 2.0
 
 
 @pytest.fixture
@@ -23,7 +26,7 @@ def connection(tmp_path: Path) -> Iterator[Connection]:
         yield conn
 
 
-def test_a_full_prefetch_window_is_looked_at_often_and_a_free_one_at_the_interval(
+def test_a_full_prefetch_window_waits_for_the_ack_and_a_free_one_polls_at_the_interval(
     connection: Connection, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     queue = Queue("compute", Exchange("compute"), "compute")
@@ -50,16 +53,19 @@ def test_a_full_prefetch_window_is_looked_at_often_and_a_free_one_at_the_interva
 
     connection.drain_events(timeout=1)
     assert [m.payload for m in received] == ["first"]  # type: ignore[attr-defined]
-    # Its process is busy with the first: the second waits, looked at every few ms.
-    with pytest.raises(TimeoutError):
-        connection.drain_events(timeout=0.05)
-    assert slept and max(slept) <= celery_app.BUSY_POLL_S
-    received[0].ack()  # type: ignore[attr-defined]
-    slept.clear()
-    connection.drain_events(timeout=1)
+    # Its process is busy with the first: the second waits, and the first's ack (from another
+    # thread, as the pool's result thread sends it) hands it over at once, not an interval on.
+    acker = threading.Timer(0.2, received[0].ack)  # type: ignore[attr-defined]
+    started = time.monotonic()
+    acker.start()
+    connection.drain_events(timeout=5)
+    waited = time.monotonic() - started
+    acker.join()
     assert [m.payload for m in received] == ["first", "second"]  # type: ignore[attr-defined]
+    assert 0.2 <= waited < INTERVAL_S / 2
+    assert slept == []  # waited for room, never slept
     received[1].ack()  # type: ignore[attr-defined]
     # Room and nothing queued: each poll queries the database, so at the interval.
     with pytest.raises(TimeoutError):
         connection.drain_events(timeout=0.5)
-    assert slept and min(slept) == INTERVAL_S
+    assert slept and min(slept) == pytest.approx(0.5)
