@@ -10,8 +10,8 @@ Redis, kombu keeps one list per priority (``compute``, ``compute:1`` .. ``comput
 worker pops the most urgent non-empty list first, so an urgent job overtakes the waiting ones
 (not a running one: prefetch 1). kombu's SQLAlchemy transport (the embedded default) has no
 priorities: there the queues are first come, first served. Its workers poll the broker's
-SQLite file every ``broker_poll_interval_s`` (0.05 s; kombu's default of 1 s made each of a
-job's two stages wait half a second on average before it started).
+SQLite file every ``broker_poll_interval_s`` (0.05 s; kombu's default of 1 s made each job
+wait half a second on average before it started).
 """
 
 from __future__ import annotations
