@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from celery import Celery, Task
 from celery.exceptions import SoftTimeLimitExceeded
@@ -39,6 +39,9 @@ from services.common.storage import ArtifactStore, BlobWriter, StoredBlob
 from services.jobs import messages, stages
 from services.jobs import repository as jobs_repo
 from services.worker.settings import WorkerSettings
+
+if TYPE_CHECKING:  # the engine is imported in the tasks, after the worker's start-up
+    from aligner_engine.registration import RegistrationResult
 
 log = logging.getLogger(__name__)
 
@@ -426,7 +429,7 @@ def _plan(
     task: Task,
     claim: stages.Claim,
     *,
-    registered: Any = None,
+    registered: RegistrationResult | None = None,
     handed: Job | None = None,
 ) -> str:
     """The plan stage under ``claim``. Straight after this process registered the job
