@@ -73,7 +73,8 @@ def claim_stage(
     token = secrets.token_hex(16)
     lease_until = now + dt.timedelta(seconds=lease_s)
     won = False
-    for state in {from_state, to_state}:
+    # The usual case first (a fresh stage), then a redelivery taking over an expired lease.
+    for state in dict.fromkeys((from_state, to_state)):
         if jobs_repo.try_claim(
             session,
             job_id,
