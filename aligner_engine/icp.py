@@ -204,9 +204,8 @@ def icp_trimmed(
     order. The starts share each nearest-point query and Kabsch solve (one call for all of
     them rather than one per start: the per-call overhead was most of the work).
     """
-    T = np.array(T_starts, dtype=np.float64).reshape(-1, 4, 4)
-    k, n = len(T), len(curve)
-    moved = apply_T(T, np.broadcast_to(curve, (k, n, 3)))
+    T, moved = _stacked(T_starts, curve)
+    k, n = moved.shape[:2]
     limits = np.geomspace(max_correspondence_mm, final_correspondence_mm, max(iterations, 1))
     used = np.zeros(k, dtype=np.int64)
     converged = np.zeros(k, dtype=bool)
@@ -223,10 +222,7 @@ def icp_trimmed(
         enough = weights.sum(axis=1) >= 6
         running, weights, indices = running[enough], weights[enough], indices[enough]
         step = kabsch(moved[running], target.points[indices], weights)
-        new_moved = apply_T(step, moved[running])
-        T[running] = step @ T[running]
-        shift = np.linalg.norm(new_moved - moved[running], axis=2).max(axis=1)
-        moved[running] = new_moved
+        shift = _advance(T, moved, running, step)
         done = (shift < convergence_mm) & (limit <= final_correspondence_mm * 1.001)
         converged[running[done]] = True
         running = running[~done]
@@ -249,9 +245,8 @@ def icp_point_to_plane(
     own (converged, or fewer than 6 pairs); returns one result per start, in order.
     """
     assert target.normals is not None
-    T = np.array(T_starts, dtype=np.float64).reshape(-1, 4, 4)
-    k, n = len(T), len(curve)
-    moved = apply_T(T, np.broadcast_to(curve, (k, n, 3)))
+    T, moved = _stacked(T_starts, curve)
+    k, n = moved.shape[:2]
     used = np.zeros(k, dtype=np.int64)
     converged = np.zeros(k, dtype=bool)
     last = np.full((k, n), np.inf)  # each start's distances at its last query
@@ -273,14 +268,27 @@ def icp_point_to_plane(
         residuals = ((moved[running] - closest) * normals).sum(axis=-1)
         weights = keep * huber_weights(residuals, huber_mm)
         step, _ = point_to_plane_step(moved[running], closest, normals, weights)
-        new_moved = apply_T(step, moved[running])
-        T[running] = step @ T[running]
-        shift = np.linalg.norm(new_moved - moved[running], axis=2).max(axis=1)
-        moved[running] = new_moved
+        shift = _advance(T, moved, running, step)
         done = shift < convergence_mm
         converged[running[done]] = True
         running = running[~done]
     return _results(T, used, last, converged)
+
+
+def _stacked(T_starts: np.ndarray, curve: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The starts (k, 4, 4) as a float64 copy, and the curve (n, 3) moved by each (k, n, 3)."""
+    T = np.array(T_starts, dtype=np.float64).reshape(-1, 4, 4)
+    return T, apply_T(T, np.broadcast_to(curve, (len(T), len(curve), 3)))
+
+
+def _advance(T: np.ndarray, moved: np.ndarray, running: np.ndarray, step: np.ndarray) -> np.ndarray:
+    """Apply ``step`` (r, 4, 4) to the running starts' T and moved curve in place; returns
+    each one's largest point shift (r,)."""
+    new_moved = apply_T(step, moved[running])
+    T[running] = step @ T[running]
+    shift = np.linalg.norm(new_moved - moved[running], axis=2).max(axis=1)
+    moved[running] = new_moved
+    return np.asarray(shift)
 
 
 def _results(
@@ -338,9 +346,8 @@ def refine_on_surface(
     ``reject_mm`` from the surface get no weight (outliers). Each start stops on its own
     (converged, or fewer than 6 weighted points); returns one result per start, in order.
     """
-    T = np.array(T_starts, dtype=np.float64).reshape(-1, 4, 4)
-    k, n = len(T), len(curve)
-    moved = apply_T(T, np.broadcast_to(curve, (k, n, 3)))
+    T, moved = _stacked(T_starts, curve)
+    k, n = moved.shape[:2]
     A = np.zeros((k, 6, 6))
     used = np.zeros(k, dtype=np.int64)
     running = np.arange(k)
@@ -356,9 +363,6 @@ def refine_on_surface(
         enough = np.count_nonzero(weights, axis=1) >= 6
         running, closest, normals = running[enough], closest[enough], normals[enough]
         step, A[running] = point_to_plane_step(moved[running], closest, normals, weights[enough])
-        new_moved = apply_T(step, moved[running])
-        T[running] = step @ T[running]
-        shift = np.linalg.norm(new_moved - moved[running], axis=2).max(axis=1)
-        moved[running] = new_moved
+        shift = _advance(T, moved, running, step)
         running = running[shift >= convergence_mm]
     return [RefineResult(T[s], int(used[s]), A[s]) for s in range(k)]

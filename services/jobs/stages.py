@@ -35,7 +35,7 @@ from services.common.repositories import events as events_repo
 from services.common.storage import ArtifactNotFoundError, ArtifactStore
 from services.jobs import messages, transfers
 from services.jobs import repository as jobs_repo
-from services.jobs.states import STAGES, transition
+from services.jobs.states import STAGES, hold, transition
 
 if TYPE_CHECKING:  # the engine is imported by the worker's tasks, not by every importer
     from aligner_engine.pipeline import Artifact as EngineArtifact
@@ -338,8 +338,7 @@ def record_registration(
     job.enqueued_at = now
     if plan_lease_s is not None:  # claimed here, as claim_stage would
         job.attempts = 1
-        job.claim_token = secrets.token_hex(16)
-        job.lease_expires_at = now + dt.timedelta(seconds=plan_lease_s)
+        hold(job, now, plan_lease_s)
         session.commit()
         return job
     job.attempts = 0

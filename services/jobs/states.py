@@ -6,6 +6,8 @@ from, to, reason, actor) and, for the end states the MES hears about, the webhoo
 
 from __future__ import annotations
 
+import datetime as dt
+import secrets
 from collections.abc import Mapping
 from typing import Literal, get_args
 
@@ -113,3 +115,10 @@ def transition(session: Session, job: Job, to_state: str, reason: str, actor: st
     events_repo.add(session, job.id, from_state, to_state, reason, actor)
     if to_state in WEBHOOK_STATES and job.callback_url:
         webhooks.add_delivery(session, job, f"job.{to_state}", {"reason": reason})
+
+
+def hold(job: Job, now: dt.datetime, lease_s: float) -> None:
+    """Give the job's current step to the caller: a new claim token and a lease of
+    ``lease_s`` seconds from ``now`` (the caller commits)."""
+    job.claim_token = secrets.token_hex(16)
+    job.lease_expires_at = now + dt.timedelta(seconds=lease_s)

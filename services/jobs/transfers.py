@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import secrets
 from collections.abc import Callable
 from typing import Any
 
@@ -20,7 +19,7 @@ from services.common.repositories import events as events_repo
 from services.common.repositories import uploads as uploads_repo
 from services.jobs import messages
 from services.jobs import repository as jobs_repo
-from services.jobs.states import InvalidTransitionError, may_reach_robot, transition
+from services.jobs.states import InvalidTransitionError, hold, may_reach_robot, transition
 
 
 def ready_next(
@@ -45,12 +44,10 @@ def mark_upload_started(
     sent twice at once. Raises InvalidTransitionError."""
     job = jobs_repo.require(session, job_id, for_update=True)
     now = utcnow()
-    lease_until = now + dt.timedelta(seconds=lease_s)
     if job.state == "uploading":
         if job.lease_expires_at is not None and job.lease_expires_at > now:
             raise InvalidTransitionError(job.id, "uploading (another gateway holds it)", job.state)
-        job.claim_token = secrets.token_hex(16)
-        job.lease_expires_at = lease_until
+        hold(job, now, lease_s)
         job.upload_attempts += 1
         job.updated_at = now
         events_repo.add(
@@ -67,8 +64,7 @@ def mark_upload_started(
         raise InvalidTransitionError(job.id, f"{job.state} (no controller)", "uploading")
     job.upload_attempts += 1
     job.upload_state = "uploading"
-    job.claim_token = secrets.token_hex(16)
-    job.lease_expires_at = lease_until
+    hold(job, now, lease_s)
     transition(
         session,
         job,
