@@ -1,5 +1,3 @@
-import sys
+from aligner_cli.main import run
 
-from aligner_cli.main import main
-
-sys.exit(main())
+run()

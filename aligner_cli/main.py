@@ -12,11 +12,13 @@ commands (``serve``, ``worker``, ``gateway``) log as their services do (``ALIGNE
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import logging
+import os
 import sys
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NoReturn
 
 from services.common.threads import use_one_openmp_thread
 
@@ -112,16 +114,48 @@ def _version() -> str:
         return "(not installed)"
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None, *, leave_at_once: bool = False) -> int:
+    """Run one command and return its exit code. With ``leave_at_once`` (the console script
+    and ``python -m aligner_cli``), a command that runs one job start to end (its parser sets
+    ``one_job``) runs without the cyclic garbage collector and leaves without tearing the
+    interpreter down; see `_leave`."""
     use_one_openmp_thread()
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_cli_logging(args.verbose)
+    one_job = leave_at_once and getattr(args, "one_job", False)
+    if one_job:
+        # One job's objects are arrays and records that reference counting frees; the
+        # collector's passes over every imported module's objects cost 3-4 % of the run.
+        gc.disable()
     try:
-        return int(args.handler(args))
+        code = int(args.handler(args))
     except KeyboardInterrupt:
-        return 130
+        code = 130
+    if one_job:
+        _leave(code)
+    return code
+
+
+def run() -> NoReturn:
+    """The console script's entry point."""
+    sys.exit(main(leave_at_once=True))
+
+
+def _leave(code: int) -> NoReturn:
+    """Exit at once: the interpreter's teardown (clearing numpy's, scipy's and the engine's
+    modules, a last collection) takes 50-60 ms, a tenth of an `aligner process` run, and
+    frees nothing the operating system would not. The command has closed its files; the log
+    handlers and the standard streams are flushed here, which is all a normal exit would
+    still write."""
+    logging.shutdown()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except OSError:  # e.g. the reader of a pipe has gone: what was not written is lost anyway
+        code = code or EXIT_ERROR
+    os._exit(code)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -62,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     parser.add_argument(
         "--method", choices=("robust", "paper"), default=None, help="registration method"
     )
-    parser.set_defaults(handler=cmd_process)
+    parser.set_defaults(handler=cmd_process, one_job=True)
 
 
 def cmd_process(args: argparse.Namespace) -> int:

@@ -43,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     parser.add_argument("--out", type=Path, default=None, metavar="DIR", help="output folder")
     parser.add_argument("--json", action="store_true", help="print the result JSON on stdout")
-    parser.set_defaults(handler=cmd_register)
+    parser.set_defaults(handler=cmd_register, one_job=True)
 
 
 def _read_config_file(path: Path) -> dict[str, Any]:

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+from aligner_cli.main import EXIT_BAD_INPUT
 from tests.support.processes import REPO_ROOT, service_env
 
 
@@ -75,3 +76,30 @@ def test_commands_run_one_openmp_thread_unless_told_otherwise() -> None:
         )  # fmt: skip
         assert done.returncode == 0, done.stderr
         assert done.stdout.splitlines()[-1] == expected
+
+
+def test_only_a_one_job_command_leaves_without_returning(tmp_path: Path) -> None:
+    """A service command (here `migrate`) returns and exits as Python does; `register`, one
+    job, exits from inside main with its status (nothing after main runs)."""
+    probe = (
+        "import sys; from aligner_cli.main import main\n"
+        "code = main(sys.argv[1:], leave_at_once=True)\n"
+        "print('returned', code)\n"
+    )
+    migrate = ["migrate", "--data-dir", str(tmp_path / "data")]
+    register = ["register", str(tmp_path / "missing.ply"), str(tmp_path / "missing.csv")]
+    runs = []
+    for argv in (migrate, register):
+        runs.append(
+            subprocess.run(
+                [sys.executable, "-c", probe, *argv],
+                cwd=REPO_ROOT,
+                env=service_env(),
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+        )
+    assert runs[0].returncode == 0 and runs[0].stdout.endswith("returned 0\n"), runs[0].stderr
+    assert runs[1].returncode == EXIT_BAD_INPUT and "returned" not in runs[1].stdout
+    assert "missing.ply" in runs[1].stderr

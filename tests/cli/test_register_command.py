@@ -6,6 +6,7 @@ Bad model and curve files are covered in tests/cli/test_input_errors.py.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -95,6 +96,34 @@ def test_damaged_curve_exits_3(
     assert rc == EXIT_NEEDS_REVIEW
     d = json.loads(capsys.readouterr().out)
     assert d["status"] == "needs_review" and "partial_curve" in d["reasons"]
+
+
+def test_run_as_a_process_it_writes_all_its_output_and_exits_with_the_status(
+    files: dict[str, object],
+) -> None:
+    """The console script leaves without the interpreter's teardown: what the command wrote
+    to a pipe must all arrive (the summary is smaller than the stream's buffer, the JSON far
+    larger), and the exit code is the status."""
+    # Buffered, as a factory's pipe to a program is (this environment may set it unbuffered).
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+    summaries = []
+    for options in ((), ("--json",)):
+        argv = ["register", _p(files, "cloud.ply"), _p(files, "damaged.csv"), *options]
+        summaries.append(
+            subprocess.run(
+                [sys.executable, "-m", "aligner_cli", *argv],
+                cwd=REPO_ROOT,
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+        )
+    for proc in summaries:
+        assert proc.returncode == EXIT_NEEDS_REVIEW, proc.stderr
+    text, as_json = (proc.stdout for proc in summaries)
+    assert text.startswith("status: needs_review (") and "surface distance mm" in text
+    assert len(as_json) > 16_384 and json.loads(as_json)["status"] == "needs_review"
 
 
 def test_a_curve_that_fits_nowhere_exits_4(
