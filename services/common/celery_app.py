@@ -9,9 +9,10 @@ Priorities: every message carries its job's priority (0 the most urgent .. 9 the
 Redis, kombu keeps one list per priority (``compute``, ``compute:1`` .. ``compute:9``) and a
 worker pops the most urgent non-empty list first, so an urgent job overtakes the waiting ones
 (not a running one: prefetch 1). kombu's SQLAlchemy transport (the embedded default) has no
-priorities: there the queues are first come, first served. Its workers poll the broker's
-SQLite file every ``broker_poll_interval_s`` (0.05 s; kombu's default of 1 s made each job
-wait half a second on average before it started).
+priorities: there the queues are first come, first served. A process that publishes to its
+SQLite file rings the consumers' doorbells (services.common.doorbell), which wakes an idle one
+at once; a consumer polls the file once a second besides (every ``broker_poll_interval_s``,
+0.05 s, where it has no doorbell).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import logging
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from queue import Empty
 from typing import Any
 
@@ -27,14 +29,18 @@ from celery import Celery, Task
 from celery.signals import task_postrun, task_prerun
 from kombu import Queue
 from kombu.transport import sqlalchemy as kombu_sqlalchemy
-from sqlalchemy import Engine
+from sqlalchemy import Engine, make_url
 
-from services.common import heartbeats, logs, metrics
+from services.common import doorbell, heartbeats, logs, metrics
 from services.common.db import make_engine
 from services.common.settings import BaseServiceSettings
 from services.jobs.messages import COMPUTE_QUEUE, QUEUES, UPLOAD_QUEUE, Dispatch
 
 log = logging.getLogger(__name__)
+
+# Seconds between an idle consumer's polls while it has a doorbell: a message that arrives
+# unannounced (nothing publishes without ringing; this is the safety net) waits this long.
+DOORBELL_POLL_S = 1.0
 
 
 class _EmbeddedBrokerChannel(kombu_sqlalchemy.Channel):
@@ -42,10 +48,15 @@ class _EmbeddedBrokerChannel(kombu_sqlalchemy.Channel):
     timeout). In SQLite's default rollback journal every poll's write lock blocks the
     publishers and every commit costs several fsyncs; in WAL one, and readers wait for no one.
     Whatever makes room in its prefetch window (an ack, a reject, a larger window) wakes the
-    transport's wait for room."""
+    transport's wait for room; a published message rings the consumers' doorbells."""
 
     def _engine_from_config(self) -> Engine:
         return make_engine(self.connection.client.hostname)
+
+    # kombu's stubs give its two base classes different signatures; this is the SQLAlchemy one's.
+    def _put(self, queue: Any, payload: Any, **kwargs: Any) -> None:  # type: ignore[override]
+        super()._put(queue, payload, **kwargs)  # committed
+        self.connection.ring()
 
     def basic_ack(self, delivery_tag: Any, multiple: bool = False) -> None:
         super().basic_ack(delivery_tag, multiple)
@@ -61,17 +72,51 @@ class _EmbeddedBrokerChannel(kombu_sqlalchemy.Channel):
 
 
 class _EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
-    """kombu's SQLAlchemy transport, polling the database every ``polling_interval`` while a
-    consumer could take a message. While none can (every pool process busy: the prefetch
-    window is full) it asks nothing of the database and waits for room instead: the ack of
-    the finished task (from the pool's result thread) wakes it, so the next message goes to
-    the freed process at once. kombu sleeps the full interval either way."""
+    """kombu's SQLAlchemy transport. While a consumer could take a message it polls the
+    database, then waits for its doorbell (rung by every publish) for up to DOORBELL_POLL_S,
+    or without one sleeps ``polling_interval``. While none can (every pool process busy: the
+    prefetch window is full) it asks nothing of the database and waits for room instead: the
+    ack of the finished task (from the pool's result thread) wakes it, so the next message
+    goes to the freed process at once. kombu sleeps its interval in every case."""
 
     Channel = _EmbeddedBrokerChannel
 
     def __init__(self, client: Any, **kwargs: Any) -> None:
         super().__init__(client, **kwargs)
         self.room = threading.Event()
+        database = make_url(client.hostname).database
+        # None for an in-memory database: nothing to share, nobody to ring
+        self._doorbells = doorbell.directory_of(Path(database)) if database else None
+        self._doorbell: doorbell.Doorbell | None = None
+        self._doorbell_opened = False
+
+    def ring(self) -> None:
+        """Wake the consumers: a message was committed."""
+        if self._doorbells is not None:
+            doorbell.ring(self._doorbells)
+
+    def _open_doorbell(self) -> None:
+        """Once, before this consumer's first poll (so no message committed after that poll
+        goes unannounced); one that cannot be made is logged once, and the consumer polls."""
+        if not self._doorbell_opened and self._doorbells is not None:
+            self._doorbell_opened = True
+            self._doorbell = doorbell.Doorbell.open(self._doorbells)
+
+    def _idle_wait(self, interval: float | None, timeout: float | None) -> None:
+        """Between polls of a consumer with room: until its doorbell rings or the poll is
+        due."""
+        if self._doorbell is not None:
+            self._doorbell.wait(
+                DOORBELL_POLL_S if timeout is None else min(timeout, DOORBELL_POLL_S)
+            )
+        elif interval is not None:
+            time.sleep(interval)
+
+    def close_connection(self, connection: Any) -> None:
+        if self._doorbell is not None:
+            self._doorbell.close()
+            self._doorbell = None
+        super().close_connection(connection)
 
     # kombu's stubs give its two base classes different signatures; this is the virtual one's.
     def drain_events(self, connection: Any, timeout: Any = None) -> None:  # type: ignore[override]
@@ -81,6 +126,7 @@ class _EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
             interval = timeout
         cycle = self.cycle
         assert cycle is not None  # set when the transport is made
+        self._open_doorbell()
         while True:
             self.room.clear()
             full = not self._may_take_one()
@@ -94,8 +140,8 @@ class _EmbeddedBrokerTransport(kombu_sqlalchemy.Transport):
                 raise TimeoutError()
             if full:  # an interval at most: room made some other way is seen then
                 self.room.wait(interval)
-            elif interval is not None:
-                time.sleep(interval)
+            else:
+                self._idle_wait(interval, timeout)
 
     def _may_take_one(self) -> bool:
         """Whether a channel with consumers has room in its prefetch window (a sender-only

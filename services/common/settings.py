@@ -197,9 +197,12 @@ class BaseServiceSettings(LogSettings):
     # for each queue.
     heartbeat_interval_s: float = Field(default=2.0, gt=0)
     heartbeat_max_age_s: float = Field(default=10.0, gt=0)
-    # The embedded broker (kombu's SQLAlchemy transport) is polled: seconds between polls of an
-    # idle queue. Each poll costs a consuming process about 2.5 ms of CPU (at 0.05 s: ~5 % of
-    # a core while idle); each stage of a job waits half of it on average. kombu's default, 1 s.
+    # The embedded broker (kombu's SQLAlchemy transport) is polled. A publish rings the
+    # consumers' doorbells (Unix sockets beside the broker file), and an idle consumer polls
+    # once a second besides; one that cannot make a doorbell (a data directory path too long
+    # for a Unix socket) polls every this many seconds instead. Each poll costs a consuming
+    # process about 2.5 ms of CPU (at 0.05 s: ~5 % of a core while idle), and each stage of a
+    # job waits half the interval on average.
     broker_poll_interval_s: float = Field(default=0.05, gt=0)
     # The compute worker and the gateway have no API: with a port set, each one's main process
     # serves its host's metrics at http://metrics_host:metrics_port/metrics (unauthenticated:
