@@ -24,7 +24,6 @@ from typing import TYPE_CHECKING, Any
 from sqlalchemy.orm import Session
 
 from services.common.models import (
-    Artifact,
     Job,
     RegistrationRecord,
     ToolpathRecord,
@@ -72,7 +71,7 @@ def claim_stage(
     now = utcnow()
     token = secrets.token_hex(16)
     lease_until = now + dt.timedelta(seconds=lease_s)
-    won = False
+    won_from = None
     # The usual case first (a fresh stage), then a redelivery taking over an expired lease.
     for state in dict.fromkeys((from_state, to_state)):
         if jobs_repo.try_claim(
@@ -84,9 +83,9 @@ def claim_stage(
             now=now,
             lease_until=lease_until,
         ):
-            won = True
+            won_from = state
             break
-    if not won:
+    if won_from is None:
         session.rollback()
         job = jobs_repo.get(session, job_id)
         if job is None:
@@ -105,7 +104,10 @@ def claim_stage(
         transition(session, job, "failed", job.error, actor)
         session.commit()
         return ClaimRefused("attempt cap reached")
-    if from_state != to_state and job.state == to_state and not _has_event_to(job, to_state):
+    # The job entered to_state with this claim (no event of this run says so yet), or a
+    # redelivery finds it there: only then are its events read.
+    entered = won_from != to_state or not _has_event_to(job, to_state)
+    if from_state != to_state and job.state == to_state and entered:
         events_repo.add(session, job.id, from_state, to_state, "worker started", actor)
     elif job.attempts > 1:
         events_repo.add(
@@ -162,24 +164,21 @@ def _store_artifacts(
     artifacts = list(items)
     # the stage's artifacts as one blob (put_many): one S3 request or one fsync, not one each
     blobs = store.put_many([item.data for item in artifacts])
-    # A stage run again replaces its rows: the old ones found in one query, deleted first.
-    replaced = artifacts_repo.named(session, job.id, (item.name for item in artifacts))
-    for existing in replaced:
-        session.delete(existing)
-    if replaced:
-        session.flush()
-    for item, blob in zip(artifacts, blobs, strict=True):
-        session.add(
-            Artifact(
-                job_id=job.id,
-                name=item.name,
-                kind=kind,
-                media_type=item.media_type,
-                sha256=blob.sha256,
-                size=blob.size,
-                storage_key=blob.key,
-            )
-        )
+    artifacts_repo.replace(
+        session,
+        job.id,
+        [
+            {
+                "name": item.name,
+                "kind": kind,
+                "media_type": item.media_type,
+                "sha256": blob.sha256,
+                "size": blob.size,
+                "storage_key": blob.key,
+            }
+            for item, blob in zip(artifacts, blobs, strict=True)
+        ],
+    )
 
 
 # The registration's whole result (RegistrationResult.to_dict()); the keys that grow with the

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Sequence
+from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, insert, select
 from sqlalchemy.orm import Session
 
 from services.common.models import Artifact
@@ -16,15 +17,6 @@ def get(session: Session, job_id: str, name: str) -> Artifact | None:
     ).first()
 
 
-def named(session: Session, job_id: str, names: Iterable[str]) -> list[Artifact]:
-    """The job's artifacts of these names (those that exist)."""
-    return list(
-        session.scalars(
-            select(Artifact).where(Artifact.job_id == job_id, Artifact.name.in_(list(names)))
-        )
-    )
-
-
 def for_job(session: Session, job_id: str) -> list[Artifact]:
     return list(
         session.scalars(select(Artifact).where(Artifact.job_id == job_id).order_by(Artifact.id))
@@ -34,3 +26,14 @@ def for_job(session: Session, job_id: str) -> list[Artifact]:
 def delete_outputs(session: Session, job_id: str) -> None:
     """Drop the rows of a job's computed artifacts (the blobs stay in the store)."""
     session.execute(delete(Artifact).where(Artifact.job_id == job_id, Artifact.kind != "input"))
+
+
+def replace(session: Session, job_id: str, rows: Sequence[dict[str, Any]]) -> None:
+    """Store the job's artifact rows (each a dict of Artifact's columns but ``job_id``), in
+    place of any it has under the same names (a stage run again): one DELETE and one INSERT
+    for them all, where the ORM sent an INSERT per row."""
+    if not rows:
+        return
+    names = [row["name"] for row in rows]
+    session.execute(delete(Artifact).where(Artifact.job_id == job_id, Artifact.name.in_(names)))
+    session.execute(insert(Artifact), [{**row, "job_id": job_id} for row in rows])
