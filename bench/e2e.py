@@ -20,7 +20,8 @@ through a backlog of N (its task processes stopped while the jobs are POSTed, th
 and the whole service under a burst of N POSTs; and the peak RSS of the worker's task
 processes.
 
-    .venv/bin/python bench/e2e.py [--jobs 5] [--backends embedded,postgres] [--throughput 12]
+    .venv/bin/python bench/e2e.py [--jobs 5] [--backends embedded,postgres] [--throughput 40]
+                                  [--rounds 3]
 
 Targets: POST -> done <= 1.0 s median warm, <= 1.5 s for the first job after start (both
 backends); throughput with 2 worker processes >= 90 % of the bare engine; worker RSS < 500 MB.
@@ -330,21 +331,36 @@ def _bare(work: list[tuple[str, str]]) -> tuple[float, float]:
         return len(work) / (time.perf_counter() - t) * 60, sum(cpu) / len(work)
 
 
-def throughput(env: dict[str, str], data_dir: Path, cases: list, n: int, log: Path) -> None:  # type: ignore[type-arg]
-    """N jobs through `aligner serve --concurrency 2`, twice, between two runs of the bare
-    engine in 2 processes (the machine is shared: the mean of before and after is the
-    baseline):
+def throughput(
+    env: dict[str, str],
+    data_dir: Path,
+    cases: list[tuple[Path, Path]],
+    n: int,
+    log: Path,
+    rounds: int,
+) -> None:
+    """N jobs through `aligner serve --concurrency 2`, against the bare engine in 2 processes
+    run between the service's runs (the machine is shared and its speed drifts: each run is
+    compared with the mean of the bare runs just before and just after it):
 
+    - the worker's own throughput, ``rounds`` times: the N jobs POSTed while its task
+      processes are stopped (SIGSTOP), the clock from their release (SIGCONT) to the last
+      `done`, as a worker meets a backlog; the median of the rounds' ratios;
     - a burst: the N jobs POSTed at once, the clock from the first POST to the last `done`;
-      the API, and this bench as the MES, share the two cores with the worker;
-    - the worker's own throughput: the N jobs POSTed while its task processes are stopped
-      (SIGSTOP), the clock from their release (SIGCONT) to the last `done`, as a worker
-      meets a backlog.
+      the API, and this bench as the MES, share the two cores with the worker.
 
-    Wall throughput and CPU per job of the worker's processes, and their peak RSS."""
+    Wall throughput and CPU per job of the worker's processes (in the burst), and their peak
+    RSS. The bare runs happen with the service idle: it asks nothing of the CPU then."""
     work = [(str(cases[k % len(cases)][0]), str(cases[k % len(cases)][1])) for k in range(n)]
-    before, bare_cpu_before = _bare(work)
     service = Service(env, data_dir, 2, log)
+    bare: list[float] = []
+    bare_cpu: list[float] = []
+
+    def bare_run() -> None:
+        rate, cpu = _bare(work)
+        bare.append(rate)
+        bare_cpu.append(cpu)
+
     try:
         service.wait_ready()
         engine = make_engine(f"sqlite:///{data_dir / 'aligner.db'}")
@@ -355,6 +371,11 @@ def throughput(env: dict[str, str], data_dir: Path, cases: list, n: int, log: Pa
         wait_done(sessions, warm)
         pids = _descendants(service.proc.pid)
         workers = [pid for pid in pids if b"services.worker.main" in _cmdline(pid)]
+        drains = []
+        for r in range(rounds):
+            bare_run()
+            drains.append(_drain(service, sessions, work, pool=workers[1:], tag=f"D{r}"))
+        bare_run()
         cpu_start = _cpu_s(pids)
         t0 = time.time()
         runs = [service.submit(Path(m), Path(c), f"TP-{k}") for k, (m, c) in enumerate(work)]
@@ -363,41 +384,46 @@ def throughput(env: dict[str, str], data_dir: Path, cases: list, n: int, log: Pa
         last = max(r.sent_at + r.done_s for r in runs)
         cpu_end = _cpu_s(pids)
         burst = n / (last - t0) * 60
-        drain = _drain(service, sessions, work, pool=workers[1:])
+        bare_run()
         rss = service.worker_pool_rss_mb()
         engine.dispose()
     finally:
         service.stop()
-    after, bare_cpu_after = _bare(work)
-    bare = (before + after) / 2
-    bare_cpu = (bare_cpu_before + bare_cpu_after) / 2
+    drain_ratios = [d / ((bare[r] + bare[r + 1]) / 2) for r, d in enumerate(drains)]
+    burst_ratio = burst / ((bare[-2] + bare[-1]) / 2)
     used = {pid: cpu_end.get(pid, 0.0) - cpu_start.get(pid, 0.0) for pid in cpu_start}
     worker_cpu = sum(v for pid, v in used.items() if pid in workers) / n
     main_cpu = used.get(workers[0], 0.0) / n if workers else 0.0  # the pool's parent
     other_cpu = sum(v for pid, v in used.items() if pid not in workers) / n
+    engine_cpu = statistics.median(bare_cpu)
     print(
-        f"\nthroughput, {n} jobs, 2 worker processes (embedded); bare engine in 2 processes "
-        f"{before:.1f} jobs/min before, {after:.1f} after:\n"
-        f"  worker, a backlog of {n}: {drain:.1f} jobs/min = {100 * drain / bare:.0f} % of the "
-        f"bare engine's mean (target >= 90 %)\n"
-        f"  service, {n} POSTed at once: {burst:.1f} jobs/min = {100 * burst / bare:.0f} % (the "
+        f"\nthroughput, {n} jobs, 2 worker processes (embedded); the bare engine in 2 processes "
+        f"ran {', '.join(f'{b:.1f}' for b in bare)} jobs/min, one run before and after each of "
+        "the service's:\n"
+        f"  worker, a backlog of {n}, {rounds} rounds: "
+        f"{', '.join(f'{d:.1f}' for d in drains)} jobs/min = "
+        f"{', '.join(f'{100 * x:.0f}' for x in drain_ratios)} % of the bare engine around each; "
+        f"median {100 * statistics.median(drain_ratios):.0f} % (target >= 90 %)\n"
+        f"  service, {n} POSTed at once: {burst:.1f} jobs/min = {100 * burst_ratio:.0f} % (the "
         "API and the submitting client on the same two cores)\n"
         f"CPU per job in the burst: worker processes {worker_cpu:.3f} s (of it the worker's main "
         f"process {main_cpu:.3f} s; API, gateway, serve {other_cpu:.3f} s), bare engine "
-        f"{bare_cpu:.3f} s: the worker's work is {100 * bare_cpu / worker_cpu:.0f} % engine\n"
+        f"{engine_cpu:.3f} s: the worker's work is {100 * engine_cpu / worker_cpu:.0f} % engine\n"
         f"worker processes' peak RSS {', '.join(f'{r:.0f}' for r in sorted(rss))} MB "
         f"(target < 500 MB); load average {os.getloadavg()[0]:.1f}"
     )
 
 
-def _drain(service: Service, sessions: Any, work: list[tuple[str, str]], pool: list[int]) -> float:
+def _drain(
+    service: Service, sessions: Any, work: list[tuple[str, str]], pool: list[int], tag: str
+) -> float:
     """Jobs per minute of the worker through a backlog: the jobs are POSTed while its task
     processes (``pool``) are stopped, then let go. Its main process keeps running, so it
     holds no broker lock the API's publishes would wait for."""
     for pid in pool:
         os.kill(pid, signal.SIGSTOP)
     try:
-        runs = [service.submit(Path(m), Path(c), f"TP-D-{k}") for k, (m, c) in enumerate(work)]
+        runs = [service.submit(Path(m), Path(c), f"TP-{tag}-{k}") for k, (m, c) in enumerate(work)]
         time.sleep(0.5)  # the last publishes settle; the main process takes its prefetch
     finally:
         released = time.time()
@@ -448,6 +474,9 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=5, help="warm jobs per backend")
     parser.add_argument("--backends", default="embedded,postgres")
     parser.add_argument("--throughput", type=int, default=0, metavar="N")
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="with --throughput: backlogs the worker drains"
+    )
     parser.add_argument(
         "--tree",
         type=Path,
@@ -503,7 +532,9 @@ def main() -> int:
         if results:
             print_table(results)
         if args.throughput:
-            throughput(base_env, tmp / "throughput", cases, args.throughput, tmp / "tp.log")
+            throughput(
+                base_env, tmp / "throughput", cases, args.throughput, tmp / "tp.log", args.rounds
+            )
     finally:
         if redis is not None:
             redis.terminate()
