@@ -8,11 +8,14 @@ own, as on separate hosts). J jobs (meshes made from 4 real scans by the engine'
 generator, no controller; each job's files made unique by a PLY comment and a CSV comment
 naming the job, so every submission uploads new blobs as a factory's patients do rather than
 finding them in the content-addressed store) are submitted at once; the figure is J / (last job
-done - first POST). The median compute time of one job (its registration + planning stages) is
-printed too, and each step's median per store: docs/deployment.md sizes a factory from these
-figures. Beside the wall clock, the CPU seconds per job the stack burnt meanwhile (API, worker
-and its pool, Redis; the S3 server apart; PostgreSQL not counted), which another engineer's
-load on the machine disturbs far less than the throughput.
+done - first POST). Then J more as a backlog: POSTed while the worker's task processes are
+stopped (SIGSTOP), timed from their release to the last `done` — the worker's own capacity,
+without the API's uploads and this bench's requests on the same cores. The median compute
+time of one job (its registration + planning stages) is printed too, and each step's median
+per store: docs/deployment.md sizes a factory from these figures. Beside the wall clock, the
+CPU seconds per job the stack burnt meanwhile (API, worker and its pool, Redis; the S3 server
+apart; PostgreSQL not counted), which another engineer's load on the machine disturbs far
+less than the throughput.
 
     .venv/bin/python bench/scaleout.py [--jobs 24] [--workers 1,2] [--rounds 1]
 
@@ -36,6 +39,7 @@ import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT))
@@ -100,6 +104,12 @@ class Stack:
                     pids += [int(c) for c in children]
             totals[self.names[proc.pid]] = total
         return totals
+
+    def children(self, name: str) -> list[int]:
+        """The direct children of the process started as ``name`` (the worker's pool)."""
+        (proc,) = (p for p in self.procs if self.names[p.pid] == name)
+        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
+        return [int(c) for c in children]
 
     def stop(self) -> None:
         for proc in reversed(self.procs):
@@ -181,28 +191,40 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
             time.sleep(3.0)
             with httpx.Client(base_url=f"http://127.0.0.1:{api_port}", timeout=60,
                               headers={"Authorization": f"Bearer {key}"}) as http:  # fmt: skip
+
+                def submit(first: int) -> None:
+                    for k in range(first, first + n_jobs):
+                        model, curve = unique_payload(payloads[k % len(payloads)], k)
+                        response = http.post(
+                            "/api/v1/jobs",
+                            data={"order_id": f"S-{k}", "case_id": "C", "arch": "upper",
+                                  "stage": "1"},
+                            files={"model": ("model.ply", model), "curve": ("curve.csv", curve)},
+                        )  # fmt: skip
+                        if response.status_code != 202:
+                            raise SystemExit(f"submission refused: {response.text}")
+
                 started, cpu_started = time.perf_counter(), stack.cpu_seconds()
-                for k in range(n_jobs):
-                    model, curve = unique_payload(payloads[k % len(payloads)], k)
-                    response = http.post(
-                        "/api/v1/jobs",
-                        data={"order_id": f"S-{k}", "case_id": "C", "arch": "upper", "stage": "1"},
-                        files={"model": ("model.ply", model), "curve": ("curve.csv", curve)},
-                    )
-                    if response.status_code != 202:
-                        raise SystemExit(f"submission refused: {response.text}")
-                deadline = time.monotonic() + 1800
-                while True:
-                    with sessions() as session:
-                        rows = session.execute(select(Job.state, Job.timings_s)).all()
-                    if all(r.state in ("done", "failed", "needs_review") for r in rows):
-                        break
-                    if time.monotonic() > deadline:
-                        raise SystemExit("jobs did not end in 30 min")
-                    time.sleep(0.2)
+                submit(0)
+                rows = wait_all_ended(sessions)
                 wall = time.perf_counter() - started
                 cpu_now = stack.cpu_seconds()
                 cpu = {k: v - cpu_started.get(k, 0.0) for k, v in cpu_now.items()}
+                # The same again as a backlog: POSTed while the worker's task processes are
+                # stopped, timed from their release (the worker's own capacity, without the
+                # API's uploads on the same cores).
+                pool = stack.children("worker")
+                for pid in pool:
+                    os.kill(pid, signal.SIGSTOP)
+                try:
+                    submit(n_jobs)
+                    time.sleep(0.5)
+                finally:
+                    released = time.perf_counter()
+                    for pid in pool:
+                        os.kill(pid, signal.SIGCONT)
+                rows = wait_all_ended(sessions)  # both runs' jobs, checked below
+                backlog_wall = time.perf_counter() - released
             # compute time of one job: its registration and planning stages
             job_s = [sum(float(v) for v in (r.timings_s or {}).values()) for r in rows]
             ended_badly = sum(r.state == "failed" for r in rows)
@@ -214,11 +236,25 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
     return {
         "wall_s": wall,
         "jobs_per_min": n_jobs / wall * 60,
+        "backlog_jobs_per_min": n_jobs / backlog_wall * 60,
         "job_s": statistics.median(job_s),
         "cpu_per_job_s": sum(cpu.values()) / n_jobs,
         **{f"cpu:{k}": v / n_jobs for k, v in cpu.items()},
         **stage_steps(tmp / "worker.log"),
     }
+
+
+def wait_all_ended(sessions: Any) -> list[Any]:
+    """Every job's (state, timings_s) once every job has ended (30 min at most)."""
+    deadline = time.monotonic() + 1800
+    while True:
+        with sessions() as session:
+            rows = list(session.execute(select(Job.state, Job.timings_s)).all())
+        if all(r.state in ("done", "failed", "needs_review") for r in rows):
+            return rows
+        if time.monotonic() > deadline:
+            raise SystemExit("jobs did not end in 30 min")
+        time.sleep(0.2)
 
 
 def stage_steps(worker_log: Path) -> dict[str, float]:
@@ -301,35 +337,45 @@ def main() -> int:
                     run_dir.mkdir()
                     s3_cpu = cpu_seconds(s3_pid)
                     r = run(store, workers, args.jobs, payloads, endpoint, run_dir)
-                    # what the S3 server itself burnt on this machine's cores, per job
-                    r["s3_cpu_per_job_s"] = (cpu_seconds(s3_pid) - s3_cpu) / args.jobs
+                    # what the S3 server itself burnt on this machine's cores, per job (a run
+                    # is two sets of jobs: at once, then as a backlog)
+                    r["s3_cpu_per_job_s"] = (cpu_seconds(s3_pid) - s3_cpu) / (2 * args.jobs)
                     r["load"] = os.getloadavg()[0]
                     results.setdefault((store, workers), []).append(r)
                     print(f"  {store:5s} {workers} workers: {r['jobs_per_min']:.1f} jobs/min,"
-                          f" load {r['load']:.2f}", flush=True)  # fmt: skip
+                          f" a backlog {r['backlog_jobs_per_min']:.1f}, load {r['load']:.2f}",
+                          flush=True)  # fmt: skip
     print(f"\n{args.jobs} jobs per run, load after: {os.getloadavg()[0]:.2f}\n")
     print("| round | store | workers | load (1 min) | wall s | jobs/min | median job compute s |"
-          " stack CPU s/job | S3 server CPU s/job | S3 / local jobs/min |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          " stack CPU s/job | S3 server CPU s/job | S3 / local jobs/min | a backlog, jobs/min |"
+          " S3 / local, a backlog |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for round_no in range(args.rounds):
         for workers in counts:
             local = results[("local", workers)][round_no]
             for store in ("local", "s3"):
                 r = results[(store, workers)][round_no]
-                ratio = f"{r['jobs_per_min'] / local['jobs_per_min']:.3f}" if store == "s3" else ""
+                s3 = store == "s3"
+                ratio = f"{r['jobs_per_min'] / local['jobs_per_min']:.3f}" if s3 else ""
+                backlog = r["backlog_jobs_per_min"]
+                backlog_ratio = f"{backlog / local['backlog_jobs_per_min']:.3f}" if s3 else ""
                 print(f"| {round_no + 1} | {store} | {workers} | {r['load']:.2f} |"
                       f" {r['wall_s']:.1f} | {r['jobs_per_min']:.1f} | {r['job_s']:.2f} |"
                       f" {r['cpu_per_job_s']:.2f} | {r['s3_cpu_per_job_s']:.3f} |"
-                      f" {ratio} |")  # fmt: skip
+                      f" {ratio} | {backlog:.1f} | {backlog_ratio} |")  # fmt: skip
     print()
     for workers in counts:
         pairs = list(zip(results[("local", workers)], results[("s3", workers)], strict=True))
-        speed = statistics.median(s["jobs_per_min"] / lo["jobs_per_min"] for lo, s in pairs)
+        speed = [s["jobs_per_min"] / lo["jobs_per_min"] for lo, s in pairs]
+        backlog = [s["backlog_jobs_per_min"] / lo["backlog_jobs_per_min"] for lo, s in pairs]
         cpu = statistics.median(
             (s["cpu_per_job_s"] + s["s3_cpu_per_job_s"]) / lo["cpu_per_job_s"] for lo, s in pairs
         )
-        print(f"{workers} workers: S3 / local jobs/min {speed:.3f} (median of {len(pairs)});"
-              f" S3 / local CPU per job, the S3 server's included, {cpu:.3f}")  # fmt: skip
+        print(f"{workers} workers: S3 / local jobs/min, POSTed at once "
+              f"{', '.join(f'{x:.3f}' for x in speed)} (median {statistics.median(speed):.3f}); "
+              f"the worker through a backlog {', '.join(f'{x:.3f}' for x in backlog)} (median "
+              f"{statistics.median(backlog):.3f}); S3 / local CPU per job, the S3 server's "
+              f"included, {cpu:.3f}")  # fmt: skip
     split_table(results, counts, "cpu", "stack CPU per job by process, s", 1.0, ".3f")
     split_table(
         results, counts, "step", "median step times, ms (worker's stage timings)", 1e3, ".0f"
