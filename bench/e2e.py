@@ -62,6 +62,7 @@ from sqlalchemy.engine import make_url  # noqa: E402
 
 from services.common.db import make_engine, make_session_factory  # noqa: E402
 from services.common.models import Job, RegistrationRecord, ToolpathRecord  # noqa: E402
+from tests.support.processes import post_job  # noqa: E402
 
 DENTAL = REPO_ROOT.parent / "shared" / "data" / "dental"
 SCANS = (
@@ -167,15 +168,10 @@ class Service:
         raise SystemExit(f"aligner serve not ready after {timeout} s; see {self.log}")
 
     def submit(self, model: Path, curve: Path, order: str) -> JobRun:
-        files = {"model": ("model.ply", model.read_bytes()), "curve": ("curve.csv",
-                 curve.read_bytes())}  # fmt: skip
+        model_bytes, curve_bytes = model.read_bytes(), curve.read_bytes()
         sent = time.time()
         t = time.perf_counter()
-        response = self.client.post(
-            "/api/v1/jobs",
-            data={"order_id": order, "case_id": order, "arch": "upper", "stage": "1"},
-            files=files,
-        )
+        response = post_job(self.client, order, model_bytes, curve_bytes)
         accepted = time.perf_counter() - t
         if response.status_code != 202:
             raise SystemExit(f"POST refused: {response.status_code} {response.text}")

@@ -54,6 +54,7 @@ from tests.conftest import port_open  # noqa: E402
 from tests.support.processes import (  # noqa: E402
     free_port,
     fresh_postgres_database,
+    post_job,
     wait_for,
     write_case,
 )
@@ -195,12 +196,7 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
                 def submit(first: int) -> None:
                     for k in range(first, first + n_jobs):
                         model, curve = unique_payload(payloads[k % len(payloads)], k)
-                        response = http.post(
-                            "/api/v1/jobs",
-                            data={"order_id": f"S-{k}", "case_id": "C", "arch": "upper",
-                                  "stage": "1"},
-                            files={"model": ("model.ply", model), "curve": ("curve.csv", curve)},
-                        )  # fmt: skip
+                        response = post_job(http, f"S-{k}", model, curve)
                         if response.status_code != 202:
                             raise SystemExit(f"submission refused: {response.text}")
 

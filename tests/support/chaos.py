@@ -19,7 +19,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.support.processes import Service, service_env, wait_for
+from tests.support.processes import Service, post_job, service_env, wait_for
 
 END_STATES = {"done", "failed", "needs_review", "cancelled"}
 
@@ -77,12 +77,7 @@ def submit_jobs(client: httpx.Client, model: Path, curve: Path, n: int, prefix: 
     ids = []
     model_bytes, curve_bytes = model.read_bytes(), curve.read_bytes()
     for i in range(n):
-        response = client.post(
-            "/api/v1/jobs",
-            data={"order_id": f"{prefix}-{i}", "case_id": "chaos", "arch": "upper",
-                  "stage": "1"},
-            files={"model": ("model.ply", model_bytes), "curve": ("curve.csv", curve_bytes)},
-        )  # fmt: skip
+        response = post_job(client, f"{prefix}-{i}", model_bytes, curve_bytes)
         assert response.status_code == 202, response.text
         ids.append(response.json()["id"])
     return ids

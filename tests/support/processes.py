@@ -161,6 +161,15 @@ class WorkerProcess:
         return self.log_path.read_text(errors="replace")[-4000:]
 
 
+def post_job(client: httpx.Client, order_id: str, model: bytes, curve: bytes) -> httpx.Response:
+    """POST one job as the MES does: its form fields, a PLY model and a CSV curve."""
+    return client.post(
+        "/api/v1/jobs",
+        data={"order_id": order_id, "case_id": order_id, "arch": "upper", "stage": "1"},
+        files={"model": ("model.ply", model), "curve": ("curve.csv", curve)},
+    )
+
+
 def write_case(scan: Path, out_dir: Path, seed: int = 7, **spec: float) -> tuple[Path, Path]:
     """A realistic case from a real scan (the engine's generator): model in the machining frame,
     trim line in another frame (``spec``: CaseSpec damage, e.g. noise_sigma_mm). Returns
