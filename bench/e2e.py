@@ -62,7 +62,7 @@ from sqlalchemy.engine import make_url  # noqa: E402
 
 from services.common.db import make_engine, make_session_factory  # noqa: E402
 from services.common.models import Job, RegistrationRecord, ToolpathRecord  # noqa: E402
-from tests.support.processes import post_job  # noqa: E402
+from tests.support.processes import post_job, stopped  # noqa: E402
 
 DENTAL = REPO_ROOT.parent / "shared" / "data" / "dental"
 SCANS = (
@@ -416,15 +416,10 @@ def _drain(
     """Jobs per minute of the worker through a backlog: the jobs are POSTed while its task
     processes (``pool``) are stopped, then let go. Its main process keeps running, so it
     holds no broker lock the API's publishes would wait for."""
-    for pid in pool:
-        os.kill(pid, signal.SIGSTOP)
-    try:
+    with stopped(pool):
         runs = [service.submit(Path(m), Path(c), f"TP-{tag}-{k}") for k, (m, c) in enumerate(work)]
         time.sleep(0.5)  # the last publishes settle; the main process takes its prefetch
-    finally:
-        released = time.time()
-        for pid in pool:
-            os.kill(pid, signal.SIGCONT)
+    released = time.time()
     wait_done(sessions, runs, timeout=600, every_s=0.5)
     return len(runs) / (max(r.sent_at + r.done_s for r in runs) - released) * 60
 

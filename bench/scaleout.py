@@ -52,9 +52,11 @@ from services.common.db import make_engine, make_session_factory  # noqa: E402
 from services.common.models import Job  # noqa: E402
 from tests.conftest import port_open  # noqa: E402
 from tests.support.processes import (  # noqa: E402
+    children,
     free_port,
     fresh_postgres_database,
     post_job,
+    stopped,
     wait_for,
     write_case,
 )
@@ -106,11 +108,10 @@ class Stack:
             totals[self.names[proc.pid]] = total
         return totals
 
-    def children(self, name: str) -> list[int]:
-        """The direct children of the process started as ``name`` (the worker's pool)."""
-        (proc,) = (p for p in self.procs if self.names[p.pid] == name)
-        children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()
-        return [int(c) for c in children]
+    def pid(self, name: str) -> int:
+        """The process started as ``name``."""
+        (pid,) = (p.pid for p in self.procs if self.names[p.pid] == name)
+        return pid
 
     def stop(self) -> None:
         for proc in reversed(self.procs):
@@ -209,16 +210,10 @@ def run(store: str, workers: int, n_jobs: int, payloads: list[tuple[bytes, bytes
                 # The same again as a backlog: POSTed while the worker's task processes are
                 # stopped, timed from their release (the worker's own capacity, without the
                 # API's uploads on the same cores).
-                pool = stack.children("worker")
-                for pid in pool:
-                    os.kill(pid, signal.SIGSTOP)
-                try:
+                with stopped(children(stack.pid("worker"))):
                     submit(n_jobs)
                     time.sleep(0.5)
-                finally:
-                    released = time.perf_counter()
-                    for pid in pool:
-                        os.kill(pid, signal.SIGCONT)
+                released = time.perf_counter()
                 rows = wait_all_ended(sessions)  # both runs' jobs, checked below
                 backlog_wall = time.perf_counter() - released
             # compute time of one job: its registration and planning stages

@@ -246,7 +246,7 @@ class Service:
     def compute_worker(self) -> int | None:
         """The compute worker's main process (a child of serve)."""
         assert self.proc is not None
-        for pid in _children(self.proc.pid):
+        for pid in children(self.proc.pid):
             line = _cmdline(pid)
             if WORKER_MARK in line and b"compute" in line:
                 return pid
@@ -254,7 +254,7 @@ class Service:
 
     def pool(self) -> list[int]:
         main = self.compute_worker()
-        return _children(main) if main else []
+        return children(main) if main else []
 
     def stop(self) -> list[int]:
         """SIGTERM, the process group SIGKILLed after a minute; then every process still
@@ -280,7 +280,7 @@ class Service:
         return text[-tail:] if tail else text
 
 
-def _children(pid: int) -> list[int]:
+def children(pid: int) -> list[int]:
     """Child processes of ``pid``, whichever of its threads forked them (billiard forks pool
     processes from a thread of its own)."""
     found = []
@@ -290,6 +290,19 @@ def _children(pid: int) -> list[int]:
         except OSError:
             continue
     return found
+
+
+@contextlib.contextmanager
+def stopped(pids: list[int]) -> Iterator[None]:
+    """The processes stopped (SIGSTOP) for the block, let go (SIGCONT) after it, whatever
+    happens (a worker's task processes, while a backlog is submitted)."""
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
 
 
 def _cmdline(pid: int) -> bytes:
