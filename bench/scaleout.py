@@ -1,6 +1,6 @@
 """Scale-out capacity: jobs per minute with 1 and 2 worker processes, local store vs S3.
 
-For each store (the local directory; an S3 API server on loopback, moto's, spoken to over
+For each store (the local directory; an S3 API server on loopback, moto's S3 service, spoken to over
 HTTP by the production client) and each worker count, a fresh stack on this machine: a fresh
 PostgreSQL database on the local server, a private Redis, the API under uvicorn and one Celery
 worker with W prefork processes (with S3 the API and the worker have data directories of their
@@ -37,7 +37,6 @@ import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -50,11 +49,12 @@ from sqlalchemy import select  # noqa: E402
 from services.common import keys  # noqa: E402
 from services.common.db import make_engine, make_session_factory  # noqa: E402
 from services.common.models import Job  # noqa: E402
-from tests.conftest import port_open  # noqa: E402
+from tests.support import s3_server  # noqa: E402
 from tests.support.processes import (  # noqa: E402
     children,
     free_port,
     fresh_postgres_database,
+    port_open,
     post_job,
     stopped,
     wait_for,
@@ -290,22 +290,6 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-@contextlib.contextmanager
-def s3_server(tmp: Path) -> Iterator[tuple[str, int]]:
-    port = free_port()
-    server = Path(sys.executable).with_name("moto_server")
-    with (tmp / "moto.log").open("ab") as log:
-        proc = subprocess.Popen([str(server), "-H", "127.0.0.1", "-p", str(port)], stdout=log,
-                                stderr=log)  # fmt: skip
-    try:
-        wait_port(port, 30)
-        os.environ.update(S3_ENV)
-        yield f"http://127.0.0.1:{port}", proc.pid
-    finally:
-        proc.terminate()
-        proc.wait(timeout=10)
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--jobs", type=int, default=24)
@@ -319,7 +303,8 @@ def main() -> int:
     )
     payloads = make_cases(tmp)
     results: dict[tuple[str, int], list[dict[str, float]]] = {}
-    with s3_server(tmp) as (endpoint, s3_pid):
+    os.environ.update(S3_ENV)
+    with s3_server.running(tmp / "s3-server.log") as (endpoint, s3_pid):
         # Interleaved (local, s3) per worker count, so a change of machine load hits both.
         for round_no in range(args.rounds):
             for workers in counts:

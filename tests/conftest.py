@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from tests.support.processes import port_open
 
 # The shared fixtures (databases, store, recording dispatch, Redis isolation) as a plugin.
 pytest_plugins = ["tests.support.fixtures"]
@@ -35,14 +36,6 @@ def missing(what: str) -> None:
     if os.environ.get("CI"):
         pytest.fail(f"{what} (required when CI is set)", pytrace=False)
     pytest.skip(what)
-
-
-def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
-    try:
-        with socket.create_connection((host, port), timeout=timeout):
-            return True
-    except OSError:
-        return False
 
 
 def scan_paths() -> list[Path]:
@@ -84,39 +77,20 @@ def redis_url() -> str:
 
 @pytest.fixture(scope="session")
 def s3_endpoint(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A real S3 API server process on loopback (moto's standalone server), spoken to over
-    HTTP by the same boto3 code as production. Credentials go through the standard AWS
-    variables, as in production (moto accepts any)."""
-    import sys
-    import time
+    """A real S3 API server process on loopback (moto's S3 service), spoken to over HTTP by
+    the same boto3 code as production. Credentials go through the standard AWS variables, as
+    in production (moto accepts any)."""
+    import importlib.util
 
-    server = Path(sys.executable).with_name("moto_server")
-    if not server.exists():
-        missing(f"{server} is not installed (the dev dependencies include moto[server])")
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = int(sock.getsockname()[1])
-    log = (tmp_path_factory.mktemp("s3") / "moto.log").open("wb")
-    proc = subprocess.Popen(
-        [str(server), "-H", "127.0.0.1", "-p", str(port)], stdout=log, stderr=subprocess.STDOUT
-    )
-    deadline = time.monotonic() + 30
-    while not port_open("127.0.0.1", port, timeout=0.2):
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            pytest.fail(f"the S3 server did not start (log: {log.name})", pytrace=False)
-        time.sleep(0.1)
+    from tests.support import s3_server
+
+    for module in ("moto", "cheroot"):
+        if importlib.util.find_spec(module) is None:
+            missing(f"{module} is not installed (the dev dependencies include it)")
     for name, value in S3_TEST_ENV.items():
         os.environ.setdefault(name, value)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        log.close()
+    with s3_server.running(tmp_path_factory.mktemp("s3") / "s3-server.log") as (endpoint, _):
+        yield endpoint
 
 
 # What a test process and the service processes it starts need to reach the S3 test server.

@@ -15,10 +15,10 @@ import pytest
 
 from services.common import keys
 from services.common.db import make_engine, make_session_factory
-from tests.conftest import port_open
 from tests.support.processes import (
     REPO_ROOT,
     interruptible,
+    port_open,
     processes_using,
     service_env,
     wait_for,

@@ -78,7 +78,7 @@ class PrivateRedis:
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )  # fmt: skip
-        wait_for(lambda: _port_open(self.port), 10, "private redis")
+        wait_for(lambda: port_open("127.0.0.1", self.port, 0.2), 10, "private redis")
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -87,9 +87,9 @@ class PrivateRedis:
         self.proc = None
 
 
-def _port_open(port: int) -> bool:
+def port_open(host: str, port: int, timeout: float = 0.5) -> bool:
     try:
-        with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+        with socket.create_connection((host, port), timeout=timeout):
             return True
     except OSError:
         return False
