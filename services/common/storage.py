@@ -13,7 +13,9 @@ A stage's artifacts are written together as one blob (``put_many``): each artifa
 names its slice of that blob (``<sha256>:<offset>:<size>``), which ``get`` and ``chunks`` read
 like a whole blob. With S3 that is one request per stage instead of one per artifact, and on a
 host that did not write it the first read fetches the stage's blob into the cache, where the
-job's other artifacts then are.
+job's other artifacts then are. A job's two inputs, streamed in by two writers, are committed
+together the same way (``commit_together``) when both fit in memory: one request to store
+them, and one for a worker on another host to fetch them.
 """
 
 from __future__ import annotations
@@ -107,6 +109,13 @@ class ArtifactStore(Protocol):
         reads that item back (its slice of the blob) and whose sha256 is the item's own."""
         ...
 
+    def commit_together(self, blobs: Sequence[BlobWriter]) -> list[StoredBlob]:
+        """Commit ``blobs`` (this store's writers, still open), returning per writer (in
+        order) a StoredBlob with the writer's own sha256 and size. Its key may name a slice of
+        one blob that holds them all, as ``put_many``'s do: the S3 store stores writers whose
+        bytes are all still in memory as one object (one request, not one each)."""
+        ...
+
     def get(self, key: str) -> bytes:
         """The bytes of a blob or of a slice key."""
         ...
@@ -145,11 +154,16 @@ def put_together(store: ArtifactStore, items: Sequence[bytes]) -> list[StoredBlo
     if len(items) <= 1:
         return [store.put(data) for data in items]
     whole = store.put(b"".join(items))
+    return _slices(whole, [(len(data), hashlib.sha256(data).hexdigest()) for data in items])
+
+
+def _slices(whole: StoredBlob, parts: Sequence[tuple[int, str]]) -> list[StoredBlob]:
+    """Each part, given as (size, sha256) in the order they were joined, as its slice of
+    ``whole``."""
     slices, offset = [], 0
-    for data in items:
-        key = slice_key(whole.key, offset, len(data))
-        slices.append(StoredBlob(key=key, sha256=hashlib.sha256(data).hexdigest(), size=len(data)))
-        offset += len(data)
+    for size, digest in parts:
+        slices.append(StoredBlob(key=slice_key(whole.key, offset, size), sha256=digest, size=size))
+        offset += size
     return slices
 
 
@@ -313,6 +327,10 @@ class LocalArtifactStore:
     def put_many(self, items: Sequence[bytes]) -> list[StoredBlob]:
         return put_together(self, items)
 
+    def commit_together(self, blobs: Sequence[BlobWriter]) -> list[StoredBlob]:
+        # Each is a file streamed to disk already: joining them would copy every byte again.
+        return [blob.commit() for blob in blobs]
+
     def get(self, key: str) -> bytes:
         return b"".join(self.chunks(key))
 
@@ -467,6 +485,21 @@ class S3BlobWriter(_HashingWriter):
         self._committed = StoredBlob(key=digest, sha256=digest, size=self._size)
         return self._committed
 
+    @property
+    def held(self) -> bytes | None:
+        """The blob's bytes while it is open and all of them are in memory (no part
+        uploaded), else None."""
+        if self._closed or self._upload_id is not None:
+            return None
+        return bytes(self._buffer)
+
+    def stored_as(self, blob: StoredBlob) -> None:
+        """The store committed this writer's bytes as ``blob`` (with other writers' bytes, as
+        one object): closed, and ``commit`` returns it."""
+        self._closed = True
+        self._buffer = bytearray()
+        self._committed = blob
+
     def _put_if_absent(self, key: str, digest: str) -> None:
         """One conditional PutObject (``If-None-Match: *``) instead of a HeadObject and then a
         PutObject: a 412 answer means the same bytes are stored already (content addressing),
@@ -559,6 +592,17 @@ class S3ArtifactStore:
 
     def put_many(self, items: Sequence[bytes]) -> list[StoredBlob]:
         return put_together(self, items)
+
+    def commit_together(self, blobs: Sequence[BlobWriter]) -> list[StoredBlob]:
+        writers = [b for b in blobs if isinstance(b, S3BlobWriter) and b._store is self]
+        held = [writer.held for writer in writers]
+        if len(blobs) < 2 or len(writers) < len(blobs) or None in held:
+            return [blob.commit() for blob in blobs]
+        whole = self.put(b"".join(data for data in held if data is not None))
+        stored = _slices(whole, [(writer.size, writer.sha256) for writer in writers])
+        for writer, blob in zip(writers, stored, strict=True):
+            writer.stored_as(blob)
+        return stored
 
     def _cached(self, key: str) -> Path | None:
         """The cached file of ``key`` (its time of use renewed), or None."""

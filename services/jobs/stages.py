@@ -35,6 +35,7 @@ from services.common.storage import ArtifactNotFoundError, ArtifactStore
 from services.jobs import messages, transfers
 from services.jobs import repository as jobs_repo
 from services.jobs.states import STAGES, hold, transition
+from services.jobs.submission import input_name
 
 if TYPE_CHECKING:  # the engine is imported by the worker's tasks, not by every importer
     from aligner_engine.pipeline import Artifact as EngineArtifact
@@ -179,6 +180,17 @@ def _store_artifacts(
             for item, blob in zip(artifacts, blobs, strict=True)
         ],
     )
+
+
+def input_keys(session: Session, job: Job) -> tuple[str, str]:
+    """The store keys of the job's model and curve, from their input artifacts (slices of one
+    blob when the two were committed together). LookupError naming a missing one."""
+    keys = artifacts_repo.input_keys(session, job.id)
+    names = (input_name("model", job.model_filename), input_name("curve", job.curve_filename))
+    missing = [name for name in names if name not in keys]
+    if missing:
+        raise LookupError(f"job {job.id} has no artifact row for {', '.join(missing)}")
+    return keys[names[0]], keys[names[1]]
 
 
 # The registration's whole result (RegistrationResult.to_dict()); the keys that grow with the

@@ -94,6 +94,7 @@ class Submission:
 
 def submit_job(
     session: Session,
+    store: ArtifactStore,
     sub: Submission,
     *,
     submitted_by: str | None,
@@ -101,7 +102,8 @@ def submit_job(
     idempotency_key: str | None,
     dispatch: messages.Dispatch,
 ) -> tuple[Job, bool]:
-    """Commit the staged inputs to the store, then the job, then enqueue registration.
+    """Commit the staged inputs (``sub``'s writers, of ``store``) to the store, then the job,
+    then enqueue registration.
 
     Returns (job, created). A repeated Idempotency-Key, or a repeated order_id+stage+arch of
     the same submitter, returns the existing job (created False). Raises
@@ -174,8 +176,8 @@ def submit_job(
             raise
         return _own(winner, sub, submitted_by), False
     # Durable before the job row commits, so a committed job never lacks its inputs.
-    for role, received in (("model", sub.model), ("curve", sub.curve)):
-        blob = received.blob.commit()
+    stored = store.commit_together([sub.model.blob, sub.curve.blob])
+    for role, received, blob in (("model", sub.model, stored[0]), ("curve", sub.curve, stored[1])):
         session.add(
             Artifact(
                 job=job,

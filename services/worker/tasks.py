@@ -35,7 +35,7 @@ from services.common.celery_app import make_dispatch
 from services.common.context import ServiceContext
 from services.common.models import Job, utcnow
 from services.common.repositories import cells as cells_repo
-from services.common.storage import ArtifactStore, BlobWriter, StoredBlob
+from services.common.storage import ArtifactStore, BlobWriter, StoredBlob, parse_key
 from services.jobs import messages, stages
 from services.jobs import repository as jobs_repo
 from services.worker.settings import WorkerSettings
@@ -145,6 +145,9 @@ class _TimedStore:
             return self.store.put_many(items)
         finally:
             self.seconds += time.perf_counter() - started
+
+    def commit_together(self, blobs: Sequence[BlobWriter]) -> list[StoredBlob]:
+        return self.store.commit_together(blobs)
 
     def get(self, key: str) -> bytes:
         return self.store.get(key)
@@ -260,25 +263,31 @@ def _safe_name(role: str, filename: str) -> str:
     return _SAFE_NAME.sub("_", Path(filename).name) or f"{role}.bin"
 
 
-def _input_files(ctx: WorkerContext, job: Job, tmp: Path) -> tuple[Path, Path]:
-    """The inputs next to each other under their submitted names (the engine reads files and
-    names them in its messages): links to the store's local file (an S3 store downloads them
-    into this host's cache, both at once; the next stage of the job reads them from there)."""
-    inputs = (
-        ("model", job.model_filename, job.model_sha256),
-        ("curve", job.curve_filename, job.curve_sha256),
-    )
-    digests = [digest for _, _, digest in inputs]
-    if ctx.store.remote:
-        with ThreadPoolExecutor(len(digests), thread_name_prefix="fetch") as pool:
-            sources = list(pool.map(ctx.store.local_path, digests))
-    else:
-        sources = [ctx.store.local_path(digest) for digest in digests]
+def _input_files(
+    ctx: WorkerContext, job: Job, keys: tuple[str, str], tmp: Path
+) -> tuple[Path, Path]:
+    """The inputs (store ``keys``: model, curve) next to each other under their submitted
+    names (the engine reads files and names them in its messages). A whole blob is linked to
+    the store's local file: an S3 store downloads it into this host's cache, where the job's
+    next stage finds it. A slice (both inputs committed as one blob, fetched once) is copied
+    out of it into a file of its own."""
+    blobs = sorted({parse_key(key).blob for key in keys})
+    if ctx.store.remote and len(blobs) > 1:
+        with ThreadPoolExecutor(len(blobs), thread_name_prefix="fetch") as pool:
+            list(pool.map(ctx.store.local_path, blobs))
     paths = []
-    for (role, filename, _), source in zip(inputs, sources, strict=True):
+    for role, filename, key in (
+        ("model", job.model_filename, keys[0]),
+        ("curve", job.curve_filename, keys[1]),
+    ):
         target = tmp / role / _safe_name(role, filename)
         target.parent.mkdir()
-        target.symlink_to(source)
+        if parse_key(key).size is None:
+            target.symlink_to(ctx.store.local_path(key))
+        else:
+            with target.open("wb") as out:
+                for piece in ctx.store.chunks(key):
+                    out.write(piece)
         paths.append(target)
     return paths[0], paths[1]
 
@@ -356,7 +365,9 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 job = jobs_repo.require(session, job_id)
                 queue_wait = _queue_wait_s(job)
                 _waited(queue_wait)
-                model_path, curve_path = _input_files(ctx, job, Path(tmp))
+                model_path, curve_path = _input_files(
+                    ctx, job, stages.input_keys(session, job), Path(tmp)
+                )
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
             model = read_model(model_path, ctx.settings.input_limits)
             curve = read_curve(curve_path, ctx.settings.input_limits)
@@ -458,7 +469,9 @@ def _plan(
                 _waited(queue_wait)
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
                 model = _models.get(model_key)
-                model_path, curve_path = _input_files(ctx, job, Path(tmp))
+                model_path, curve_path = _input_files(
+                    ctx, job, stages.input_keys(session, job), Path(tmp)
+                )
                 if registered is None:
                     registered = registration.RegistrationResult.from_dict(
                         stages.registration_result(session, ctx.store, job)

@@ -92,7 +92,7 @@ def submit(
     """A queued job (``fields``: those of :func:`submission_of`); its id."""
     with sessions() as s:
         job, _ = submission.submit_job(
-            s, submission_of(store, **fields), submitted_by=submitted_by, actor="mes:test",
+            s, store, submission_of(store, **fields), submitted_by=submitted_by, actor="mes:test",
             idempotency_key=idempotency_key, dispatch=_or_recorder(dispatch),
         )  # fmt: skip
         return job.id

@@ -181,6 +181,7 @@ def _submit(
     try:
         job, created = submission.submit_job(
             session,
+            ctx.store,
             sub,
             submitted_by=principal.key_id,
             actor=principal.actor,

@@ -23,6 +23,16 @@ def for_job(session: Session, job_id: str) -> list[Artifact]:
     )
 
 
+def input_keys(session: Session, job_id: str) -> dict[str, str]:
+    """The store keys of the job's inputs, by artifact name."""
+    rows = session.execute(
+        select(Artifact.name, Artifact.storage_key).where(
+            Artifact.job_id == job_id, Artifact.kind == "input"
+        )
+    )
+    return {name: key for name, key in rows}
+
+
 def delete_outputs(session: Session, job_id: str) -> None:
     """Drop the rows of a job's computed artifacts (the blobs stay in the store)."""
     session.execute(delete(Artifact).where(Artifact.job_id == job_id, Artifact.kind != "input"))

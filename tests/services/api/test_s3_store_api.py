@@ -45,7 +45,9 @@ def objects(endpoint: str, bucket: str) -> list[str]:
 def test_submissions_land_in_the_bucket_and_are_served_from_it(
     s3_api: Api, s3_endpoint: str, bucket: str
 ) -> None:
-    model = b"ply\n" + bytes(range(256)) * 24_000  # ~6 MB: a multipart upload of 2 parts
+    """A job's inputs, each within one part, are one object under the hash of both (one
+    request to store, one to fetch); each is served back as it was sent, under its own hash."""
+    model = b"ply\n" + bytes(range(256)) * 24_000  # ~6 MB, streamed in many pieces
     curve = b"1.0,2.0,3.0\n4.0,5.0,6.0\n"
     response = s3_api.client.post(
         "/api/v1/jobs",
@@ -55,14 +57,17 @@ def test_submissions_land_in_the_bucket_and_are_served_from_it(
     )
     assert response.status_code == 202, response.text
     job = response.json()
-    keys = {hashlib.sha256(b).hexdigest() for b in (model, curve)}
-    assert objects(s3_endpoint, bucket) == sorted(f"factory-1/{k[:2]}/{k[2:4]}/{k}" for k in keys)
-    assert s3_client(s3_endpoint).list_multipart_uploads(Bucket=bucket).get("Uploads", []) == []
-    got = s3_api.client.get(
-        f"/api/v1/jobs/{job['id']}/artifacts/input_model.ply", headers=s3_api.mes
+    assert (job["model_sha256"], job["curve_sha256"]) == (
+        hashlib.sha256(model).hexdigest(),
+        hashlib.sha256(curve).hexdigest(),
     )
-    assert got.status_code == 200 and got.content == model
-    assert got.headers["content-length"] == str(len(model))
+    both = hashlib.sha256(model + curve).hexdigest()
+    assert objects(s3_endpoint, bucket) == [f"factory-1/{both[:2]}/{both[2:4]}/{both}"]
+    assert s3_client(s3_endpoint).list_multipart_uploads(Bucket=bucket).get("Uploads", []) == []
+    for name, sent in (("input_model.ply", model), ("input_curve.csv", curve)):
+        got = s3_api.client.get(f"/api/v1/jobs/{job['id']}/artifacts/{name}", headers=s3_api.mes)
+        assert got.status_code == 200 and got.content == sent
+        assert got.headers["content-length"] == str(len(sent))
 
 
 def test_an_oversize_upload_leaves_no_object_and_no_job(

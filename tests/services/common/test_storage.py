@@ -243,6 +243,95 @@ def test_a_stage_is_one_request_and_another_host_fetches_it_once(
     assert sent == ["GetObject"]
 
 
+def streamed(store: ArtifactStore, *items: bytes) -> list[Any]:
+    """A writer of ``store`` per item, each item written in pieces and none committed."""
+    writers = []
+    for data in items:
+        writer = store.writer()
+        for at in range(0, len(data), 100_000):
+            writer.write(data[at : at + 100_000])
+        writers.append(writer)
+    return writers
+
+
+def test_committed_together_each_writer_reads_back_with_its_own_hash(
+    store: ArtifactStore,
+) -> None:
+    """A job's two inputs, committed together: per writer (in order) a key that reads its
+    bytes back and the writer's own hash and size; ``commit`` then answers the same; nothing
+    staged is left; committing the same bytes again stores nothing new."""
+    model, curve = os.urandom(300_000), b"1.0 2.0 3.0\n" * 50
+    writers = streamed(store, model, curve)
+    blobs = store.commit_together(writers)
+    assert [b.sha256 for b in blobs] == [hashlib.sha256(model).hexdigest(),
+                                         hashlib.sha256(curve).hexdigest()]  # fmt: skip
+    assert [b.size for b in blobs] == [len(model), len(curve)]
+    assert [store.get(b.key) for b in blobs] == [model, curve]
+    assert [w.commit() for w in writers] == blobs
+    for writer in writers:
+        writer.discard()  # after commit: nothing happens
+    files = stored_files(store)
+    assert open_uploads(store) == []
+    again = store.commit_together(streamed(store, model, curve))
+    assert [store.get(b.key) for b in again] == [model, curve]
+    assert stored_files(store) == files
+
+
+def test_inputs_in_memory_are_one_object_and_another_host_fetches_them_once(
+    s3_store: S3ArtifactStore, tmp_path: Path
+) -> None:
+    """Two writers whose bytes are still in memory are one PutObject, and a worker on another
+    host fetches both with one GetObject."""
+    sent = requests_sent(s3_store)
+    model, curve = streamed(s3_store, b"ply model\n" * 1000, b"curve\n" * 100)
+    blobs = s3_store.commit_together([model, curve])
+    assert sent == ["PutObject"]
+    assert len(stored_files(s3_store)) == 1
+    worker_host = S3ArtifactStore(
+        s3_store.client, s3_store.bucket, "jobs/", cache_dir=tmp_path / "worker", part_bytes=PART
+    )
+    sent.clear()
+    assert [b"".join(worker_host.chunks(b.key)) for b in blobs] == [
+        b"ply model\n" * 1000,
+        b"curve\n" * 100,
+    ]
+    assert sent == ["GetObject"]
+
+
+def test_a_writer_already_uploading_parts_is_committed_on_its_own(
+    s3_store: S3ArtifactStore,
+) -> None:
+    """A model larger than a part streamed out as a multipart upload while it arrived: it
+    becomes its own object, and the small curve another (neither is buffered to be joined)."""
+    big, small = os.urandom(PART + 1234), b"curve\n" * 10
+    writers = streamed(s3_store, big, small)
+    blobs = s3_store.commit_together(writers)
+    assert [b.key for b in blobs] == [hashlib.sha256(big).hexdigest(),
+                                      hashlib.sha256(small).hexdigest()]  # fmt: skip
+    assert stored_files(s3_store) == sorted(relpath(b.key) for b in blobs)
+    assert [s3_store.get(b.key) for b in blobs] == [big, small]
+    assert open_uploads(s3_store) == []
+
+
+def test_inputs_that_cannot_be_stored_leave_nothing(
+    s3_store: S3ArtifactStore, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A failed PutObject reaches the caller; the writers can still be discarded and nothing
+    is stored (the submission stores no job row either)."""
+
+    def fail(**kwargs: Any) -> Any:
+        raise ConnectionResetError("connection reset by peer")
+
+    writers = streamed(s3_store, b"model\n" * 100, b"curve\n" * 10)
+    monkeypatch.setattr(s3_store.client, "put_object", fail)
+    with pytest.raises(ConnectionResetError):
+        s3_store.commit_together(writers)
+    monkeypatch.undo()
+    for writer in writers:
+        writer.discard()
+    assert stored_files(s3_store) == [] and open_uploads(s3_store) == []
+
+
 def requests_sent(store: S3ArtifactStore) -> list[str]:
     """The S3 operations the store's client sends from now on (botocore's own event hook)."""
     sent: list[str] = []

@@ -8,10 +8,17 @@ import json
 import time
 
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from services.common.models import Controller, Job, JobEvent, Upload, WebhookDelivery
+from services.common.models import (
+    Artifact,
+    Controller,
+    Job,
+    JobEvent,
+    Upload,
+    WebhookDelivery,
+)
 from services.common.storage import ArtifactNotFoundError, LocalArtifactStore
 from services.jobs import actions, messages, stages, states, submission, sweep, transfers
 from services.jobs import repository as jobs_repo
@@ -81,6 +88,18 @@ def test_submit_stores_inputs_writes_event_and_enqueues_after_commit(
     assert events(sessions, job.id) == [(None, "queued")]
     assert store.get(job.model_sha256) == b"ply model bytes"
     assert job.id.startswith("J") and len(job.id) <= 32
+
+
+def test_the_inputs_are_found_by_their_artifact_rows_and_a_missing_row_is_named(
+    sessions: sessionmaker[Session], store: LocalArtifactStore, sent: Sent
+) -> None:
+    job = submit(sessions, store, sent)
+    with sessions() as session:
+        model_key, curve_key = stages.input_keys(session, job)
+        assert (store.get(model_key), store.get(curve_key)) == (b"ply model bytes", b"1,2,3\n")
+        session.execute(delete(Artifact).where(Artifact.name == "input_curve.csv"))
+        with pytest.raises(LookupError, match=f"job {job.id} has no artifact row for input_curve"):
+            stages.input_keys(session, job)
 
 
 def test_idempotency_key_and_order_stage_return_the_same_job(
