@@ -31,7 +31,6 @@ import concurrent.futures as cf
 import os
 import secrets
 import shutil
-import signal
 import socket
 import statistics
 import subprocess
@@ -55,6 +54,7 @@ from sqlalchemy.orm import Session, sessionmaker  # noqa: E402
 from services.common import keys  # noqa: E402
 from services.common.db import make_engine, make_session_factory  # noqa: E402
 from services.common.models import Artifact, Job, RegistrationRecord, ToolpathRecord  # noqa: E402
+from tests.support.processes import terminate  # noqa: E402
 
 DENTAL = REPO_ROOT.parent / "shared" / "data" / "dental"
 SCANS = ("iosseg_001_upper", "iosseg_010_lower", "iosseg_042_lower", "iosseg_064_upper")
@@ -237,13 +237,7 @@ def main() -> int:
         return proc
 
     def stop(proc: subprocess.Popen[bytes]) -> None:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        terminate(proc)
 
     try:
         print("making cases from the real scans ...", flush=True)

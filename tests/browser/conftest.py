@@ -31,6 +31,7 @@ from tests.support.processes import (
     fresh_postgres_database,
     judged_curves,
     service_env,
+    terminate,
     wait_for,
     write_case,
 )
@@ -171,11 +172,7 @@ def live_service(
             worker.stop()
             redis.stop()
             ftp.stop()
-            api_proc.terminate()
-            try:
-                api_proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                api_proc.kill()
+            terminate(api_proc, timeout=20)
             log.close()
             for name in ("api.log", "worker.log"):
                 if (tmp_path / name).exists():

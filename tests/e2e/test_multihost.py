@@ -37,7 +37,14 @@ from services.common.models import (
 from services.common.storage import blob_relpath, parse_key, s3_client
 from tests.conftest import REPO_ROOT, S3_TEST_ENV, scan_paths
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, Rig, start_rig
-from tests.support.processes import WorkerProcess, free_port, service_env, wait_for, write_case
+from tests.support.processes import (
+    WorkerProcess,
+    free_port,
+    service_env,
+    terminate,
+    wait_for,
+    write_case,
+)
 
 # Enough for the kill to land while both workers are busy and the survivor to take over with
 # work still queued behind it; the long rehearsal sets more (the job list is read in one page).
@@ -65,12 +72,7 @@ class Process:
             )
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+        terminate(self.proc)
 
     def log(self) -> str:
         return f"--- {self.name}\n" + self.log_path.read_text(errors="replace")[-3000:]

@@ -23,7 +23,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from tests.support.processes import REPO_ROOT, free_port, port_open
+from tests.support.processes import REPO_ROOT, free_port, port_open, terminate
 
 # Threads answering requests; an idle kept-alive connection holds none.
 THREADS = 16
@@ -66,12 +66,7 @@ def running(log: Path, timeout_s: float = 30.0) -> Iterator[tuple[str, int]]:
             time.sleep(0.1)
         yield f"http://127.0.0.1:{port}", proc.pid
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        terminate(proc, timeout=10)
 
 
 def main(argv: list[str] | None = None) -> int:
