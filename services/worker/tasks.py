@@ -365,9 +365,8 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 job = jobs_repo.require(session, job_id)
                 queue_wait = _queue_wait_s(job)
                 _waited(queue_wait)
-                model_path, curve_path = _input_files(
-                    ctx, job, stages.input_keys(session, job), Path(tmp)
-                )
+                inputs = stages.input_keys(session, job)
+                model_path, curve_path = _input_files(ctx, job, inputs, Path(tmp))
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
             model = read_model(model_path, ctx.settings.input_limits)
             curve = read_curve(curve_path, ctx.settings.input_limits)
@@ -425,7 +424,7 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
     except OperationalError as exc:
         _transient(ctx, task, claim, "registration", exc)
         return "retrying"
-    return _plan(ctx, task, plan, registered=result, handed=recorded)
+    return _plan(ctx, task, plan, registered=result, handed=recorded, inputs=inputs)
 
 
 def run_plan(ctx: WorkerContext, task: Task, job_id: str) -> str:
@@ -442,10 +441,12 @@ def _plan(
     *,
     registered: RegistrationResult | None = None,
     handed: Job | None = None,
+    inputs: tuple[str, str] | None = None,
 ) -> str:
     """The plan stage under ``claim``. Straight after this process registered the job
     (``handed``: the job as recorded) it takes that RegistrationResult (``registered``) and
-    finds the model in this process's cache; otherwise it reads what it lacks."""
+    the store keys of the inputs (``inputs``), and finds the model in this process's cache;
+    otherwise it reads what it lacks."""
     import aligner_engine
     from aligner_engine import pipeline, registration
     from aligner_engine.cell import CellProfile, parse_cell_profile
@@ -469,9 +470,9 @@ def _plan(
                 _waited(queue_wait)
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
                 model = _models.get(model_key)
-                model_path, curve_path = _input_files(
-                    ctx, job, stages.input_keys(session, job), Path(tmp)
-                )
+                if inputs is None:
+                    inputs = stages.input_keys(session, job)
+                model_path, curve_path = _input_files(ctx, job, inputs, Path(tmp))
                 if registered is None:
                     registered = registration.RegistrationResult.from_dict(
                         stages.registration_result(session, ctx.store, job)
