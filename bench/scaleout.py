@@ -1,7 +1,7 @@
 """Scale-out capacity: jobs per minute with 1 and 2 worker processes, local store vs S3.
 
-For each store (the local directory; an S3 API server on loopback, moto's S3 service, spoken to over
-HTTP by the production client) and each worker count, a fresh stack on this machine: a fresh
+For each store (the local directory; an S3 API server on loopback, moto's S3 service, spoken
+to over HTTP by the production client) and each worker count, a fresh stack on this machine: a fresh
 PostgreSQL database on the local server, a private Redis, the API under uvicorn and one Celery
 worker with W prefork processes (with S3 the API and the worker have data directories of their
 own, as on separate hosts). J jobs (meshes made from 4 real scans by the engine's case

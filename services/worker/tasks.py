@@ -263,24 +263,30 @@ def _safe_name(role: str, filename: str) -> str:
     return _SAFE_NAME.sub("_", Path(filename).name) or f"{role}.bin"
 
 
+INPUT_ROLES = ("model", "curve")
+
+
 def _input_files(
-    ctx: WorkerContext, job: Job, keys: tuple[str, str], tmp: Path
-) -> tuple[Path, Path]:
-    """The inputs (store ``keys``: model, curve) next to each other under their submitted
-    names (the engine reads files and names them in its messages). A whole blob is linked to
-    the store's local file: an S3 store downloads it into this host's cache, where the job's
-    next stage finds it. A slice (both inputs committed as one blob, fetched once) is copied
-    out of it into a file of its own."""
-    blobs = sorted({parse_key(key).blob for key in keys})
+    ctx: WorkerContext,
+    job: Job,
+    keys: tuple[str, str],
+    tmp: Path,
+    roles: Sequence[str] = INPUT_ROLES,
+) -> dict[str, Path]:
+    """The inputs of ``roles`` (store ``keys``: model, curve) next to each other under their
+    submitted names (the engine reads files and names them in its messages), by role. A whole
+    blob is linked to the store's local file: an S3 store downloads it into this host's cache,
+    where the job's next stage finds it. A slice (both inputs committed as one blob, fetched
+    once) is copied out of it into a file of its own."""
+    wanted = {role: key for role, key in zip(INPUT_ROLES, keys, strict=True) if role in roles}
+    blobs = {parse_key(key).blob for key in wanted.values()}
     if ctx.store.remote and len(blobs) > 1:
         with ThreadPoolExecutor(len(blobs), thread_name_prefix="fetch") as pool:
             list(pool.map(ctx.store.local_path, blobs))
-    paths = []
-    for role, filename, key in (
-        ("model", job.model_filename, keys[0]),
-        ("curve", job.curve_filename, keys[1]),
-    ):
-        target = tmp / role / _safe_name(role, filename)
+    names = {"model": job.model_filename, "curve": job.curve_filename}
+    paths = {}
+    for role, key in wanted.items():
+        target = tmp / role / _safe_name(role, names[role])
         target.parent.mkdir()
         if parse_key(key).size is None:
             target.symlink_to(ctx.store.local_path(key))
@@ -288,8 +294,8 @@ def _input_files(
             with target.open("wb") as out:
                 for piece in ctx.store.chunks(key):
                     out.write(piece)
-        paths.append(target)
-    return paths[0], paths[1]
+        paths[role] = target
+    return paths
 
 
 def _claim(ctx: WorkerContext, task: Task, job_id: str, stage: str) -> stages.Claim | None:
@@ -366,10 +372,10 @@ def run_register(ctx: WorkerContext, task: Task, job_id: str) -> str:
                 queue_wait = _queue_wait_s(job)
                 _waited(queue_wait)
                 inputs = stages.input_keys(session, job)
-                model_path, curve_path = _input_files(ctx, job, inputs, Path(tmp))
+                files = _input_files(ctx, job, inputs, Path(tmp))
                 model_key = (job.model_sha256, _safe_name("model", job.model_filename))
-            model = read_model(model_path, ctx.settings.input_limits)
-            curve = read_curve(curve_path, ctx.settings.input_limits)
+            model = read_model(files["model"], ctx.settings.input_limits)
+            curve = read_curve(files["curve"], ctx.settings.input_limits)
             _models.put(model_key, model)
             clock.lap("read")
             result = registration.register(
@@ -472,7 +478,9 @@ def _plan(
                 model = _models.get(model_key)
                 if inputs is None:
                     inputs = stages.input_keys(session, job)
-                model_path, curve_path = _input_files(ctx, job, inputs, Path(tmp))
+                # the model file only when this process's cache lacks the model
+                roles = INPUT_ROLES if model is None else ("curve",)
+                files = _input_files(ctx, job, inputs, Path(tmp), roles)
                 if registered is None:
                     registered = registration.RegistrationResult.from_dict(
                         stages.registration_result(session, ctx.store, job)
@@ -491,11 +499,11 @@ def _plan(
                 else CellProfile()
             )
             if model is None:  # registered by another process: read it here
-                model = read_model(model_path, ctx.settings.input_limits)
+                model = read_model(files["model"], ctx.settings.input_limits)
                 _models.put(model_key, model)
             # the design's tool directions (if the curve file has them), row for row with the
             # registered curve, turned into the model frame
-            sent = read_curve_directions(curve_path, ctx.settings.input_limits)
+            sent = read_curve_directions(files["curve"], ctx.settings.input_limits)
             clock.lap("read")
             path = pipeline.plan_and_post(
                 model,

@@ -21,7 +21,13 @@ from services.common import keys
 from services.common.db import make_engine, make_session_factory
 from tests.conftest import REPO_ROOT, scan_paths
 from tests.services.robot_gateway.conftest import PASSWORD, USERNAME, Rig, start_rig
-from tests.support.processes import WorkerProcess, service_env, wait_for, write_case
+from tests.support.processes import (
+    WorkerProcess,
+    service_env,
+    terminate,
+    wait_for,
+    write_case,
+)
 
 PROTOCOLS = ("ftp", "sftp", "rws1", "rws2")
 
@@ -135,6 +141,5 @@ def test_jobs_end_on_the_mocked_controllers_over_all_four_protocols(
                     assert PASSWORD not in text
         finally:
             if gateway is not None:
-                gateway.terminate()
-                gateway.wait(timeout=30)
+                terminate(gateway)
             worker.stop()

@@ -19,7 +19,7 @@ from services.common.db import make_engine, make_session_factory
 from tests.services.api.test_jobs_api import assert_problem, post
 from tests.services.api.test_keys_cells_health_api import workers_beat
 from tests.support.api import Api, make_api, metric
-from tests.support.processes import REPO_ROOT, free_port, service_env, wait_for
+from tests.support.processes import REPO_ROOT, free_port, service_env, terminate, wait_for
 
 
 def scrape(api: Api) -> str:
@@ -137,6 +137,5 @@ def test_two_api_processes_are_counted_together(
             )
             assert metric(text, "aligner_http_requests_total", route="/healthz") == sent
     finally:
-        server.terminate()
-        server.wait(timeout=30)
+        terminate(server)
         log.close()
